@@ -1,0 +1,1 @@
+"""ROS-free analysis: the sim-versus-real mismatch analyser."""

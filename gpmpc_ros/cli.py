@@ -1,0 +1,49 @@
+"""The `gpmpc` command line: one subcommand per module in `gpmpc_ros.commands`."""
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+# Each module defines `add_parser(subparsers)` and `run(args) -> int`; imported lazily so that
+# `gpmpc detect` does not pay for rclpy and `gpmpc paper` does not pay for OpenCV.
+COMMANDS = {
+    'paper': 'the paper\'s Table 1 simulation study (GPMPC, T-MPC, Q-GPMPC)',
+    'bench': 'speed benchmarks with medians and p95s',
+    'loop': 'the four nodes as processes over DDS, closing the loop on the simulated robot',
+    'detect': 'AprilTag detection on image files, as JSON',
+    'replay': 'run a recorded bag through perception, gyro and controller without DDS',
+    'mismatch': 'sim-versus-real mismatch analysis of a recording',
+    'stress': 'fault, load and soak measurements of the sim loop',
+}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """Parser with a subparser per available command module."""
+    parser = argparse.ArgumentParser(prog='gpmpc', description=__doc__)
+    sub = parser.add_subparsers(dest='command', required=True, metavar='COMMAND')
+    for name, help_text in COMMANDS.items():
+        try:
+            module = importlib.import_module(f'gpmpc_ros.commands.{name}')
+        except ModuleNotFoundError as exc:
+            if exc.name != f'gpmpc_ros.commands.{name}':
+                raise
+            continue
+        cmd = sub.add_parser(name, help=help_text, description=help_text)
+        module.add_parser(cmd)
+        cmd.set_defaults(_run=module.run)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of the `gpmpc` console script."""
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args._run(args) or 0)
+    except (ValueError, FileNotFoundError, OSError) as exc:
+        print(f'gpmpc {args.command}: error: {exc}', file=sys.stderr)
+        return 2
+
+
+if __name__ == '__main__':
+    sys.exit(main())

@@ -1,0 +1,1 @@
+"""ROS-free algorithms: camera model, nominal model, plant, GP, ADM, costs, iLQR, controller."""

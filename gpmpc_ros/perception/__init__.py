@@ -1,0 +1,1 @@
+"""ROS-free perception: image buffers to arrays, AprilTag detection, normalised features, rendering."""
