@@ -1,0 +1,157 @@
+"""Bag reading and writing with rosbags: ROS 2 (MCAP, sqlite3) and ROS 1, no ROS installation needed.
+
+Every failure to open or read a bag - missing, empty, truncated, not a bag - surfaces as one
+`BagError` whose message names the file and what is wrong.
+"""
+from __future__ import annotations
+
+import shutil
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from types import TracebackType
+from typing import Any
+
+from rosbags.convert.converter import migrate_bytes
+from rosbags.highlevel import AnyReader
+from rosbags.rosbag2 import StoragePlugin, Writer
+from rosbags.typesys import Stores, get_typestore
+
+#: The message types of ROS 2 Jazzy; recordings are written with these definitions.
+TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
+
+_STORAGE = {'mcap': StoragePlugin.MCAP, 'sqlite3': StoragePlugin.SQLITE3}
+
+
+class BagError(ValueError):
+    """A bag that cannot be opened, read or written; the message names the file."""
+
+
+@dataclass(frozen=True)
+class BagMessage:
+    """One recorded message.
+
+    Attributes:
+        topic: Topic name.
+        msgtype: ROS type name, e.g. ``sensor_msgs/msg/Image``.
+        timestamp: Receive time recorded in the bag [ns].
+        msg: The message, a rosbags dataclass with the ROS field names (or CDR bytes, see `read_cdr`).
+    """
+
+    topic: str
+    msgtype: str
+    timestamp: int
+    msg: Any
+
+
+def _bag_paths(path: Path) -> list[Path]:
+    """AnyReader's argument: a ROS 1 ``.bag`` file, or a ROS 2 directory or single storage file."""
+    if not path.exists():
+        raise BagError(f'{path}: no such file or directory')
+    if path.is_file() and path.stat().st_size == 0:
+        raise BagError(f'{path}: empty file, not a bag')
+    if path.is_dir() and not (path / 'metadata.yaml').is_file():
+        raise BagError(f'{path}: directory without metadata.yaml, not a ROS 2 bag')
+    return [path]
+
+
+def _iterate(path: str | Path, topics: Iterable[str] | None, *, cdr: bool) -> Iterator[BagMessage]:
+    path = Path(path)
+    wanted = None if topics is None else set(topics)
+    try:
+        with AnyReader(_bag_paths(path), default_typestore=TYPESTORE) as reader:
+            connections = [c for c in reader.connections if wanted is None or c.topic in wanted]
+            cache: dict[str, object] = {}
+            for conn, timestamp, raw in reader.messages(connections=connections):
+                if cdr and reader.is2:
+                    data = bytes(raw)
+                elif cdr:  # ROS 1 -> Jazzy CDR, as `rosbags-convert` does it
+                    data = bytes(migrate_bytes(reader.typestore, TYPESTORE, conn.msgtype, conn.msgtype,
+                                               cache, raw, src_is2=False, dst_is2=True))
+                else:
+                    data = reader.deserialize(raw, conn.msgtype)
+                yield BagMessage(conn.topic, conn.msgtype, timestamp, data)
+    except BagError:
+        raise
+    except Exception as exc:  # rosbags raises many types for damaged files: name the file once
+        raise BagError(f'{path}: cannot read bag: {exc or type(exc).__name__}') from exc
+
+
+def read_messages(path: str | Path, *, topics: Iterable[str] | None = None) -> Iterator[BagMessage]:
+    """Deserialised messages of a bag in recorded-time order.
+
+    Args:
+        path: ROS 2 bag directory, ``.mcap`` / ``.db3`` file, or ROS 1 ``.bag`` file.
+        topics: Only these topics (default all).
+
+    Raises:
+        BagError: The bag is missing, empty, truncated or not a bag.
+    """
+    return _iterate(path, topics, cdr=False)
+
+
+def read_cdr(path: str | Path, *, topics: Iterable[str] | None = None) -> Iterator[BagMessage]:
+    """Like `read_messages`, but ``msg`` holds the ROS 2 CDR bytes (ROS 1 messages converted)."""
+    return _iterate(path, topics, cdr=True)
+
+
+def topic_types(path: str | Path) -> dict[str, str]:
+    """Topic name -> message type of a bag.
+
+    Raises:
+        BagError: The bag cannot be opened.
+    """
+    path = Path(path)
+    try:
+        with AnyReader(_bag_paths(path), default_typestore=TYPESTORE) as reader:
+            return {c.topic: c.msgtype for c in reader.connections}
+    except BagError:
+        raise
+    except Exception as exc:
+        raise BagError(f'{path}: cannot read bag: {exc or type(exc).__name__}') from exc
+
+
+class BagWriter:
+    """A new ROS 2 bag (Jazzy, format version 9); connections are added on first use of a topic.
+
+    Use as a context manager. If the block raises, the partial bag is deleted so that nothing
+    incomplete is left looking like a recording.
+    """
+
+    def __init__(self, path: str | Path, *, storage: str = 'mcap') -> None:
+        """Args: path: bag directory to create (must not exist); storage: 'mcap' or 'sqlite3'."""
+        if storage not in _STORAGE:
+            raise BagError(f'{path}: unknown storage {storage!r}, expected one of {sorted(_STORAGE)}')
+        self.path = Path(path)
+        self._writer = Writer(self.path, version=9, storage_plugin=_STORAGE[storage])
+        self._connections: dict[str, Any] = {}
+
+    def __enter__(self) -> BagWriter:
+        try:
+            self._writer.open()
+        except Exception as exc:
+            raise BagError(f'{self.path}: cannot create bag: {exc}') from exc
+        return self
+
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
+                 tb: TracebackType | None) -> None:
+        self._writer.close()
+        if exc_type is not None:
+            shutil.rmtree(self.path, ignore_errors=True)
+
+    def _connection(self, topic: str, msgtype: str) -> Any:
+        conn = self._connections.get(topic)
+        if conn is None:
+            conn = self._writer.add_connection(topic, msgtype, typestore=TYPESTORE)
+            self._connections[topic] = conn
+        elif conn.msgtype != msgtype:
+            raise BagError(f'{self.path}: topic {topic} already recorded as {conn.msgtype}, not {msgtype}')
+        return conn
+
+    def write_cdr(self, topic: str, msgtype: str, timestamp: int, data: bytes) -> None:
+        """Write one CDR-serialised message (as rclpy hands it out with ``raw=True``); timestamp [ns]."""
+        self._writer.write(self._connection(topic, msgtype), timestamp, data)
+
+    def write(self, topic: str, msgtype: str, timestamp: int, msg: Any) -> None:
+        """Write one rosbags message object (e.g. one read by `read_messages`); timestamp [ns]."""
+        self.write_cdr(topic, msgtype, timestamp, bytes(TYPESTORE.serialize_cdr(msg, msgtype)))
