@@ -1,0 +1,444 @@
+"""The simulated plant: a 3-D feature point seen by a pinhole camera on a unicycle.
+
+The interaction matrix (eq. 4) is the controller's *model*; this plant never uses it. It integrates
+the exact unicycle kinematics (circular arcs at constant velocity over each step) and projects the
+3-D point with `camera.project` (eq. 2).
+
+Frames (DESIGN.md §2): world X, Y horizontal, Z up, yaw counter-clockwise; body x forward, y left
+(REP-103); the camera sits at the body origin, optical axis horizontal along body x, camera frame
+(left, up, forward). World Z = 0 is the optical axis' height.
+
+Actuator chain per channel (`linear` for v, `angular` for w), commanded → actual, in this order:
+
+1. `delay_s`: the command takes effect `delay_s` later (pure delay);
+2. `deadband`: |command| < threshold gives 0;
+3. `saturation`: clipped to ±max;
+4. `accel_limit`: slew-rate limit, |change| ≤ max_accel · dt per update (a velocity smoother);
+5. `time_constant_s`: first-order lag v ← v + a (r − v), a = 1 − exp(−dt/τ); at dt = T = 0.05 s and
+   τ = T / ln 2 this is the paper's eq. (64) with a = 0.5, exactly;
+6. `scale`: true motion = factor × lagged velocity (wheel radius / track width error);
+7. `process_noise_std`: white noise on the actual velocity.
+
+The actuator updates once per step of length dt and its output is held over that step, which is what
+eq. (64) describes. `actuator_response` runs the same chain over a whole command history (the
+mismatch analyser fits it); `Plant.step` calls the same functions one step at a time.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numba import njit
+
+from gpmpc_ros.core.camera import project
+
+# Commands issued at t and looked up at t (no delay) must be found despite float round-off.
+_STAMP_TOLERANCE = 1e-9  # [s]
+
+
+def lag_time_constant(a: float, T: float) -> float:
+    """Time constant τ [s] of the discrete lag v ← v + a (r − v) applied every T seconds (eq. 64)."""
+    if not 0.0 < a <= 1.0:
+        raise ValueError(f'lag gain a must be in (0, 1], got {a}')
+    return 0.0 if a == 1.0 else -T / math.log(1.0 - a)
+
+
+def _check(name: str, value: Any, *, low: float | None = None, low_open: bool = False,
+           high: float | None = None, allow_none: bool = False) -> None:
+    """Raise a ValueError naming `name` unless `value` is a finite number in the allowed range."""
+    if value is None and allow_none:
+        return
+    rng = f'{"(" if low_open else "["}{low if low is not None else "-inf"}, {high if high is not None else "inf"}]'
+    if allow_none:
+        rng += ' or null (no limit)'
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        raise ValueError(f'{name} must be a finite number in {rng}, got {value!r}')
+    if low is not None and (value < low or (low_open and value == low)):
+        raise ValueError(f'{name} must be in {rng}, got {value!r}')
+    if high is not None and value > high:
+        raise ValueError(f'{name} must be in {rng}, got {value!r}')
+
+
+@dataclass
+class ActuatorConfig:
+    """Effects between the commanded and the actual velocity of one channel (see module docstring)."""
+
+    delay_s: float = 0.0            # [s] pure delay
+    deadband: float = 0.0           # [m/s or rad/s] |command| below this gives 0
+    saturation: float | None = None  # [m/s or rad/s] max |command|, None = unlimited
+    accel_limit: float | None = None  # [m/s² or rad/s²] max |dv/dt|, None = unlimited
+    time_constant_s: float = 0.0    # [s] first-order lag τ, 0 = none
+    scale: float = 1.0              # true motion / lagged velocity
+    process_noise_std: float = 0.0  # [m/s or rad/s] white noise on the actual velocity
+
+    def validate(self, prefix: str) -> None:
+        """Raise ValueError naming `prefix.field` for a value out of range."""
+        _check(f'{prefix}.delay_s', self.delay_s, low=0.0, high=10.0)
+        _check(f'{prefix}.deadband', self.deadband, low=0.0)
+        _check(f'{prefix}.saturation', self.saturation, low=0.0, low_open=True, allow_none=True)
+        _check(f'{prefix}.accel_limit', self.accel_limit, low=0.0, low_open=True, allow_none=True)
+        _check(f'{prefix}.time_constant_s', self.time_constant_s, low=0.0, high=10.0)
+        _check(f'{prefix}.scale', self.scale, low=0.0, low_open=True, high=10.0)
+        _check(f'{prefix}.process_noise_std', self.process_noise_std, low=0.0)
+
+
+@dataclass
+class SensorConfig:
+    """Gyro, wheel odometry and camera imperfections."""
+
+    gyro_bias: float = 0.0              # [rad/s] added to the measured yaw rate
+    gyro_scale: float = 1.0             # measured / true yaw rate
+    gyro_noise_std: float = 0.0         # [rad/s] per gyro sample (one per step)
+    odom_linear_noise_std: float = 0.0  # [m/s] on the odometry forward speed
+    odom_angular_noise_std: float = 0.0  # [rad/s] on the odometry yaw rate
+    feature_noise_std: float = 0.0      # normalised image units, on x and y
+    camera_latency_s: float = 0.0       # [s] age of the image a feature comes from
+
+    def validate(self, prefix: str) -> None:
+        """Raise ValueError naming `prefix.field` for a value out of range."""
+        _check(f'{prefix}.gyro_bias', self.gyro_bias, low=-1.0, high=1.0)
+        _check(f'{prefix}.gyro_scale', self.gyro_scale, low=0.0, low_open=True, high=10.0)
+        for name in ('gyro_noise_std', 'odom_linear_noise_std', 'odom_angular_noise_std', 'feature_noise_std'):
+            _check(f'{prefix}.{name}', getattr(self, name), low=0.0)
+        _check(f'{prefix}.camera_latency_s', self.camera_latency_s, low=0.0, high=2.0)
+
+
+@dataclass
+class BumpConfig:
+    """Terrain bumps: Poisson-timed impulsive velocity disturbances with a camera pitch transient."""
+
+    rate_hz: float = 0.0        # [1/s] mean number of bumps per second, 0 = flat floor
+    linear: float = 0.05        # [m/s] std of the forward-speed kick during the bump's step
+    angular: float = 0.05       # [rad/s] std of the yaw-rate kick during the bump's step
+    pitch_rad: float = 0.02     # [rad] std of the camera pitch jolt (shifts image y by about -pitch)
+    pitch_decay_s: float = 0.1  # [s] time constant of the pitch transient's decay
+
+    def validate(self, prefix: str) -> None:
+        """Raise ValueError naming `prefix.field` for a value out of range."""
+        _check(f'{prefix}.rate_hz', self.rate_hz, low=0.0, high=100.0)
+        for name in ('linear', 'angular', 'pitch_rad'):
+            _check(f'{prefix}.{name}', getattr(self, name), low=0.0)
+        _check(f'{prefix}.pitch_decay_s', self.pitch_decay_s, low=0.0, low_open=True)
+
+
+@dataclass
+class PlantConfig:
+    """Everything the plant simulates; plain types, so it round-trips through YAML and JSON."""
+
+    T: float = 0.05    # [s] control period, the default step length
+    y_c: float = 0.2   # [m] feature height above the optical axis
+    linear: ActuatorConfig = field(default_factory=ActuatorConfig)
+    angular: ActuatorConfig = field(default_factory=ActuatorConfig)
+    sensors: SensorConfig = field(default_factory=SensorConfig)
+    bumps: BumpConfig = field(default_factory=BumpConfig)
+    seed: int = 0      # noise and bump stream, unless Plant(seed=...) overrides it
+
+    def __post_init__(self) -> None:
+        self.validate()
+
+    def validate(self) -> None:
+        """Raise ValueError naming the offending field and its allowed range."""
+        _check('PlantConfig.T', self.T, low=0.0, low_open=True, high=10.0)
+        _check('PlantConfig.y_c', self.y_c, low=0.0, low_open=True)
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
+            raise ValueError(f'PlantConfig.seed must be a non-negative integer, got {self.seed!r}')
+        self.linear.validate('PlantConfig.linear')
+        self.angular.validate('PlantConfig.angular')
+        self.sensors.validate('PlantConfig.sensors')
+        self.bumps.validate('PlantConfig.bumps')
+
+    def to_dict(self) -> dict[str, Any]:
+        """Nested plain dict (YAML/JSON friendly)."""
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> PlantConfig:
+        """Inverse of `to_dict`; missing keys take defaults, unknown keys are an error."""
+        if not isinstance(data, dict):
+            raise ValueError(f'PlantConfig must be a mapping, got {type(data).__name__}')
+        sections = {'linear': ActuatorConfig, 'angular': ActuatorConfig, 'sensors': SensorConfig,
+                    'bumps': BumpConfig}
+        kwargs: dict[str, Any] = {}
+        for key, value in data.items():
+            if key in sections:
+                kwargs[key] = _section_from_dict(sections[key], value, f'PlantConfig.{key}')
+            elif key in {f.name for f in dataclasses.fields(cls)}:
+                kwargs[key] = value
+            else:
+                raise ValueError(f'PlantConfig has no field {key!r}; allowed: '
+                                 f'{sorted(f.name for f in dataclasses.fields(cls))}')
+        return cls(**kwargs)
+
+    @classmethod
+    def ideal(cls, **overrides: Any) -> PlantConfig:
+        """Actual velocity = command, perfect sensors: what the nominal model (eq. 11) assumes."""
+        return cls(**overrides)
+
+    @classmethod
+    def table1(cls) -> PlantConfig:
+        """The paper's simulation plant: eq. (64) lag (a = 0.5 per T = 0.05 s), noise-free (erratum 8)."""
+        T = 0.05  # [s]
+        tau = lag_time_constant(0.5, T)  # [s] ≈ 72 ms
+        return cls(T=T, linear=ActuatorConfig(time_constant_s=tau), angular=ActuatorConfig(time_constant_s=tau))
+
+    @classmethod
+    def experiment(cls) -> PlantConfig:
+        """Eq. (64) lag plus small Kobuki-like sensor noise (std ≤ 0.001, DESIGN.md §5 max 0.7 m/s)."""
+        T = 0.05  # [s]
+        tau = lag_time_constant(0.5, T)  # [s]
+        return cls(T=T,
+                   linear=ActuatorConfig(time_constant_s=tau, saturation=0.7),
+                   angular=ActuatorConfig(time_constant_s=tau),
+                   sensors=SensorConfig(gyro_noise_std=0.001, odom_linear_noise_std=0.001,
+                                        odom_angular_noise_std=0.001, feature_noise_std=0.0005))
+
+
+def _section_from_dict(section: type, data: Any, prefix: str) -> Any:
+    if not isinstance(data, dict):
+        raise ValueError(f'{prefix} must be a mapping, got {type(data).__name__}')
+    allowed = {f.name for f in dataclasses.fields(section)}
+    unknown = set(data) - allowed
+    if unknown:
+        raise ValueError(f'{prefix} has no field(s) {sorted(unknown)}; allowed: {sorted(allowed)}')
+    return section(**data)
+
+
+# --- the actuator chain, shared by Plant.step and actuator_response ---------------------------------
+
+def held_command(t_cmd: np.ndarray, cmd: np.ndarray, t_query: np.ndarray, *, initial: float) -> np.ndarray:
+    """Zero-order hold: the latest command stamped at or before each query time, `initial` before any."""
+    t_cmd = np.asarray(t_cmd, dtype=float)
+    cmd = np.asarray(cmd, dtype=float)
+    idx = np.searchsorted(t_cmd, np.asarray(t_query, dtype=float) + _STAMP_TOLERANCE, side='right') - 1
+    return np.where(idx >= 0, cmd[np.maximum(idx, 0)], initial)
+
+
+@njit(cache=True)
+def _actuator_kernel(command: np.ndarray, dt: float, deadband: float, saturation: float, accel_limit: float,
+                     lag_gain: float, limited: float, lagged: float) -> tuple:
+    """Deadband → saturation → slew limit → first-order lag, one update per sample, output held.
+
+    Returns (lagged velocity per sample, slew-limiter state, lag state) so that runs can be chained.
+    """
+    out = np.empty(command.shape[0])
+    max_change = accel_limit * dt
+    for i in range(command.shape[0]):
+        c = command[i]
+        if abs(c) < deadband:
+            c = 0.0
+        c = min(max(c, -saturation), saturation)
+        limited += min(max(c - limited, -max_change), max_change)
+        lagged += lag_gain * (limited - lagged)  # eq. (64) when lag_gain = 0.5
+        out[i] = lagged
+    return out, limited, lagged
+
+
+def _run_channel(channel: ActuatorConfig, delayed_command: np.ndarray, dt: float,
+                 limited: float, lagged: float) -> tuple[np.ndarray, float, float]:
+    """Effects 2-6 on already delayed commands sampled every dt; returns (actual, limiter, lag state)."""
+    tau = channel.time_constant_s
+    lag_gain = 1.0 if tau == 0.0 else 1.0 - math.exp(-dt / tau)
+    out, limited, lagged = _actuator_kernel(
+        np.ascontiguousarray(delayed_command, dtype=float), float(dt), float(channel.deadband),
+        math.inf if channel.saturation is None else float(channel.saturation),
+        math.inf if channel.accel_limit is None else float(channel.accel_limit),
+        lag_gain, float(limited), float(lagged))
+    return channel.scale * out, limited, lagged
+
+
+def actuator_response(t_cmd: np.ndarray, cmd: np.ndarray, t_out: np.ndarray, channel: ActuatorConfig, *,
+                      dt: float, initial: float = 0.0) -> np.ndarray:
+    """Actual velocity of one channel at `t_out` for commands `cmd` stamped `t_cmd` (no process noise).
+
+    The actuator updates on a grid of step `dt` starting at the first command (or first output time),
+    sampling the delayed, zero-order-held command at each grid time; each update is held over its
+    step. The value returned for t is the one in effect just before t (what odometry measured over
+    the interval ending at t). Before the first command the channel rests on the command `initial`
+    (actual velocity scale × initial).
+
+    Args:
+        t_cmd: (n,) increasing command stamps [s].
+        cmd: (n,) commanded velocities.
+        t_out: (m,) increasing query stamps [s].
+        channel: the effects to apply.
+        dt: actuator update period [s]; dt = T reproduces eq. (64) for a = 1 − exp(−T/τ).
+        initial: command in effect, at rest, before the first one.
+    """
+    t_cmd = np.asarray(t_cmd, dtype=float)
+    cmd = np.asarray(cmd, dtype=float)
+    t_out = np.asarray(t_out, dtype=float)
+    if t_cmd.shape != cmd.shape or t_cmd.ndim != 1:
+        raise ValueError(f't_cmd and cmd must be 1-D of equal length, got {t_cmd.shape} and {cmd.shape}')
+    if not dt > 0.0:
+        raise ValueError(f'dt must be > 0, got {dt}')
+    if t_out.size == 0:
+        return np.empty(0)
+    t0 = min(t_cmd[0], t_out[0]) if t_cmd.size else t_out[0]
+    n_steps = max(int(math.ceil((t_out[-1] - t0) / dt - _STAMP_TOLERANCE)), 1)
+    t_grid = t0 + dt * np.arange(n_steps)
+    delayed = held_command(t_cmd, cmd, t_grid - channel.delay_s, initial=initial)
+    actual, _, _ = _run_channel(channel, delayed, dt, initial, initial)
+    # The update at grid time t_i is in effect over (t_i, t_i + dt]: index ceil((t - t0)/dt) - 1.
+    idx = np.ceil((t_out - t0) / dt - _STAMP_TOLERANCE).astype(int) - 1
+    return np.where(idx >= 0, actual[np.clip(idx, 0, n_steps - 1)], channel.scale * initial)
+
+
+# --- the plant ------------------------------------------------------------------------------------
+
+class Plant:
+    """A feature point seen by a camera on a unicycle robot, stepped by desired velocities.
+
+    Args:
+        config: what to simulate.
+        o0: [x0, y0, theta0, v0, w0] in the paper's convention; the feature sits at depth
+            Z0 = y_c / y0 and lateral offset X0 = x0 Z0 from the robot's initial pose of yaw theta0;
+            v0, w0 are the actual velocities already in effect.
+        seed: noise and bump stream; None takes `config.seed`.
+    """
+
+    def __init__(self, config: PlantConfig, o0: np.ndarray, seed: int | None = None) -> None:
+        config.validate()
+        o0 = np.asarray(o0, dtype=float)
+        if o0.shape != (5,) or not np.all(np.isfinite(o0)):
+            raise ValueError(f'o0 must be 5 finite numbers [x, y, theta, v, w], got {o0!r}')
+        if o0[1] <= 0.0:
+            raise ValueError(f'o0[1] (image y) must be > 0 so that the feature lies ahead, got {o0[1]}')
+        self.config = config
+        self._rng = np.random.default_rng(config.seed if seed is None else seed)
+        depth = config.y_c / o0[1]  # [m]
+        lateral = o0[0] * depth     # [m], camera x is body y (left)
+        c, s = math.cos(o0[2]), math.sin(o0[2])
+        self._feature_world = np.array([c * depth - s * lateral, s * depth + c * lateral, config.y_c])
+        self._pose = np.array([0.0, 0.0, o0[2]])
+        self._time = 0.0
+        self._pitch = 0.0  # [rad] camera pitch transient from bumps
+        # Per channel: command history (stamp, value), slew-limiter state, lag state. The channel
+        # starts at rest on the command that sustains v0 (w0), in effect since forever.
+        rest = {'linear': o0[3] / config.linear.scale, 'angular': o0[4] / config.angular.scale}
+        self._commands = {name: ([-math.inf], [value]) for name, value in rest.items()}
+        self._limited = dict(rest)
+        self._lagged = dict(rest)
+        self._actual = np.array(o0[3:5])
+        self._heading_measured = o0[2]
+        self._feature_history: list[tuple[float, np.ndarray]] = [(0.0, self._true_feature())]
+        self._measure(dt=0.0)
+
+    # ---- state ----
+    @property
+    def pose(self) -> np.ndarray:
+        """World [X, Y, yaw] of the robot [m, m, rad]."""
+        return self._pose.copy()
+
+    @property
+    def time(self) -> float:
+        """Simulated time since the start [s]."""
+        return self._time
+
+    @property
+    def feature_world(self) -> np.ndarray:
+        """The feature point in world coordinates (X, Y, Z up) [m]."""
+        return self._feature_world.copy()
+
+    def points_in_camera(self, points_world: np.ndarray) -> np.ndarray:
+        """Camera-frame (left, up, forward) coordinates [m] of (n, 3) world points, bump pitch included."""
+        p = np.atleast_2d(np.asarray(points_world, dtype=float)) - np.array([self._pose[0], self._pose[1], 0.0])
+        c, s = math.cos(self._pose[2]), math.sin(self._pose[2])
+        forward = c * p[:, 0] + s * p[:, 1]
+        left = -s * p[:, 0] + c * p[:, 1]
+        up = p[:, 2]
+        # A camera pitched nose-up by δ sees points rotated down by δ about its left axis.
+        cp, sp = math.cos(self._pitch), math.sin(self._pitch)
+        return np.stack([left, cp * up - sp * forward, sp * up + cp * forward], axis=1)
+
+    def _true_feature(self) -> np.ndarray:
+        return project(self.points_in_camera(self._feature_world)[0])
+
+    # ---- observations ----
+    def true_observation(self) -> np.ndarray:
+        """Noise-free o_k = [x, y, yaw, v_{k-1}, w_{k-1}] (actual velocities of the last step)."""
+        return np.concatenate([self._true_feature(), [self._pose[2]], self._actual])
+
+    def observe(self) -> np.ndarray:
+        """Measured o_k: delayed noisy feature, gyro-integrated heading, odometry velocities."""
+        return np.concatenate([self._feature_measured, [self._heading_measured], self._odom])
+
+    def imu_rate(self) -> float:
+        """Gyro yaw rate [rad/s] over the last step (bias, scale and noise included)."""
+        return self._gyro
+
+    def odom_velocity(self) -> np.ndarray:
+        """Wheel-odometry [v, w] [m/s, rad/s] over the last step (noise included)."""
+        return self._odom.copy()
+
+    # ---- dynamics ----
+    def step(self, u: np.ndarray, dt: float | None = None) -> np.ndarray:
+        """Apply desired u = [v_d, w_d] for dt (default config.T) seconds; return `observe()`."""
+        u = np.asarray(u, dtype=float)
+        if u.shape != (2,) or not np.all(np.isfinite(u)):
+            raise ValueError(f'u must be 2 finite numbers [v_d, w_d], got {u!r}')
+        dt = self.config.T if dt is None else float(dt)
+        if not dt > 0.0:
+            raise ValueError(f'dt must be > 0, got {dt}')
+        cfg = self.config
+        actual = np.empty(2)
+        for i, (name, channel) in enumerate((('linear', cfg.linear), ('angular', cfg.angular))):
+            stamps, values = self._commands[name]
+            stamps.append(self._time)
+            values.append(u[i])
+            delayed = held_command(np.array(stamps), np.array(values), np.array([self._time - channel.delay_s]),
+                                   initial=values[0])
+            out, self._limited[name], self._lagged[name] = _run_channel(
+                channel, delayed, dt, self._limited[name], self._lagged[name])
+            actual[i] = out[0] + channel.process_noise_std * self._rng.standard_normal()
+            self._forget_old_commands(stamps, values, self._time - channel.delay_s)
+        actual += self._bump(dt)
+        self._actual = actual
+        self._integrate(actual, dt)
+        self._time += dt
+        self._feature_history.append((self._time, self._true_feature()))
+        self._measure(dt)
+        return self.observe()
+
+    @staticmethod
+    def _forget_old_commands(stamps: list[float], values: list[float], t_lookup: float) -> None:
+        # Keep the command in effect at t_lookup and everything after it.
+        while len(stamps) > 1 and stamps[1] <= t_lookup + _STAMP_TOLERANCE:
+            del stamps[0], values[0]
+
+    def _bump(self, dt: float) -> np.ndarray:
+        bumps = self.config.bumps
+        self._pitch *= math.exp(-dt / bumps.pitch_decay_s)
+        if bumps.rate_hz == 0.0 or self._rng.random() >= 1.0 - math.exp(-bumps.rate_hz * dt):
+            return np.zeros(2)
+        self._pitch += bumps.pitch_rad * self._rng.standard_normal()
+        return np.array([bumps.linear, bumps.angular]) * self._rng.standard_normal(2)
+
+    def _integrate(self, actual: np.ndarray, dt: float) -> None:
+        """Exact unicycle arc at constant (v, w): chord of length v dt sinc(w dt / 2) along the mean heading."""
+        v, w = actual
+        dyaw = w * dt
+        chord = v * dt * np.sinc(dyaw / (2.0 * math.pi))  # np.sinc(x) = sin(πx)/(πx)
+        mid = self._pose[2] + 0.5 * dyaw
+        self._pose += [chord * math.cos(mid), chord * math.sin(mid), dyaw]
+
+    def _measure(self, dt: float) -> None:
+        """Sample the sensors for the step just taken (dt = 0 at the start: nothing integrated yet)."""
+        s = self.config.sensors
+        self._gyro = s.gyro_scale * self._actual[1] + s.gyro_bias + s.gyro_noise_std * self._rng.standard_normal()
+        self._heading_measured += self._gyro * dt
+        self._odom = self._actual + np.array([s.odom_linear_noise_std, s.odom_angular_noise_std]) \
+            * self._rng.standard_normal(2)
+        self._feature_measured = self._delayed_feature(self._time - s.camera_latency_s) \
+            + s.feature_noise_std * self._rng.standard_normal(2)
+
+    def _delayed_feature(self, t: float) -> np.ndarray:
+        """True feature at time t, linearly interpolated in the history (held before the start)."""
+        history = self._feature_history
+        while len(history) > 2 and history[1][0] <= t:
+            history.pop(0)
+        stamps = np.array([h[0] for h in history])
+        values = np.array([h[1] for h in history])
+        return np.array([np.interp(t, stamps, values[:, j]) for j in range(2)])
