@@ -1,0 +1,518 @@
+"""Online residual model: independent SE-ARD Gaussian processes on one shared training set.
+
+The residual h(z) = o_{k+1} - m(o_k, u_k) (DESIGN.md §2) has one zero-mean GP per output i, each
+with its own kernel of eq. (17), phi_i(a, b) = sf2_i exp(-1/2 (a - b)^T Lambda_i (a - b)) with
+Lambda_i = diag(ell_i)^-2, and Gaussian likelihood noise of variance sn2_i (DESIGN.md erratum 8).
+All outputs share the training inputs Z, so K_i = Phi_i(Z, Z) + sn2_i I differs only by its
+hyperparameters.
+
+What is stored per output is the inverse Cholesky factor W_i = L_i^-1 (K_i = L_i L_i^T, so
+K_i^-1 = W_i^T W_i, W_i lower triangular) and alpha_i = K_i^-1 y_i. Why W and not L or K^-1:
+
+* prediction needs no triangular solve: v = W k gives the variance sf2 - |v|^2 (eq. 22) as a sum
+  of squares, and beta = W^T v = K^-1 k (for the variance gradient) is accumulated in the same
+  pass over W's rows, so ``posterior`` reads each stored number once;
+* adding a point borders W (one new row, O(N^2)); removing point j compresses column j of W into
+  one row by Givens rotations and drops that row (O(N^2)). Both transforms keep K^-1 = W^T W
+  exactly, and the rotations are orthogonal, so unlike partitioned-inverse updates of K^-1 the
+  downdate does not amplify rounding; each hyperparameter fit refactorises from scratch anyway.
+
+Budget rule (``keep``): the new point is appended first, then, if the set exceeds ``budget``,
+``'informative'`` evicts the point the others explain best, i.e. the largest
+sum_i sn2_i [K_i^-1]_jj = sum_i sn2_i / (leave-one-out predictive variance of y_ij), which lies in
+(0, 1] per output and is 1 for a point whose value the rest of the set already pins down;
+``'recent'`` evicts the oldest point (a sliding window).
+"""
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+from numba import njit
+from scipy.linalg import cho_solve, solve_triangular
+from scipy.optimize import minimize
+
+KEEP_RULES = ('informative', 'recent')
+_LOG_2PI = math.log(2.0 * math.pi)
+
+
+@njit(cache=True, fastmath=True)
+def posterior(z: np.ndarray, Z: np.ndarray, W: np.ndarray, alpha: np.ndarray,
+              inv_sq_lengthscales: np.ndarray, signal_var: np.ndarray, order: int):
+    """Posterior of every output at one test input, with derivatives w.r.t. the input.
+
+    Args:
+        z: test input (d,).
+        Z, W, alpha, inv_sq_lengthscales, signal_var: the tuple of ``ResidualGP.kernel_arrays()``.
+        order: 0 mean and variance; 1 also their gradients; 2 also the mean's Hessian.
+
+    Returns:
+        mean (p,), dmean (p, d), d2mean (p, d, d), var (p,), dvar (p, d); derivatives beyond
+        ``order`` are zero. var is the latent variance (without sn2), clipped at 0.
+    """
+    n, d = Z.shape
+    p = signal_var.shape[0]
+    mean = np.zeros(p)
+    dmean = np.zeros((p, d))
+    d2mean = np.zeros((p, d, d))
+    var = np.zeros(p)
+    dvar = np.zeros((p, d))
+    diff = np.empty((n, d))
+    for j in range(n):
+        for a in range(d):
+            diff[j, a] = z[a] - Z[j, a]
+    k = np.empty(n)
+    v = np.empty(n)
+    beta = np.empty(n)
+    for i in range(p):
+        lam = inv_sq_lengthscales[i]
+        for j in range(n):
+            q = 0.0
+            for a in range(d):
+                q += lam[a] * diff[j, a] * diff[j, a]
+            k[j] = signal_var[i] * math.exp(-0.5 * q)   # eq. (17)
+        m = 0.0
+        for j in range(n):
+            m += k[j] * alpha[i, j]
+        mean[i] = m   # eq. (21)
+        # v = W k and beta = W^T v = K^-1 k in one pass over W's rows
+        sq = 0.0
+        for j in range(n):
+            beta[j] = 0.0
+        for r in range(n):
+            s = 0.0
+            for c in range(r + 1):
+                s += W[i, r, c] * k[c]
+            v[r] = s
+            sq += s * s
+            if order >= 1:
+                for c in range(r + 1):
+                    beta[c] += s * W[i, r, c]
+        var[i] = signal_var[i] - sq   # eq. (22): phi(z, z) - k^T K^-1 k
+        if order >= 1:
+            # dk_j/dz = -k_j Lambda (z - z_j)
+            for j in range(n):
+                ak = alpha[i, j] * k[j]
+                bk = beta[j] * k[j]
+                for a in range(d):
+                    dmean[i, a] -= ak * lam[a] * diff[j, a]
+                    dvar[i, a] += 2.0 * bk * lam[a] * diff[j, a]   # -2 (dk/dz)^T K^-1 k
+        if var[i] < 0.0:   # rounding only; the clipped function is flat there
+            var[i] = 0.0
+            for a in range(d):
+                dvar[i, a] = 0.0
+        if order >= 2:
+            for j in range(n):
+                ak = alpha[i, j] * k[j]
+                for a in range(d):
+                    ga = lam[a] * diff[j, a]
+                    d2mean[i, a, a] -= ak * lam[a]
+                    for b in range(a + 1):
+                        d2mean[i, a, b] += ak * ga * lam[b] * diff[j, b]
+            for a in range(d):
+                for b in range(a):
+                    d2mean[i, b, a] = d2mean[i, a, b]
+    return mean, dmean, d2mean, var, dvar
+
+
+@njit(cache=True)
+def _remove_from_inverse_factor(W: np.ndarray, n: int, j: int) -> None:
+    """Turn W = L^-1 of an n-point K into that of K without point j, in place.
+
+    K'^-1 = W_{:,-j}^T (I - w w^T / |w|^2) W_{:,-j} with w = W[:, j]; Givens rotations of rows j..n-1
+    gather w into one carrier row, which is dropped. Row r, rotated against the carrier, becomes
+    row r-1 of the result and stays lower triangular with a positive diagonal.
+    """
+    carrier = np.zeros(n)
+    carrier[:j + 1] = W[j, :j + 1]
+    for r in range(j + 1, n):
+        a_w = carrier[j]
+        b_w = W[r, j]
+        h = math.hypot(a_w, b_w)
+        cs = a_w / h
+        sn = b_w / h
+        for c in range(r + 1):
+            a_c = carrier[c]
+            b_c = W[r, c]
+            carrier[c] = cs * a_c + sn * b_c
+            out = cs * b_c - sn * a_c
+            if c < j:
+                W[r - 1, c] = out
+            elif c > j:
+                W[r - 1, c - 1] = out
+    W[n - 1, :n] = 0.0
+
+
+def _broadcast_positive(value, shape: tuple[int, ...], name: str) -> np.ndarray:
+    arr = np.asarray(value, dtype=float)
+    try:
+        arr = np.broadcast_to(arr, shape).copy()
+    except ValueError:
+        raise ValueError(f'{name} must be a scalar or broadcast to shape {shape}, '
+                         f'got shape {np.shape(value)}') from None
+    if not np.all(np.isfinite(arr)) or np.any(arr <= 0.0):
+        raise ValueError(f'{name} must be finite and > 0, got {value!r}')
+    return arr
+
+
+def _check_bounds(bounds, name: str) -> tuple[float, float]:
+    try:
+        low, high = (float(b) for b in bounds)
+    except (TypeError, ValueError):
+        raise ValueError(f'{name} must be a pair (low, high), got {bounds!r}') from None
+    if not (0.0 < low <= high < math.inf):
+        raise ValueError(f'{name} must satisfy 0 < low <= high < inf, got {bounds!r}')
+    return low, high
+
+
+def _check_within(values: np.ndarray, bounds: tuple[float, float], name: str,
+                  bounds_name: str) -> None:
+    if np.any(values < bounds[0]) or np.any(values > bounds[1]):
+        raise ValueError(f'{name} must lie within {bounds_name} = {bounds}, got {values.tolist()}')
+
+
+def _finite_vector(value, size: int, name: str) -> np.ndarray:
+    arr = np.asarray(value, dtype=float)
+    if arr.shape != (size,):
+        raise ValueError(f'{name} must have shape ({size},), got {arr.shape}')
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f'{name} must be finite, got {arr.tolist()}')
+    return arr
+
+
+class ResidualGP:
+    """Independent SE-ARD GPs, one per residual output, on a bounded online training set.
+
+    Hyperparameters are handled as log-parameters, one row per output:
+    [log ell_1 .. log ell_d, log sf2, log sn2] (ell: lengthscales in the units of z, sf2: signal
+    variance, sn2: likelihood noise variance, both in the squared units of the output).
+    """
+
+    def __init__(self, *, n_inputs: int = 7, n_outputs: int = 5, budget: int = 200,
+                 noise_var: float | np.ndarray = 1e-3, signal_var: float | np.ndarray = 1e-2,
+                 lengthscales: float | np.ndarray = 1.0, refit_every: int = 10,
+                 keep: str = 'informative', learn_noise: bool = False,
+                 lengthscale_bounds: tuple[float, float] = (0.05, 100.0),
+                 signal_var_bounds: tuple[float, float] = (1e-8, 10.0),
+                 noise_var_bounds: tuple[float, float] = (1e-8, 1.0)) -> None:
+        """Create an empty model.
+
+        Args:
+            n_inputs: dimension d of z (>= 1).
+            n_outputs: number of outputs p (>= 1).
+            budget: maximum number of training points kept (>= 1).
+            noise_var: likelihood noise variance sn2, scalar or (p,); Table 1: 1e-3.
+            signal_var: initial signal variance sf2, scalar or (p,).
+            lengthscales: initial lengthscales, scalar, (d,) or (p, d).
+            refit_every: ``maybe_refit`` refits after this many ``add`` calls (>= 1).
+            keep: budget rule, 'informative' or 'recent' (see module docstring).
+            learn_noise: whether ``fit_hyperparameters`` also fits sn2 (default: fixed).
+            lengthscale_bounds, signal_var_bounds, noise_var_bounds: (low, high) boxes for the fit;
+                the initial values must lie inside them.
+        """
+        for name, value, low in (('n_inputs', n_inputs, 1), ('n_outputs', n_outputs, 1),
+                                 ('budget', budget, 1), ('refit_every', refit_every, 1)):
+            if not isinstance(value, (int, np.integer)) or isinstance(value, bool) or value < low:
+                raise ValueError(f'{name} must be an integer >= {low}, got {value!r}')
+        if keep not in KEEP_RULES:
+            raise ValueError(f'keep must be one of {KEEP_RULES}, got {keep!r}')
+        self._d, self._p, self._budget = int(n_inputs), int(n_outputs), int(budget)
+        self._refit_every, self._keep, self._learn_noise = int(refit_every), keep, bool(learn_noise)
+        self._bounds = {
+            'lengthscale_bounds': _check_bounds(lengthscale_bounds, 'lengthscale_bounds'),
+            'signal_var_bounds': _check_bounds(signal_var_bounds, 'signal_var_bounds'),
+            'noise_var_bounds': _check_bounds(noise_var_bounds, 'noise_var_bounds'),
+        }
+        ell = _broadcast_positive(lengthscales, (self._p, self._d), 'lengthscales')
+        sf2 = _broadcast_positive(signal_var, (self._p,), 'signal_var')
+        sn2 = _broadcast_positive(noise_var, (self._p,), 'noise_var')
+        _check_within(ell, self._bounds['lengthscale_bounds'], 'lengthscales', 'lengthscale_bounds')
+        _check_within(sf2, self._bounds['signal_var_bounds'], 'signal_var', 'signal_var_bounds')
+        _check_within(sn2, self._bounds['noise_var_bounds'], 'noise_var', 'noise_var_bounds')
+        self._initial_log_params = np.column_stack([np.log(ell), np.log(sf2), np.log(sn2)])
+        self.reset()
+
+    # ------------------------------------------------------------------ state
+    def reset(self) -> None:
+        """Forget all data and return to the initial hyperparameters."""
+        capacity = self._budget + 1   # one slot for the point appended before an eviction
+        self._Z = np.zeros((capacity, self._d))
+        self._Y = np.zeros((capacity, self._p))
+        self._W = np.zeros((self._p, capacity, capacity))
+        self._alpha = np.zeros((self._p, capacity))
+        self._n = 0
+        self._adds_since_fit = 0
+        self._set_log_params(self._initial_log_params)
+
+    def _set_log_params(self, log_params: np.ndarray) -> None:
+        self._log_params = np.array(log_params, dtype=float)
+        self._inv_sq_ell = np.ascontiguousarray(np.exp(-2.0 * self._log_params[:, :self._d]))
+        self._sf2 = np.exp(self._log_params[:, self._d])
+        self._sn2 = np.exp(self._log_params[:, self._d + 1])
+
+    @property
+    def n_points(self) -> int:
+        """Number of training points held."""
+        return self._n
+
+    @property
+    def budget(self) -> int:
+        """Maximum number of training points held."""
+        return self._budget
+
+    @property
+    def log_params(self) -> np.ndarray:
+        """(p, d + 2) copy of [log ell, log sf2, log sn2] per output."""
+        return self._log_params.copy()
+
+    @property
+    def lengthscales(self) -> np.ndarray:
+        """(p, d) lengthscales, units of z."""
+        return np.exp(self._log_params[:, :self._d])
+
+    @property
+    def signal_var(self) -> np.ndarray:
+        """(p,) signal variances sf2."""
+        return self._sf2.copy()
+
+    @property
+    def noise_var(self) -> np.ndarray:
+        """(p,) likelihood noise variances sn2."""
+        return self._sn2.copy()
+
+    @property
+    def training_data(self) -> tuple[np.ndarray, np.ndarray]:
+        """Copies of the inputs (n, d) and targets (n, p), oldest first."""
+        return self._Z[:self._n].copy(), self._Y[:self._n].copy()
+
+    def kernel_arrays(self) -> tuple[np.ndarray, ...]:
+        """Arrays for ``posterior`` (contiguous float64): (Z, W, alpha, Lambda diagonals, sf2).
+
+        These are views of the live state: valid until the next ``add``, fit, ``load`` or ``reset``.
+        """
+        return self._Z[:self._n], self._W, self._alpha, self._inv_sq_ell, self._sf2
+
+    # ------------------------------------------------------------------ data
+    def add(self, z: np.ndarray, y: np.ndarray) -> None:
+        """Add one transition (z (d,), residual y (p,)) in O(N^2); evicts per ``keep`` when full."""
+        z = _finite_vector(z, self._d, 'z')
+        y = _finite_vector(y, self._p, 'y')
+        n = self._n
+        self._Z[n] = z
+        self._Y[n] = y
+        k = self._cross_kernel(z)   # (p, n)
+        for i in range(self._p):
+            W = self._W[i]
+            ell_k = W[:n, :n] @ k[i]   # L^-1 k
+            # Schur complement c - k^T K^-1 k >= sn2 exactly; the floor only undoes rounding
+            schur = max(self._sf2[i] + self._sn2[i] - ell_k @ ell_k, self._sn2[i])
+            d = math.sqrt(schur)
+            # [L 0; l^T d]^-1 = [W 0; -l^T W / d, 1/d]
+            W[n, :n] = -(ell_k @ W[:n, :n]) / d
+            W[n, n] = 1.0 / d
+        self._n = n + 1
+        if self._n > self._budget:
+            self._evict(self._eviction_index())
+        self._update_alpha()
+        self._adds_since_fit += 1
+
+    def _cross_kernel(self, z: np.ndarray) -> np.ndarray:
+        """(p, n) kernel values phi_i(z, Z_j) of eq. (17) against the stored inputs."""
+        sq = (self._Z[:self._n] - z) ** 2
+        return self._sf2[:, None] * np.exp(-0.5 * sq @ self._inv_sq_ell.T).T
+
+    def _eviction_index(self) -> int:
+        if self._keep == 'recent':
+            return 0
+        n = self._n
+        # [K^-1]_jj = squared norm of column j of W
+        kinv_diag = np.einsum('irc,irc->ic', self._W[:, :n, :n], self._W[:, :n, :n])
+        return int(np.argmax(self._sn2 @ kinv_diag))
+
+    def _evict(self, j: int) -> None:
+        n = self._n
+        for i in range(self._p):
+            _remove_from_inverse_factor(self._W[i], n, j)
+        self._Z[j:n - 1] = self._Z[j + 1:n]
+        self._Y[j:n - 1] = self._Y[j + 1:n]
+        self._Z[n - 1] = 0.0
+        self._Y[n - 1] = 0.0
+        self._n = n - 1
+
+    def _update_alpha(self) -> None:
+        n = self._n
+        for i in range(self._p):
+            W = self._W[i, :n, :n]
+            self._alpha[i, :n] = W.T @ (W @ self._Y[:n, i])
+            self._alpha[i, n:] = 0.0
+
+    def _refactorise(self) -> None:
+        """Rebuild W and alpha from scratch (after a hyperparameter change; removes drift)."""
+        n = self._n
+        self._W[:] = 0.0
+        sq = self._pairwise_sq_diff()
+        for i in range(self._p):
+            K = self._gram(sq, self._log_params[i])[0]
+            L = np.linalg.cholesky(K)
+            self._W[i, :n, :n] = solve_triangular(L, np.eye(n), lower=True)
+        self._update_alpha()
+
+    # ------------------------------------------------------------------ prediction
+    def predict(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Posterior mean and latent variance (eqs. 21-22) at z (d,) -> (p,), (p,) or (m, d) -> (m, p)."""
+        arr = np.asarray(z, dtype=float)
+        if arr.ndim not in (1, 2) or arr.shape[-1] != self._d:
+            raise ValueError(f'z must have shape ({self._d},) or (m, {self._d}), got {arr.shape}')
+        if not np.all(np.isfinite(arr)):
+            raise ValueError('z must be finite')
+        arrays = self.kernel_arrays()
+        rows = np.atleast_2d(arr)
+        mean = np.empty((rows.shape[0], self._p))
+        var = np.empty((rows.shape[0], self._p))
+        for r, row in enumerate(rows):
+            mean[r], _, _, var[r], _ = posterior(np.ascontiguousarray(row), *arrays, 0)
+        if arr.ndim == 1:
+            return mean[0], var[0]
+        return mean, var
+
+    # ------------------------------------------------------------------ hyperparameters
+    def _pairwise_sq_diff(self) -> np.ndarray:
+        Z = self._Z[:self._n]
+        return (Z[:, None, :] - Z[None, :, :]) ** 2   # (n, n, d)
+
+    def _gram(self, sq: np.ndarray, log_params_row: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """K = Phi + sn2 I for one output, and Phi."""
+        d = self._d
+        inv_sq_ell = np.exp(-2.0 * log_params_row[:d])
+        Phi = np.exp(log_params_row[d]) * np.exp(-0.5 * sq @ inv_sq_ell)
+        K = Phi + np.exp(log_params_row[d + 1]) * np.eye(sq.shape[0])
+        return K, Phi
+
+    def _lml_one(self, sq: np.ndarray, y: np.ndarray,
+                 log_params_row: np.ndarray) -> tuple[float, np.ndarray]:
+        """LML of erratum 1 for one output and its gradient w.r.t. [log ell, log sf2, log sn2]."""
+        n, d = y.shape[0], self._d
+        K, Phi = self._gram(sq, log_params_row)
+        L = np.linalg.cholesky(K)
+        alpha = cho_solve((L, True), y)
+        lml = -0.5 * y @ alpha - np.log(np.diag(L)).sum() - 0.5 * n * _LOG_2PI
+        # d LML / d theta = 1/2 tr((alpha alpha^T - K^-1) dK/dtheta)
+        A = np.outer(alpha, alpha) - cho_solve((L, True), np.eye(n))
+        APhi = A * Phi
+        grad = np.empty(d + 2)
+        # dPhi/dlog ell_a = Phi * (z_a - z'_a)^2 / ell_a^2
+        grad[:d] = 0.5 * np.einsum('pq,pqa->a', APhi, sq) * np.exp(-2.0 * log_params_row[:d])
+        grad[d] = 0.5 * APhi.sum()
+        grad[d + 1] = 0.5 * np.exp(log_params_row[d + 1]) * np.trace(A)
+        return float(lml), grad
+
+    def log_marginal_likelihood(self, log_params: np.ndarray | None = None
+                                ) -> tuple[float, np.ndarray]:
+        """Sum over outputs of -1/2 y^T K^-1 y - 1/2 log|K| - n/2 log 2 pi (eq. 18, erratum 1).
+
+        Args:
+            log_params: (p, d + 2) log-parameters (see the class docstring); default: current.
+
+        Returns:
+            The LML and its gradient, shaped like ``log_params``.
+        """
+        shape = (self._p, self._d + 2)
+        if log_params is None:
+            log_params = self._log_params
+        log_params = np.asarray(log_params, dtype=float)
+        if log_params.shape != shape or not np.all(np.isfinite(log_params)):
+            raise ValueError(f'log_params must be finite with shape {shape}, got {log_params.shape}')
+        grad = np.zeros(shape)
+        if self._n == 0:
+            return 0.0, grad
+        sq = self._pairwise_sq_diff()
+        total = 0.0
+        for i in range(self._p):
+            lml, grad[i] = self._lml_one(sq, self._Y[:self._n, i], log_params[i])
+            total += lml
+        return total, grad
+
+    def _log_bounds(self) -> list[tuple[float, float]]:
+        ell_b = np.log(self._bounds['lengthscale_bounds'])
+        return ([tuple(ell_b)] * self._d + [tuple(np.log(self._bounds['signal_var_bounds']))]
+                + [tuple(np.log(self._bounds['noise_var_bounds']))])
+
+    def fit_hyperparameters(self, *, max_iter: int = 50) -> float:
+        """Maximise the LML by bounded L-BFGS-B on log-parameters, warm-started; returns the LML.
+
+        The outputs are independent, so each is fitted on its own (d + 1 or d + 2 parameters).
+        The noise variance stays fixed unless ``learn_noise``. W and alpha are rebuilt from scratch.
+        """
+        if not isinstance(max_iter, (int, np.integer)) or isinstance(max_iter, bool) or max_iter < 1:
+            raise ValueError(f'max_iter must be an integer >= 1, got {max_iter!r}')
+        self._adds_since_fit = 0
+        if self._n == 0:
+            return 0.0
+        sq = self._pairwise_sq_diff()
+        log_bounds = self._log_bounds()
+        fitted = self._log_params.copy()
+        for i in range(self._p):
+            y = self._Y[:self._n, i]
+            bounds = list(log_bounds)
+            if not self._learn_noise:   # equal bounds pin the variable in L-BFGS-B
+                bounds[-1] = (fitted[i, -1], fitted[i, -1])
+            x0 = np.clip(fitted[i], [b[0] for b in bounds], [b[1] for b in bounds])
+
+            def negative_lml(x, y=y):
+                lml, grad = self._lml_one(sq, y, x)
+                return -lml, -grad
+
+            result = minimize(negative_lml, x0, jac=True, method='L-BFGS-B', bounds=bounds,
+                              options={'maxiter': int(max_iter)})
+            if -result.fun >= -negative_lml(x0)[0]:   # never accept a worse point
+                fitted[i] = result.x
+        self._set_log_params(fitted)
+        self._refactorise()
+        return self.log_marginal_likelihood()[0]
+
+    def maybe_refit(self) -> bool:
+        """Fit the hyperparameters if ``refit_every`` points were added since the last fit."""
+        if self._adds_since_fit < self._refit_every:
+            return False
+        self.fit_hyperparameters()
+        return True
+
+    # ------------------------------------------------------------------ persistence
+    def _options(self) -> dict:
+        return dict(n_inputs=self._d, n_outputs=self._p, budget=self._budget,
+                    refit_every=self._refit_every, keep=self._keep, learn_noise=self._learn_noise,
+                    **self._bounds)
+
+    def save(self, path: str | Path) -> None:
+        """Write data, factors and hyperparameters to an .npz file (exact round trip)."""
+        n = self._n
+        opts = self._options()
+        np.savez(path, Z=self._Z[:n], Y=self._Y[:n], W=self._W[:, :n, :n],
+                 log_params=self._log_params, initial_log_params=self._initial_log_params,
+                 adds_since_fit=self._adds_since_fit, keep=opts.pop('keep'),
+                 **{name: np.asarray(value) for name, value in opts.items()})
+
+    @classmethod
+    def load(cls, path: str | Path) -> ResidualGP:
+        """Read a model written by ``save``."""
+        with np.load(path) as f:
+            initial = f['initial_log_params']
+            d = initial.shape[1] - 2
+            gp = cls(n_inputs=d, n_outputs=initial.shape[0], budget=int(f['budget']),
+                     refit_every=int(f['refit_every']), keep=str(f['keep']),
+                     learn_noise=bool(f['learn_noise']),
+                     lengthscale_bounds=tuple(f['lengthscale_bounds']),
+                     signal_var_bounds=tuple(f['signal_var_bounds']),
+                     noise_var_bounds=tuple(f['noise_var_bounds']),
+                     lengthscales=np.exp(initial[:, :d]), signal_var=np.exp(initial[:, d]),
+                     noise_var=np.exp(initial[:, d + 1]))
+            n = f['Z'].shape[0]
+            gp._Z[:n] = f['Z']
+            gp._Y[:n] = f['Y']
+            gp._W[:, :n, :n] = f['W']
+            gp._n = n
+            gp._adds_since_fit = int(f['adds_since_fit'])
+            gp._set_log_params(f['log_params'])
+        gp._update_alpha()
+        return gp
