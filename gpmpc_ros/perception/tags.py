@@ -1,0 +1,123 @@
+"""AprilTag detection (pupil-apriltags) and the paper's image feature of the detected tag."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pupil_apriltags
+
+from gpmpc_ros.perception.camera_model import CameraModel
+
+# The AprilTag library puts pixel centres at +0.5 (the top-left pixel spans [0, 1]); OpenCV and
+# CameraInfo's K put them at integers (AprilRobotics/apriltag#121, and test_render measures it).
+APRILTAG_PIXEL_OFFSET = 0.5  # [px], subtract to get OpenCV pixel coordinates
+
+
+@dataclass(frozen=True)
+class Detections:
+    """The tags found in one image, as parallel arrays in the detector's order.
+
+    Pixel coordinates are the AprilTag library's (see `APRILTAG_PIXEL_OFFSET`), as upstream reports
+    them; the corners wrap counter-clockwise around the tag, starting at its bottom-left corner
+    when the tag is upright.
+    """
+
+    ids: np.ndarray               # (n,) tag ids
+    corners: np.ndarray           # (n, 4, 2) [px]
+    centers: np.ndarray           # (n, 2) [px], the image of the tag centre under its homography
+    decision_margins: np.ndarray  # (n,) decoder confidence
+
+    def __len__(self) -> int:
+        return len(self.ids)
+
+
+class TagDetector:
+    """pupil_apriltags.Detector returning `Detections` of plain arrays."""
+
+    def __init__(self, *, family: str = 'tag36h11', nthreads: int = 1, quad_decimate: float = 2.0,
+                 quad_sigma: float = 0.0, refine_edges: bool = True, decode_sharpening: float = 0.25) -> None:
+        """Options and defaults as the AprilTag library's.
+
+        `quad_decimate` 2 finds the quads on a half-size image (about 5 ms instead of 25 ms at
+        640x480) and `refine_edges` then fits the edges on the full image; small or far tags need 1.
+        """
+        if nthreads < 1:
+            raise ValueError(f'nthreads: must be >= 1, got {nthreads}')
+        if quad_decimate < 1.0:
+            raise ValueError(f'quad_decimate: must be >= 1, got {quad_decimate}')
+        if quad_sigma < 0.0:
+            raise ValueError(f'quad_sigma: must be >= 0, got {quad_sigma}')
+        try:
+            self._detector = pupil_apriltags.Detector(
+                families=family, nthreads=nthreads, quad_decimate=quad_decimate, quad_sigma=quad_sigma,
+                refine_edges=int(refine_edges), decode_sharpening=decode_sharpening)
+        except Exception as exc:  # the binding raises a bare RuntimeError for an unknown family
+            raise ValueError(f'family: {family!r} not available in pupil_apriltags ({exc})') from exc
+        self.family = family
+
+    def detect(self, grey: np.ndarray) -> Detections:
+        """Tags in a grey (H, W) uint8 image."""
+        grey = np.asarray(grey)
+        if grey.ndim != 2 or grey.dtype != np.uint8 or 0 in grey.shape:
+            raise ValueError(f'grey: expected a non-empty (H, W) uint8 image, got shape {grey.shape} '
+                             f'of {grey.dtype.name}')
+        found = self._detector.detect(np.ascontiguousarray(grey))
+        return Detections(
+            ids=np.array([d.tag_id for d in found], dtype=int),
+            corners=np.array([d.corners for d in found], dtype=float).reshape(-1, 4, 2),
+            centers=np.array([d.center for d in found], dtype=float).reshape(-1, 2),
+            decision_margins=np.array([d.decision_margin for d in found], dtype=float),
+        )
+
+
+@dataclass(frozen=True)
+class TagFeature:
+    """The paper's feature of one tag: its centre and corners in normalised coordinates."""
+
+    tag_id: int
+    feature: np.ndarray        # (2,) normalised (x_i, y_i), x left, y up (DESIGN.md §2)
+    corners: np.ndarray        # (4, 2) normalised, in the detector's corner order
+    pixel_corners: np.ndarray  # (4, 2) [px] as detected (AprilTag convention, distorted)
+
+
+def quad_area(corners: np.ndarray) -> np.ndarray:
+    """Area [px²] of (..., 4, 2) quadrilaterals (shoelace formula)."""
+    x, y = corners[..., 0], corners[..., 1]
+    return 0.5 * np.abs(np.sum(x * np.roll(y, -1, axis=-1) - np.roll(x, -1, axis=-1) * y, axis=-1))
+
+
+def quad_centre(corners: np.ndarray) -> np.ndarray:
+    """Intersection of the diagonals of (..., 4, 2) quadrilaterals.
+
+    Under a pinhole projection this is exactly the image of a square's centre, whereas the mean of
+    the corners is pulled towards the nearer side of a tilted tag.
+    """
+    h = np.concatenate([corners, np.ones(corners.shape[:-1] + (1,))], axis=-1)
+    diagonal_02 = np.cross(h[..., 0, :], h[..., 2, :])
+    diagonal_13 = np.cross(h[..., 1, :], h[..., 3, :])
+    meet = np.cross(diagonal_02, diagonal_13)
+    return meet[..., :2] / meet[..., 2:3]
+
+
+def select_tag(detections: Detections, *, tag_id: int = -1) -> int | None:
+    """Index of the largest detection with `tag_id` (any id if `tag_id` < 0), or None."""
+    candidates = np.flatnonzero(detections.ids == tag_id) if tag_id >= 0 else np.arange(len(detections))
+    if candidates.size == 0:
+        return None
+    return int(candidates[np.argmax(quad_area(detections.corners[candidates]))])
+
+
+def tag_feature(detections: Detections, camera: CameraModel, *, tag_id: int = -1) -> TagFeature | None:
+    """The feature of the selected tag (`select_tag`), or None if it was not detected.
+
+    The corners are undistorted first and the centre is their diagonals' intersection: the
+    detector's own centre is the homography centre of the *distorted* corners, which is off by the
+    lens distortion across the tag.
+    """
+    index = select_tag(detections, tag_id=tag_id)
+    if index is None:
+        return None
+    pixel_corners = detections.corners[index]
+    corners = camera.to_normalised(pixel_corners - APRILTAG_PIXEL_OFFSET)
+    return TagFeature(tag_id=int(detections.ids[index]), feature=quad_centre(corners), corners=corners,
+                      pixel_corners=pixel_corners)
