@@ -1,0 +1,35 @@
+"""perceive on Image fields and the perception benchmark's report."""
+import numpy as np
+import pytest
+
+from gpmpc_ros.core import camera
+from gpmpc_ros.perception.camera_model import CameraModel
+from gpmpc_ros.perception.image import array_to_image
+from gpmpc_ros.perception.pipeline import benchmark_perception, perceive
+from gpmpc_ros.perception.render import PAPER_INTRINSICS, TagRenderer, tag_corners
+from gpmpc_ros.perception.tags import TagDetector
+
+
+@pytest.mark.parametrize('encoding, channels', [('rgb8', [0, 1, 2]), ('bgr8', [2, 1, 0]),
+                                                ('rgba8', [0, 1, 2, 2]), ('mono8', 0)])
+def test_perceive_follows_the_configured_tag(encoding, channels):
+    centre = np.array([0.1, 0.05, 1.0])
+    corners = tag_corners(centre, size=0.16, facing=np.array([0.0, 0.0, -1.0]), up=np.array([0.0, 1.0, 0.0]))
+    rgb = TagRenderer(**PAPER_INTRINSICS, tag_id=3).render(corners)
+    image = array_to_image(np.ascontiguousarray(rgb[..., channels]), encoding=encoding)
+    kwargs = dict(detector=TagDetector(), camera=CameraModel.pinhole(**PAPER_INTRINSICS))
+    feature = perceive(image, tag_id=3, **kwargs)
+    np.testing.assert_allclose(feature.feature, camera.project(centre), atol=0.3 / PAPER_INTRINSICS['fx'])
+    assert perceive(image, tag_id=4, **kwargs) is None
+
+
+def test_benchmark_reports_median_and_p95():
+    report = benchmark_perception(n=5)
+    assert set(report) == {'median_ms', 'p95_ms', 'found'}
+    assert 0 < report['median_ms'] <= report['p95_ms']
+    assert report['found'] == 1.0
+
+
+def test_benchmark_rejects_no_samples():
+    with pytest.raises(ValueError, match='n'):
+        benchmark_perception(n=0)

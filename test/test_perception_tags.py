@@ -1,0 +1,102 @@
+"""Tag selection, quad geometry, and the feature through each CameraInfo distortion model."""
+import cv2
+import numpy as np
+import pytest
+
+from gpmpc_ros.core import camera
+from gpmpc_ros.perception.camera_model import CameraModel
+from gpmpc_ros.perception.render import tag_corners
+from gpmpc_ros.perception.tags import (APRILTAG_PIXEL_OFFSET, Detections, TagDetector, quad_area,
+                                       quad_centre, select_tag, tag_feature)
+
+UP = np.array([0.0, 1.0, 0.0])
+K = np.array([[615.0, 0.0, 320.0], [0.0, 612.0, 240.0], [0.0, 0.0, 1.0]])
+DISTORTIONS = {
+    '': [],
+    'plumb_bob': [0.12, -0.25, 0.001, -0.002, 0.08],
+    'rational_polynomial': [0.1, -0.2, 0.001, 0.002, 0.05, 0.02, -0.01, 0.01],
+    'equidistant': [0.05, -0.02, 0.01, -0.003],
+}
+POSES = [((0.0, 0.0, 1.0), (0.0, 0.0, -1.0)),
+         ((0.3, 0.1, 0.8), (0.8, 0.0, -1.0)),    # strongly yawed
+         ((-0.35, -0.2, 1.2), (0.0, 0.7, -1.0))]  # strongly pitched
+
+
+def _detections(corners: np.ndarray, ids: list[int]) -> Detections:
+    corners = np.asarray(corners, dtype=float).reshape(-1, 4, 2)
+    return Detections(ids=np.array(ids), corners=corners, centers=corners.mean(axis=1),
+                      decision_margins=np.full(len(ids), 50.0))
+
+
+@pytest.mark.parametrize('centre, facing', POSES)
+def test_quad_centre_is_the_projected_centre_and_the_corner_mean_is_not(centre, facing):
+    corners = tag_corners(np.array(centre), size=0.3, facing=np.array(facing), up=UP)
+    projected = camera.project(corners)
+    np.testing.assert_allclose(quad_centre(projected), camera.project(np.array(centre)), atol=1e-12)
+    if facing != (0.0, 0.0, -1.0):
+        assert np.linalg.norm(projected.mean(axis=0) - camera.project(np.array(centre))) > 1e-3
+
+
+@pytest.mark.parametrize('model', list(DISTORTIONS))
+@pytest.mark.parametrize('centre, facing', POSES)
+def test_feature_of_distorted_corners_is_the_projected_centre(model, centre, facing):
+    corners = tag_corners(np.array(centre), size=0.16, facing=np.array(facing), up=UP)
+    optical = corners * [-1.0, -1.0, 1.0]  # OpenCV's optical frame: x right, y down
+    d = np.array(DISTORTIONS[model])
+    if model == 'equidistant':
+        pixels, _ = cv2.fisheye.projectPoints(optical.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), K, d)
+    else:
+        pixels, _ = cv2.projectPoints(optical, np.zeros(3), np.zeros(3), K, d)
+    detections = _detections(pixels.reshape(4, 2) + APRILTAG_PIXEL_OFFSET, [7])
+    model_ = CameraModel.from_camera_info(k=K, d=d, distortion_model=model)
+    feature = tag_feature(detections, model_, tag_id=7)
+    assert feature.tag_id == 7
+    np.testing.assert_allclose(feature.feature, camera.project(np.array(centre)), atol=1e-5)
+    np.testing.assert_allclose(feature.corners, camera.project(corners), atol=1e-5)
+
+
+SQUARE = np.array([[0, 0], [1, 0], [1, 1], [0, 1]], dtype=float)
+
+
+def test_quad_area():
+    np.testing.assert_allclose(quad_area(np.stack([SQUARE, 3 * SQUARE[::-1]])), [1.0, 9.0])
+
+
+@pytest.mark.parametrize('ids, tag_id, expected', [
+    ([4, 2, 4], 4, 2),     # the larger of the two 4s
+    ([4, 2, 4], 2, 1),
+    ([4, 2, 4], -1, 2),    # the largest of all
+    ([4, 2, 4], 9, None),
+    ([], -1, None),
+])
+def test_select_tag(ids, tag_id, expected):
+    sizes = [1.0, 0.5, 2.0][:len(ids)]
+    detections = _detections([SQUARE * s for s in sizes], ids)
+    assert select_tag(detections, tag_id=tag_id) == expected
+
+
+def test_no_detection_no_feature():
+    camera_model = CameraModel.from_camera_info(k=K, d=[], distortion_model='')
+    assert tag_feature(_detections(np.zeros((0, 4, 2)), []), camera_model) is None
+
+
+def test_blank_image_gives_empty_arrays():
+    detections = TagDetector().detect(np.full((48, 64), 128, np.uint8))
+    assert len(detections) == 0
+    assert detections.corners.shape == (0, 4, 2) and detections.centers.shape == (0, 2)
+
+
+@pytest.mark.parametrize('options, message', [
+    (dict(family='tag99h99'), 'family'), (dict(nthreads=0), 'nthreads'),
+    (dict(quad_decimate=0.5), 'quad_decimate'), (dict(quad_sigma=-1.0), 'quad_sigma'),
+])
+def test_bad_detector_options_name_the_option(options, message):
+    with pytest.raises(ValueError, match=message):
+        TagDetector(**options)
+
+
+@pytest.mark.parametrize('grey', [np.zeros((4, 4, 3), np.uint8), np.zeros((4, 4), np.float32),
+                                  np.zeros((0, 4), np.uint8)])
+def test_detect_rejects_non_grey_images(grey):
+    with pytest.raises(ValueError, match='grey'):
+        TagDetector().detect(grey)
