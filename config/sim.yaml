@@ -1,0 +1,54 @@
+# gpmpc_ros parameters for the simulated loop (`gpmpc loop`, or the four nodes by hand):
+#   sim_robot_node  --ros-args --params-file config/sim.yaml
+#   perception_node --ros-args --params-file config/sim.yaml -p use_sim_time:=true
+#   gyro_node       --ros-args --params-file config/sim.yaml -p use_sim_time:=true
+#   controller_node --ros-args --params-file config/sim.yaml -p use_sim_time:=true
+# Defaults are the paper's experiment (DESIGN.md §4): o0 = [0.5, 0.07, -pi/6, 0, 0], o* = [-0.15, 0.2, 0, 0, 0].
+# Topics are the nodes' defaults (camera/color/image_raw, imu, odom, cmd_vel); no remaps needed.
+/**:
+  ros__parameters:
+    y_c: 0.2                      # [m] tag centre height above the optical axis; plant and controller must agree
+
+sim_robot_node:
+  ros__parameters:
+    plant: experiment             # PlantConfig preset: eq. (64) lag (a = 0.5 per 0.05 s) + small sensor noise
+    initial_state: [0.5, 0.07, -0.5235987755982988, 0.0, 0.0]   # o0 [x, y, theta rad, v m/s, w rad/s]
+    frame_rate: 30.0              # [Hz] D435 colour stream rate of the paper
+    lockstep: true                # publish /clock, wait for each command (DESIGN.md §5a); false = real time
+    lockstep_timeout: 0.5         # [s wall] step on without a command after this long
+    cmd_timeout: 0.6              # [s] stop on a stale command, as kobuki_ros' stock YAML
+    tag_size: 0.16                # [m] black square; with y_c = 0.2 all four corners stay in the 640x480
+                                  #     image from o0 to o* (corner x <= 0.532 at o0, image edge 0.536)
+    tag_id: 0
+    fx: 607.5                     # [px] the paper's D435 intrinsics with positive focal lengths
+    fy: 606.2
+    cx: 325.5
+    cy: 243.8
+    width: 640
+    height: 480
+    pixel_noise: 2.0              # [grey levels] std of image noise
+    seed: 0
+
+perception_node:
+  ros__parameters:
+    family: tag36h11
+    tag_id: 0                     # -1 follows the largest tag
+    quad_decimate: 2.0            # 2: ~6 ms per 640x480 frame; 1 finds tags below ~40 px but costs ~20 ms
+    nthreads: 1
+
+gyro_node:
+  ros__parameters:
+    initial_heading: -0.5235987755982988   # [rad] theta at the start (-pi/6); target theta* = 0
+    bias_duration: 0.5            # [s] still period for the gyro bias (the sim starts at rest)
+
+controller_node:
+  ros__parameters:
+    scenario: experiment          # ControllerConfig.experiment: Q, R, box, |v|, |w| <= 0.2, T = 1/30 s
+    kind: gpmpc                   # gpmpc | tmpc | qgpmpc
+    horizon: 20                   # M
+    iterations: 2                 # C
+    timeout: 0.25                 # [s] stale feature / heading / odometry -> zero Twist
+    deadline: 0.0                 # [s] no deadline in lock-step (the sim waits for the solve)
+    watchdog_period: 0.05         # [s]
+    diagnostics_period: 1.0       # [s]
+    gp_file: ''                   # '' = fresh GP each start; a path = load at start, save on shutdown

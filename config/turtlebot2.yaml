@@ -1,0 +1,42 @@
+# gpmpc_ros on a TurtleBot2 (kobuki_ros) with a RealSense D435 (realsense2_camera >= 4.55):
+# the paper's experiment (DESIGN.md §4, Section 5 of the paper). Topic names are remapped on the
+# command line (parameters files cannot remap):
+#
+#   ros2 run gpmpc_ros perception_node --ros-args --params-file config/turtlebot2.yaml \
+#       -r camera/color/image_raw:=/camera/camera/color/image_raw \
+#       -r camera/color/camera_info:=/camera/camera/color/camera_info
+#   ros2 run gpmpc_ros gyro_node --ros-args --params-file config/turtlebot2.yaml -r imu:=/sensors/imu_data
+#   ros2 run gpmpc_ros controller_node --ros-args --params-file config/turtlebot2.yaml \
+#       -r cmd_vel:=/commands/velocity -r odom:=/odom
+#
+# kobuki_ros: subscribes commands/velocity (Twist, reliable, depth 10), publishes odom (50 Hz) and
+# sensors/imu_data (angular_velocity.z); it stops the base 0.6 s after the last command.
+/**:
+  ros__parameters:
+    y_c: 0.2                      # [m] measured height of the tag centre above the camera's optical axis
+
+perception_node:
+  ros__parameters:
+    family: tag36h11
+    tag_id: 0                     # id of the printed marker
+    quad_decimate: 2.0            # ~6 ms per 640x480 frame at 30 fps
+    nthreads: 1
+
+gyro_node:
+  ros__parameters:
+    initial_heading: -0.5235987755982988   # [rad] the experiment starts at theta = -pi/6, target 0
+    bias_duration: 2.0            # [s] keep the robot still this long after start: Kobuki gyro bias
+
+controller_node:
+  ros__parameters:
+    scenario: experiment          # o* = [-0.15, 0.2, 0, 0, 0], Q = diag(0.1, 0.4, 0.05, 0, 0),
+                                  # R = diag(0.003, 0.003), x in [-0.38, 0.58], y in [0, 0.26],
+                                  # |v|, |w| <= 0.2, T = 1/30 s, tolerance (0.01, 0.01, 0.035 rad)
+    kind: gpmpc
+    horizon: 20
+    iterations: 2
+    timeout: 0.25                 # [s] stale camera / gyro / odometry -> zero Twist
+    deadline: 0.066               # [s] two frames; a slower solve publishes zero and is counted
+    watchdog_period: 0.05         # [s]
+    diagnostics_period: 1.0       # [s]
+    gp_file: ''                   # e.g. /home/turtlebot/gpmpc_gp.npz to keep the learned GP across runs

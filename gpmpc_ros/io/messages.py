@@ -1,0 +1,60 @@
+"""ROS-free reading of message fields, shared by the nodes (rclpy messages) and replay (rosbags messages).
+
+Both kinds carry the same field names, so these helpers take either. Each raises `MessageError`
+(a ValueError) naming what is wrong, which a node turns into a throttled warning.
+"""
+from __future__ import annotations
+
+import math
+from typing import Any
+
+NS_PER_S = 1_000_000_000
+
+
+class MessageError(ValueError):
+    """A message whose content cannot be used."""
+
+
+def stamp_to_ns(stamp: Any) -> int:
+    """builtin_interfaces/Time -> integer nanoseconds."""
+    return int(stamp.sec) * NS_PER_S + int(stamp.nanosec)
+
+
+def ns_to_stamp(ns: int) -> tuple[int, int]:
+    """Integer nanoseconds -> (sec, nanosec) of builtin_interfaces/Time."""
+    sec, nanosec = divmod(int(ns), NS_PER_S)
+    return sec, nanosec
+
+
+def header_time(msg: Any) -> float:
+    """The message's header stamp [s]; raises MessageError for a zero or negative stamp."""
+    ns = stamp_to_ns(msg.header.stamp)
+    if ns <= 0:
+        raise MessageError(f'header stamp {ns} ns is not positive')
+    return ns / NS_PER_S
+
+
+def _finite(name: str, *values: float) -> None:
+    if not all(math.isfinite(v) for v in values):
+        raise MessageError(f'{name} is not finite: {values}')
+
+
+def imu_yaw_rate(msg: Any) -> float:
+    """angular_velocity.z [rad/s] of a sensor_msgs/Imu."""
+    rate = float(msg.angular_velocity.z)
+    _finite('angular_velocity.z', rate)
+    return rate
+
+
+def odom_velocity(msg: Any) -> tuple[float, float]:
+    """(twist.linear.x [m/s], twist.angular.z [rad/s]) of a nav_msgs/Odometry: the actual v, w."""
+    v, w = float(msg.twist.twist.linear.x), float(msg.twist.twist.angular.z)
+    _finite('twist (linear.x, angular.z)', v, w)
+    return v, w
+
+
+def point_xy(msg: Any) -> tuple[float, float]:
+    """(point.x, point.y) of a geometry_msgs/PointStamped."""
+    x, y = float(msg.point.x), float(msg.point.y)
+    _finite('point (x, y)', x, y)
+    return x, y

@@ -1,0 +1,58 @@
+"""gyro_node: integrates the Kobuki gyro's yaw rate into the heading θ of the paper's state."""
+from __future__ import annotations
+
+import math
+
+from geometry_msgs.msg import Vector3Stamped
+from rclpy.node import Node
+from sensor_msgs.msg import Imu
+from std_srvs.srv import Trigger
+
+from gpmpc_ros.io.messages import MessageError, header_time, imu_yaw_rate
+from gpmpc_ros.nodes.common import SENSOR_QOS, STATE_QOS, WARN_PERIOD_S, float_param, run
+from gpmpc_ros.nodes.heading import HeadingIntegrator
+
+
+class GyroNode(Node):
+    """Subscribes `imu` (sensor_msgs/Imu); publishes `gpmpc/heading` (Vector3Stamped, z = θ [rad])."""
+
+    def __init__(self) -> None:
+        super().__init__('gyro_node')
+        initial = self.declare_parameter(
+            'initial_heading', 0.0,
+            float_param('heading θ at the first IMU sample [rad]; -π/6 for the paper experiment',
+                        -2.0 * math.pi, 2.0 * math.pi, read_only=True)).value
+        still = self.declare_parameter(
+            'bias_duration', 1.0,
+            float_param('initial still period over which the gyro bias is averaged [s]; no heading '
+                        'is published before it ends', 0.0, 60.0, read_only=True)).value
+        self._integrator = HeadingIntegrator(initial_heading=initial, bias_duration_s=still)
+        self._pub = self.create_publisher(Vector3Stamped, 'gpmpc/heading', STATE_QOS)
+        self.create_subscription(Imu, 'imu', self._on_imu, SENSOR_QOS)
+        self.create_service(Trigger, 'gpmpc/reset_heading', self._on_reset)
+
+    def _on_imu(self, msg: Imu) -> None:
+        try:
+            heading = self._integrator.update(header_time(msg), imu_yaw_rate(msg))
+        except MessageError as exc:
+            self.get_logger().warning(f'imu skipped: {exc}', throttle_duration_sec=WARN_PERIOD_S)
+            return
+        if heading is None:
+            return
+        out = Vector3Stamped()
+        out.header = msg.header
+        out.vector.z = heading
+        self._pub.publish(out)
+
+    def _on_reset(self, _request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
+        self._integrator.reset()
+        response.success = True
+        response.message = (f'heading reset to {self._integrator.initial_heading:.4f} rad '
+                            f'(gyro bias {self._integrator.bias:.6f} rad/s kept)')
+        self.get_logger().info(response.message)
+        return response
+
+
+def main(args: list[str] | None = None) -> int:
+    """Console script `gyro_node`."""
+    return run(GyroNode, args)

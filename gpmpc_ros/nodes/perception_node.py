@@ -1,0 +1,73 @@
+"""perception_node: the AprilTag's centre and corners in the paper's normalised image coordinates."""
+from __future__ import annotations
+
+from geometry_msgs.msg import Point32, PointStamped, PolygonStamped
+from rclpy.node import Node
+from sensor_msgs.msg import CameraInfo, Image
+
+from gpmpc_ros.nodes.common import SENSOR_QOS, STATE_QOS, WARN_PERIOD_S, described, float_param, int_param, run
+from gpmpc_ros.perception.camera_model import CameraModel
+from gpmpc_ros.perception.image import message_fields
+from gpmpc_ros.perception.pipeline import perceive
+from gpmpc_ros.perception.tags import TagDetector
+
+
+class PerceptionNode(Node):
+    """Subscribes `camera/color/image_raw`, `camera/color/camera_info`; publishes `gpmpc/feature`, `gpmpc/corners`.
+
+    The feature (PointStamped: x = x_i, y = y_i, x left and y up, DESIGN.md §2) carries the image's
+    header, so downstream the stamp is the time the frame was taken. No tag, no message.
+    """
+
+    def __init__(self) -> None:
+        super().__init__('perception_node')
+        d = self.declare_parameter
+        family = d('family', 'tag36h11', described('AprilTag family (pupil-apriltags)')).value
+        self._tag_id = d('tag_id', 0, int_param('tag id to follow; -1 follows the largest tag', -1, 586)).value
+        decimate = d('quad_decimate', 2.0, float_param(
+            'detector input decimation, 1 = full resolution (slower, finds smaller tags)', 1.0, 8.0,
+            read_only=True)).value
+        threads = d('nthreads', 1, int_param('detector threads', 1, 16, read_only=True)).value
+        self._detector = TagDetector(family=family, nthreads=threads, quad_decimate=decimate)
+        self._camera: CameraModel | None = None
+        self._info_key: tuple | None = None
+        self._feature_pub = self.create_publisher(PointStamped, 'gpmpc/feature', STATE_QOS)
+        self._corners_pub = self.create_publisher(PolygonStamped, 'gpmpc/corners', STATE_QOS)
+        self.create_subscription(CameraInfo, 'camera/color/camera_info', self._on_info, SENSOR_QOS)
+        self.create_subscription(Image, 'camera/color/image_raw', self._on_image, SENSOR_QOS)
+
+    def _on_info(self, msg: CameraInfo) -> None:
+        key = (tuple(msg.k), tuple(msg.d), msg.distortion_model)
+        if key == self._info_key:
+            return
+        try:
+            self._camera = CameraModel.from_camera_info(k=msg.k, d=msg.d, distortion_model=msg.distortion_model)
+        except ValueError as exc:
+            self.get_logger().warning(f'camera_info skipped: {exc}', throttle_duration_sec=WARN_PERIOD_S)
+            return
+        self._info_key = key
+
+    def _on_image(self, msg: Image) -> None:
+        if self._camera is None:
+            self.get_logger().warning('image skipped: no valid camera_info yet', throttle_duration_sec=WARN_PERIOD_S)
+            return
+        try:
+            found = perceive(message_fields(msg), detector=self._detector, camera=self._camera,
+                             tag_id=self._tag_id)
+        except ValueError as exc:
+            self.get_logger().warning(f'image skipped: {exc}', throttle_duration_sec=WARN_PERIOD_S)
+            return
+        if found is None:
+            self.get_logger().info(f'tag {self._tag_id} not in view', throttle_duration_sec=WARN_PERIOD_S)
+            return
+        feature = PointStamped(header=msg.header)
+        feature.point.x, feature.point.y = (float(v) for v in found.feature)
+        self._feature_pub.publish(feature)
+        corners = PolygonStamped(header=msg.header)
+        corners.polygon.points = [Point32(x=float(x), y=float(y)) for x, y in found.corners]
+        self._corners_pub.publish(corners)
+
+
+def main(args: list[str] | None = None) -> int:
+    """Console script `perception_node`."""
+    return run(PerceptionNode, args)

@@ -1,0 +1,135 @@
+"""The controller node's logic without ROS: assemble o_k, run the controller, apply the safety rules.
+
+`controller_node` and `gpmpc replay` both drive a `Servo`, so a recording replays through exactly
+what ran on the robot. Times are the receiving clock's [s] (sim time in the lock-step loop).
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from gpmpc_ros.core.controller import Controller
+
+#: Half-width of the published band: 95 % of a Gaussian lies within 1.96 standard deviations.
+BAND_Z = 1.96
+
+
+@dataclass(frozen=True)
+class Command:
+    """One published velocity command and why it is what it is."""
+
+    u: np.ndarray  # (2,) [v_d m/s, w_d rad/s]
+    status: str    # 'servoing', 'reached', or why the command is zero
+
+
+@dataclass
+class ServoCounters:
+    """Running totals, reported on diagnostics."""
+
+    steps: int = 0
+    zero_commands: int = 0
+    deadline_misses: int = 0
+    solve_ms_max: float = 0.0
+    last_status: str = 'waiting'
+    by_status: dict[str, int] = field(default_factory=dict)
+
+
+ZERO = np.zeros(2)
+
+
+class Servo:
+    """Latest feature, heading and odometry → o_k = [x, y, θ, v, w] → controller → command.
+
+    Safety: no feature, heading or odometry for longer than `timeout_s`, a non-finite value, or a
+    solve slower than `deadline_s` gives a zero command; so does the target within the controller's
+    goal tolerance. After any zero command the controller forgets its last transition (it did not
+    happen as planned) but keeps its GP.
+    """
+
+    def __init__(self, controller: Controller, *, timeout_s: float = 0.25, deadline_s: float = 0.0) -> None:
+        """Args:
+            controller: the GPMPC (or T-MPC, Q-GPMPC) controller.
+            timeout_s: maximum age of each input [s].
+            deadline_s: maximum solve time [s], 0 = no deadline.
+        """
+        self.controller = controller
+        if timeout_s <= 0.0 or deadline_s < 0.0:
+            raise ValueError(f'timeout_s must be > 0 and deadline_s >= 0, got {timeout_s}, {deadline_s}')
+        self.timeout_s = timeout_s
+        self.deadline_s = deadline_s
+        self.counters = ServoCounters()
+        self.last_state: np.ndarray | None = None
+        self._heading: tuple[float, float] | None = None   # (receive time [s], θ [rad])
+        self._odom: tuple[float, float, float] | None = None  # (receive time [s], v, w)
+        self._feature_time: float | None = None
+        self._chained = False  # the last command was the controller's own
+
+    def on_heading(self, now: float, theta: float) -> None:
+        """Latest heading θ [rad] received at `now` [s]."""
+        self._heading = (now, theta)
+
+    def on_odom(self, now: float, v: float, w: float) -> None:
+        """Latest actual velocities [m/s, rad/s] received at `now` [s]."""
+        self._odom = (now, v, w)
+
+    def stale(self, now: float) -> str | None:
+        """Why the inputs cannot be trusted at `now` [s], or None if all are fresh."""
+        for name, received in (('feature', self._feature_time),
+                               ('heading', None if self._heading is None else self._heading[0]),
+                               ('odometry', None if self._odom is None else self._odom[0])):
+            if received is None:
+                return f'no {name} yet'
+            if now - received > self.timeout_s:
+                return f'{name} older than {self.timeout_s:.3f} s'
+        return None
+
+    def on_feature(self, now: float, x: float, y: float) -> Command:
+        """One control step for the feature (x, y) received at `now` [s]."""
+        self._feature_time = now
+        reason = self.stale(now)
+        if reason is not None:
+            return self._command(ZERO, reason)
+        o = np.array([x, y, self._heading[1], self._odom[1], self._odom[2]])
+        if not np.all(np.isfinite(o)):
+            return self._command(ZERO, 'non-finite state')
+        self.last_state = o
+        if self.controller.config.goal_reached(o):
+            return self._command(ZERO, 'reached')
+        if not self._chained:
+            self.controller.reset(keep_gp=True)
+        start = time.perf_counter()
+        u = np.asarray(self.controller.step(o), dtype=float)
+        solve_s = time.perf_counter() - start
+        self.counters.steps += 1
+        self.counters.solve_ms_max = max(self.counters.solve_ms_max, 1e3 * solve_s)
+        if not np.all(np.isfinite(u)) or u.shape != (2,):
+            return self._command(ZERO, 'non-finite command')
+        if self.deadline_s and solve_s > self.deadline_s:
+            self.counters.deadline_misses += 1
+            return self._command(ZERO, f'deadline missed ({1e3 * solve_s:.1f} ms)')
+        return self._command(u, 'servoing')
+
+    def watchdog(self, now: float) -> Command | None:
+        """A zero command if the inputs went stale at `now` [s], else None (keep the last command)."""
+        reason = self.stale(now)
+        return None if reason is None else self._command(ZERO, reason)
+
+    def _command(self, u: np.ndarray, status: str) -> Command:
+        c = self.counters
+        c.last_status = status
+        key = status.split(' (')[0]
+        c.by_status[key] = c.by_status.get(key, 0) + 1
+        self._chained = status == 'servoing'
+        if not self._chained:
+            c.zero_commands += 1
+        return Command(u=u.copy(), status=status)
+
+
+def prediction_bands(mean: np.ndarray, std: np.ndarray, z: float = BAND_Z) -> np.ndarray:
+    """(3, M+1, 5) stack of mean, mean − z·std, mean + z·std of a predicted horizon."""
+    mean = np.asarray(mean, dtype=float)
+    std = np.asarray(std, dtype=float)
+    return np.stack([mean, mean - z * std, mean + z * std])
+

@@ -1,0 +1,59 @@
+"""The simulated robot without ROS: the core plant, a tag36h11 marker around its feature point, a camera."""
+from __future__ import annotations
+
+import numpy as np
+
+from gpmpc_ros.core.plant import Plant, PlantConfig
+from gpmpc_ros.perception.render import TagRenderer, tag_corners
+
+
+class SimRobot:
+    """A `Plant` whose feature point is the centre of an upright tag, imaged by a pinhole camera.
+
+    The tag stands at the feature point facing world −X, i.e. square-on to a camera at heading 0
+    (the experiment's target heading θ* = 0).
+    """
+
+    def __init__(self, config: PlantConfig, o0: np.ndarray, *, tag_size: float, tag_id: int,
+                 intrinsics: tuple[float, float, float, float], width: int = 640, height: int = 480,
+                 noise_std: float = 0.0, seed: int = 0) -> None:
+        """Args:
+            config, o0: the plant and its initial state [x, y, θ, v, w] (paper convention).
+            tag_size: side of the tag's black square [m].
+            tag_id: tag36h11 id rendered.
+            intrinsics: (fx, fy, cx, cy) [px], positive focal lengths.
+            width, height: image size [px].
+            noise_std: pixel noise [grey levels].
+            seed: of plant and pixel noise.
+        """
+        self.plant = Plant(config, o0, seed=seed)
+        self.intrinsics = tuple(float(v) for v in intrinsics)
+        self.size = (int(width), int(height))
+        self.corners_world = tag_corners(self.plant.feature_world, size=tag_size,
+                                         facing=np.array([-1.0, 0.0, 0.0]), up=np.array([0.0, 0.0, 1.0]))
+        fx, fy, cx, cy = self.intrinsics
+        self._renderer = TagRenderer(fx=fx, fy=fy, cx=cx, cy=cy, width=width, height=height,
+                                     tag_id=tag_id, noise_std=noise_std, seed=seed)
+
+    def step(self, u: np.ndarray, dt: float) -> None:
+        """Apply the desired [v_d m/s, w_d rad/s] for dt [s]."""
+        self.plant.step(np.asarray(u, dtype=float), dt)
+
+    def corners_camera(self) -> np.ndarray:
+        """(4, 3) tag corners in the camera frame (left, up, forward) [m]."""
+        return self.plant.points_in_camera(self.corners_world)
+
+    def image(self) -> np.ndarray:
+        """(height, width, 3) uint8 RGB camera image; black when the tag is behind the camera."""
+        corners = self.corners_camera()
+        if np.any(corners[:, 2] <= 0.0):
+            return np.zeros((self.size[1], self.size[0], 3), np.uint8)
+        return self._renderer.render(corners)
+
+    def camera_info(self) -> dict:
+        """CameraInfo fields (distortion-free pinhole, plumb_bob)."""
+        fx, fy, cx, cy = self.intrinsics
+        return {'width': self.size[0], 'height': self.size[1], 'distortion_model': 'plumb_bob',
+                'd': [0.0] * 5, 'k': [fx, 0.0, cx, 0.0, fy, cy, 0.0, 0.0, 1.0],
+                'r': [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
+                'p': [fx, 0.0, cx, 0.0, 0.0, fy, cy, 0.0, 0.0, 0.0, 1.0, 0.0]}

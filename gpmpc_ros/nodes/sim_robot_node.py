@@ -1,0 +1,167 @@
+"""sim_robot_node: a simulated TurtleBot2 with a D435 looking at a tag36h11 marker.
+
+Two clocks (DESIGN.md §5a). Real time: a frame every 1/frame_rate s of wall time, stamped with it.
+Lock-step: the node publishes `/clock` and renders frame k+1 only once a command has arrived after
+frame k (or `lockstep_timeout` of wall time has passed), so the closed loop does not depend on the
+machine's speed; the other nodes then run with `use_sim_time`.
+"""
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+from geometry_msgs.msg import PointStamped, Twist
+from nav_msgs.msg import Odometry
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from rosgraph_msgs.msg import Clock
+from sensor_msgs.msg import CameraInfo, Image, Imu
+from std_msgs.msg import Header
+
+from gpmpc_ros.core.plant import PlantConfig
+from gpmpc_ros.io.messages import NS_PER_S, ns_to_stamp
+from gpmpc_ros.nodes.common import (COMMAND_QOS, SENSOR_QOS, STATE_QOS, WARN_PERIOD_S, check_choice,
+                                    float_param, int_param, run, described)
+from gpmpc_ros.nodes.sim import SimRobot
+from gpmpc_ros.perception.image import array_to_image
+
+PLANTS = ('experiment', 'table1', 'ideal')
+START_NS = NS_PER_S  # sim time of frame 0: 1 s, as zero stamps read as "unset"
+
+
+class SimRobotNode(Node):
+    """Subscribes `cmd_vel`; publishes camera image and info, `imu`, `odom`, ground truth (and `/clock`)."""
+
+    def __init__(self) -> None:
+        super().__init__('sim_robot_node')
+        # The sim is the time source: it must not follow /clock itself.
+        self.set_parameters([Parameter('use_sim_time', value=False)])
+        d = self.declare_parameter
+        plant = check_choice('plant', d('plant', 'experiment', described(
+            'plant preset of core.plant.PlantConfig', choices=PLANTS)).value, PLANTS)
+        o0 = np.array(d('initial_state', [0.5, 0.07, -math.pi / 6, 0.0, 0.0], described(
+            'o_0 = [x, y (normalised), theta (rad), v (m/s), w (rad/s)]')).value, dtype=float)
+        y_c = d('y_c', 0.2, float_param('feature (tag centre) height above the optical axis [m]', 0.01, 5.0,
+                                        read_only=True)).value
+        rate = d('frame_rate', 30.0, float_param('camera frame rate [Hz]', 1.0, 120.0, read_only=True)).value
+        self._lockstep = d('lockstep', False, described(
+            'publish /clock and wait for each command before the next frame')).value
+        self._lockstep_timeout = d('lockstep_timeout', 0.5, float_param(
+            'lock-step: wall time to wait for a command before stepping anyway [s]', 0.01, 60.0,
+            read_only=True)).value
+        self._cmd_timeout_ns = int(NS_PER_S * d('cmd_timeout', 0.6, float_param(
+            'commands older than this are replaced by zero, as kobuki_ros does [s]; 0 = never',
+            0.0, 10.0, read_only=True)).value)
+        tag_size = d('tag_size', 0.16, float_param('side of the tag black square [m]', 0.01, 2.0,
+                                                   read_only=True)).value
+        tag_id = d('tag_id', 0, int_param('tag36h11 id rendered', 0, 586, read_only=True)).value
+        intrinsics = tuple(d(name, value, float_param(f'camera {name} [px]', 1.0, 5000.0, read_only=True)).value
+                           for name, value in (('fx', 607.5), ('fy', 606.2), ('cx', 325.5), ('cy', 243.8)))
+        width = d('width', 640, int_param('image width [px]', 16, 4096, read_only=True)).value
+        height = d('height', 480, int_param('image height [px]', 16, 4096, read_only=True)).value
+        noise = d('pixel_noise', 2.0, float_param('pixel noise std [grey levels]', 0.0, 50.0,
+                                                  read_only=True)).value
+        seed = d('seed', 0, int_param('seed of plant and pixel noise', 0, 2**31 - 1, read_only=True)).value
+        self._camera_frame = d('camera_frame', 'camera_color_optical_frame', described('camera frame id')).value
+        if o0.shape != (5,):
+            raise ValueError(f'parameter initial_state must have 5 entries, got {o0.tolist()}')
+        config = PlantConfig.from_dict({**getattr(PlantConfig, plant)().to_dict(), 'y_c': y_c})
+        self._sim = SimRobot(config, o0, tag_size=tag_size, tag_id=tag_id, intrinsics=intrinsics,
+                             width=width, height=height, noise_std=noise, seed=seed)
+        self._period_ns = int(round(NS_PER_S / rate))
+        self._info = CameraInfo(**self._sim.camera_info())
+        self._image_pub = self.create_publisher(Image, 'camera/color/image_raw', SENSOR_QOS)
+        self._info_pub = self.create_publisher(CameraInfo, 'camera/color/camera_info', SENSOR_QOS)
+        self._imu_pub = self.create_publisher(Imu, 'imu', SENSOR_QOS)
+        self._odom_pub = self.create_publisher(Odometry, 'odom', STATE_QOS)
+        self._truth_pub = self.create_publisher(Odometry, 'sim/ground_truth', STATE_QOS)
+        self._true_feature_pub = self.create_publisher(PointStamped, 'sim/true_feature', STATE_QOS)
+        self.create_subscription(Twist, 'cmd_vel', self._on_cmd, COMMAND_QOS)
+        self._cmd = np.zeros(2)
+        self._cmd_ns = 0          # sim time of the latest command
+        self._sim_ns = START_NS   # time of the latest frame
+        self._frames = 0
+        self._waiting_since: float | None = None  # lock-step: wall time since frame k went out
+        if self._lockstep:
+            self._clock_pub = self.create_publisher(Clock, '/clock', STATE_QOS)
+            self.create_timer(0.005, self._on_lockstep_timer)
+        else:
+            self._sim_ns = self.get_clock().now().nanoseconds
+            self.create_timer(self._period_ns / NS_PER_S, self._advance)
+        self.get_logger().info(f'{plant} plant from o0 = {o0.tolist()}, {rate:g} fps, '
+                               f'{"lock-step on /clock" if self._lockstep else "real time"}')
+
+    def _on_cmd(self, msg: Twist) -> None:
+        u = np.array([msg.linear.x, msg.angular.z], dtype=float)
+        if not np.all(np.isfinite(u)):
+            self.get_logger().warning(f'cmd_vel skipped: not finite {u.tolist()}', throttle_duration_sec=WARN_PERIOD_S)
+            return
+        self._cmd, self._cmd_ns = u, self._sim_ns
+        if self._waiting_since is not None:
+            self._advance()
+
+    def _on_lockstep_timer(self) -> None:
+        if self._waiting_since is None:
+            # First frame only once perception and the controller are connected.
+            if self._image_pub.get_subscription_count() and self.count_publishers('cmd_vel'):
+                self._publish_frame()
+        elif time.monotonic() - self._waiting_since > self._lockstep_timeout:
+            self.get_logger().warning('no command for the last frame, stepping on',
+                                      throttle_duration_sec=WARN_PERIOD_S)
+            self._advance()
+
+    def _advance(self) -> None:
+        """Apply the command over one frame period, then publish the new frame."""
+        stale = self._cmd_timeout_ns and self._sim_ns - self._cmd_ns > self._cmd_timeout_ns
+        self._sim.step(np.zeros(2) if stale else self._cmd, self._period_ns / NS_PER_S)
+        if self._lockstep:
+            self._sim_ns += self._period_ns
+        else:
+            self._sim_ns = self.get_clock().now().nanoseconds
+        self._publish_frame()
+
+    def _publish_frame(self) -> None:
+        sec, nanosec = ns_to_stamp(self._sim_ns)
+        if self._lockstep:
+            clock = Clock()
+            clock.clock.sec, clock.clock.nanosec = sec, nanosec
+            self._clock_pub.publish(clock)
+        header = Header(frame_id=self._camera_frame)
+        header.stamp.sec, header.stamp.nanosec = sec, nanosec
+        image = Image(header=header, **array_to_image(self._sim.image()))
+        self._info.header = header
+        self._image_pub.publish(image)
+        self._info_pub.publish(self._info)
+        plant = self._sim.plant
+        imu = Imu()
+        imu.header.stamp, imu.header.frame_id = header.stamp, 'gyro_link'
+        imu.orientation_covariance[0] = -1.0  # no orientation estimate (REP-145)
+        imu.angular_velocity.z = plant.imu_rate()
+        self._imu_pub.publish(imu)
+        v, w = plant.odom_velocity()
+        self._odom_pub.publish(_odometry(header, 'odom', plant.pose, v, w))
+        truth = plant.true_observation()
+        self._truth_pub.publish(_odometry(header, 'world', plant.pose, truth[3], truth[4]))
+        feature = PointStamped()
+        feature.header = header
+        feature.point.x, feature.point.y = float(truth[0]), float(truth[1])
+        self._true_feature_pub.publish(feature)
+        self._frames += 1
+        if self._lockstep:
+            self._waiting_since = time.monotonic()
+
+
+def _odometry(header: Header, frame: str, pose: np.ndarray, v: float, w: float) -> Odometry:
+    """Planar Odometry of pose [X m, Y m, yaw rad] and body twist [v m/s, w rad/s]."""
+    msg = Odometry()
+    msg.header.stamp, msg.header.frame_id, msg.child_frame_id = header.stamp, frame, 'base_footprint'
+    msg.pose.pose.position.x, msg.pose.pose.position.y = float(pose[0]), float(pose[1])
+    msg.pose.pose.orientation.z, msg.pose.pose.orientation.w = math.sin(pose[2] / 2), math.cos(pose[2] / 2)
+    msg.twist.twist.linear.x, msg.twist.twist.angular.z = float(v), float(w)
+    return msg
+
+
+def main(args: list[str] | None = None) -> int:
+    """Console script `sim_robot_node`."""
+    return run(SimRobotNode, args)
