@@ -1,0 +1,149 @@
+"""The library of candidate effects the mismatch analyser tests, and how each maps onto a PlantConfig.
+
+Every candidate has one parameter, searched on a grid and refined by a bounded scalar minimiser.
+The names and channels are the issue's vocabulary; `bumps` are detected, reported and masked,
+never fitted (see `mismatch.detect_bumps`).
+"""
+from __future__ import annotations
+
+import copy
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from gpmpc_ros.core.plant import PlantConfig
+
+CHANNEL_WORDS = {'linear': 'linear velocity', 'angular': 'angular velocity', 'both': 'linear and angular velocity',
+                 'gyro': 'gyro yaw rate'}
+
+
+@dataclass(frozen=True)
+class Candidate:
+    """One effect to test: `name` on `channel`, parameter `param` searched in [low, high]."""
+
+    name: str
+    channel: str       # 'linear', 'angular', 'both' or 'gyro'
+    param: str
+    low: float
+    high: float
+    log_grid: bool = False   # search log-spaced (for parameters spanning decades)
+    step: float | None = None  # search only multiples of this (a delay resolves to the actuator update)
+
+    def grid(self, n: int = 40) -> np.ndarray:
+        """Values to try before refining."""
+        if self.step is not None:
+            return self.step * np.arange(round(self.low / self.step), math.floor(self.high / self.step) + 1)
+        if self.log_grid:
+            return np.geomspace(self.low, self.high, n)
+        return np.linspace(self.low, self.high, n)
+
+    @property
+    def touches(self) -> tuple[str, ...]:
+        """Actuator channels (`linear`, `angular`) or `gyro` whose model this effect changes."""
+        return ('linear', 'angular') if self.channel == 'both' else (self.channel,)
+
+    def conflicts(self, other: Candidate) -> bool:
+        """True if both set the same plant field (same effect on an overlapping channel)."""
+        return self.name == other.name and bool(set(self.touches) & set(other.touches))
+
+
+@dataclass(frozen=True)
+class Effect:
+    """A fitted effect: the candidate and its parameter value."""
+
+    candidate: Candidate
+    value: float
+
+    @property
+    def name(self) -> str:
+        return self.candidate.name
+
+    @property
+    def channel(self) -> str:
+        return self.candidate.channel
+
+    @property
+    def params(self) -> dict[str, float]:
+        return {self.candidate.param: float(self.value)}
+
+
+def candidate_library(*, max_command: dict[str, float], dt: float, reference_is_odometry: bool) -> list[Candidate]:
+    """The candidates worth testing.
+
+    Args:
+        max_command: largest |input| per actuator channel ('linear', 'angular'), to scale thresholds.
+        dt: actuator update period of the analysis [s]; delays are multiples of it.
+        reference_is_odometry: the input is the odometry yaw rate and the gyro the only measurement, so
+            only angular and gyro effects are identifiable (and angular `scale` stands for gyro scale too).
+    """
+    channels = ('angular',) if reference_is_odometry else ('linear', 'angular')
+    both = () if reference_is_odometry else ('both',)
+    out: list[Candidate] = []
+    for ch in channels + both:
+        out.append(Candidate('delay', ch, 'seconds', 0.0, 0.5, step=dt))
+        out.append(Candidate('first_order_lag', ch, 'time_constant_s', 0.004, 1.0, log_grid=True))
+    for ch in channels:
+        c = max(max_command.get(ch, 0.0), 1e-6)
+        out.append(Candidate('accel_limit', ch, 'max_accel', 0.02 * c, 200.0 * c, log_grid=True))
+        out.append(Candidate('deadband', ch, 'threshold', 0.0, 0.5 * c))
+        out.append(Candidate('saturation', ch, 'max', 0.2 * c, c))
+        out.append(Candidate('scale', ch, 'factor', 0.5, 1.5))
+    out.append(Candidate('gyro_bias', 'gyro', 'bias', -0.1, 0.1))
+    if not reference_is_odometry:
+        out.append(Candidate('gyro_scale', 'gyro', 'factor', 0.5, 1.5))
+    return out
+
+
+_FIELDS = {'delay': 'delay_s', 'first_order_lag': 'time_constant_s', 'accel_limit': 'accel_limit',
+           'deadband': 'deadband', 'saturation': 'saturation', 'scale': 'scale'}
+
+
+def apply_effects(base: PlantConfig, effects: list[Effect]) -> PlantConfig:
+    """A copy of `base` with each effect's field set to its fitted value (validated)."""
+    config = copy.deepcopy(base)
+    for effect in effects:
+        if effect.name == 'gyro_bias':
+            config.sensors.gyro_bias = float(effect.value)
+        elif effect.name == 'gyro_scale':
+            config.sensors.gyro_scale = float(effect.value)
+        else:
+            for ch in effect.candidate.touches:
+                setattr(getattr(config, ch), _FIELDS[effect.name], float(effect.value))
+    config.validate()
+    return config
+
+
+def explain(effect: Effect, *, explained_fraction: float | None, T: float) -> str:
+    """One plain sentence: what the simulator leaves out, its size, and how much of the residual it explains."""
+    what = CHANNEL_WORDS[effect.channel]
+    v = effect.value
+    if effect.name == 'delay':
+        body = f'a pure delay between commanded and actual {what}: {1e3 * v:.0f} ms'
+    elif effect.name == 'first_order_lag':
+        a = 1.0 - math.exp(-T / v) if v > 0 else 1.0
+        body = (f'a first-order lag between commanded and actual {what}: τ = {1e3 * v:.0f} ms '
+                f'(a = {a:.2f} per {1e3 * T:.0f} ms step)')
+    elif effect.name == 'accel_limit':
+        unit = 'm/s²' if effect.channel == 'linear' else 'rad/s²'
+        body = f'an acceleration limit on the {what}: {v:.3g} {unit} (its ramp lengthens with the step size)'
+    elif effect.name == 'deadband':
+        unit = 'm/s' if effect.channel == 'linear' else 'rad/s'
+        body = f'a deadband on the commanded {what}: commands below {v:.3g} {unit} do not move the robot'
+    elif effect.name == 'saturation':
+        unit = 'm/s' if effect.channel == 'linear' else 'rad/s'
+        body = f'a saturation of the {what} at ±{v:.3g} {unit}'
+    elif effect.name == 'scale':
+        body = f'a scale error on the {what}: the robot moves {v:.3f} × what it reports to move ({100 * (v - 1):+.1f} %)'
+    elif effect.name == 'gyro_bias':
+        body = f'a gyro bias of {v * 1e3:+.2f} mrad/s ({math.degrees(v) * 3600:+.0f} °/h)'
+    else:
+        body = f'a gyro scale error: the gyro reads {v:.3f} × the true yaw rate'
+    tail = '' if explained_fraction is None else (
+        f'; it explains {100 * explained_fraction:.0f} % of the held-out {CHANNEL_WORDS.get(_main_channel(effect), what)} '
+        f'residual above the noise floor')
+    return f'The simulator leaves out {body}{tail}.'
+
+
+def _main_channel(effect: Effect) -> str:
+    return 'gyro' if effect.name.startswith('gyro') else effect.channel

@@ -1,0 +1,416 @@
+"""Sim-versus-real mismatch analysis: locate, name, fit and validate what a simulator leaves out.
+
+The recorded inputs (commanded velocities, or the odometry yaw rate with `reference='odom-yaw-rate'`)
+are replayed through the reference plant's actuator chain and sensor model
+(`core.plant.actuator_response`, the same code the simulator runs) and compared with the measured
+channels: `linear` (odometry v), `angular` (odometry w) and `gyro` (IMU yaw rate).
+
+1. Locate: residual per channel (open-loop replay and one-step-ahead), noise floor from the
+   measurements, windows and regimes whose residual exceeds the noise floor (chi-square, p-value).
+2. Name: greedy forward selection over `effects.candidate_library`; each candidate's parameter is
+   fitted on the first `fit_fraction` of the recording, candidates compete by BIC on one common
+   sample, and one is kept only if it also lowers the held-out deviance. Delay, lag and slew
+   limit compete on the same multi-size command steps, which is what tells them apart.
+3. Check: Ljung-Box whiteness and input cross-correlation of what remains.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+from scipy import ndimage, optimize, stats as sps
+
+from gpmpc_ros.analysis import stats
+from gpmpc_ros.analysis.effects import Candidate, Effect, apply_effects, candidate_library, explain
+from gpmpc_ros.analysis.recording import Recording
+from gpmpc_ros.core.plant import ActuatorConfig, PlantConfig, actuator_response
+
+REFERENCES = ('commands', 'odom-yaw-rate')
+REGIMES = ('bump', 'accelerating', 'stopped', 'creeping', 'turning', 'cruising')
+
+
+@dataclass
+class AnalysisOptions:
+    """Knobs of the analysis (defaults suit 20-50 Hz commands and odometry)."""
+
+    reference: str = 'commands'   # 'commands' or 'odom-yaw-rate' (no commands: odometry w drives the gyro)
+    dt: float = 0.01              # [s] actuator update period of the replay
+    fit_fraction: float = 0.7     # fit on the first part, validate on the rest
+    bic_threshold: float = 10.0   # an effect must lower BIC by this much ("very strong" evidence)
+    max_effects: int = 4
+    window_s: float = 2.0         # [s] length of the located windows (half-overlapping)
+    alpha: float = 0.01           # family-wise significance of the located windows (Bonferroni)
+    spike_sigma: float = 6.0      # a sample this many noise stds off its local median is a bump
+    ljung_box_lags: int = 20
+
+    def validate(self) -> None:
+        """Raise ValueError naming the field and its allowed range."""
+        if self.reference not in REFERENCES:
+            raise ValueError(f'reference must be one of {REFERENCES}, got {self.reference!r}')
+        checks = {'dt': (self.dt, 1e-4, 0.1), 'fit_fraction': (self.fit_fraction, 0.2, 0.9),
+                  'bic_threshold': (self.bic_threshold, 0.0, 1e6), 'max_effects': (self.max_effects, 0, 10),
+                  'window_s': (self.window_s, 0.1, 60.0), 'alpha': (self.alpha, 1e-9, 0.5),
+                  'spike_sigma': (self.spike_sigma, 3.0, 100.0), 'ljung_box_lags': (self.ljung_box_lags, 1, 200)}
+        for name, (value, low, high) in checks.items():
+            if not (isinstance(value, (int, float)) and low <= value <= high):
+                raise ValueError(f'AnalysisOptions.{name} must be in [{low}, {high}], got {value!r}')
+
+
+@dataclass
+class Channel:
+    """One measured channel and the input that drives it."""
+
+    name: str                  # 'linear', 'angular' or 'gyro'
+    actuator: str              # actuator channel feeding it: 'linear' or 'angular'
+    t: np.ndarray              # [s] measurement stamps
+    measured: np.ndarray
+    t_in: np.ndarray           # [s] input stamps
+    u_in: np.ndarray           # input samples
+    initial: float             # input in effect before the first sample
+    noise: float = 0.0         # measurement-noise std from the data
+    usable: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))  # not a bump sample
+    fit: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))     # in the fitting part
+
+
+@dataclass
+class MismatchResult:
+    """The report (JSON-ready) and the arrays the figures need."""
+
+    report: dict
+    channels: list[Channel]
+    before: dict[str, np.ndarray]
+    after: dict[str, np.ndarray]
+    config_before: PlantConfig
+    config_after: PlantConfig
+    t_split: float
+
+
+def build_channels(recording: Recording, reference: str) -> list[Channel]:
+    """Measured channels and their inputs for the chosen reference."""
+    odom, imu = recording.odom, recording.imu
+    if reference == 'odom-yaw-rate':
+        # Odometry reports the mean rate over the interval ending at its stamp: centre it on the interval.
+        half = 0.5 * float(np.median(np.diff(odom.t)))
+        return [Channel('gyro', 'angular', imu.t, imu.values[:, 0], odom.t - half, odom.values[:, 1],
+                        initial=float(odom.values[0, 1]))]
+    if recording.cmd is None:
+        raise ValueError(f'{recording.source}: no commanded velocities; use --reference odom-yaw-rate')
+    cmd = recording.cmd
+    return [Channel('linear', 'linear', odom.t, odom.values[:, 0], cmd.t, cmd.values[:, 0], initial=0.0),
+            Channel('angular', 'angular', odom.t, odom.values[:, 1], cmd.t, cmd.values[:, 1], initial=0.0),
+            Channel('gyro', 'angular', imu.t, imu.values[:, 0], cmd.t, cmd.values[:, 1], initial=0.0)]
+
+
+class Replay:
+    """Predictions of each channel under a PlantConfig, cached per actuator configuration."""
+
+    def __init__(self, channels: list[Channel], dt: float) -> None:
+        self.channels = {c.name: c for c in channels}
+        self.dt = dt
+        self._cache: dict[tuple, np.ndarray] = {}
+
+    def actual(self, channel: Channel, actuator: ActuatorConfig) -> np.ndarray:
+        """Actual velocity of `channel`'s actuator at its stamps."""
+        key = (channel.name, tuple(vars(actuator).items()))
+        if key not in self._cache:
+            if len(self._cache) > 2000:
+                self._cache.clear()
+            self._cache[key] = actuator_response(channel.t_in, channel.u_in, channel.t, actuator, dt=self.dt,
+                                                 initial=channel.initial)
+        return self._cache[key]
+
+    def predict(self, config: PlantConfig, name: str) -> np.ndarray:
+        """What the simulator `config` says channel `name` measures (noise-free)."""
+        channel = self.channels[name]
+        actual = self.actual(channel, getattr(config, channel.actuator))
+        if name == 'gyro':
+            return config.sensors.gyro_scale * actual + config.sensors.gyro_bias
+        return actual
+
+
+def detect_bumps(channel: Channel, *, spike_sigma: float) -> np.ndarray:
+    """Indices of isolated spikes: samples `spike_sigma` noise stds off their 7-sample median."""
+    local = ndimage.median_filter(channel.measured, size=7, mode='nearest')
+    return np.flatnonzero(np.abs(channel.measured - local) > spike_sigma * channel.noise)
+
+
+def _regimes(channel: Channel, t_in_all: dict[str, tuple[np.ndarray, np.ndarray]], bump: np.ndarray) -> np.ndarray:
+    """Regime label of each sample of `channel`, from the inputs at its stamps."""
+    labels = np.full(len(channel.t), 'cruising', dtype=object)
+    own_t, own_u = t_in_all[channel.actuator]
+    u = np.interp(channel.t, own_t, own_u)
+    scale = max(float(np.max(np.abs(own_u))), 1e-9)
+    recent = np.interp(channel.t - 0.5, own_t, own_u)  # [s] half a second ago
+    other = t_in_all.get('angular' if channel.actuator == 'linear' else 'linear')
+    if other is not None:
+        w = np.interp(channel.t, *other)
+        labels[np.abs(w) > 0.3 * max(float(np.max(np.abs(other[1]))), 1e-9)] = 'turning'
+    labels[(np.abs(u) > 1e-9) & (np.abs(u) < 0.15 * scale)] = 'creeping'
+    labels[np.abs(u) <= 1e-9] = 'stopped'
+    labels[np.abs(u - recent) > 0.2 * scale] = 'accelerating'
+    labels[bump] = 'bump'
+    return labels
+
+
+class Selector:
+    """Fits candidates and compares models by BIC on the fitting part and deviance on the held-out part."""
+
+    def __init__(self, replay: Replay, base: PlantConfig) -> None:
+        self.replay = replay
+        self.base = base
+        self.evaluations = 0
+
+    def residual(self, config: PlantConfig, name: str, part: str) -> np.ndarray:
+        """Measured − predicted on the usable samples of 'fit' or 'held' part."""
+        channel = self.replay.channels[name]
+        sel = channel.usable & (channel.fit if part == 'fit' else ~channel.fit)
+        return channel.measured[sel] - self.replay.predict(config, name)[sel]
+
+    def channels_of(self, candidate: Candidate) -> list[str]:
+        """Measured channels a candidate changes."""
+        touched = candidate.touches
+        return [c.name for c in self.replay.channels.values()
+                if (c.name == 'gyro' and 'gyro' in touched) or c.actuator in touched]
+
+    def objective(self, config: PlantConfig, names: list[str]) -> float:
+        """−2 log-likelihood (σ profiled out) of the fitting part."""
+        self.evaluations += 1
+        total = 0.0
+        for name in names:
+            r = self.residual(config, name, 'fit')
+            total += len(r) * math.log(max(float(r @ r) / len(r), 1e-300))
+        return total
+
+    def fit(self, effects: list[Effect], index: int) -> Effect:
+        """Refit effect `index` of `effects` with the others held: grid, then bounded Brent."""
+        candidate = effects[index].candidate
+        names = self.channels_of(candidate)
+
+        def cost(value: float) -> float:
+            trial = effects[:index] + [Effect(candidate, value)] + effects[index + 1:]
+            return self.objective(apply_effects(self.base, trial), names)
+
+        grid = candidate.grid()
+        costs = np.array([cost(v) for v in grid])
+        best = int(np.argmin(costs))
+        if candidate.step is not None or len(grid) < 3:
+            return Effect(candidate, float(grid[best]))
+        lo, hi = grid[max(best - 1, 0)], grid[min(best + 1, len(grid) - 1)]
+        to_x: Callable[[float], float] = math.log if candidate.log_grid else float
+        from_x: Callable[[float], float] = math.exp if candidate.log_grid else float
+        res = optimize.minimize_scalar(lambda x: cost(from_x(x)), bounds=(to_x(lo), to_x(hi)), method='bounded',
+                                       options={'xatol': 1e-4})
+        value = from_x(res.x) if res.fun < costs[best] else float(grid[best])
+        return Effect(candidate, float(np.clip(value, candidate.low, candidate.high)))
+
+    def compare(self, current: list[Effect], proposed: list[Effect], names: list[str]) -> dict[str, float]:
+        """Deviance drop on the fitting part (weighted for residual autocorrelation), ΔBIC, p, held-out drop."""
+        cur, new = apply_effects(self.base, current), apply_effects(self.base, proposed)
+        k = len(proposed) - len(current)
+        drop, held_drop, n_eff = 0.0, 0.0, 0.0
+        for name in names:
+            r_cur, r_new = self.residual(cur, name, 'fit'), self.residual(new, name, 'fit')
+            weight = stats.white_weight(r_new)
+            drop += weight * len(r_new) * (math.log(max(r_cur @ r_cur, 1e-300)) - math.log(max(r_new @ r_new, 1e-300)))
+            n_eff += weight * len(r_new)
+            h_cur, h_new = self.residual(cur, name, 'held'), self.residual(new, name, 'held')
+            if len(h_new):
+                held_drop += weight * len(h_new) * (math.log(max(h_cur @ h_cur, 1e-300))
+                                                    - math.log(max(h_new @ h_new, 1e-300)))
+        return {'delta_bic': drop - k * math.log(max(n_eff, 2.0)),
+                'p_value': float(sps.chi2.sf(max(drop, 0.0), max(k, 1))), 'heldout_deviance_drop': held_drop}
+
+
+def _select(selector: Selector, library: list[Candidate], options: AnalysisOptions,
+            progress: Callable[[str], None]) -> tuple[list[Effect], dict[int, dict]]:
+    """Greedy forward selection; returns the effects and each one's evidence at the time it was added."""
+    effects: list[Effect] = []
+    evidence: dict[int, dict] = {}
+    while len(effects) < options.max_effects:
+        trials = []
+        for candidate in library:
+            if any(candidate.conflicts(e.candidate) for e in effects):
+                continue
+            proposed = effects + [Effect(candidate, candidate.low)]
+            fitted = selector.fit(proposed, len(effects))
+            score = selector.compare(effects, effects + [fitted], selector.channels_of(candidate))
+            trials.append((score['delta_bic'], fitted, score))
+        if not trials:
+            break
+        trials.sort(key=lambda x: -x[0])
+        delta_bic, fitted, score = trials[0]
+        if delta_bic < options.bic_threshold or score['heldout_deviance_drop'] <= 0.0:
+            break
+        rivals = [t for t in trials[1:] if set(selector.channels_of(t[1].candidate)) & set(selector.channels_of(fitted.candidate))]
+        score['runner_up'] = ({'name': rivals[0][1].name, 'channel': rivals[0][1].channel,
+                               'delta_bic_behind': float(delta_bic - rivals[0][0])} if rivals else None)
+        effects.append(fitted)
+        evidence[id(fitted.candidate)] = score
+        for _ in range(2):  # joint refit: coordinate descent over everything selected
+            for i in range(len(effects)):
+                effects[i] = selector.fit(effects, i)
+        progress(f'selected {fitted.name} ({fitted.channel}) ΔBIC={delta_bic:.1f}')
+    return effects, evidence
+
+
+def _locate(channel: Channel, residual: np.ndarray, regimes: np.ndarray, options: AnalysisOptions) -> list[dict]:
+    """Merged half-overlapping windows whose standardised residual is significant (Bonferroni)."""
+    z = residual / channel.noise
+    t = channel.t
+    starts = np.arange(t[0], max(t[-1] - options.window_s, t[0]) + 1e-9, options.window_s / 2.0)
+    flagged = []
+    for start in starts:
+        sel = (t >= start) & (t < start + options.window_s) & channel.usable
+        if sel.sum() >= 5 and stats.chi_square_test(z[sel])[1] < options.alpha / len(starts):
+            flagged.append([start, start + options.window_s])
+    merged: list[list[float]] = []
+    for start, end in flagged:
+        if merged and start <= merged[-1][1]:
+            merged[-1][1] = end
+        else:
+            merged.append([start, end])
+    out = []
+    for start, end in merged:
+        sel = (t >= start) & (t < end) & channel.usable
+        stat, p = stats.chi_square_test(z[sel])
+        share = {r: float(np.sum(z[sel & (regimes == r)] ** 2)) for r in REGIMES}
+        out.append({'channel': channel.name, 't_start': float(start), 't_end': float(min(end, t[-1])),
+                    'regime': max(share, key=share.get), 'statistic': stat, 'p_value': p})
+    return out
+
+
+def _regime_table(channel: Channel, residual: np.ndarray, regimes: np.ndarray) -> dict:
+    z = residual / channel.noise
+    out = {}
+    for regime in REGIMES:
+        sel = regimes == regime
+        if regime != 'bump':
+            sel &= channel.usable
+        if sel.any():
+            stat, p = stats.chi_square_test(z[sel])
+            out[regime] = {'fraction': float(sel.mean()), 'rms_over_noise': float(np.sqrt(np.mean(z[sel] ** 2))),
+                           'statistic': stat, 'p_value': p}
+    return out
+
+
+def _one_step(channel: Channel, config: PlantConfig, predicted: np.ndarray, dt: float) -> np.ndarray:
+    """One-step-ahead prediction: the open-loop replay corrected by the last measured deviation,
+    which the actuator's lag carries over by (1 − a)^(h/dt) across a sample gap h."""
+    tau = getattr(config, channel.actuator).time_constant_s
+    h = np.diff(channel.t)
+    carry = np.zeros_like(h) if tau == 0.0 else np.exp(-h / tau)
+    out = predicted.copy()
+    out[1:] += carry * (channel.measured[:-1] - predicted[:-1])
+    return out
+
+
+def _rmse(x: np.ndarray) -> float:
+    return float(np.sqrt(np.mean(np.square(x)))) if len(x) else float('nan')
+
+
+def analyse(recording: Recording, *, base: PlantConfig | None = None, options: AnalysisOptions | None = None,
+            progress: Callable[[str], None] = lambda message: None) -> MismatchResult:
+    """Locate, name, fit and validate the mismatch between `recording` and the simulator `base`.
+
+    Args:
+        recording: the measured streams.
+        base: reference simulator; default the nominal model (ideal actuators and sensors).
+        options: analysis knobs.
+        progress: called with one-line progress messages.
+    """
+    options = options or AnalysisOptions()
+    options.validate()
+    base = base or PlantConfig.ideal()
+    channels = build_channels(recording, options.reference)
+    t_split = recording.duration * options.fit_fraction
+    inputs = {c.actuator: (c.t_in, c.u_in) for c in channels}
+    bump_times: dict[str, list[float]] = {}
+    regimes = {}
+    for c in channels:
+        c.noise = stats.noise_floor(c.measured)
+        spikes = detect_bumps(c, spike_sigma=options.spike_sigma)
+        bump = np.zeros(len(c.t), bool)
+        for offset in (-1, 0, 1):
+            bump[np.clip(spikes + offset, 0, len(c.t) - 1)] = True
+        c.usable = ~bump & (c.t >= 0.5)  # the first half second: the robot's state before recording is unknown
+        c.fit = c.t < t_split
+        regimes[c.name] = _regimes(c, inputs, bump)
+        if spikes.size:
+            p0 = 2.0 * sps.norm.sf(options.spike_sigma)
+            bump_times.setdefault('linear' if c.name == 'linear' else 'angular', []).extend(c.t[spikes].tolist())
+            bump_times.setdefault('_p_' + c.name, []).append(float(sps.binom.sf(spikes.size - 1, len(c.t), p0)))
+    progress(f'{len(channels)} channel(s); noise floor ' + ', '.join(f'{c.name} {c.noise:.2g}' for c in channels))
+
+    replay = Replay(channels, options.dt)
+    selector = Selector(replay, base)
+    max_command = {c.actuator: float(np.max(np.abs(c.u_in))) for c in channels}
+    library = candidate_library(max_command=max_command, dt=options.dt,
+                                reference_is_odometry=options.reference == 'odom-yaw-rate')
+    effects, evidence = _select(selector, library, options, progress)
+    corrected = apply_effects(base, effects)
+    progress(f'{selector.evaluations} model evaluations')
+
+    before = {c.name: replay.predict(base, c.name) for c in channels}
+    after = {c.name: replay.predict(corrected, c.name) for c in channels}
+    located, regime_tables, fit, residual_rmse, diagnostics = [], {}, {}, {}, {}
+    for c in channels:
+        r_before, r_after = c.measured - before[c.name], c.measured - after[c.name]
+        located += _locate(c, r_before, regimes[c.name], options)
+        regime_tables[c.name] = _regime_table(c, r_before, regimes[c.name])
+        fit_sel, held_sel = c.usable & c.fit, c.usable & ~c.fit
+        fit[c.name] = {'rmse_before': _rmse(r_before[fit_sel]), 'rmse_after': _rmse(r_after[fit_sel]),
+                       'heldout_rmse_before': _rmse(r_before[held_sel]), 'heldout_rmse_after': _rmse(r_after[held_sel]),
+                       'noise_floor': c.noise}
+        residual_rmse[c.name] = {
+            'open_loop_before': _rmse(r_before[c.usable]), 'open_loop_after': _rmse(r_after[c.usable]),
+            'one_step_before': _rmse((c.measured - _one_step(c, base, before[c.name], options.dt))[c.usable]),
+            'one_step_after': _rmse((c.measured - _one_step(c, corrected, after[c.name], options.dt))[c.usable])}
+        k = sum(1 for e in effects if c.name in selector.channels_of(e.candidate))
+        remaining = r_after[c.usable]
+        driving = np.interp(c.t, c.t_in, c.u_in)[c.usable]
+        diagnostics[c.name] = {
+            'ljung_box': stats.ljung_box(remaining, lags=options.ljung_box_lags, fitted_params=k),
+            'cross_correlation_input': stats.cross_correlation(remaining, driving, max_lag=options.ljung_box_lags),
+            'cross_correlation_input_rate': stats.cross_correlation(remaining, np.gradient(driving),
+                                                                    max_lag=options.ljung_box_lags)}
+
+    effect_reports = []
+    for effect in effects:
+        names = selector.channels_of(effect.candidate)
+        others = [e for e in effects if e is not effect]
+        without = apply_effects(base, others)
+        gained, excess = 0.0, 0.0
+        for name in names:
+            r_without, r_all = selector.residual(without, name, 'held'), selector.residual(corrected, name, 'held')
+            noise = replay.channels[name].noise
+            gained += float(np.mean(r_without ** 2) - np.mean(r_all ** 2))
+            excess += max(float(np.mean(r_without ** 2)) - noise ** 2, 1e-300)
+        fraction = float(np.clip(gained / excess, 0.0, 1.0)) if excess > 1e-299 else None
+        score = evidence[id(effect.candidate)]
+        effect_reports.append({
+            'name': effect.name, 'channel': effect.channel, 'params': effect.params,
+            'explanation': explain(effect, explained_fraction=fraction, T=base.T),
+            'evidence': {'delta_bic': float(score['delta_bic']), 'p_value': float(score['p_value']),
+                         'heldout_deviance_drop': float(score['heldout_deviance_drop']),
+                         'heldout_explained_fraction': fraction, 'runner_up': score.get('runner_up')}})
+    for channel in ('linear', 'angular'):
+        times = sorted(bump_times.get(channel, []))
+        if times:
+            p_values = [p for key, ps in bump_times.items() if key.startswith('_p_') for p in ps]
+            effect_reports.append({
+                'name': 'bumps', 'channel': channel, 'params': {'times': [round(t, 3) for t in times]},
+                'explanation': (f'The recording has {len(times)} impulsive {channel}-velocity disturbances '
+                                f'(terrain bumps) that the simulator does not produce; they are reported and '
+                                f'left out of the fit, not modelled.'),
+                'evidence': {'delta_bic': None, 'p_value': float(min(p_values))}})
+
+    report = {'mismatch_found': bool(effects) or bool(located),
+              'reference': options.reference, 'source': recording.source, 'duration_s': recording.duration,
+              'split_time_s': t_split,
+              'located': located, 'effects': effect_reports, 'fit': fit,
+              'corrected_sim': None,
+              'residual_rmse': residual_rmse, 'regimes': regime_tables, 'diagnostics': diagnostics,
+              'corrected_config': corrected.to_dict()}
+    return MismatchResult(report, channels, before, after, base, corrected, t_split)

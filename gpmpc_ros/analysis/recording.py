@@ -1,0 +1,164 @@
+"""A recording as plain arrays: commanded velocities, wheel odometry and gyro, each with its own stamps.
+
+`load_recording` reads a bag (ROS 2 MCAP/sqlite3 or ROS 1, through `gpmpc_ros.io.bags`);
+`write_recording` writes one as a ROS 2 Jazzy MCAP bag (the concealed-effect test data).
+Times are seconds from the first message of any stream; header stamps are used where messages have
+them (Odometry, Imu, TwistStamped) and are non-zero, the bag's receive time otherwise.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from gpmpc_ros.io.bags import TYPESTORE, BagError, BagWriter, read_messages, topic_types
+
+TWIST_TYPES = ('geometry_msgs/msg/Twist', 'geometry_msgs/msg/TwistStamped')
+ODOM_TYPE = 'nav_msgs/msg/Odometry'
+IMU_TYPE = 'sensor_msgs/msg/Imu'
+
+
+@dataclass
+class Stream:
+    """Samples of one topic: `t` (n,) [s] increasing, `values` (n, k)."""
+
+    t: np.ndarray
+    values: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.t)
+
+
+@dataclass
+class Recording:
+    """Commanded [v, w] (`cmd`, may be None), odometry [v, w] (`odom`), gyro [w] (`imu`)."""
+
+    cmd: Stream | None
+    odom: Stream
+    imu: Stream
+    source: str = ''
+
+    @property
+    def duration(self) -> float:
+        """Time from the first to the last sample [s]."""
+        ends = [s.t[-1] for s in (self.cmd, self.odom, self.imu) if s is not None and len(s)]
+        return max(ends) if ends else 0.0
+
+
+@dataclass
+class TopicNames:
+    """Topic of each stream; None picks the only topic of the right type in the bag."""
+
+    cmd: str | None = '/cmd_vel'
+    odom: str | None = '/odom'
+    imu: str | None = '/imu'
+
+
+def _pick(types: dict[str, str], wanted: str | None, accepted: tuple[str, ...], what: str, path: Path,
+          *, required: bool) -> str | None:
+    if wanted is not None and wanted in types:
+        if types[wanted] not in accepted:
+            raise BagError(f'{path}: topic {wanted} is {types[wanted]}, expected {" or ".join(accepted)}')
+        return wanted
+    candidates = sorted(t for t, ty in types.items() if ty in accepted)
+    if len(candidates) == 1:
+        return candidates[0]
+    if not required:
+        return None
+    found = f'candidates {candidates}' if candidates else f'no {" or ".join(accepted)} topic'
+    raise BagError(f'{path}: no {what} topic {wanted!r} and {found}; name it with --{what}-topic')
+
+
+def _stamp(msg: object, receive_ns: int) -> float:
+    header = getattr(msg, 'header', None)
+    if header is not None and (header.stamp.sec or header.stamp.nanosec):
+        return header.stamp.sec + 1e-9 * header.stamp.nanosec
+    return 1e-9 * receive_ns
+
+
+def _stream(rows: list[tuple[float, ...]]) -> Stream:
+    data = np.array(sorted(rows), dtype=float).reshape(len(rows), -1)
+    return Stream(data[:, 0], data[:, 1:])
+
+
+def load_recording(path: str | Path, topics: TopicNames | None = None, *, need_cmd: bool = True) -> Recording:
+    """Read command, odometry and gyro streams of a bag.
+
+    Raises:
+        BagError: unreadable bag, missing topic, or a stream with fewer than 10 samples.
+    """
+    path = Path(path)
+    topics = topics or TopicNames()
+    types = topic_types(path)
+    cmd_topic = _pick(types, topics.cmd, TWIST_TYPES, 'cmd', path, required=need_cmd)
+    odom_topic = _pick(types, topics.odom, (ODOM_TYPE,), 'odom', path, required=True)
+    imu_topic = _pick(types, topics.imu, (IMU_TYPE,), 'imu', path, required=True)
+    rows: dict[str, list[tuple[float, ...]]] = {'cmd': [], 'odom': [], 'imu': []}
+    for m in read_messages(path, topics=[t for t in (cmd_topic, odom_topic, imu_topic) if t]):
+        t = _stamp(m.msg, m.timestamp)
+        if m.topic == cmd_topic:
+            twist = m.msg.twist if hasattr(m.msg, 'twist') else m.msg
+            rows['cmd'].append((t, twist.linear.x, twist.angular.z))
+        elif m.topic == odom_topic:
+            twist = m.msg.twist.twist
+            rows['odom'].append((t, twist.linear.x, twist.angular.z))
+        else:
+            rows['imu'].append((t, m.msg.angular_velocity.z))
+    for name, topic in (('cmd', cmd_topic), ('odom', odom_topic), ('imu', imu_topic)):
+        if topic is not None and len(rows[name]) < 10:
+            raise BagError(f'{path}: topic {topic} has {len(rows[name])} messages, need at least 10')
+    t0 = min(r[0][0] for r in rows.values() if r)
+    shifted = {k: [(r[0] - t0, *r[1:]) for r in v] for k, v in rows.items()}
+    return Recording(cmd=_stream(shifted['cmd']) if cmd_topic else None, odom=_stream(shifted['odom']),
+                     imu=_stream(shifted['imu']), source=str(path))
+
+
+def write_recording(path: str | Path, recording: Recording, topics: TopicNames | None = None,
+                    *, start_ns: int = 1_700_000_000 * 10**9) -> None:
+    """Write `recording` as a ROS 2 Jazzy MCAP bag (Twist, Odometry, Imu) stamped `start_ns` + t."""
+    topics = topics or TopicNames()
+    Time = TYPESTORE.types['builtin_interfaces/msg/Time']
+    Header = TYPESTORE.types['std_msgs/msg/Header']
+    Vector3 = TYPESTORE.types['geometry_msgs/msg/Vector3']
+    Twist = TYPESTORE.types['geometry_msgs/msg/Twist']
+    Odometry = TYPESTORE.types['nav_msgs/msg/Odometry']
+    Imu = TYPESTORE.types['sensor_msgs/msg/Imu']
+    Pose = TYPESTORE.types['geometry_msgs/msg/Pose']
+    PoseCov = TYPESTORE.types['geometry_msgs/msg/PoseWithCovariance']
+    TwistCov = TYPESTORE.types['geometry_msgs/msg/TwistWithCovariance']
+    Point = TYPESTORE.types['geometry_msgs/msg/Point']
+    Quaternion = TYPESTORE.types['geometry_msgs/msg/Quaternion']
+    zero_cov = np.zeros(36)
+    zero_cov9 = np.zeros(9)
+
+    def header(ns: int, frame: str) -> object:
+        return Header(stamp=Time(sec=ns // 10**9, nanosec=ns % 10**9), frame_id=frame)
+
+    def twist(v: float, w: float) -> object:
+        return Twist(linear=Vector3(x=float(v), y=0.0, z=0.0), angular=Vector3(x=0.0, y=0.0, z=float(w)))
+
+    messages = []
+    if recording.cmd is not None:
+        messages += [(t, 0, row) for t, row in zip(recording.cmd.t, recording.cmd.values)]
+    messages += [(t, 1, row) for t, row in zip(recording.odom.t, recording.odom.values)]
+    messages += [(t, 2, row) for t, row in zip(recording.imu.t, recording.imu.values)]
+    messages.sort(key=lambda m: (m[0], m[1]))
+    identity = Quaternion(x=0.0, y=0.0, z=0.0, w=1.0)
+    with BagWriter(path) as bag:
+        for t, kind, row in messages:
+            ns = start_ns + int(round(t * 1e9))
+            if kind == 0:
+                bag.write(topics.cmd, 'geometry_msgs/msg/Twist', ns, twist(*row))
+            elif kind == 1:
+                odom = Odometry(header=header(ns, 'odom'), child_frame_id='base_link',
+                                pose=PoseCov(pose=Pose(position=Point(x=0.0, y=0.0, z=0.0), orientation=identity),
+                                             covariance=zero_cov),
+                                twist=TwistCov(twist=twist(*row), covariance=zero_cov))
+                bag.write(topics.odom, ODOM_TYPE, ns, odom)
+            else:
+                imu = Imu(header=header(ns, 'imu_link'), orientation=identity, orientation_covariance=zero_cov9,
+                          angular_velocity=Vector3(x=0.0, y=0.0, z=float(row[0])),
+                          angular_velocity_covariance=zero_cov9,
+                          linear_acceleration=Vector3(x=0.0, y=0.0, z=9.81), linear_acceleration_covariance=zero_cov9)
+                bag.write(topics.imu, IMU_TYPE, ns, imu)

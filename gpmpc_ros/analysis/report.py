@@ -1,0 +1,144 @@
+"""Writing a mismatch result: report.json, report.md, corrected_sim.yaml and PNG figures.
+
+Everything is written into a temporary sibling directory that is renamed onto the destination at
+the end, so an interrupted run never leaves a report that looks complete.
+"""
+from __future__ import annotations
+
+import json
+import shutil
+import tempfile
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use('Agg')
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+import yaml  # noqa: E402
+
+from gpmpc_ros.analysis.mismatch import MismatchResult  # noqa: E402
+
+UNITS = {'linear': 'v [m/s]', 'angular': 'w [rad/s]', 'gyro': 'gyro [rad/s]'}
+
+
+class staged_directory:
+    """Context manager yielding a temporary directory that replaces `final` only on success."""
+
+    def __init__(self, final: str | Path) -> None:
+        self.final = Path(final)
+
+    def __enter__(self) -> Path:
+        self.final.parent.mkdir(parents=True, exist_ok=True)
+        self.tmp = Path(tempfile.mkdtemp(prefix=f'.{self.final.name}.', dir=self.final.parent))
+        return self.tmp
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if exc_type is not None:
+            shutil.rmtree(self.tmp, ignore_errors=True)
+            return
+        if self.final.exists():
+            shutil.rmtree(self.final)
+        self.tmp.rename(self.final)
+
+
+def write_report(result: MismatchResult, out: Path, *, final_dir: Path | None = None) -> dict:
+    """Write all outputs of `result` into the existing directory `out`; returns the report dict.
+
+    `final_dir` is where `out` will end up (see `staged_directory`): the report names paths there.
+    """
+    report = dict(result.report)
+    report['corrected_sim'] = str((final_dir or out) / 'corrected_sim.yaml')
+    (out / 'corrected_sim.yaml').write_text(yaml.safe_dump(result.config_after.to_dict(), sort_keys=False))
+    _plot_overlay(result, out / 'overlay.png')
+    _plot_residuals(result, out / 'residuals.png')
+    (out / 'report.json').write_text(json.dumps(report, indent=2, default=float))
+    (out / 'report.md').write_text(_markdown(report))
+    return report
+
+
+def _plot_overlay(result: MismatchResult, path: Path) -> None:
+    fig, axes = plt.subplots(len(result.channels), 1, figsize=(11, 2.8 * len(result.channels)), sharex=True,
+                             squeeze=False)
+    for ax, c in zip(axes[:, 0], result.channels):
+        ax.plot(c.t, c.measured, '.', ms=2, color='0.6', label='recorded')
+        ax.plot(c.t, result.before[c.name], lw=1.0, color='tab:red', label='reference (before)')
+        ax.plot(c.t, result.after[c.name], lw=1.0, color='tab:blue', label='corrected (after)')
+        ax.axvline(result.t_split, color='k', ls='--', lw=0.8)
+        ax.set_ylabel(UNITS[c.name])
+    axes[0, 0].legend(loc='upper right', fontsize=8, ncol=3)
+    axes[0, 0].set_title('recording vs simulator; dashed: fit | held-out split')
+    axes[-1, 0].set_xlabel('t [s]')
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _plot_residuals(result: MismatchResult, path: Path) -> None:
+    fig, axes = plt.subplots(len(result.channels), 1, figsize=(11, 2.8 * len(result.channels)), sharex=True,
+                             squeeze=False)
+    for ax, c in zip(axes[:, 0], result.channels):
+        ax.plot(c.t, c.measured - result.before[c.name], lw=0.6, color='tab:red', label='before')
+        ax.plot(c.t, c.measured - result.after[c.name], lw=0.6, color='tab:blue', label='after')
+        ax.axhspan(-2 * c.noise, 2 * c.noise, color='0.85', label='±2σ noise floor')
+        for w in result.report['located']:
+            if w['channel'] == c.name:
+                ax.axvspan(w['t_start'], w['t_end'], color='gold', alpha=0.3)
+        bumps = ~c.usable & (c.t >= 0.5)
+        ax.plot(c.t[bumps], np.zeros(bumps.sum()), 'kx', ms=4, label='bump (masked)')
+        ax.axvline(result.t_split, color='k', ls='--', lw=0.8)
+        ax.set_ylabel('residual ' + UNITS[c.name])
+    axes[0, 0].legend(loc='upper right', fontsize=8, ncol=4)
+    axes[0, 0].set_title('residuals; shaded: located windows (significant vs the noise floor)')
+    axes[-1, 0].set_xlabel('t [s]')
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _markdown(report: dict) -> str:
+    lines = [f'# Mismatch report: {report["source"]}', '',
+             f'Reference: `{report["reference"]}`; {report["duration_s"]:.1f} s, fitted on t < '
+             f'{report["split_time_s"]:.1f} s, validated on the rest. '
+             f'Mismatch found: **{"yes" if report["mismatch_found"] else "no"}**.', '', '## Effects', '']
+    if not report['effects']:
+        lines.append('No candidate effect paid for itself (BIC and held-out deviance).')
+    for e in report['effects']:
+        ev = e['evidence']
+        stat = '' if ev.get('delta_bic') is None else f' (ΔBIC {ev["delta_bic"]:.1f}, p = {ev["p_value"]:.2g})'
+        if e['name'] == 'bumps':
+            lines.append(f'- **bumps** ({e["channel"]}): {e["explanation"]}')
+        else:
+            lines.append(f'- **{e["name"]}** ({e["channel"]}, {e["params"]}): {e["explanation"]}{stat}')
+    lines += ['', '## Fit (RMSE, bump samples excluded)', '',
+              '| channel | noise floor | fitted before | fitted after | held-out before | held-out after |',
+              '|---|---|---|---|---|---|']
+    for ch, f in report['fit'].items():
+        lines.append(f'| {ch} | {f["noise_floor"]:.4g} | {f["rmse_before"]:.4g} | {f["rmse_after"]:.4g} | '
+                     f'{f["heldout_rmse_before"]:.4g} | {f["heldout_rmse_after"]:.4g} |')
+    lines += ['', '## Residual after the correction', '',
+              '| channel | one-step RMSE before → after | Ljung–Box p | input cross-corr p |', '|---|---|---|---|']
+    for ch, d in report['diagnostics'].items():
+        r = report['residual_rmse'][ch]
+        lines.append(f'| {ch} | {r["one_step_before"]:.4g} → {r["one_step_after"]:.4g} | '
+                     f'{d["ljung_box"]["p_value"]:.2g} (dof {d["ljung_box"]["dof"]}) | '
+                     f'{d["cross_correlation_input"]["p_value"]:.2g} |')
+    lines += ['', '## Located windows (before the correction)', '']
+    if not report['located']:
+        lines.append('None: the reference residual stays at the noise floor.')
+    else:
+        lines += ['| channel | t [s] | regime | χ² | p |', '|---|---|---|---|---|']
+        for w in report['located'][:40]:
+            lines.append(f'| {w["channel"]} | {w["t_start"]:.1f}–{w["t_end"]:.1f} | {w["regime"]} | '
+                         f'{w["statistic"]:.0f} | {w["p_value"]:.2g} |')
+        if len(report['located']) > 40:
+            lines.append(f'\n… and {len(report["located"]) - 40} more in report.json.')
+    lines += ['', '## Regimes (reference residual / noise floor)', '', '| channel | regime | share | RMS/σ | p |',
+              '|---|---|---|---|---|']
+    for ch, table in report['regimes'].items():
+        for regime, r in table.items():
+            lines.append(f'| {ch} | {regime} | {100 * r["fraction"]:.0f} % | {r["rms_over_noise"]:.2f} | '
+                         f'{r["p_value"]:.2g} |')
+    lines += ['', f'Corrected simulator: `{report["corrected_sim"]}` (use with `--sim`).', '',
+              '![overlay](overlay.png)', '', '![residuals](residuals.png)', '']
+    return '\n'.join(lines)

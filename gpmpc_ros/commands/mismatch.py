@@ -1,0 +1,77 @@
+"""`gpmpc mismatch BAG` and `gpmpc mismatch --demo`: the sim-versus-real mismatch analyser."""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import yaml
+
+from gpmpc_ros.analysis.mismatch import REFERENCES, AnalysisOptions, analyse
+from gpmpc_ros.analysis.recording import TopicNames, load_recording
+from gpmpc_ros.analysis.report import staged_directory, write_report
+from gpmpc_ros.core.plant import PlantConfig
+
+
+def add_parser(parser: argparse.ArgumentParser) -> None:
+    """Arguments of `gpmpc mismatch`."""
+    parser.add_argument('bag', nargs='?', help='ROS 2 bag (directory, .mcap, .db3) or ROS 1 .bag')
+    parser.add_argument('--sim', metavar='CONFIG', help='reference plant configuration (YAML); default: nominal model')
+    parser.add_argument('--out', default='mismatch_report', help='output directory (replaced when complete)')
+    parser.add_argument('--reference', choices=REFERENCES, default='commands',
+                        help="'commands': replay /cmd_vel; 'odom-yaw-rate': odometry w drives, gyro measures")
+    parser.add_argument('--cmd-topic', default='/cmd_vel', help='Twist or TwistStamped commands')
+    parser.add_argument('--odom-topic', default='/odom', help='nav_msgs/Odometry (else the only Odometry topic)')
+    parser.add_argument('--imu-topic', default='/imu', help='sensor_msgs/Imu (else the only Imu topic)')
+    defaults = AnalysisOptions()
+    parser.add_argument('--dt', type=float, default=defaults.dt, help='actuator update period of the replay [s]')
+    parser.add_argument('--fit-fraction', type=float, default=defaults.fit_fraction,
+                        help='fit on this first share of the recording, validate on the rest')
+    parser.add_argument('--bic-threshold', type=float, default=defaults.bic_threshold,
+                        help='BIC drop an effect must bring to be kept')
+    parser.add_argument('--max-effects', type=int, default=defaults.max_effects)
+    parser.add_argument('--demo', action='store_true',
+                        help='generate concealed-effect bags with the plant, analyse them, write the detection table')
+    parser.add_argument('--seeds', type=int, default=5, help='--demo: seeds per scenario')
+    parser.add_argument('--duration', type=float, default=60.0, help='--demo: recording length [s]')
+
+
+def _progress(message: str) -> None:
+    print(f'[mismatch] {message}', file=sys.stderr, flush=True)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Analyse one bag, or run the demo."""
+    options = AnalysisOptions(reference=args.reference, dt=args.dt, fit_fraction=args.fit_fraction,
+                              bic_threshold=args.bic_threshold, max_effects=args.max_effects)
+    options.validate()
+    if args.demo:
+        from gpmpc_ros.analysis.demo import run_demo
+        run_demo(Path(args.out), seeds=args.seeds, duration_s=args.duration, options=options, progress=_progress)
+        return 0
+    if args.bag is None:
+        raise ValueError('give a BAG to analyse, or --demo')
+    base = None
+    if args.sim:
+        with open(args.sim) as f:
+            data = yaml.safe_load(f)
+        try:
+            base = PlantConfig.from_dict(data)
+        except ValueError as exc:
+            raise ValueError(f'{args.sim}: {exc}') from exc
+    start = time.perf_counter()
+    topics = TopicNames(cmd=args.cmd_topic, odom=args.odom_topic, imu=args.imu_topic)
+    recording = load_recording(args.bag, topics, need_cmd=args.reference == 'commands')
+    _progress(f'read {args.bag}: {recording.duration:.1f} s in {time.perf_counter() - start:.2f} s')
+    result = analyse(recording, base=base, options=options, progress=_progress)
+    out = Path(args.out)
+    with staged_directory(out) as tmp:
+        report = write_report(result, tmp, final_dir=out)
+    elapsed = time.perf_counter() - start
+    _progress(f'wrote {out}/report.md in {elapsed:.2f} s total')
+    for effect in report['effects']:
+        print(effect['explanation'])
+    print(json.dumps({name: {k: round(v, 5) for k, v in f.items()} for name, f in report['fit'].items()}))
+    return 0
