@@ -30,11 +30,49 @@ from pathlib import Path
 
 import numpy as np
 from numba import njit
-from scipy.linalg import cho_solve, solve_triangular
+from scipy.linalg import lapack, solve_triangular
 from scipy.optimize import minimize
 
 KEEP_RULES = ('informative', 'recent')
 _LOG_2PI = math.log(2.0 * math.pi)
+
+
+@njit(cache=True, fastmath=True)
+def _inverse_factor_pass(W: np.ndarray, k: np.ndarray, n: int, beta: np.ndarray,
+                         with_beta: bool) -> float:
+    """|W k|^2 and, if ``with_beta``, beta = W^T W k = K^-1 k, in one pass over W's rows.
+
+    Rows go in blocks of four, so each k[c] and beta[c] is loaded once per block: the pass is
+    bound by reading W, and the block's four rows are still in L1 for the beta update.
+    Relies on W being exactly zero above its diagonal.
+    """
+    norm_sq = 0.0
+    beta[:n] = 0.0
+    r = 0
+    while r + 4 <= n:
+        w0, w1, w2, w3 = W[r], W[r + 1], W[r + 2], W[r + 3]
+        s0 = s1 = s2 = s3 = 0.0
+        for c in range(r + 4):
+            kc = k[c]
+            s0 += w0[c] * kc
+            s1 += w1[c] * kc
+            s2 += w2[c] * kc
+            s3 += w3[c] * kc
+        norm_sq += s0 * s0 + s1 * s1 + s2 * s2 + s3 * s3
+        if with_beta:
+            for c in range(r + 4):
+                beta[c] += s0 * w0[c] + s1 * w1[c] + s2 * w2[c] + s3 * w3[c]
+        r += 4
+    for r in range(r, n):
+        w = W[r]
+        s = 0.0
+        for c in range(r + 1):
+            s += w[c] * k[c]
+        norm_sq += s * s
+        if with_beta:
+            for c in range(r + 1):
+                beta[c] += s * w[c]
+    return norm_sq
 
 
 @njit(cache=True, fastmath=True)
@@ -58,61 +96,54 @@ def posterior(z: np.ndarray, Z: np.ndarray, W: np.ndarray, alpha: np.ndarray,
     d2mean = np.zeros((p, d, d))
     var = np.zeros(p)
     dvar = np.zeros((p, d))
-    diff = np.empty((n, d))
+    diff = np.empty((d, n))   # input-major, so the loops over points vectorise
     for j in range(n):
         for a in range(d):
-            diff[j, a] = z[a] - Z[j, a]
+            diff[a, j] = z[a] - Z[j, a]
     k = np.empty(n)
-    v = np.empty(n)
     beta = np.empty(n)
+    weighted = np.empty((d, n) if order >= 2 else (0, 0))   # alpha_j k_j diff_aj
     for i in range(p):
         lam = inv_sq_lengthscales[i]
-        for j in range(n):
-            q = 0.0
-            for a in range(d):
-                q += lam[a] * diff[j, a] * diff[j, a]
-            k[j] = signal_var[i] * math.exp(-0.5 * q)   # eq. (17)
+        k[:] = 0.0
+        for a in range(d):
+            for j in range(n):
+                k[j] += lam[a] * diff[a, j] * diff[a, j]
         m = 0.0
         for j in range(n):
+            k[j] = signal_var[i] * math.exp(-0.5 * k[j])   # eq. (17)
             m += k[j] * alpha[i, j]
         mean[i] = m   # eq. (21)
-        # v = W k and beta = W^T v = K^-1 k in one pass over W's rows
-        sq = 0.0
-        for j in range(n):
-            beta[j] = 0.0
-        for r in range(n):
-            s = 0.0
-            for c in range(r + 1):
-                s += W[i, r, c] * k[c]
-            v[r] = s
-            sq += s * s
-            if order >= 1:
-                for c in range(r + 1):
-                    beta[c] += s * W[i, r, c]
-        var[i] = signal_var[i] - sq   # eq. (22): phi(z, z) - k^T K^-1 k
+        # eq. (22): phi(z, z) - k^T K^-1 k with k^T K^-1 k = |W k|^2
+        var[i] = signal_var[i] - _inverse_factor_pass(W[i], k, n, beta, order >= 1)
         if order >= 1:
-            # dk_j/dz = -k_j Lambda (z - z_j)
-            for j in range(n):
-                ak = alpha[i, j] * k[j]
-                bk = beta[j] * k[j]
-                for a in range(d):
-                    dmean[i, a] -= ak * lam[a] * diff[j, a]
-                    dvar[i, a] += 2.0 * bk * lam[a] * diff[j, a]   # -2 (dk/dz)^T K^-1 k
+            # dk_j/dz_a = -k_j lam_a (z - z_j)_a; dvar = -2 (dk/dz)^T K^-1 k
+            for a in range(d):
+                dm = 0.0
+                dv = 0.0
+                for j in range(n):
+                    dm += alpha[i, j] * k[j] * diff[a, j]
+                    dv += beta[j] * k[j] * diff[a, j]
+                dmean[i, a] = -lam[a] * dm
+                dvar[i, a] = 2.0 * lam[a] * dv
         if var[i] < 0.0:   # rounding only; the clipped function is flat there
             var[i] = 0.0
-            for a in range(d):
-                dvar[i, a] = 0.0
+            dvar[i, :] = 0.0
         if order >= 2:
+            # d2k_j/dz_a dz_b = k_j (lam_a diff_a lam_b diff_b - lam_a delta_ab)
+            ak_sum = 0.0
             for j in range(n):
                 ak = alpha[i, j] * k[j]
+                ak_sum += ak
                 for a in range(d):
-                    ga = lam[a] * diff[j, a]
-                    d2mean[i, a, a] -= ak * lam[a]
-                    for b in range(a + 1):
-                        d2mean[i, a, b] += ak * ga * lam[b] * diff[j, b]
+                    weighted[a, j] = ak * diff[a, j]
             for a in range(d):
-                for b in range(a):
-                    d2mean[i, b, a] = d2mean[i, a, b]
+                for b in range(a + 1):
+                    h = 0.0
+                    for j in range(n):
+                        h += weighted[a, j] * diff[b, j]
+                    d2mean[i, a, b] = d2mean[i, b, a] = lam[a] * lam[b] * h
+                d2mean[i, a, a] -= lam[a] * ak_sum
     return mean, dmean, d2mean, var, dvar
 
 
@@ -142,6 +173,33 @@ def _remove_from_inverse_factor(W: np.ndarray, n: int, j: int) -> None:
             elif c > j:
                 W[r - 1, c - 1] = out
     W[n - 1, :n] = 0.0
+
+
+@njit(cache=True, fastmath=True)
+def _se_gram(Z: np.ndarray, inv_sq_lengthscales: np.ndarray, signal_var: float) -> np.ndarray:
+    """Phi(Z, Z) of eq. (17) for one output, (n, n)."""
+    n, d = Z.shape
+    Phi = np.empty((n, n))
+    for j in range(n):
+        Phi[j, j] = signal_var
+        for m in range(j):
+            q = 0.0
+            for a in range(d):
+                q += inv_sq_lengthscales[a] * (Z[j, a] - Z[m, a]) ** 2
+            Phi[j, m] = Phi[m, j] = signal_var * math.exp(-0.5 * q)
+    return Phi
+
+
+@njit(cache=True, fastmath=True)
+def _weighted_sq_diff_sum(Z: np.ndarray, weights: np.ndarray) -> np.ndarray:
+    """sum_jm weights_jm (Z_ja - Z_ma)^2 per input a, for a symmetric (n, n) ``weights``."""
+    n, d = Z.shape
+    out = np.zeros(d)
+    for j in range(n):
+        for m in range(j):
+            for a in range(d):
+                out[a] += 2.0 * weights[j, m] * (Z[j, a] - Z[m, a]) ** 2
+    return out
 
 
 def _broadcast_positive(value, shape: tuple[int, ...], name: str) -> np.ndarray:
@@ -351,10 +409,9 @@ class ResidualGP:
         """Rebuild W and alpha from scratch (after a hyperparameter change; removes drift)."""
         n = self._n
         self._W[:] = 0.0
-        sq = self._pairwise_sq_diff()
+        Z = self._Z[:n]
         for i in range(self._p):
-            K = self._gram(sq, self._log_params[i])[0]
-            L = np.linalg.cholesky(K)
+            L = np.linalg.cholesky(self._gram(Z, self._log_params[i])[0])
             self._W[i, :n, :n] = solve_triangular(L, np.eye(n), lower=True)
         self._update_alpha()
 
@@ -377,34 +434,30 @@ class ResidualGP:
         return mean, var
 
     # ------------------------------------------------------------------ hyperparameters
-    def _pairwise_sq_diff(self) -> np.ndarray:
-        Z = self._Z[:self._n]
-        return (Z[:, None, :] - Z[None, :, :]) ** 2   # (n, n, d)
-
-    def _gram(self, sq: np.ndarray, log_params_row: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def _gram(self, Z: np.ndarray, log_params_row: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """K = Phi + sn2 I for one output, and Phi."""
         d = self._d
-        inv_sq_ell = np.exp(-2.0 * log_params_row[:d])
-        Phi = np.exp(log_params_row[d]) * np.exp(-0.5 * sq @ inv_sq_ell)
-        K = Phi + np.exp(log_params_row[d + 1]) * np.eye(sq.shape[0])
-        return K, Phi
+        Phi = _se_gram(Z, np.exp(-2.0 * log_params_row[:d]), math.exp(log_params_row[d]))
+        return Phi + math.exp(log_params_row[d + 1]) * np.eye(len(Z)), Phi
 
-    def _lml_one(self, sq: np.ndarray, y: np.ndarray,
+    def _lml_one(self, Z: np.ndarray, y: np.ndarray,
                  log_params_row: np.ndarray) -> tuple[float, np.ndarray]:
         """LML of erratum 1 for one output and its gradient w.r.t. [log ell, log sf2, log sn2]."""
         n, d = y.shape[0], self._d
-        K, Phi = self._gram(sq, log_params_row)
+        K, Phi = self._gram(Z, log_params_row)
         L = np.linalg.cholesky(K)
-        alpha = cho_solve((L, True), y)
+        K_inv = lapack.dpotri(L, lower=1)[0]   # lower triangle of K^-1 from the factor
+        K_inv = K_inv + np.tril(K_inv, -1).T
+        alpha = K_inv @ y
         lml = -0.5 * y @ alpha - np.log(np.diag(L)).sum() - 0.5 * n * _LOG_2PI
         # d LML / d theta = 1/2 tr((alpha alpha^T - K^-1) dK/dtheta)
-        A = np.outer(alpha, alpha) - cho_solve((L, True), np.eye(n))
+        A = np.outer(alpha, alpha) - K_inv
         APhi = A * Phi
         grad = np.empty(d + 2)
         # dPhi/dlog ell_a = Phi * (z_a - z'_a)^2 / ell_a^2
-        grad[:d] = 0.5 * np.einsum('pq,pqa->a', APhi, sq) * np.exp(-2.0 * log_params_row[:d])
+        grad[:d] = 0.5 * _weighted_sq_diff_sum(Z, APhi) * np.exp(-2.0 * log_params_row[:d])
         grad[d] = 0.5 * APhi.sum()
-        grad[d + 1] = 0.5 * np.exp(log_params_row[d + 1]) * np.trace(A)
+        grad[d + 1] = 0.5 * math.exp(log_params_row[d + 1]) * np.trace(A)
         return float(lml), grad
 
     def log_marginal_likelihood(self, log_params: np.ndarray | None = None
@@ -426,10 +479,10 @@ class ResidualGP:
         grad = np.zeros(shape)
         if self._n == 0:
             return 0.0, grad
-        sq = self._pairwise_sq_diff()
+        Z = self._Z[:self._n]
         total = 0.0
         for i in range(self._p):
-            lml, grad[i] = self._lml_one(sq, self._Y[:self._n, i], log_params[i])
+            lml, grad[i] = self._lml_one(Z, self._Y[:self._n, i], log_params[i])
             total += lml
         return total, grad
 
@@ -449,7 +502,7 @@ class ResidualGP:
         self._adds_since_fit = 0
         if self._n == 0:
             return 0.0
-        sq = self._pairwise_sq_diff()
+        Z = self._Z[:self._n]
         log_bounds = self._log_bounds()
         fitted = self._log_params.copy()
         for i in range(self._p):
@@ -460,7 +513,7 @@ class ResidualGP:
             x0 = np.clip(fitted[i], [b[0] for b in bounds], [b[1] for b in bounds])
 
             def negative_lml(x, y=y):
-                lml, grad = self._lml_one(sq, y, x)
+                lml, grad = self._lml_one(Z, y, x)
                 return -lml, -grad
 
             result = minimize(negative_lml, x0, jac=True, method='L-BFGS-B', bounds=bounds,
