@@ -88,7 +88,7 @@ def candidate_library(*, max_command: dict[str, float], dt: float, reference_is_
         out.append(Candidate('accel_limit', ch, 'max_accel', 0.02 * c, 200.0 * c, log_grid=True))
         out.append(Candidate('deadband', ch, 'threshold', 0.0, 0.5 * c))
         out.append(Candidate('saturation', ch, 'max', 0.2 * c, c))
-        out.append(Candidate('scale', ch, 'factor', 0.5, 1.5))
+        out.append(Candidate('scale', ch, 'factor', 0.1, 2.0))
     out.append(Candidate('gyro_bias', 'gyro', 'bias', -0.1, 0.1))
     if not reference_is_odometry:
         out.append(Candidate('gyro_scale', 'gyro', 'factor', 0.5, 1.5))

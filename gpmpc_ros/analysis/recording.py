@@ -17,6 +17,7 @@ from gpmpc_ros.io.bags import TYPESTORE, BagError, BagWriter, read_messages, top
 TWIST_TYPES = ('geometry_msgs/msg/Twist', 'geometry_msgs/msg/TwistStamped')
 ODOM_TYPE = 'nav_msgs/msg/Odometry'
 IMU_TYPE = 'sensor_msgs/msg/Imu'
+IMU_AXES = {f'{sign}{axis}' for sign in ('', '-') for axis in 'xyz'}
 
 
 @dataclass
@@ -48,11 +49,16 @@ class Recording:
 
 @dataclass
 class TopicNames:
-    """Topic of each stream; None picks the only topic of the right type in the bag."""
+    """Topic of each stream (absent: the only topic of the right type in the bag), and the gyro axis."""
 
     cmd: str | None = '/cmd_vel'
     odom: str | None = '/odom'
     imu: str | None = '/imu'
+    imu_axis: str = 'z'   # IMU-frame axis that points up on this robot: x, y, z, -x, -y or -z
+
+    def __post_init__(self) -> None:
+        if self.imu_axis not in IMU_AXES:
+            raise ValueError(f'imu_axis must be one of {sorted(IMU_AXES)}, got {self.imu_axis!r}')
 
 
 def _pick(types: dict[str, str], wanted: str | None, accepted: tuple[str, ...], what: str, path: Path,
@@ -70,11 +76,12 @@ def _pick(types: dict[str, str], wanted: str | None, accepted: tuple[str, ...], 
     raise BagError(f'{path}: no {what} topic {wanted!r} and {found}; name it with --{what}-topic')
 
 
-def _stamp(msg: object, receive_ns: int) -> float:
+def _stamp_ns(msg: object, receive_ns: int) -> int:
+    # Integer nanoseconds: epoch seconds as float64 would lose ~0.2 µs.
     header = getattr(msg, 'header', None)
     if header is not None and (header.stamp.sec or header.stamp.nanosec):
-        return header.stamp.sec + 1e-9 * header.stamp.nanosec
-    return 1e-9 * receive_ns
+        return header.stamp.sec * 10**9 + header.stamp.nanosec
+    return receive_ns
 
 
 def _stream(rows: list[tuple[float, ...]]) -> Stream:
@@ -96,7 +103,7 @@ def load_recording(path: str | Path, topics: TopicNames | None = None, *, need_c
     imu_topic = _pick(types, topics.imu, (IMU_TYPE,), 'imu', path, required=True)
     rows: dict[str, list[tuple[float, ...]]] = {'cmd': [], 'odom': [], 'imu': []}
     for m in read_messages(path, topics=[t for t in (cmd_topic, odom_topic, imu_topic) if t]):
-        t = _stamp(m.msg, m.timestamp)
+        t = _stamp_ns(m.msg, m.timestamp)
         if m.topic == cmd_topic:
             twist = m.msg.twist if hasattr(m.msg, 'twist') else m.msg
             rows['cmd'].append((t, twist.linear.x, twist.angular.z))
@@ -104,12 +111,13 @@ def load_recording(path: str | Path, topics: TopicNames | None = None, *, need_c
             twist = m.msg.twist.twist
             rows['odom'].append((t, twist.linear.x, twist.angular.z))
         else:
-            rows['imu'].append((t, m.msg.angular_velocity.z))
+            rate = getattr(m.msg.angular_velocity, topics.imu_axis[-1])
+            rows['imu'].append((t, -rate if topics.imu_axis.startswith('-') else rate))
     for name, topic in (('cmd', cmd_topic), ('odom', odom_topic), ('imu', imu_topic)):
         if topic is not None and len(rows[name]) < 10:
             raise BagError(f'{path}: topic {topic} has {len(rows[name])} messages, need at least 10')
     t0 = min(r[0][0] for r in rows.values() if r)
-    shifted = {k: [(r[0] - t0, *r[1:]) for r in v] for k, v in rows.items()}
+    shifted = {k: [(1e-9 * (r[0] - t0), *r[1:]) for r in v] for k, v in rows.items()}
     return Recording(cmd=_stream(shifted['cmd']) if cmd_topic else None, odom=_stream(shifted['odom']),
                      imu=_stream(shifted['imu']), source=str(path))
 

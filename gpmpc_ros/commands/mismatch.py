@@ -25,6 +25,8 @@ def add_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--cmd-topic', default='/cmd_vel', help='Twist or TwistStamped commands')
     parser.add_argument('--odom-topic', default='/odom', help='nav_msgs/Odometry (else the only Odometry topic)')
     parser.add_argument('--imu-topic', default='/imu', help='sensor_msgs/Imu (else the only Imu topic)')
+    parser.add_argument('--imu-axis', default='z', choices=['x', 'y', 'z', '-x', '-y', '-z'],
+                        help="IMU-frame axis pointing up (the gyro's yaw axis) when imu_link is not base-aligned")
     defaults = AnalysisOptions()
     parser.add_argument('--dt', type=float, default=defaults.dt, help='actuator update period of the replay [s]')
     parser.add_argument('--fit-fraction', type=float, default=defaults.fit_fraction,
@@ -62,7 +64,7 @@ def run(args: argparse.Namespace) -> int:
         except ValueError as exc:
             raise ValueError(f'{args.sim}: {exc}') from exc
     start = time.perf_counter()
-    topics = TopicNames(cmd=args.cmd_topic, odom=args.odom_topic, imu=args.imu_topic)
+    topics = TopicNames(cmd=args.cmd_topic, odom=args.odom_topic, imu=args.imu_topic, imu_axis=args.imu_axis)
     recording = load_recording(args.bag, topics, need_cmd=args.reference == 'commands')
     _progress(f'read {args.bag}: {recording.duration:.1f} s in {time.perf_counter() - start:.2f} s')
     result = analyse(recording, base=base, options=options, progress=_progress)

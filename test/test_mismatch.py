@@ -1,0 +1,108 @@
+"""Concealed-effect detection by gpmpc_ros.analysis.mismatch on recordings from the core plant."""
+import numpy as np
+import pytest
+
+from gpmpc_ros.analysis.mismatch import AnalysisOptions, analyse, build_channels
+from gpmpc_ros.analysis.synthetic import (effect_to_noise, judge, scenario_recording, scenarios, servo_commands,
+                                          simulate_recording)
+
+SCENARIOS = {s.name: s for s in scenarios()}
+DURATION = 40.0  # [s] shorter than the demo's 60 s, to keep the file fast
+
+
+@pytest.fixture(scope='module')
+def outcomes() -> dict:
+    """Analysis of every scenario for two seeds (seeds differ from the demo's first ones)."""
+    out = {}
+    for name, scenario in SCENARIOS.items():
+        for seed in (11, 12):
+            report = analyse(scenario_recording(scenario, seed, duration_s=DURATION)).report
+            out[name, seed] = (report, judge(scenario, report))
+    return out
+
+
+@pytest.mark.parametrize('name', [n for n, s in SCENARIOS.items() if s.expected])
+@pytest.mark.parametrize('seed', [11, 12])
+def test_concealed_effect_named_fitted_and_validated(outcomes: dict, name: str, seed: int) -> None:
+    report, verdict = outcomes[name, seed]
+    assert verdict['names_ok'], verdict['found']
+    assert verdict['params_ok'], verdict['found']
+    assert verdict['heldout_improved'], report['fit']
+    assert report['mismatch_found']
+
+
+@pytest.mark.parametrize('name', ['none', 'none_bumpy'])
+@pytest.mark.parametrize('seed', [11, 12])
+def test_no_effect_no_false_alarm(outcomes: dict, name: str, seed: int) -> None:
+    report, verdict = outcomes[name, seed]
+    assert verdict['found'] == []
+    for f in report['fit'].values():
+        assert f['rmse_after'] == f['rmse_before']
+
+
+def test_bumps_reported_not_modelled(outcomes: dict) -> None:
+    report, _ = outcomes['none_bumpy', 11]
+    bumps = [e for e in report['effects'] if e['name'] == 'bumps']
+    assert bumps and all(len(e['params']['times']) >= 3 for e in bumps)
+    assert report['corrected_config']['bumps']['rate_hz'] == 0.0
+
+
+def test_gyro_bias_is_below_the_noise_per_sample() -> None:
+    scenario = SCENARIOS['gyro_bias']
+    ratio = effect_to_noise(scenario, scenario_recording(scenario, 0, duration_s=10.0))
+    assert ratio['gyro'] < 0.5 and ratio['linear'] == 0.0
+
+
+def test_report_schema(outcomes: dict) -> None:
+    report, _ = outcomes['pair', 11]
+    assert set(report) >= {'mismatch_found', 'located', 'effects', 'fit', 'corrected_sim'}
+    for window in report['located']:
+        assert set(window) == {'channel', 't_start', 't_end', 'regime', 'statistic', 'p_value'}
+        assert window['t_start'] < window['t_end'] and 0.0 <= window['p_value'] < 0.01
+    for effect in report['effects']:
+        assert set(effect) == {'name', 'channel', 'params', 'explanation', 'evidence'}
+        assert effect['explanation'].startswith(('The simulator leaves out', 'The recording has'))
+    for channel in report['fit'].values():
+        assert {'rmse_before', 'rmse_after', 'heldout_rmse_before', 'heldout_rmse_after'} <= set(channel)
+
+
+def test_located_windows_fall_in_the_creeping_regime_for_a_deadband(outcomes: dict) -> None:
+    report, _ = outcomes['deadband', 11]
+    regimes = report['regimes']['linear']
+    assert regimes['creeping']['p_value'] < 1e-6
+    assert regimes['cruising']['rms_over_noise'] < regimes['creeping']['rms_over_noise']
+
+
+def test_remaining_residual_is_white_after_the_correction(outcomes: dict) -> None:
+    report, _ = outcomes['first_order_lag', 11]
+    assert report['diagnostics']['linear']['ljung_box']['p_value'] > 1e-3
+
+
+def test_sim_config_already_holding_the_effect_finds_nothing() -> None:
+    scenario = SCENARIOS['first_order_lag']
+    recording = scenario_recording(scenario, 11, duration_s=DURATION)
+    base = scenario.config(0)
+    base.sensors.odom_linear_noise_std = 0.0
+    report = analyse(recording, base=base).report
+    assert [e['name'] for e in report['effects'] if e['name'] != 'bumps'] == []
+
+
+def test_odom_reference_needs_no_commands() -> None:
+    # A clean odometry yaw rate: with odometry noise like the gyro's the smoothing of a short lag pays too.
+    config = SCENARIOS['gyro_bias'].config(11)
+    config.sensors.odom_angular_noise_std = 0.002
+    recording = simulate_recording(config, *servo_commands(DURATION, np.random.default_rng(11)))
+    recording.cmd = None
+    report = analyse(recording, options=AnalysisOptions(reference='odom-yaw-rate')).report
+    assert list(report['fit']) == ['gyro']
+    bias = [e for e in report['effects'] if e['name'] == 'gyro_bias']
+    assert bias and bias[0]['params']['bias'] == pytest.approx(0.004, rel=0.25)
+    with pytest.raises(ValueError, match='no commanded velocities'):
+        build_channels(recording, 'commands')
+
+
+@pytest.mark.parametrize('field, value', [('reference', 'wheels'), ('dt', 0.0), ('fit_fraction', 1.0),
+                                          ('max_effects', -1)])
+def test_bad_options_name_the_field(field: str, value: object) -> None:
+    with pytest.raises(ValueError, match=field):
+        AnalysisOptions(**{field: value}).validate()
