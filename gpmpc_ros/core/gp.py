@@ -13,9 +13,9 @@ K_i^-1 = W_i^T W_i, W_i lower triangular) and alpha_i = K_i^-1 y_i. Why W and no
   of squares, and beta = W^T v = K^-1 k (for the variance gradient) is accumulated in the same
   pass over W's rows, so ``posterior`` reads each stored number once;
 * adding a point borders W (one new row, O(N^2)); removing point j compresses column j of W into
-  one row by Givens rotations and drops that row (O(N^2)). Both transforms keep K^-1 = W^T W
-  exactly, and the rotations are orthogonal, so unlike partitioned-inverse updates of K^-1 the
-  downdate does not amplify rounding; each hyperparameter fit refactorises from scratch anyway.
+  one row by Givens rotations and drops that row (O(N^2)). Both are exact in exact arithmetic,
+  and the rotations are orthogonal, so unlike partitioned-inverse updates of K^-1 the downdate
+  does not amplify rounding; each hyperparameter fit refactorises from scratch anyway.
 
 Budget rule (``keep``): the new point is appended first, then, if the set exceeds ``budget``,
 ``'informative'`` evicts the point the others explain best, i.e. the largest
@@ -230,6 +230,11 @@ def _check_within(values: np.ndarray, bounds: tuple[float, float], name: str,
         raise ValueError(f'{name} must lie within {bounds_name} = {bounds}, got {values.tolist()}')
 
 
+def _check_positive_int(value, name: str) -> None:
+    if not isinstance(value, (int, np.integer)) or isinstance(value, bool) or value < 1:
+        raise ValueError(f'{name} must be an integer >= 1, got {value!r}')
+
+
 def _finite_vector(value, size: int, name: str) -> np.ndarray:
     arr = np.asarray(value, dtype=float)
     if arr.shape != (size,):
@@ -269,10 +274,9 @@ class ResidualGP:
             lengthscale_bounds, signal_var_bounds, noise_var_bounds: (low, high) boxes for the fit;
                 the initial values must lie inside them.
         """
-        for name, value, low in (('n_inputs', n_inputs, 1), ('n_outputs', n_outputs, 1),
-                                 ('budget', budget, 1), ('refit_every', refit_every, 1)):
-            if not isinstance(value, (int, np.integer)) or isinstance(value, bool) or value < low:
-                raise ValueError(f'{name} must be an integer >= {low}, got {value!r}')
+        for name, value in (('n_inputs', n_inputs), ('n_outputs', n_outputs), ('budget', budget),
+                            ('refit_every', refit_every)):
+            _check_positive_int(value, name)
         if keep not in KEEP_RULES:
             raise ValueError(f'keep must be one of {KEEP_RULES}, got {keep!r}')
         self._d, self._p, self._budget = int(n_inputs), int(n_outputs), int(budget)
@@ -347,7 +351,10 @@ class ResidualGP:
     def kernel_arrays(self) -> tuple[np.ndarray, ...]:
         """Arrays for ``posterior`` (contiguous float64): (Z, W, alpha, Lambda diagonals, sf2).
 
-        These are views of the live state: valid until the next ``add``, fit, ``load`` or ``reset``.
+        Z is (n, d); W (p, budget + 1, budget + 1) holds each output's inverse Cholesky factor in
+        its leading n x n block, exactly zero elsewhere and above the diagonal; alpha (p, budget + 1)
+        is K^-1 y padded with zeros; Lambda diagonals (p, d) = ell^-2; sf2 (p,). These are views
+        of the live state, valid until the next ``add``, fit, ``load`` or ``reset``.
         """
         return self._Z[:self._n], self._W, self._alpha, self._inv_sq_ell, self._sf2
 
@@ -497,8 +504,7 @@ class ResidualGP:
         The outputs are independent, so each is fitted on its own (d + 1 or d + 2 parameters).
         The noise variance stays fixed unless ``learn_noise``. W and alpha are rebuilt from scratch.
         """
-        if not isinstance(max_iter, (int, np.integer)) or isinstance(max_iter, bool) or max_iter < 1:
-            raise ValueError(f'max_iter must be an integer >= 1, got {max_iter!r}')
+        _check_positive_int(max_iter, 'max_iter')
         self._adds_since_fit = 0
         if self._n == 0:
             return 0.0
