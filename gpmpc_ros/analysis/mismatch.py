@@ -223,6 +223,16 @@ class Selector:
                 'p_value': float(sps.chi2.sf(max(drop, 0.0), max(k, 1))), 'heldout_deviance_drop': held_drop}
 
 
+def _below_resolution(effect: Effect, dt: float, library: list[Candidate]) -> bool:
+    """True for a lag or slew limit that settles within one actuator update: not identifiable at dt."""
+    if effect.name == 'first_order_lag':
+        return effect.value < dt
+    if effect.name == 'accel_limit':
+        full_range = effect.candidate.high / 200.0  # the library's high bound is 200 × the largest command
+        return 2.0 * full_range / effect.value < dt
+    return False
+
+
 def _select(selector: Selector, library: list[Candidate], options: AnalysisOptions,
             progress: Callable[[str], None]) -> tuple[list[Effect], dict[int, dict]]:
     """Greedy forward selection; returns the effects and each one's evidence at the time it was added."""
@@ -235,6 +245,8 @@ def _select(selector: Selector, library: list[Candidate], options: AnalysisOptio
                 continue
             proposed = effects + [Effect(candidate, candidate.low)]
             fitted = selector.fit(proposed, len(effects))
+            if _below_resolution(fitted, options.dt, library):
+                continue
             score = selector.compare(effects, effects + [fitted], selector.channels_of(candidate))
             trials.append((score['delta_bic'], fitted, score))
         if not trials:
