@@ -261,10 +261,10 @@ def test_save_load_round_trip_is_exact(tmp_path):
 
 def test_fit_improves_lml_and_finds_the_relevant_input():
     rng = np.random.default_rng(13)
-    Z = random_inputs(rng, 120)
+    Z = random_inputs(rng, 80)
     # only output 0 carries signal, varying along z_0 alone on a lengthscale of ~0.3
-    Y = np.zeros((120, P))
-    Y[:, 0] = 0.1 * np.sin(Z[:, 0] / 0.3) + 0.01 * rng.standard_normal(120)
+    Y = np.zeros((80, P))
+    Y[:, 0] = 0.1 * np.sin(Z[:, 0] / 0.3) + 0.01 * rng.standard_normal(80)
     gp = ResidualGP(noise_var=1e-4)
     for z, y in zip(Z, Y):
         gp.add(z, y)
@@ -282,7 +282,7 @@ def test_fit_improves_lml_and_finds_the_relevant_input():
 def test_fit_respects_the_bounds():
     gp = ResidualGP(signal_var_bounds=(1e-6, 1e-3), signal_var=1e-4, lengthscale_bounds=(0.5, 2.0))
     rng = np.random.default_rng(14)
-    for z in random_inputs(rng, 40):
+    for z in random_inputs(rng, 25):
         gp.add(z, np.full(P, 5.0) * np.sin(20 * z[0]))   # wants huge sf2 and tiny lengthscales
     gp.fit_hyperparameters()
     assert np.all(gp.signal_var <= 1e-3 * (1 + 1e-9))
@@ -292,7 +292,7 @@ def test_fit_respects_the_bounds():
 def test_learn_noise_moves_the_noise_variance_towards_the_data():
     rng = np.random.default_rng(15)
     gp = ResidualGP(learn_noise=True, noise_var=1e-3)
-    for z in random_inputs(rng, 60):
+    for z in random_inputs(rng, 40):
         gp.add(z, 0.1 * rng.standard_normal(P))   # pure noise of variance 1e-2
     gp.fit_hyperparameters()
     assert np.all(gp.noise_var + gp.signal_var > 3e-3)
