@@ -15,7 +15,8 @@ sim_robot_node:
     initial_state: [0.5, 0.07, -0.5235987755982988, 0.0, 0.0]   # o0 [x, y, theta rad, v m/s, w rad/s]
     frame_rate: 30.0              # [Hz] D435 colour stream rate of the paper
     lockstep: true                # publish /clock, wait for each command (DESIGN.md §5a); false = real time
-    lockstep_timeout: 0.5         # [s wall] step on without a command after this long
+    lockstep_timeout: 10.0        # [s wall] step on without a command after this long (a GP refit can take seconds)
+    resend_period: 0.1            # [s wall] resend a frame perception did not answer (lost best-effort image)
     cmd_timeout: 0.6              # [s] stop on a stale command, as kobuki_ros' stock YAML
     tag_size: 0.16                # [m] black square; with y_c = 0.2 all four corners stay in the 640x480
                                   #     image from o0 to o* (corner x <= 0.532 at o0, image edge 0.536)

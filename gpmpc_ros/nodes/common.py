@@ -17,6 +17,8 @@ SENSOR_QOS = qos_profile_sensor_data
 COMMAND_QOS = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
 #: Derived low-rate streams (feature, heading, odometry, predictions, diagnostics).
 STATE_QOS = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+#: Inputs where only the newest matters (the controller's feature): a late frame is dropped, not queued.
+LATEST_QOS = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE)
 #: Bad-message warnings repeat at most this often [s].
 WARN_PERIOD_S = 2.0
 
@@ -61,6 +63,9 @@ def run(make_node: Callable[[], Node], args: list[str] | None = None) -> int:
         rclpy.spin(node)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
+    except SystemError:  # Ctrl-C inside numba-compiled code surfaces as a SystemError
+        if rclpy.ok():
+            raise
     finally:
         node.destroy_node()
         rclpy.try_shutdown()

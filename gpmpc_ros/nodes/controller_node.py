@@ -8,11 +8,11 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import PointStamped, Twist, TwistStamped, Vector3Stamped
 from nav_msgs.msg import Odometry
 from rclpy.node import Node
-from std_msgs.msg import Float64MultiArray, MultiArrayDimension
+from std_msgs.msg import Float64MultiArray, Header, MultiArrayDimension
 
 from gpmpc_ros.core.controller import KINDS, Controller, ControllerConfig
-from gpmpc_ros.io.messages import MessageError, odom_velocity, point_xy
-from gpmpc_ros.nodes.common import (COMMAND_QOS, STATE_QOS, WARN_PERIOD_S, check_choice, float_param,
+from gpmpc_ros.io.messages import MessageError, odom_velocity, point_xy, stamp_to_ns
+from gpmpc_ros.nodes.common import (COMMAND_QOS, LATEST_QOS, STATE_QOS, WARN_PERIOD_S, check_choice, float_param,
                                     int_param, run, described)
 from gpmpc_ros.nodes.servo import Command, Servo, prediction_bands
 
@@ -22,7 +22,8 @@ SCENARIOS = ('experiment', 'table1')
 class ControllerNode(Node):
     """Subscribes `gpmpc/feature`, `gpmpc/heading`, `odom`; publishes `cmd_vel` and what the controller predicts.
 
-    Also publishes `gpmpc/command` (TwistStamped: the same command stamped with the image it answers),
+    Also publishes `gpmpc/command` (TwistStamped: each command that answers a feature, with that
+    feature's header, i.e. the image stamp; watchdog stops go to `cmd_vel` only),
     `gpmpc/prediction` (Float64MultiArray, layout band × step × state; band = mean, lower, upper of the
     95 % interval) and `diagnostics` (DiagnosticArray).
     """
@@ -62,9 +63,10 @@ class ControllerNode(Node):
         self._stamped_pub = self.create_publisher(TwistStamped, 'gpmpc/command', STATE_QOS)
         self._prediction_pub = self.create_publisher(Float64MultiArray, 'gpmpc/prediction', STATE_QOS)
         self._diag_pub = self.create_publisher(DiagnosticArray, 'diagnostics', STATE_QOS)
-        self.create_subscription(PointStamped, 'gpmpc/feature', self._on_feature, STATE_QOS)
+        self.create_subscription(PointStamped, 'gpmpc/feature', self._on_feature, LATEST_QOS)
         self.create_subscription(Vector3Stamped, 'gpmpc/heading', self._on_heading, STATE_QOS)
         self.create_subscription(Odometry, 'odom', self._on_odom, STATE_QOS)
+        self._feature_stamp = -1  # [ns] of the last feature acted on: duplicates and old frames are skipped
         self.create_timer(watchdog, self._on_watchdog)
         self.create_timer(diagnostics, self._publish_diagnostics)
         self.get_logger().info(f'{kind} on the {scenario} parameters, target o* = {list(config.o_star)}, '
@@ -89,6 +91,12 @@ class ControllerNode(Node):
             self.get_logger().warning(f'odom skipped: {exc}', throttle_duration_sec=WARN_PERIOD_S)
 
     def _on_feature(self, msg: PointStamped) -> None:
+        stamp = stamp_to_ns(msg.header.stamp)
+        if stamp <= self._feature_stamp:
+            self.get_logger().warning(f'feature skipped: stamp {stamp} ns not after {self._feature_stamp} ns',
+                                      throttle_duration_sec=WARN_PERIOD_S)
+            return
+        self._feature_stamp = stamp
         try:
             x, y = point_xy(msg)
         except MessageError as exc:
@@ -105,18 +113,15 @@ class ControllerNode(Node):
         command = self._servo.watchdog(self._now())
         if command is not None:
             self.get_logger().warning(f'stopping the base: {command.status}', throttle_duration_sec=WARN_PERIOD_S)
-            self._publish(command, None)
+            self._publish(command)
 
-    def _publish(self, command: Command, header) -> None:
+    def _publish(self, command: Command, header: Header | None = None) -> None:
+        """`cmd_vel`, and `gpmpc/command` stamped with the image it answers (when it answers one)."""
         twist = Twist()
         twist.linear.x, twist.angular.z = float(command.u[0]), float(command.u[1])
         self._cmd_pub.publish(twist)
-        stamped = TwistStamped(twist=twist)
         if header is not None:
-            stamped.header = header
-        else:
-            stamped.header.stamp = self.get_clock().now().to_msg()
-        self._stamped_pub.publish(stamped)
+            self._stamped_pub.publish(TwistStamped(header=header, twist=twist))
 
     def _publish_prediction(self, bands: np.ndarray) -> None:
         msg = Float64MultiArray()
@@ -153,8 +158,9 @@ class ControllerNode(Node):
         self._diag_pub.publish(array)
 
     def destroy_node(self) -> None:
-        """Send a last zero command and save the learned GP if asked to."""
-        self._publish(Command(u=np.zeros(2), status='shutdown'), None)
+        """Send a last zero command (unless Ctrl-C already shut the context down) and save the GP if asked to."""
+        if self.context.ok():
+            self._publish(Command(u=np.zeros(2), status='shutdown'))
         if self._gp_file and self._servo.controller.gp is not None:
             self._servo.controller.save(self._gp_file)
             self.get_logger().info(f'saved the learned GP to {self._gp_file}')

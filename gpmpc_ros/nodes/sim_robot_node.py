@@ -1,9 +1,11 @@
 """sim_robot_node: a simulated TurtleBot2 with a D435 looking at a tag36h11 marker.
 
 Two clocks (DESIGN.md §5a). Real time: a frame every 1/frame_rate s of wall time, stamped with it.
-Lock-step: the node publishes `/clock` and renders frame k+1 only once a command has arrived after
-frame k (or `lockstep_timeout` of wall time has passed), so the closed loop does not depend on the
-machine's speed; the other nodes then run with `use_sim_time`.
+Lock-step: the node publishes `/clock` and renders frame k+1 only once the command answering frame k
+has arrived (`gpmpc/command`, stamped with frame k's stamp), or `lockstep_timeout` of wall time has
+passed; so the closed loop does not depend on the machine's speed, and the other nodes run with
+`use_sim_time`. A frame that perception did not answer with a feature (`gpmpc/feature`) within
+`resend_period` is sent again: large best-effort images can be lost.
 """
 from __future__ import annotations
 
@@ -11,16 +13,15 @@ import math
 import time
 
 import numpy as np
-from geometry_msgs.msg import PointStamped, Twist
+from geometry_msgs.msg import PointStamped, Twist, TwistStamped
 from nav_msgs.msg import Odometry
 from rclpy.node import Node
-from rclpy.parameter import Parameter
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import CameraInfo, Image, Imu
 from std_msgs.msg import Header
 
 from gpmpc_ros.core.plant import PlantConfig
-from gpmpc_ros.io.messages import NS_PER_S, ns_to_stamp
+from gpmpc_ros.io.messages import NS_PER_S, ns_to_stamp, stamp_to_ns
 from gpmpc_ros.nodes.common import (COMMAND_QOS, SENSOR_QOS, STATE_QOS, WARN_PERIOD_S, check_choice,
                                     float_param, int_param, run, described)
 from gpmpc_ros.nodes.sim import SimRobot
@@ -35,8 +36,6 @@ class SimRobotNode(Node):
 
     def __init__(self) -> None:
         super().__init__('sim_robot_node')
-        # The sim is the time source: it must not follow /clock itself.
-        self.set_parameters([Parameter('use_sim_time', value=False)])
         d = self.declare_parameter
         plant = check_choice('plant', d('plant', 'experiment', described(
             'plant preset of core.plant.PlantConfig', choices=PLANTS)).value, PLANTS)
@@ -47,8 +46,11 @@ class SimRobotNode(Node):
         rate = d('frame_rate', 30.0, float_param('camera frame rate [Hz]', 1.0, 120.0, read_only=True)).value
         self._lockstep = d('lockstep', False, described(
             'publish /clock and wait for each command before the next frame')).value
-        self._lockstep_timeout = d('lockstep_timeout', 0.5, float_param(
+        self._lockstep_timeout = d('lockstep_timeout', 10.0, float_param(
             'lock-step: wall time to wait for a command before stepping anyway [s]', 0.01, 60.0,
+            read_only=True)).value
+        self._resend_period = d('resend_period', 0.1, float_param(
+            'lock-step: wall time after which a frame without a feature is sent again [s]', 0.01, 10.0,
             read_only=True)).value
         self._cmd_timeout_ns = int(NS_PER_S * d('cmd_timeout', 0.6, float_param(
             'commands older than this are replaced by zero, as kobuki_ros does [s]; 0 = never',
@@ -81,10 +83,13 @@ class SimRobotNode(Node):
         self._cmd = np.zeros(2)
         self._cmd_ns = 0          # sim time of the latest command
         self._sim_ns = START_NS   # time of the latest frame
-        self._frames = 0
         self._waiting_since: float | None = None  # lock-step: wall time since frame k went out
+        self._sent_at = 0.0                       # lock-step: wall time frame k was last sent
+        self._answered = False                    # lock-step: perception's feature of frame k arrived
         if self._lockstep:
             self._clock_pub = self.create_publisher(Clock, '/clock', STATE_QOS)
+            self.create_subscription(TwistStamped, 'gpmpc/command', self._on_stamped_cmd, COMMAND_QOS)
+            self.create_subscription(PointStamped, 'gpmpc/feature', self._on_feature, STATE_QOS)
             self.create_timer(0.005, self._on_lockstep_timer)
         else:
             self._sim_ns = self.get_clock().now().nanoseconds
@@ -98,18 +103,30 @@ class SimRobotNode(Node):
             self.get_logger().warning(f'cmd_vel skipped: not finite {u.tolist()}', throttle_duration_sec=WARN_PERIOD_S)
             return
         self._cmd, self._cmd_ns = u, self._sim_ns
-        if self._waiting_since is not None:
-            self._advance()
+
+    def _on_stamped_cmd(self, msg: TwistStamped) -> None:
+        """Lock-step: the command answering the current frame advances the simulation."""
+        if self._waiting_since is None or stamp_to_ns(msg.header.stamp) != self._sim_ns:
+            return
+        self._on_cmd(msg.twist)
+        self._advance()
+
+    def _on_feature(self, msg: PointStamped) -> None:
+        if stamp_to_ns(msg.header.stamp) == self._sim_ns:
+            self._answered = True
 
     def _on_lockstep_timer(self) -> None:
+        now = time.monotonic()
         if self._waiting_since is None:
             # First frame only once perception and the controller are connected.
-            if self._image_pub.get_subscription_count() and self.count_publishers('cmd_vel'):
+            if self._image_pub.get_subscription_count() and self.count_publishers('gpmpc/command'):
                 self._publish_frame()
-        elif time.monotonic() - self._waiting_since > self._lockstep_timeout:
+        elif now - self._waiting_since > self._lockstep_timeout:
             self.get_logger().warning('no command for the last frame, stepping on',
                                       throttle_duration_sec=WARN_PERIOD_S)
             self._advance()
+        elif not self._answered and now - self._sent_at > self._resend_period:
+            self._publish_camera(self._header())
 
     def _advance(self) -> None:
         """Apply the command over one frame period, then publish the new frame."""
@@ -121,18 +138,21 @@ class SimRobotNode(Node):
             self._sim_ns = self.get_clock().now().nanoseconds
         self._publish_frame()
 
-    def _publish_frame(self) -> None:
-        sec, nanosec = ns_to_stamp(self._sim_ns)
-        if self._lockstep:
-            clock = Clock()
-            clock.clock.sec, clock.clock.nanosec = sec, nanosec
-            self._clock_pub.publish(clock)
+    def _header(self) -> Header:
         header = Header(frame_id=self._camera_frame)
-        header.stamp.sec, header.stamp.nanosec = sec, nanosec
-        image = Image(header=header, **array_to_image(self._sim.image()))
+        header.stamp.sec, header.stamp.nanosec = ns_to_stamp(self._sim_ns)
+        return header
+
+    def _publish_camera(self, header: Header) -> None:
         self._info.header = header
-        self._image_pub.publish(image)
         self._info_pub.publish(self._info)
+        self._image_pub.publish(Image(header=header, **array_to_image(self._sim.image())))
+        self._sent_at = time.monotonic()
+
+    def _publish_frame(self) -> None:
+        header = self._header()
+        if self._lockstep:
+            self._clock_pub.publish(Clock(clock=header.stamp))
         plant = self._sim.plant
         imu = Imu()
         imu.header.stamp, imu.header.frame_id = header.stamp, 'gyro_link'
@@ -147,9 +167,10 @@ class SimRobotNode(Node):
         feature.header = header
         feature.point.x, feature.point.y = float(truth[0]), float(truth[1])
         self._true_feature_pub.publish(feature)
-        self._frames += 1
+        self._publish_camera(header)  # last: the IMU and odometry of frame k are there before its feature
         if self._lockstep:
             self._waiting_since = time.monotonic()
+            self._answered = False
 
 
 def _odometry(header: Header, frame: str, pose: np.ndarray, v: float, w: float) -> Odometry:

@@ -1,0 +1,247 @@
+"""`gpmpc loop`: the four nodes as OS processes over DDS, closing the loop on the simulated robot.
+
+The nodes run on their own ROS_DOMAIN_ID with localhost-only discovery; an in-process recorder
+writes every topic to an MCAP bag; at the end the run is judged from the recorded feature and
+heading and its figures and summary.json are written.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+from gpmpc_ros.io.bags import BagWriter
+from gpmpc_ros.io.report import load_run, plot_run, summarise
+
+NODES = ('sim_robot_node', 'perception_node', 'gyro_node', 'controller_node')
+IMAGE_TOPICS = r'image_raw$'
+STOP_GRACE_S = 5.0  # [s] after SIGINT before terminate, and again before kill
+
+# Per scenario: node parameters on top of config/sim.yaml (the experiment).
+SCENARIOS: dict[str, dict[str, dict[str, object]]] = {
+    'experiment': {},
+    'table1': {  # Table 1: o0 = [0.5, 0.1, 0, 0, 0] at T = 0.05 s; a wider camera keeps o* = (-0.5, 0.35) in view
+        'sim_robot_node': {'plant': 'table1', 'initial_state': [0.5, 0.1, 0.0, 0.0, 0.0], 'frame_rate': 20.0,
+                           'fx': 380.0, 'fy': 380.0, 'cx': 320.0, 'cy': 240.0, 'tag_size': 0.12},
+        'gyro_node': {'initial_heading': 0.0},
+        'controller_node': {'scenario': 'table1'},
+    },
+}
+
+
+def config_file(name: str) -> Path:
+    """A YAML of the package: the source tree's config/ or the installed share directory."""
+    source = Path(__file__).resolve().parents[2] / 'config' / name
+    if source.is_file():
+        return source
+    from ament_index_python.packages import get_package_share_directory
+    return Path(get_package_share_directory('gpmpc_ros')) / 'config' / name
+
+
+def node_executable(name: str) -> str:
+    """The console script of a node: on PATH, or beside the running interpreter (an unactivated venv)."""
+    found = shutil.which(name) or shutil.which(name, path=str(Path(sys.executable).parent))
+    if found is None:
+        raise FileNotFoundError(f'{name}: console script not found; is gpmpc_ros installed?')
+    return found
+
+
+def write_params(path: Path, *, scenario: str, kind: str, real_time: bool) -> Path:
+    """config/sim.yaml with the scenario, controller kind and clock of this run, written to `path`."""
+    params = yaml.safe_load(config_file('sim.yaml').read_text())
+    run_specific = {'sim_robot_node': {'lockstep': not real_time}, 'controller_node': {'kind': kind}}
+    for overrides in (SCENARIOS[scenario], run_specific):
+        for node, values in overrides.items():
+            params[node]['ros__parameters'].update(values)
+    params['/**']['ros__parameters']['use_sim_time'] = not real_time
+    params['sim_robot_node']['ros__parameters']['use_sim_time'] = False  # the sim is the clock
+    path.write_text(yaml.safe_dump(params, sort_keys=False))
+    return path
+
+
+def add_parser(parser: argparse.ArgumentParser) -> None:
+    """Arguments of `gpmpc loop`."""
+    parser.add_argument('--scenario', choices=sorted(SCENARIOS), default='experiment')
+    parser.add_argument('--kind', choices=('gpmpc', 'tmpc', 'qgpmpc'), default='gpmpc')
+    parser.add_argument('--duration', type=float, default=60.0, metavar='S',
+                        help='simulated seconds (lock-step) or wall seconds (--real-time); default 60')
+    parser.add_argument('--record', type=Path, metavar='BAG', help='record every topic, images included, here')
+    parser.add_argument('--out', type=Path, default=Path('loop_out'), metavar='DIR',
+                        help='figures, summary.json and node logs (default ./loop_out)')
+    parser.add_argument('--real-time', action='store_true',
+                        help='the sim on wall time instead of lock-step /clock (for latency figures)')
+    parser.add_argument('--stop-when-reached', type=float, metavar='S',
+                        help='stop S simulated seconds after the tolerance is first met')
+    parser.add_argument('--domain-id', type=int, help='ROS_DOMAIN_ID (default: derived from the pid)')
+
+
+@dataclass
+class LoopResult:
+    """What one loop run produced."""
+
+    summary: dict
+    bag: Path
+    died: list[str] = field(default_factory=list)
+
+
+def run_loop(*, scenario: str = 'experiment', kind: str = 'gpmpc', duration_s: float = 60.0,
+             record: Path | None = None, out: Path, real_time: bool = False,
+             stop_when_reached_s: float | None = None, domain_id: int | None = None,
+             progress: bool = True) -> LoopResult:
+    """Start the four nodes, record, stop them, and judge the run (see module docstring).
+
+    Args:
+        record: bag to write with images; None records everything but images to out/loop_bag.
+        duration_s: simulated (lock-step) or wall (real-time) seconds of servoing.
+        stop_when_reached_s: end early this long after the tolerance is first met.
+    """
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+
+    from gpmpc_ros.core.controller import ControllerConfig
+    from gpmpc_ros.nodes.recorder import Recorder
+
+    out.mkdir(parents=True, exist_ok=True)
+    bag = record if record is not None else out / 'loop_bag'
+    if record is None and bag.exists():
+        shutil.rmtree(bag)
+    domain = domain_id if domain_id is not None else 120 + os.getpid() % 100
+    dds = {'ROS_DOMAIN_ID': str(domain), 'ROS_AUTOMATIC_DISCOVERY_RANGE': 'LOCALHOST',
+           'FASTRTPS_DEFAULT_PROFILES_FILE': str(config_file('fastdds_loop.xml'))}
+    os.environ.update(dds)  # the in-process recorder too
+    env = dict(os.environ, PYTHONUNBUFFERED='1')
+    params = write_params(out / 'params.yaml', scenario=scenario, kind=kind, real_time=real_time)
+    config = (ControllerConfig.experiment if scenario == 'experiment' else ControllerConfig.table1)(kind)
+    context = rclpy.Context()
+    rclpy.init(context=context, domain_id=domain)
+    processes: dict[str, subprocess.Popen] = {}
+    died: list[str] = []
+    try:
+        with BagWriter(bag) as writer:
+            recorder = Recorder(writer, exclude='' if record is not None else IMAGE_TOPICS, context=context)
+            executor = SingleThreadedExecutor(context=context)
+            executor.add_node(recorder)
+            spinner = threading.Thread(target=executor.spin, daemon=True)
+            spinner.start()
+            for name in NODES:
+                args = [node_executable(name), '--ros-args', '--params-file', str(params)]
+                log = open(out / f'{name}.log', 'w')
+                processes[name] = subprocess.Popen(args, env=env, stdout=log, stderr=subprocess.STDOUT,
+                                                   start_new_session=True)
+            died = _supervise(processes, recorder, config, duration_s=duration_s, real_time=real_time,
+                              stop_when_reached_s=stop_when_reached_s, progress=progress)
+            _stop(processes)
+            executor.shutdown(timeout_sec=1.0)
+            spinner.join(timeout=2.0)
+            recorder.destroy_node()
+    finally:
+        _stop(processes)
+        rclpy.try_shutdown(context=context)
+    target = np.asarray(config.o_star)
+    tolerance = np.asarray(config.goal_tolerance)
+    box_min, box_max = np.asarray(config.box_min), np.asarray(config.box_max)
+    run = load_run(bag)
+    summary = summarise(run, target=target, tolerance=tolerance, box_min=box_min, box_max=box_max,
+                        latency=real_time)
+    summary.update(scenario=scenario, kind=kind, clock='real time' if real_time else 'lock-step',
+                   bag=str(bag), nodes_died=died)
+    plot_run(run, out, target=target, tolerance=tolerance, box_min=box_min, box_max=box_max,
+             title=f'{kind} {scenario} loop')
+    (out / 'summary.json').write_text(json.dumps(summary, indent=2) + '\n')
+    return LoopResult(summary=summary, bag=bag, died=died)
+
+
+def _supervise(processes: dict[str, subprocess.Popen], recorder, config, *, duration_s: float,
+               real_time: bool, stop_when_reached_s: float | None, progress: bool) -> list[str]:
+    """Wait for the duration, printing progress; returns the nodes that exited on their own."""
+    from rclpy.serialization import deserialize_message
+    from geometry_msgs.msg import PointStamped, Vector3Stamped
+
+    start_wall = time.monotonic()
+    first_stamp: float | None = None
+    reached_at: float | None = None
+    last_print = 0.0
+    # Lock-step time can stall on a dead controller; never wait more than this in wall time.
+    wall_limit = duration_s if real_time else max(60.0, 20.0 * duration_s)
+    while True:
+        time.sleep(0.1)
+        died = [name for name, p in processes.items() if p.poll() is not None]
+        if died:
+            return died
+        feature, heading = recorder.latest.get('/gpmpc/feature'), recorder.latest.get('/gpmpc/heading')
+        elapsed = time.monotonic() - start_wall
+        if feature is not None:
+            f = deserialize_message(feature[1], PointStamped)
+            t = f.header.stamp.sec + 1e-9 * f.header.stamp.nanosec
+            first_stamp = t if first_stamp is None else first_stamp
+            theta = deserialize_message(heading[1], Vector3Stamped).vector.z if heading else math.nan
+            o = np.array([f.point.x, f.point.y, theta])
+            e = o - np.asarray(config.o_star[:3])
+            if reached_at is None and config.goal_reached(np.concatenate([o, [0.0, 0.0]])):
+                reached_at = t
+            if progress and elapsed - last_print >= 2.0:
+                last_print = elapsed
+                print(f'[loop] t={t - first_stamp:6.2f} s  x={o[0]:+.4f} y={o[1]:+.4f} θ={o[2]:+.4f}  '
+                      f'|e|=({abs(e[0]):.4f}, {abs(e[1]):.4f}, {abs(e[2]):.4f})'
+                      f'{"  in tolerance" if reached_at is not None else ""}', flush=True)
+            if t - first_stamp >= duration_s:
+                return []
+            if stop_when_reached_s is not None and reached_at is not None and t - reached_at >= stop_when_reached_s:
+                return []
+        elif progress and elapsed - last_print >= 2.0:
+            last_print = elapsed
+            print(f'[loop] waiting for the first feature ({elapsed:.0f} s)', flush=True)
+        if elapsed > wall_limit:
+            print(f'[loop] stopping after {elapsed:.0f} s of wall time', flush=True)
+            return []
+
+
+def _stop(processes: dict[str, subprocess.Popen]) -> None:
+    """SIGINT every node still running, then terminate, then kill what is left."""
+    for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGKILL):
+        running = [p for p in processes.values() if p.poll() is None]
+        if not running:
+            return
+        for p in running:
+            p.send_signal(sig)
+        deadline = time.monotonic() + STOP_GRACE_S
+        for p in running:
+            try:
+                p.wait(timeout=max(0.0, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                pass
+
+
+def measure_image_to_twist(*, duration_s: float = 20.0, kind: str = 'gpmpc') -> dict[str, float | None]:
+    """Image stamp → Twist receipt latency [ms] (p50, p95, p99, max, n) of the real-time sim loop."""
+    with tempfile.TemporaryDirectory(prefix='gpmpc_latency_') as tmp:
+        result = run_loop(kind=kind, duration_s=duration_s, out=Path(tmp), real_time=True, progress=False)
+    if result.died:
+        raise RuntimeError(f'image_to_twist: node(s) died: {", ".join(result.died)}')
+    return result.summary['image_to_twist_ms']
+
+
+def run(args: argparse.Namespace) -> int:
+    """`gpmpc loop`: 0 when the run converged inside the box, 1 if not, 3 if a node died."""
+    result = run_loop(scenario=args.scenario, kind=args.kind, duration_s=args.duration, record=args.record,
+                      out=args.out, real_time=args.real_time, stop_when_reached_s=args.stop_when_reached,
+                      domain_id=args.domain_id)
+    s = result.summary
+    print(json.dumps(s, indent=2))
+    if result.died:
+        print(f'gpmpc loop: node(s) died: {", ".join(result.died)} (logs in {args.out})', file=sys.stderr)
+        return 3
+    return 0 if s.get('converged') else 1
