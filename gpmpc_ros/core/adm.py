@@ -1,0 +1,132 @@
+"""Augmented deterministic model (ADM) of the paper, eqs. (33)-(42).
+
+The ADM state is s = [mu; vec(L)] in R^30: the predicted mean of o and the column-major Cholesky
+factor of its covariance. One step s' = F(s, u) is
+
+    mu'    = m(mu, u) + mu_h(z),                        z = [mu; u]          (34)
+    Sigma' = J Sigma J^T + Sigma_h(z) + Sigma_eps,      Sigma = L L^T         (39)
+    L'     = chol(Sigma')                                                     (42)
+
+where J is the propagation Jacobian w.r.t. o: the paper's eq. (39) uses dm/do only; the complete
+first-order form (DESIGN.md erratum 5, Hewing et al. 2020) uses d(m + mu_h)/do. Without a GP
+(T-MPC) the model is the nominal one and the covariance stays zero.
+
+`propagate` returns F and, on request, the exact F_s (30x30) and F_u (30x2); the Cholesky factor's
+derivative is dL = L Phi(L^-1 dSigma L^-T), Phi taking the lower triangle with a halved diagonal.
+"""
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+from .costs import N_ADM
+from .gp import posterior
+from .nominal import N_FEATURE, N_INPUT, N_STATE, nominal_hessian, nominal_jacobian, nominal_step
+
+PAPER = 0      # eq. (39): J = dm/do
+COMPLETE = 1   # erratum 5: J = d(m + mu_h)/do
+
+
+@njit(cache=True)
+def _cholesky_derivative(L: np.ndarray, L_inv: np.ndarray, dSigma: np.ndarray) -> np.ndarray:
+    X = L_inv @ dSigma @ L_inv.T
+    for i in range(N_STATE):
+        X[i, i] *= 0.5
+        for j in range(i + 1, N_STATE):
+            X[i, j] = 0.0
+    return L @ X
+
+
+@njit(cache=True)
+def _write_vec(dst: np.ndarray, M: np.ndarray) -> None:
+    for j in range(N_STATE):
+        for i in range(N_STATE):
+            dst[N_STATE + N_STATE * j + i] = M[i, j]
+
+
+@njit(cache=True)
+def propagate(s: np.ndarray, u: np.ndarray, T: float, y_c: float, noise_var: np.ndarray, gp_arrays: tuple,
+              use_gp: bool, form: int, with_jacobians: bool):
+    """One ADM step F(s, u); with `with_jacobians`, also F_s (30,30) and F_u (30,2), else zeros.
+
+    Args:
+        s: ADM state (30,). u: input (2,). T: sample time [s]. y_c: feature height [m].
+        noise_var: Sigma_eps diagonal (5,). gp_arrays: `ResidualGP.kernel_arrays()`.
+        use_gp: False gives the nominal model with zero covariance (T-MPC).
+        form: PAPER or COMPLETE covariance propagation.
+    """
+    mu = s[:N_STATE].copy()
+    z = np.empty(N_FEATURE)
+    z[:N_STATE] = mu
+    z[N_STATE:] = u
+    s_next = np.zeros(N_ADM)
+    F_s = np.zeros((N_ADM, N_ADM))
+    F_u = np.zeros((N_ADM, N_INPUT))
+    Jm = nominal_jacobian(mu, u, T, y_c)
+    s_next[:N_STATE] = nominal_step(mu, u, T, y_c)
+    if not use_gp:
+        if with_jacobians:
+            F_s[:N_STATE, :N_STATE] = Jm[:, :N_STATE]
+            F_u[:N_STATE, :] = Jm[:, N_STATE:]
+        return s_next, F_s, F_u
+
+    order = 2 if (with_jacobians and form == COMPLETE) else (1 if (with_jacobians or form == COMPLETE) else 0)
+    mean, dmean, d2mean, var, dvar = posterior(z, *gp_arrays, order)
+    s_next[:N_STATE] += mean
+    J = Jm[:, :N_STATE].copy()
+    if form == COMPLETE:
+        J += dmean[:, :N_STATE]
+    L = np.zeros((N_STATE, N_STATE))
+    for j in range(N_STATE):
+        for i in range(N_STATE):
+            L[i, j] = s[N_STATE + N_STATE * j + i]
+    JL = J @ L
+    Sigma = JL @ JL.T
+    for i in range(N_STATE):
+        Sigma[i, i] += var[i] + noise_var[i]
+    L_next = np.linalg.cholesky(Sigma)
+    _write_vec(s_next, L_next)
+    if not with_jacobians:
+        return s_next, F_s, F_u
+
+    Jfull = Jm + dmean                          # d mu' / dz
+    F_s[:N_STATE, :N_STATE] = Jfull[:, :N_STATE]
+    F_u[:N_STATE, :] = Jfull[:, N_STATE:]
+    Hprop = nominal_hessian(mu, u, T, y_c)      # d J / dz (only the o-columns matter)
+    if form == COMPLETE:
+        Hprop += d2mean
+    L_inv = np.linalg.inv(L_next)
+    S_o = L @ L.T
+    col = np.empty(N_ADM)
+    for a in range(N_FEATURE):                  # directions of mu and u
+        Ha = Hprop[:, :N_STATE, a].copy()
+        HSJ = Ha @ S_o @ J.T
+        dSigma = HSJ + HSJ.T
+        for i in range(N_STATE):
+            dSigma[i, i] += dvar[i, a]
+        _write_vec(col, _cholesky_derivative(L_next, L_inv, dSigma))
+        if a < N_STATE:
+            F_s[N_STATE:, a] = col[N_STATE:]
+        else:
+            F_u[N_STATE:, a - N_STATE] = col[N_STATE:]
+    for q in range(N_STATE):                    # directions of L[p, q]: dSigma = a b^T + b a^T
+        bq = JL[:, q].copy()
+        for p in range(N_STATE):
+            ap = J[:, p].copy()
+            dSigma = np.outer(ap, bq) + np.outer(bq, ap)
+            _write_vec(col, _cholesky_derivative(L_next, L_inv, dSigma))
+            F_s[N_STATE:, N_STATE + N_STATE * q + p] = col[N_STATE:]
+    return s_next, F_s, F_u
+
+
+def initial_state(o: np.ndarray) -> np.ndarray:
+    """ADM state of a measured o_k: mean o_k, zero covariance (Remark 1)."""
+    s = np.zeros(N_ADM)
+    s[:N_STATE] = o
+    return s
+
+
+def covariance(s: np.ndarray) -> np.ndarray:
+    """Sigma = L L^T of an ADM state (or a stack of them, (..., 30) -> (..., 5, 5))."""
+    L = np.swapaxes(np.reshape(np.asarray(s)[..., N_STATE:], s.shape[:-1] + (N_STATE, N_STATE)), -1, -2)
+    return L @ np.swapaxes(L, -1, -2)

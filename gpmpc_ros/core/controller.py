@@ -1,0 +1,228 @@
+"""The paper's GPMPC controller and its two baselines as configurations of one implementation.
+
+- GPMPC: nominal model + online GP residual, uncertainty through the ADM, Lorentzian terminal cost.
+- T-MPC: nominal model only (no GP, no covariance).
+- Q-GPMPC: GPMPC with the quadratic terminal cost l_f = d^2.
+
+One `Controller.step(o_k)` is one pass of Algorithm 1: learn the transition observed since the last
+step, warm-start from the shifted previous solution, run C iLQR iterations, saturate, apply u_k.
+Unlike Algorithm 1, the GP hyperparameters are refitted every `gp_refit_every` new points, not at
+every step; adding a point is an O(N^2) update.
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import asdict, dataclass, field, fields
+
+import numpy as np
+
+from .adm import COMPLETE, PAPER, covariance, initial_state
+from .costs import check_cost_inputs
+from .dmpc import CostWeights, DMPCProblem
+from .gp import ResidualGP
+from .ilqr import ILQRSettings, solve
+from .nominal import N_INPUT, N_STATE, nominal_step
+
+KINDS = ('gpmpc', 'tmpc', 'qgpmpc')
+PROPAGATIONS = {'paper': PAPER, 'complete': COMPLETE}
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    """Every parameter of the controller; units SI, angles in rad. Validated on construction."""
+
+    kind: str = 'gpmpc'                                   # gpmpc | tmpc | qgpmpc
+    T: float = 0.05                                       # [s] sample time
+    y_c: float = 0.2                                      # [m] feature height above the optical axis
+    horizon: int = 20                                     # M
+    iterations: int = 2                                   # C, iLQR iterations per step
+    tolerance: float = 1e-6                               # iLQR early stop on relative cost decrease
+    Q: tuple[float, ...] = (1.0, 3.0, 0.5, 0.0, 0.0)      # diag of Q
+    R: tuple[float, ...] = (0.01, 0.01)                   # diag of R
+    o_star: tuple[float, ...] = (-0.5, 0.35, math.pi / 6, 0.0, 0.0)   # target o*
+    eta: float = 1.0                                      # (28)
+    lam: float = 1.0                                      # lambda of (28)
+    alpha: float = 0.001                                  # (28)
+    box_min: tuple[float, float] = (-0.58, 0.0)           # visibility box, x_i and y_i lower
+    box_max: tuple[float, float] = (0.58, 0.38)           # upper
+    b1: float = 100.0                                     # upper barrier weight (48)
+    b2: float = 100.0                                     # lower barrier weight (48)
+    quantile: float = 2.0                                 # std multiplier of the tightening (41)
+    u_min: tuple[float, float] = (-1.0, -0.5)             # [m/s, rad/s]
+    u_max: tuple[float, float] = (1.0, 0.5)               # [m/s, rad/s]
+    noise_var: tuple[float, ...] = (1e-3,) * 5            # GP likelihood noise variance (Table 1's Sigma_eps)
+    process_noise_var: tuple[float, ...] = (0.0,) * 5     # Sigma_eps of eq. (39): the plant's own noise
+    propagation: str = 'paper'                            # paper (eq. 39) | complete (erratum 5)
+    gp_budget: int = 200                                  # max GP training points
+    gp_keep: str = 'informative'                          # eviction rule: informative | recent
+    gp_refit_every: int = 10                              # refit hyperparameters every N new points
+    goal_tolerance: tuple[float, float, float] = (0.01, 0.01, 0.035)   # |e_x|, |e_y|, |e_theta|
+
+    def __post_init__(self):
+        _check(self.kind in KINDS, 'kind', f'one of {KINDS}', self.kind)
+        _check(self.propagation in PROPAGATIONS, 'propagation', f'one of {tuple(PROPAGATIONS)}',
+               self.propagation)
+        _check(self.gp_keep in ('informative', 'recent'), 'gp_keep', "'informative' or 'recent'", self.gp_keep)
+        for name in ('T', 'y_c', 'alpha'):
+            value = getattr(self, name)
+            _check(math.isfinite(value) and value > 0, name, '> 0', value)
+        for name in ('eta', 'lam', 'b1', 'b2', 'quantile', 'tolerance'):
+            value = getattr(self, name)
+            _check(math.isfinite(value) and value >= 0, name, '>= 0', value)
+        for name, low in (('horizon', 1), ('iterations', 1), ('gp_budget', 1), ('gp_refit_every', 1)):
+            value = getattr(self, name)
+            _check(isinstance(value, int) and value >= low, name, f'an integer >= {low}', value)
+        for name, n in (('Q', N_STATE), ('R', N_INPUT), ('o_star', N_STATE), ('noise_var', N_STATE), ('process_noise_var', N_STATE),
+                        ('box_min', 2), ('box_max', 2), ('u_min', N_INPUT), ('u_max', N_INPUT),
+                        ('goal_tolerance', 3)):
+            value = np.asarray(getattr(self, name), dtype=float)
+            _check(value.shape == (n,) and bool(np.all(np.isfinite(value))), name, f'{n} finite numbers',
+                   getattr(self, name))
+        for name in ('Q', 'R', 'noise_var', 'process_noise_var', 'goal_tolerance'):
+            _check(bool(np.all(np.asarray(getattr(self, name)) >= 0)), name,
+                   'non-negative entries (a positive semi-definite diagonal)', getattr(self, name))
+        _check(bool(np.all(np.asarray(self.u_min) < np.asarray(self.u_max))), 'u_min', '< u_max', self.u_min)
+        check_cost_inputs(Q=np.diag(self.Q), R=np.diag(self.R), o_star=np.asarray(self.o_star, float),
+                          box_lo=np.asarray(self.box_min, float), box_hi=np.asarray(self.box_max, float))
+
+    @classmethod
+    def table1(cls, kind: str = 'gpmpc', **overrides) -> ControllerConfig:
+        """The paper's simulation parameters (Table 1)."""
+        return cls(kind=kind, **overrides)
+
+    @classmethod
+    def experiment(cls, kind: str = 'gpmpc', **overrides) -> ControllerConfig:
+        """The paper's TurtleBot2 experiment parameters (Section 5), at the 30 fps camera rate."""
+        params = dict(T=1.0 / 30.0, Q=(0.1, 0.4, 0.05, 0.0, 0.0), R=(0.003, 0.003),
+                      o_star=(-0.15, 0.2, 0.0, 0.0, 0.0), box_min=(-0.38, 0.0), box_max=(0.58, 0.26),
+                      u_min=(-0.2, -0.2), u_max=(0.2, 0.2))
+        params.update(overrides)
+        return cls(kind=kind, **params)
+
+    @classmethod
+    def from_dict(cls, values: dict) -> ControllerConfig:
+        """Build from plain values (YAML/ROS parameters); unknown keys are an error naming them."""
+        names = {f.name for f in fields(cls)}
+        unknown = sorted(set(values) - names)
+        if unknown:
+            raise ValueError(f'unknown controller parameter(s) {unknown}; known: {sorted(names)}')
+        return cls(**{k: tuple(v) if isinstance(v, (list, np.ndarray)) else v for k, v in values.items()})
+
+    def to_dict(self) -> dict:
+        """Plain values, the inverse of `from_dict`."""
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
+
+    def weights(self) -> CostWeights:
+        """The cost weights the DMPC kernels take; Q-GPMPC's quadratic terminal cost is lambda = 0."""
+        lam = 0.0 if self.kind == 'qgpmpc' else self.lam
+        eta = 1.0 if self.kind == 'qgpmpc' else self.eta
+        return CostWeights(Q=np.diag(self.Q).astype(float), R=np.diag(self.R).astype(float),
+                           o_star=np.asarray(self.o_star, float), eta=eta, lam=lam, alpha=self.alpha,
+                           box_lo=np.asarray(self.box_min, float), box_hi=np.asarray(self.box_max, float),
+                           b_hi=self.b1, b_lo=self.b2, quantile=self.quantile)
+
+    def goal_reached(self, o: np.ndarray) -> bool:
+        """Whether o is inside the experiment's tolerance around o* (x_i, y_i, theta)."""
+        err = np.abs(np.asarray(o[:3]) - np.asarray(self.o_star[:3]))
+        return bool(np.all(err < np.asarray(self.goal_tolerance)))
+
+
+def _check(ok: bool, name: str, allowed: str, value) -> None:
+    if not ok:
+        raise ValueError(f'{name}: must be {allowed}, got {value!r}')
+
+
+@dataclass
+class Prediction:
+    """The last solve's predicted horizon: mean and std of o over M+1 steps, and the inputs."""
+
+    mean: np.ndarray
+    std: np.ndarray
+    inputs: np.ndarray
+
+
+@dataclass
+class Controller:
+    """Stateful GPMPC / T-MPC / Q-GPMPC controller."""
+
+    config: ControllerConfig
+    gp: ResidualGP | None = None
+    prediction: Prediction | None = None
+    stats: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        cfg = self.config
+        if self.gp is None and cfg.kind != 'tmpc':
+            self.gp = ResidualGP(budget=cfg.gp_budget, noise_var=np.asarray(cfg.noise_var, float),
+                                 refit_every=cfg.gp_refit_every, keep=cfg.gp_keep)
+        self._settings = ILQRSettings(max_iterations=cfg.iterations, tolerance=cfg.tolerance)
+        self._weights = cfg.weights()
+        self._u_min = np.asarray(cfg.u_min, float)
+        self._u_max = np.asarray(cfg.u_max, float)
+        self._no_gp = ResidualGP(budget=1).kernel_arrays()
+        self.reset(keep_gp=True)
+
+    def reset(self, *, keep_gp: bool = False) -> None:
+        """Forget the warm start and the last transition; also the GP unless `keep_gp`."""
+        if self.gp is not None and not keep_gp:
+            self.gp.reset()
+        self._U = np.zeros((self.config.horizon, N_INPUT))
+        self._last: tuple[np.ndarray, np.ndarray] | None = None
+        self._reg: float | None = None
+        self.prediction = None
+
+    def learn(self, o_prev: np.ndarray, u_prev: np.ndarray, o: np.ndarray) -> None:
+        """Add the residual of one observed transition, h = o - m(o_prev, u_prev) (eq. 15)."""
+        if self.gp is None:
+            return
+        cfg = self.config
+        residual = o - nominal_step(o_prev, u_prev, cfg.T, cfg.y_c)
+        self.gp.add(np.concatenate([o_prev, u_prev]), residual)
+        self.gp.maybe_refit()
+
+    def step(self, o: np.ndarray) -> np.ndarray:
+        """One control step from the measured o_k; returns the saturated u_k [v_d, w_d]."""
+        o = np.asarray(o, dtype=float)
+        if o.shape != (N_STATE,) or not np.all(np.isfinite(o)):
+            raise ValueError(f'o: expected {N_STATE} finite values [x, y, theta, v, w], got {o}')
+        t0 = time.perf_counter()
+        if self._last is not None:
+            self.learn(*self._last, o)
+        t1 = time.perf_counter()
+        u = self.solve(o)
+        self._last = (o, u)
+        t2 = time.perf_counter()
+        self.stats.update(gp_update_ms=1e3 * (t1 - t0), solve_ms=1e3 * (t2 - t1), step_ms=1e3 * (t2 - t0),
+                          gp_size=0 if self.gp is None else self.gp.n_points)
+        return u
+
+    def solve(self, o: np.ndarray) -> np.ndarray:
+        """Solve problem (54) from o without learning; updates the warm start and the prediction."""
+        cfg = self.config
+        use_gp = self.gp is not None
+        problem = DMPCProblem(T=cfg.T, y_c=cfg.y_c, noise_var=np.asarray(cfg.process_noise_var, float),
+                              weights=self._weights, gp_arrays=self.gp.kernel_arrays() if use_gp else self._no_gp,
+                              use_gp=use_gp, form=PROPAGATIONS[cfg.propagation])
+        result = solve(problem, initial_state(o), self._U, settings=self._settings, reg=self._reg)
+        self._reg = result.reg
+        U = np.clip(result.U, self._u_min, self._u_max)
+        self._U = np.vstack([U[1:], U[-1:]])           # warm start of the next step: shifted
+        self.prediction = Prediction(mean=result.S[:, :N_STATE].copy(),
+                                     std=np.sqrt(np.diagonal(covariance(result.S), axis1=-2, axis2=-1)),
+                                     inputs=U)
+        self.stats.update(iterations=result.iterations, cost=result.cost, reg=result.reg,
+                          step_sizes=list(result.accepted))
+        return U[0].copy()
+
+    def save(self, path) -> None:
+        """Save the learned GP (npz); T-MPC has nothing to save."""
+        if self.gp is None:
+            raise ValueError('save: the T-MPC controller has no GP to save')
+        self.gp.save(path)
+
+    @classmethod
+    def load(cls, path, config: ControllerConfig) -> Controller:
+        """A controller whose GP is the one saved at `path`."""
+        return cls(config=config, gp=ResidualGP.load(path))
+

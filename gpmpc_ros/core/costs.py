@@ -1,0 +1,180 @@
+"""Costs of the DMPC problem on the ADM state s = [mu; vec(L)] (paper eqs. 28-32, 43-44, 47-50).
+
+`vec(L)` is column-major: L[i, j] = s[N_STATE + N_STATE * j + i] (eq. 42). All functions are numba
+kernels working on one state; derivatives are exact (checked against finite differences in tests).
+
+The expected stage cost (29)/(43) is quadratic in s: ||mu - o*||_Q + tr(L^T Q L) + ||u||_R.
+The expected terminal cost (30)/(44) with the Lorentzian rho-function is
+    eta d^2 + lambda log(d^2 + alpha) + tr(L^T B L),  d^2 = ||mu - o*||_Q,
+with B of eq. (32) depending on mu; lambda = 0, eta = 1 gives the quadratic terminal cost of Q-GPMPC.
+The visibility barriers (48) act on the image coordinates, tightened by `quantile` standard deviations
+(DESIGN.md erratum 6: mu +/- q sqrt(Sigma_ii), not 2 Sigma_ii).
+"""
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+from .nominal import N_INPUT, N_STATE
+
+N_ADM = N_STATE + N_STATE * N_STATE   # 30 = dim of s (eq. 42)
+N_BOX = 2                             # only x_i and y_i are constrained (DESIGN.md erratum 9)
+_SIGMA_FLOOR = 1e-12                  # below this the std is treated as 0 (non-smooth point of ||row||)
+
+
+@njit(cache=True)
+def _lower_factor(s: np.ndarray) -> np.ndarray:
+    L = np.empty((N_STATE, N_STATE))
+    for j in range(N_STATE):
+        for i in range(N_STATE):
+            L[i, j] = s[N_STATE + N_STATE * j + i]
+    return L
+
+
+@njit(cache=True)
+def stage_cost(s: np.ndarray, u: np.ndarray, o_star: np.ndarray, Q: np.ndarray, R: np.ndarray) -> float:
+    """Expected stage cost l(s, u) of eq. (43): ||mu - o*||_Q + tr(Sigma Q) + ||u||_R."""
+    e = s[:N_STATE] - o_star
+    L = _lower_factor(s)
+    return e @ Q @ e + np.sum(L * (Q @ L)) + u @ R @ u
+
+
+@njit(cache=True)
+def stage_cost_derivatives(s: np.ndarray, u: np.ndarray, o_star: np.ndarray, Q: np.ndarray, R: np.ndarray):
+    """Gradient and Hessian of `stage_cost`: (l_s (30,), l_u (2,), l_ss (30,30), l_uu (2,2)); l_us = 0."""
+    l_s = np.zeros(N_ADM)
+    l_ss = np.zeros((N_ADM, N_ADM))
+    e = s[:N_STATE] - o_star
+    l_s[:N_STATE] = 2.0 * (Q @ e)
+    L = _lower_factor(s)
+    QL = Q @ L
+    for blk in range(N_STATE + 1):      # Q1 = diag(Q, ..., Q): six blocks (eq. 43)
+        o = blk * N_STATE
+        l_ss[o:o + N_STATE, o:o + N_STATE] = 2.0 * Q
+    for j in range(N_STATE):
+        l_s[N_STATE + N_STATE * j:N_STATE + N_STATE * (j + 1)] = 2.0 * QL[:, j]
+    return l_s, 2.0 * (R @ u), l_ss, 2.0 * R
+
+
+@njit(cache=True)
+def terminal_weight(mu: np.ndarray, o_star: np.ndarray, Q: np.ndarray, eta: float, lam: float,
+                    alpha: float) -> np.ndarray:
+    """B of eq. (32): half the Hessian of eta d^2 + lambda log(d^2 + alpha) at mu."""
+    e = mu - o_star
+    g = Q @ e
+    c = e @ g + alpha
+    return (eta + lam / c) * Q - 2.0 * lam / (c * c) * np.outer(g, g)
+
+
+@njit(cache=True)
+def terminal_cost(s: np.ndarray, o_star: np.ndarray, Q: np.ndarray, eta: float, lam: float,
+                  alpha: float) -> float:
+    """Expected terminal cost of eqs. (30)/(44): eta d^2 + lambda log(d^2 + alpha) + tr(Sigma B)."""
+    mu = s[:N_STATE]
+    e = mu - o_star
+    d2 = e @ Q @ e
+    L = _lower_factor(s)
+    B = terminal_weight(mu, o_star, Q, eta, lam, alpha)
+    return eta * d2 + lam * np.log(d2 + alpha) + np.sum(L * (B @ L))
+
+
+@njit(cache=True)
+def terminal_cost_derivatives(s: np.ndarray, o_star: np.ndarray, Q: np.ndarray, eta: float, lam: float,
+                              alpha: float):
+    """Exact gradient (30,) and Hessian (30,30) of `terminal_cost`, including B's dependence on mu."""
+    mu = s[:N_STATE]
+    e = mu - o_star
+    g = Q @ e
+    c = e @ g + alpha
+    L = _lower_factor(s)
+    S = L @ L.T
+    a = g @ S @ g
+    b = np.sum(S * Q)
+    h = Q @ (S @ g)
+    B = (eta + lam / c) * Q - 2.0 * lam / (c * c) * np.outer(g, g)
+    beta = eta + lam / c - lam * b / c ** 2 + 4.0 * lam * a / c ** 3
+    dbeta = (-lam / c ** 2 + 2.0 * lam * b / c ** 3 - 12.0 * lam * a / c ** 4) * 2.0 * g \
+        + 8.0 * lam / c ** 3 * h
+
+    grad = np.zeros(N_ADM)
+    hess = np.zeros((N_ADM, N_ADM))
+    grad[:N_STATE] = 2.0 * beta * g - 4.0 * lam / c ** 2 * h
+    hess[:N_STATE, :N_STATE] = (2.0 * beta * Q + 2.0 * np.outer(g, dbeta)
+                                - 4.0 * lam / c ** 2 * (Q @ S @ Q) + 16.0 * lam / c ** 3 * np.outer(h, g))
+    BL = B @ L
+    for j in range(N_STATE):
+        o = N_STATE + N_STATE * j
+        grad[o:o + N_STATE] = 2.0 * BL[:, j]
+        hess[o:o + N_STATE, o:o + N_STATE] = 2.0 * B
+    for m in range(N_STATE):             # d(2 B L)/d mu_m
+        qm = Q[:, m]
+        dB = (-2.0 * lam * g[m] / c ** 2) * Q - 2.0 * lam / c ** 2 * (np.outer(qm, g) + np.outer(g, qm)) \
+            + 8.0 * lam * g[m] / c ** 3 * np.outer(g, g)
+        dBL = 2.0 * (dB @ L)
+        for j in range(N_STATE):
+            o = N_STATE + N_STATE * j
+            hess[o:o + N_STATE, m] = dBL[:, j]
+            hess[m, o:o + N_STATE] = dBL[:, j]
+    return grad, hess
+
+
+@njit(cache=True)
+def _row_std(s: np.ndarray, i: int) -> float:
+    acc = 0.0
+    for j in range(N_STATE):
+        v = s[N_STATE + N_STATE * j + i]
+        acc += v * v
+    return np.sqrt(acc)
+
+
+@njit(cache=True)
+def visibility_barrier(s: np.ndarray, box_lo: np.ndarray, box_hi: np.ndarray, b_hi: float, b_lo: float,
+                       quantile: float) -> float:
+    """l_bs of eq. (48) with r of eq. (50), on x_i and y_i tightened by `quantile` std (erratum 6)."""
+    total = 0.0
+    for i in range(N_BOX):
+        sd = quantile * _row_std(s, i)
+        total += b_hi * max(0.0, s[i] + sd - box_hi[i]) + b_lo * max(0.0, box_lo[i] - s[i] + sd)
+    return total
+
+
+@njit(cache=True)
+def visibility_barrier_derivatives(s: np.ndarray, box_lo: np.ndarray, box_hi: np.ndarray, b_hi: float,
+                                   b_lo: float, quantile: float):
+    """Gradient (30,) and Hessian (30,30) of `visibility_barrier` where it is smooth."""
+    grad = np.zeros(N_ADM)
+    hess = np.zeros((N_ADM, N_ADM))
+    for i in range(N_BOX):
+        sigma = _row_std(s, i)
+        sd = quantile * sigma
+        w_sd = 0.0                     # weight of the std term over the active sides
+        if s[i] + sd - box_hi[i] > 0.0:
+            grad[i] += b_hi
+            w_sd += b_hi
+        if box_lo[i] - s[i] + sd > 0.0:
+            grad[i] -= b_lo
+            w_sd += b_lo
+        if w_sd == 0.0 or sigma < _SIGMA_FLOOR:
+            continue
+        w = w_sd * quantile
+        for j in range(N_STATE):       # d sigma / d L_ij = L_ij / sigma
+            p = N_STATE + N_STATE * j + i
+            grad[p] += w * s[p] / sigma
+            for l in range(N_STATE):
+                q = N_STATE + N_STATE * l + i
+                hess[p, q] += w * ((1.0 if j == l else 0.0) - s[p] * s[q] / sigma ** 2) / sigma
+    return grad, hess
+
+
+def check_cost_inputs(*, Q: np.ndarray, R: np.ndarray, o_star: np.ndarray, box_lo: np.ndarray,
+                      box_hi: np.ndarray) -> None:
+    """Raise ValueError naming the first cost parameter that is malformed."""
+    for name, M, n in (('Q', Q, N_STATE), ('R', R, N_INPUT)):
+        if M.shape != (n, n) or not np.all(np.isfinite(M)):
+            raise ValueError(f'{name}: expected a finite {n}x{n} matrix, got shape {M.shape}')
+        if not np.allclose(M, M.T) or np.linalg.eigvalsh(M).min() < -1e-12:
+            raise ValueError(f'{name}: must be symmetric positive semi-definite')
+    if o_star.shape != (N_STATE,) or not np.all(np.isfinite(o_star)):
+        raise ValueError(f'o_star: expected {N_STATE} finite values, got {o_star}')
+    if np.any(box_lo >= box_hi):
+        raise ValueError(f'box: need box_min < box_max for x and y, got min {box_lo} max {box_hi}')

@@ -1,0 +1,97 @@
+"""The deterministic MPC problem (54) over the ADM, as an iLQR `Problem`.
+
+J'_k = sum_t [l(s_t, u_t) + l_bs(s_t)] + l_f(s_M) + l_bs(s_M)   (47), (51)-(53)
+
+The barrier acts on s_1..s_M, the predicted states (47); s_0 is the measurement. Input barriers are
+off (b_3 = b_4 = 0): inputs are saturated after the solve (paper, Section 4).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numba import njit
+
+from .adm import propagate
+from .costs import (N_ADM, stage_cost, stage_cost_derivatives, terminal_cost, terminal_cost_derivatives,
+                    visibility_barrier, visibility_barrier_derivatives)
+from .nominal import N_INPUT
+
+
+@dataclass(frozen=True)
+class CostWeights:
+    """Weights and bounds of the DMPC problem, as the numba kernels take them."""
+
+    Q: np.ndarray            # (5,5) state weight
+    R: np.ndarray            # (2,2) input weight
+    o_star: np.ndarray       # (5,) target
+    eta: float               # terminal quadratic weight (28)
+    lam: float               # Lorentzian weight (28); 0 gives the quadratic terminal cost
+    alpha: float             # Lorentzian width (28)
+    box_lo: np.ndarray       # (2,) visibility box lower bounds on x_i, y_i
+    box_hi: np.ndarray       # (2,) upper bounds
+    b_hi: float              # b_1 of (48)
+    b_lo: float              # b_2 of (48)
+    quantile: float          # std multiplier of the chance-constraint tightening (41)
+
+
+@njit(cache=True)
+def _rollout(s0, U, S_ref, k, K, alpha, T, y_c, noise_var, gp_arrays, use_gp, form,
+             Q, R, o_star, eta, lam, l_alpha, box_lo, box_hi, b_hi, b_lo, quantile):
+    M = U.shape[0]
+    S = np.zeros((M + 1, N_ADM))
+    U_new = np.zeros((M, N_INPUT))
+    S[0] = s0
+    cost = 0.0
+    for t in range(M):
+        u = U[t] + alpha * k[t] + K[t] @ (S[t] - S_ref[t])
+        U_new[t] = u
+        cost += stage_cost(S[t], u, o_star, Q, R)
+        if t > 0:
+            cost += visibility_barrier(S[t], box_lo, box_hi, b_hi, b_lo, quantile)
+        S[t + 1] = propagate(S[t], u, T, y_c, noise_var, gp_arrays, use_gp, form, False)[0]
+    cost += terminal_cost(S[M], o_star, Q, eta, lam, l_alpha)
+    cost += visibility_barrier(S[M], box_lo, box_hi, b_hi, b_lo, quantile)
+    return S, U_new, cost
+
+
+@njit(cache=True)
+def _linearize(S, U, T, y_c, noise_var, gp_arrays, use_gp, form,
+               Q, R, o_star, eta, lam, l_alpha, box_lo, box_hi, b_hi, b_lo, quantile):
+    M = U.shape[0]
+    F_s = np.zeros((M, N_ADM, N_ADM))
+    F_u = np.zeros((M, N_ADM, N_INPUT))
+    l_s = np.zeros((M, N_ADM))
+    l_u = np.zeros((M, N_INPUT))
+    l_ss = np.zeros((M, N_ADM, N_ADM))
+    l_uu = np.zeros((M, N_INPUT, N_INPUT))
+    l_us = np.zeros((M, N_INPUT, N_ADM))
+    for t in range(M):
+        _, F_s[t], F_u[t] = propagate(S[t], U[t], T, y_c, noise_var, gp_arrays, use_gp, form, True)
+        l_s[t], l_u[t], l_ss[t], l_uu[t] = stage_cost_derivatives(S[t], U[t], o_star, Q, R)
+        if t > 0:
+            g, H = visibility_barrier_derivatives(S[t], box_lo, box_hi, b_hi, b_lo, quantile)
+            l_s[t] += g
+            l_ss[t] += H
+    lf_s, lf_ss = terminal_cost_derivatives(S[M], o_star, Q, eta, lam, l_alpha)
+    g, H = visibility_barrier_derivatives(S[M], box_lo, box_hi, b_hi, b_lo, quantile)
+    return F_s, F_u, l_s, l_u, l_ss, l_uu, l_us, lf_s + g, lf_ss + H
+
+
+class DMPCProblem:
+    """Problem (54) for one control step: the ADM with the current GP, and the cost weights."""
+
+    def __init__(self, *, T: float, y_c: float, noise_var: np.ndarray, weights: CostWeights,
+                 gp_arrays: tuple, use_gp: bool, form: int):
+        self._model = (T, y_c, np.ascontiguousarray(noise_var, dtype=float), gp_arrays, use_gp, form)
+        w = weights
+        self._cost = (w.Q, w.R, w.o_star, w.eta, w.lam, w.alpha, w.box_lo, w.box_hi, w.b_hi, w.b_lo,
+                      w.quantile)
+
+    def rollout(self, s0, U, S_ref, k, K, alpha):
+        """Forward pass (63) and the cost (54a) of the new trajectory."""
+        return _rollout(s0, U, S_ref, k, K, alpha, *self._model, *self._cost)
+
+    def linearize(self, S, U):
+        """F_s, F_u and the cost derivatives along (S, U) for the backward pass."""
+        return _linearize(S, U, *self._model, *self._cost)

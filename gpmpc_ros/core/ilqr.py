@@ -1,0 +1,144 @@
+"""Iterative LQR (paper eqs. 55-63) with Levenberg-Marquardt regularisation and a line search.
+
+The paper's iLQR takes full steps with no regularisation; near the target the Lorentzian terminal
+cost is concave in places, so Q_uu can be indefinite (DESIGN.md erratum 7). Following Tassa, Erez
+and Todorov (2012), the backward pass regularises V_ss by mu I (raising mu until every Q_uu is
+positive definite) and the forward pass backtracks on the step size alpha.
+
+The solver is problem-agnostic: a problem supplies `rollout` (the forward pass, eq. 63) and
+`linearize` (derivatives along a trajectory); `backward_pass` works on the stacked arrays.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+from numba import njit
+
+
+class Problem(Protocol):
+    """What `solve` needs from a trajectory-optimisation problem."""
+
+    def rollout(self, s0: np.ndarray, U: np.ndarray, S_ref: np.ndarray, k: np.ndarray, K: np.ndarray,
+                alpha: float) -> tuple[np.ndarray, np.ndarray, float]:
+        """Forward pass (63): u_t = U_t + alpha k_t + K_t (s_t - S_ref_t); returns (S, U_new, cost)."""
+
+    def linearize(self, S: np.ndarray, U: np.ndarray) -> tuple[np.ndarray, ...]:
+        """(F_s, F_u, l_s, l_u, l_ss, l_uu, l_us, lf_s, lf_ss) stacked along the horizon."""
+
+
+@njit(cache=True)
+def backward_pass(F_s, F_u, l_s, l_u, l_ss, l_uu, l_us, lf_s, lf_ss, reg):
+    """Riccati-like recursion (59)-(62) with V_ss regularised by `reg` I.
+
+    Returns (k (M,m), K (M,m,n), dV (2,), ok): dV holds the expected cost change's linear and
+    quadratic coefficients in alpha; ok is False when some regularised Q_uu is not positive definite.
+    """
+    M, n, m = F_u.shape
+    k = np.zeros((M, m))
+    K = np.zeros((M, m, n))
+    dV = np.zeros(2)
+    V_s = lf_s.copy()
+    V_ss = lf_ss.copy()
+    eye = np.eye(n)
+    for t in range(M - 1, -1, -1):
+        A = F_s[t]
+        B = F_u[t]
+        Q_s = l_s[t] + A.T @ V_s                     # (59a)
+        Q_u = l_u[t] + B.T @ V_s                     # (59b)
+        VA = V_ss @ A
+        VB = V_ss @ B
+        Q_ss = l_ss[t] + A.T @ VA                    # (59c) without the F_ss term
+        Q_uu = l_uu[t] + B.T @ VB                    # (59d)
+        Q_us = l_us[t] + B.T @ VA                    # (59e)
+        V_reg = V_ss + reg * eye
+        Q_uu_reg = l_uu[t] + B.T @ V_reg @ B
+        Q_us_reg = l_us[t] + B.T @ V_reg @ A
+        Q_uu_reg = 0.5 * (Q_uu_reg + Q_uu_reg.T)
+        if np.linalg.eigvalsh(Q_uu_reg)[0] <= 0.0:
+            return k, K, dV, False
+        Q_uu_inv = np.linalg.inv(Q_uu_reg)
+        kt = -Q_uu_inv @ Q_u                         # (60)
+        Kt = -Q_uu_inv @ Q_us_reg
+        k[t] = kt
+        K[t] = Kt
+        dV[0] += kt @ Q_u
+        dV[1] += 0.5 * (kt @ Q_uu @ kt)
+        V_s = Q_s + Kt.T @ Q_uu @ kt + Kt.T @ Q_u + Q_us.T @ kt        # (61), Tassa's form
+        V_ss = Q_ss + Kt.T @ Q_uu @ Kt + Kt.T @ Q_us + Q_us.T @ Kt     # (62)
+        V_ss = 0.5 * (V_ss + V_ss.T)
+    return k, K, dV, True
+
+
+@dataclass(frozen=True)
+class ILQRSettings:
+    """Iteration limits and the regularisation / line-search schedule."""
+
+    max_iterations: int = 2          # C of Algorithm 1 (paper: 2)
+    tolerance: float = 1e-6          # stop when the relative cost decrease falls below this
+    reg_init: float = 1e-6           # initial mu
+    reg_min: float = 1e-8
+    reg_max: float = 1e8
+    reg_factor: float = 10.0
+    alphas: tuple[float, ...] = (1.0, 0.5, 0.25, 0.1, 0.03)
+    armijo: float = 1e-4             # accept when actual decrease >= armijo * expected decrease
+
+    def __post_init__(self):
+        if self.max_iterations < 1:
+            raise ValueError(f'max_iterations: must be >= 1, got {self.max_iterations}')
+        if not 0.0 < self.reg_min <= self.reg_init <= self.reg_max:
+            raise ValueError('reg_init: need 0 < reg_min <= reg_init <= reg_max')
+
+
+@dataclass
+class ILQRResult:
+    """Optimised trajectory and solver statistics."""
+
+    S: np.ndarray
+    U: np.ndarray
+    cost: float
+    iterations: int
+    reg: float
+    accepted: list[float] = field(default_factory=list)   # accepted step size per iteration (0: rejected)
+    K: np.ndarray | None = None
+
+
+def solve(problem: Problem, s0: np.ndarray, U0: np.ndarray, *, settings: ILQRSettings = ILQRSettings(),
+          reg: float | None = None) -> ILQRResult:
+    """Optimise the input sequence from the warm start `U0` (M, m)."""
+    M, m = U0.shape
+    n = s0.shape[0]
+    zero_k = np.zeros((M, m))
+    zero_K = np.zeros((M, m, n))
+    S, U, cost = problem.rollout(s0, U0, np.zeros((M + 1, n)), zero_k, zero_K, 0.0)
+    reg = settings.reg_init if reg is None else float(np.clip(reg, settings.reg_min, settings.reg_max))
+    result = ILQRResult(S=S, U=U, cost=cost, iterations=0, reg=reg)
+    for _ in range(settings.max_iterations):
+        derivs = problem.linearize(result.S, result.U)
+        while True:
+            k, K, dV, ok = backward_pass(*derivs, reg)
+            if ok or reg >= settings.reg_max:
+                break
+            reg = min(reg * settings.reg_factor, settings.reg_max)
+        result.iterations += 1
+        accepted = 0.0
+        if ok:
+            for alpha in settings.alphas:
+                S_new, U_new, cost_new = problem.rollout(s0, result.U, result.S, k, K, alpha)
+                expected = -(alpha * dV[0] + alpha * alpha * dV[1])
+                if np.isfinite(cost_new) and result.cost - cost_new >= settings.armijo * max(expected, 0.0) \
+                        and cost_new < result.cost:
+                    accepted = alpha
+                    break
+        result.accepted.append(accepted)
+        if accepted:
+            decrease = result.cost - cost_new
+            result.S, result.U, result.cost, result.K = S_new, U_new, cost_new, K
+            reg = max(reg / settings.reg_factor, settings.reg_min)
+            if decrease <= settings.tolerance * max(abs(cost_new), 1.0):
+                break
+        else:
+            reg = min(reg * settings.reg_factor, settings.reg_max)
+    result.reg = reg
+    return result

@@ -1,0 +1,55 @@
+"""iLQR against the discrete Riccati solution on a linear-quadratic problem."""
+import numpy as np
+import pytest
+from scipy.linalg import solve_discrete_are
+
+from gpmpc_ros.core.ilqr import ILQRSettings, solve
+
+
+class LinearQuadratic:
+    """x' = A x + B u, cost sum x'Qx + u'Ru + x_M' P x_M."""
+
+    def __init__(self, A, B, Q, R, P):
+        self.A, self.B, self.Q, self.R, self.P = A, B, Q, R, P
+
+    def rollout(self, s0, U, S_ref, k, K, alpha):
+        M = U.shape[0]
+        S = np.zeros((M + 1, s0.size))
+        U_new = np.zeros_like(U)
+        S[0] = s0
+        cost = 0.0
+        for t in range(M):
+            U_new[t] = U[t] + alpha * k[t] + K[t] @ (S[t] - S_ref[t])
+            cost += S[t] @ self.Q @ S[t] + U_new[t] @ self.R @ U_new[t]
+            S[t + 1] = self.A @ S[t] + self.B @ U_new[t]
+        return S, U_new, cost + S[M] @ self.P @ S[M]
+
+    def linearize(self, S, U):
+        M, n, m = U.shape[0], S.shape[1], U.shape[1]
+        rep = lambda X: np.repeat(X[None], M, axis=0)
+        return (rep(self.A), rep(self.B), 2 * S[:M] @ self.Q, 2 * U @ self.R, rep(2 * self.Q),
+                rep(2 * self.R), np.zeros((M, m, n)), 2 * self.P @ S[M], 2 * self.P)
+
+
+@pytest.mark.parametrize('seed', range(3))
+def test_ilqr_matches_riccati_gain(seed):
+    rng = np.random.default_rng(seed)
+    n, m, M = 4, 2, 15
+    A = np.eye(n) + 0.1 * rng.normal(size=(n, n))
+    B = rng.normal(size=(n, m))
+    Q = np.diag(rng.uniform(0.5, 2.0, n))
+    R = np.diag(rng.uniform(0.1, 1.0, m))
+    P = solve_discrete_are(A, B, Q, R)
+    K_dare = -np.linalg.solve(R + B.T @ P @ B, B.T @ P @ A)
+    problem = LinearQuadratic(A, B, Q, R, P)
+    x0 = rng.normal(size=n)
+    result = solve(problem, x0, np.zeros((M, m)), settings=ILQRSettings(max_iterations=3, reg_init=1e-8,
+                                                                         reg_min=1e-8))
+    np.testing.assert_allclose(result.K[0], K_dare, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(result.U[0], K_dare @ x0, rtol=1e-5, atol=1e-6)
+    assert result.cost == pytest.approx(x0 @ P @ x0, rel=1e-6)   # the infinite-horizon cost-to-go
+
+
+def test_ilqr_rejects_bad_settings():
+    with pytest.raises(ValueError, match='max_iterations'):
+        ILQRSettings(max_iterations=0)
