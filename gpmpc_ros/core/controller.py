@@ -197,14 +197,22 @@ class Controller:
                           gp_size=0 if self.gp is None else self.gp.n_points)
         return u
 
-    def solve(self, o: np.ndarray) -> np.ndarray:
-        """Solve problem (54) from o without learning; updates the warm start and the prediction."""
+    @property
+    def warm_start(self) -> np.ndarray:
+        """(M, 2) input sequence the next solve starts from: the previous solution, shifted."""
+        return self._U.copy()
+
+    def problem(self) -> DMPCProblem:
+        """Problem (54) with the current GP, as the next `solve` will pose it."""
         cfg = self.config
         use_gp = self.gp is not None
-        problem = DMPCProblem(T=cfg.T, y_c=cfg.y_c, noise_var=np.asarray(cfg.process_noise_var, float),
-                              weights=self._weights, gp_arrays=self.gp.kernel_arrays() if use_gp else self._no_gp,
-                              use_gp=use_gp, form=PROPAGATIONS[cfg.propagation])
-        result = solve(problem, initial_state(o), self._U, settings=self._settings, reg=self._reg)
+        return DMPCProblem(T=cfg.T, y_c=cfg.y_c, noise_var=np.asarray(cfg.process_noise_var, float),
+                           weights=self._weights, gp_arrays=self.gp.kernel_arrays() if use_gp else self._no_gp,
+                           use_gp=use_gp, form=PROPAGATIONS[cfg.propagation])
+
+    def solve(self, o: np.ndarray) -> np.ndarray:
+        """Solve problem (54) from o without learning; updates the warm start and the prediction."""
+        result = solve(self.problem(), initial_state(o), self._U, settings=self._settings, reg=self._reg)
         self._reg = result.reg
         U = np.clip(result.U, self._u_min, self._u_max)
         self._U = np.vstack([U[1:], U[-1:]])           # warm start of the next step: shifted
