@@ -1,6 +1,8 @@
 """controller_node: one GPMPC step per feature message, with a watchdog that stops the base."""
 from __future__ import annotations
 
+from typing import Any
+
 from pathlib import Path
 
 import numpy as np
@@ -28,8 +30,9 @@ class ControllerNode(Node):
     95 % interval) and `diagnostics` (DiagnosticArray).
     """
 
-    def __init__(self) -> None:
-        super().__init__('controller_node')
+    def __init__(self, **kwargs: Any) -> None:
+        """kwargs: rclpy Node options (context, parameter_overrides), for tests."""
+        super().__init__('controller_node', **kwargs)
         scenario = check_choice('scenario', self.declare_parameter(
             'scenario', 'experiment', described('paper parameter set', choices=SCENARIOS)).value, SCENARIOS)
         kind = check_choice('kind', self.declare_parameter(

@@ -1,6 +1,8 @@
 """gyro_node: integrates the Kobuki gyro's yaw rate into the heading θ of the paper's state."""
 from __future__ import annotations
 
+from typing import Any
+
 import math
 
 from geometry_msgs.msg import Vector3Stamped
@@ -16,8 +18,9 @@ from gpmpc_ros.nodes.heading import HeadingIntegrator
 class GyroNode(Node):
     """Subscribes `imu` (sensor_msgs/Imu); publishes `gpmpc/heading` (Vector3Stamped, z = θ [rad])."""
 
-    def __init__(self) -> None:
-        super().__init__('gyro_node')
+    def __init__(self, **kwargs: Any) -> None:
+        """kwargs: rclpy Node options (context, parameter_overrides), for tests."""
+        super().__init__('gyro_node', **kwargs)
         initial = self.declare_parameter(
             'initial_heading', 0.0,
             float_param('heading θ at the first IMU sample [rad]; -π/6 for the paper experiment',

@@ -1,6 +1,8 @@
 """perception_node: the AprilTag's centre and corners in the paper's normalised image coordinates."""
 from __future__ import annotations
 
+from typing import Any
+
 from geometry_msgs.msg import Point32, PointStamped, PolygonStamped
 from rclpy.node import Node
 from sensor_msgs.msg import CameraInfo, Image
@@ -19,8 +21,9 @@ class PerceptionNode(Node):
     header, so downstream the stamp is the time the frame was taken. No tag, no message.
     """
 
-    def __init__(self) -> None:
-        super().__init__('perception_node')
+    def __init__(self, **kwargs: Any) -> None:
+        """kwargs: rclpy Node options (context, parameter_overrides), for tests."""
+        super().__init__('perception_node', **kwargs)
         d = self.declare_parameter
         family = d('family', 'tag36h11', described('AprilTag family (pupil-apriltags)')).value
         self._tag_id = d('tag_id', 0, int_param('tag id to follow; -1 follows the largest tag', -1, 586)).value

@@ -9,6 +9,8 @@ passed; so the closed loop does not depend on the machine's speed, and the other
 """
 from __future__ import annotations
 
+from typing import Any
+
 import math
 import time
 
@@ -34,8 +36,11 @@ START_NS = NS_PER_S  # sim time of frame 0: 1 s, as zero stamps read as "unset"
 class SimRobotNode(Node):
     """Subscribes `cmd_vel`; publishes camera image and info, `imu`, `odom`, ground truth (and `/clock`)."""
 
-    def __init__(self) -> None:
-        super().__init__('sim_robot_node')
+    def __init__(self, **kwargs: Any) -> None:
+        """kwargs: rclpy Node options (context, parameter_overrides), for tests."""
+        super().__init__('sim_robot_node', **kwargs)
+        if self.get_parameter('use_sim_time').value:
+            raise ValueError('parameter use_sim_time must be false for sim_robot_node: it is the clock')
         d = self.declare_parameter
         plant = check_choice('plant', d('plant', 'experiment', described(
             'plant preset of core.plant.PlantConfig', choices=PLANTS)).value, PLANTS)
