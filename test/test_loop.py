@@ -1,0 +1,16 @@
+"""The four-process loop over real DDS, lock-step: from the paper's experiment start to its tolerance."""
+import pytest
+
+from gpmpc_ros.commands.loop import run_loop
+
+
+def test_experiment_loop_reaches_tolerance_inside_the_box(tmp_path):
+    result = run_loop(scenario='experiment', kind='gpmpc', duration_s=40.0, out=tmp_path,
+                      stop_when_reached_s=1.0, progress=False)
+    s = result.summary
+    assert result.died == []
+    assert s['final_in_tolerance'], s
+    assert s['box_violations'] == 0, s
+    assert s['converged']
+    for name in ('trajectory.png', 'errors.png', 'commands.png', 'summary.json'):
+        assert (tmp_path / name).is_file()
