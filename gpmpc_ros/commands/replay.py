@@ -1,0 +1,190 @@
+"""`gpmpc replay BAG`: a recording through perception → gyro → controller without DDS, in message-time order.
+
+The same ROS-free pieces the nodes call (perception pipeline, `HeadingIntegrator`, `Servo`) run
+on the bag's messages in recorded order, with their header stamps as the clock (the sim time of a
+lock-step recording), so the same bag gives the same commands every time. The output bag holds the recorded /gpmpc topics and the
+replayed ones under /replay; summary.json compares them. `--publish` instead plays the bag onto
+live topics at its recorded pace.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import yaml
+
+from gpmpc_ros.commands.loop import config_file
+from gpmpc_ros.io.bags import TYPESTORE, BagWriter, read_cdr, read_messages
+from gpmpc_ros.io.messages import NS_PER_S, MessageError, header_time, imu_yaw_rate, odom_velocity
+from gpmpc_ros.io.report import COMMAND, FEATURE, HEADING, load_run, plot_run, summarise
+
+PREFIX = '/replay'
+RECORDED = (FEATURE, HEADING, COMMAND)
+
+
+def add_parser(parser: argparse.ArgumentParser) -> None:
+    """Arguments of `gpmpc replay`."""
+    parser.add_argument('bag', type=Path, help='ROS 2 bag (MCAP or sqlite3) or ROS 1 .bag')
+    parser.add_argument('--out', type=Path, default=Path('replay_out'), metavar='DIR')
+    parser.add_argument('--params', type=Path, default=None, metavar='YAML',
+                        help='node parameters (default config/sim.yaml)')
+    parser.add_argument('--image-topic', default='/camera/color/image_raw')
+    parser.add_argument('--info-topic', default='/camera/color/camera_info')
+    parser.add_argument('--imu-topic', default='/imu')
+    parser.add_argument('--odom-topic', default='/odom')
+    parser.add_argument('--publish', action='store_true', help='play the bag onto live topics instead')
+
+
+def _node_params(path: Path, node: str) -> dict[str, Any]:
+    data = yaml.safe_load(path.read_text()) or {}
+    if not isinstance(data, dict):
+        raise ValueError(f'{path}: not a ROS 2 parameters file (expected a mapping of node names)')
+    merged: dict[str, Any] = {}
+    for key in ('/**', node):
+        merged.update((data.get(key) or {}).get('ros__parameters', {}))
+    return merged
+
+
+def _msg(msgtype: str, **fields: Any) -> Any:
+    return TYPESTORE.types[msgtype](**fields)
+
+
+def _header(stamp_ns: int) -> Any:
+    sec, nanosec = divmod(stamp_ns, NS_PER_S)
+    return _msg('std_msgs/msg/Header', stamp=_msg('builtin_interfaces/msg/Time', sec=sec, nanosec=nanosec),
+                frame_id='')
+
+
+def replay(bag: Path, out_bag: Path, *, params: Path, topics: dict[str, str]) -> dict[str, int]:
+    """Run the bag through the pipeline; write recorded and replayed /gpmpc topics to `out_bag`."""
+    from gpmpc_ros.core.controller import Controller, ControllerConfig
+    from gpmpc_ros.nodes.heading import HeadingIntegrator
+    from gpmpc_ros.nodes.servo import Servo
+    from gpmpc_ros.perception.camera_model import CameraModel
+    from gpmpc_ros.perception.image import message_fields
+    from gpmpc_ros.perception.pipeline import perceive
+    from gpmpc_ros.perception.tags import TagDetector
+
+    p, g, c = (_node_params(params, n) for n in ('perception_node', 'gyro_node', 'controller_node'))
+    detector = TagDetector(family=p.get('family', 'tag36h11'), nthreads=1, quad_decimate=p.get('quad_decimate', 2.0))
+    gyro = HeadingIntegrator(initial_heading=g.get('initial_heading', 0.0), bias_duration_s=g.get('bias_duration', 1.0))
+    make = ControllerConfig.experiment if c.get('scenario', 'experiment') == 'experiment' else ControllerConfig.table1
+    config = make(c.get('kind', 'gpmpc'), y_c=c.get('y_c', 0.2), horizon=c.get('horizon', 20),
+                  iterations=c.get('iterations', 2))
+    servo = Servo(Controller(config), timeout_s=c.get('timeout', 0.25), deadline_s=0.0)  # deadlines: wall time
+    camera = None
+    counts = {'images': 0, 'features': 0, 'commands': 0, 'skipped': 0}
+    wanted = set(topics.values()) | set(RECORDED)
+    with BagWriter(out_bag) as writer:
+        for m in read_messages(bag, topics=wanted):
+            try:
+                if m.topic in RECORDED:
+                    writer.write(m.topic, m.msgtype, m.timestamp, m.msg)
+                    continue
+                if m.topic == topics['info']:
+                    camera = CameraModel.from_camera_info(k=m.msg.k, d=m.msg.d,
+                                                          distortion_model=m.msg.distortion_model)
+                    continue
+                now = header_time(m.msg)
+                if m.topic == topics['imu']:
+                    heading = gyro.update(now, imu_yaw_rate(m.msg))
+                    if heading is not None:
+                        servo.on_heading(now, heading)
+                        writer.write(PREFIX + HEADING, 'geometry_msgs/msg/Vector3Stamped', m.timestamp,
+                                     _msg('geometry_msgs/msg/Vector3Stamped', header=m.msg.header,
+                                          vector=_msg('geometry_msgs/msg/Vector3', x=0.0, y=0.0, z=heading)))
+                elif m.topic == topics['odom']:
+                    servo.on_odom(now, *odom_velocity(m.msg))
+                elif m.topic == topics['image'] and camera is not None:
+                    counts['images'] += 1
+                    found = perceive(message_fields(m.msg), detector=detector, camera=camera,
+                                     tag_id=p.get('tag_id', 0))
+                    if found is None:
+                        continue
+                    counts['features'] += 1
+                    x, y = (float(v) for v in found.feature)
+                    writer.write(PREFIX + FEATURE, 'geometry_msgs/msg/PointStamped', m.timestamp,
+                                 _msg('geometry_msgs/msg/PointStamped', header=m.msg.header,
+                                      point=_msg('geometry_msgs/msg/Point', x=x, y=y, z=0.0)))
+                    command = servo.on_feature(now, x, y)
+                    counts['commands'] += 1
+                    vec = 'geometry_msgs/msg/Vector3'
+                    twist = _msg('geometry_msgs/msg/Twist', linear=_msg(vec, x=float(command.u[0]), y=0.0, z=0.0),
+                                 angular=_msg(vec, x=0.0, y=0.0, z=float(command.u[1])))
+                    writer.write(PREFIX + COMMAND, 'geometry_msgs/msg/TwistStamped', m.timestamp,
+                                 _msg('geometry_msgs/msg/TwistStamped', header=m.msg.header, twist=twist))
+            except (MessageError, ValueError):
+                counts['skipped'] += 1  # as the nodes do: a bad message is skipped
+    return counts
+
+
+def compare_commands(out_bag: Path) -> dict[str, Any]:
+    """Recorded vs replayed commands, matched by the image stamp they answer."""
+    recorded, replayed = load_run(out_bag), load_run(out_bag, prefix=PREFIX)
+    rec = {round(t, 6): u for t, u in zip(recorded.command_t, recorded.command)}
+    pairs = [(rec[round(t, 6)], u) for t, u in zip(replayed.command_t, replayed.command) if round(t, 6) in rec]
+    if not pairs:
+        return {'matched': 0}
+    diff = np.abs(np.array([a - b for a, b in pairs]))
+    return {'matched': len(pairs), 'recorded': int(recorded.command.shape[0]),
+            'replayed': int(replayed.command.shape[0]),
+            'max_abs_diff_v': float(diff[:, 0].max()), 'max_abs_diff_w': float(diff[:, 1].max()),
+            'mean_abs_diff_v': float(diff[:, 0].mean()), 'mean_abs_diff_w': float(diff[:, 1].mean())}
+
+
+def publish(bag: Path) -> int:
+    """Play every topic of the bag onto live topics at its recorded timing (like `ros2 bag play`)."""
+    import rclpy
+    from rclpy.qos import QoSProfile
+
+    from gpmpc_ros.nodes.recorder import message_class
+
+    rclpy.init()
+    node = rclpy.create_node('gpmpc_replay')
+    publishers: dict[str, Any] = {}
+    start_wall, start_bag = time.monotonic(), None
+    try:
+        for m in read_cdr(bag):
+            if m.topic not in publishers:
+                publishers[m.topic] = node.create_publisher(message_class(m.msgtype), m.topic, QoSProfile(depth=10))
+            start_bag = m.timestamp if start_bag is None else start_bag
+            delay = (m.timestamp - start_bag) / NS_PER_S - (time.monotonic() - start_wall)
+            if delay > 0:
+                time.sleep(delay)
+            publishers[m.topic].publish(m.msg)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
+
+
+def run(args: argparse.Namespace) -> int:
+    """`gpmpc replay`."""
+    if args.publish:
+        return publish(args.bag)
+    params = args.params or config_file('sim.yaml')
+    args.out.mkdir(parents=True, exist_ok=True)
+    out_bag = args.out / 'replay_bag'
+    if out_bag.exists():
+        raise ValueError(f'{out_bag}: exists already; choose another --out')
+    topics = {'image': args.image_topic, 'info': args.info_topic, 'imu': args.imu_topic, 'odom': args.odom_topic}
+    counts = replay(args.bag, out_bag, params=params, topics=topics)
+    c = _node_params(params, 'controller_node')
+    from gpmpc_ros.core.controller import ControllerConfig
+    config = (ControllerConfig.experiment if c.get('scenario', 'experiment') == 'experiment'
+              else ControllerConfig.table1)(c.get('kind', 'gpmpc'))
+    box = dict(target=np.asarray(config.o_star), tolerance=np.asarray(config.goal_tolerance),
+               box_min=np.asarray(config.box_min), box_max=np.asarray(config.box_max))
+    replayed = load_run(out_bag, prefix=PREFIX)
+    summary = {'bag': str(args.bag), 'counts': counts, 'commands': compare_commands(out_bag),
+               'replayed': summarise(replayed, latency=False, **box)}
+    plot_run(replayed, args.out, title='replay', **box)
+    (args.out / 'summary.json').write_text(json.dumps(summary, indent=2) + '\n')
+    print(json.dumps(summary, indent=2))
+    return 0
