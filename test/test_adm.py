@@ -59,6 +59,8 @@ def test_jacobians_against_finite_differences(gp, form, zero_cov):
     lower = [5 + 5 * j + i for j in range(5) for i in range(5) if i >= j]   # the structurally used entries
     cols = list(range(5)) + lower
     np.testing.assert_allclose(F_s[:, cols], fd_s[:, cols], atol=2e-6)
+    upper = sorted(set(range(5, N_ADM)) - set(lower))        # structural zeros of vec(L): never perturbed
+    assert not F_s[:, upper].any() and not F_s[upper].any()
     np.testing.assert_allclose(F_u, fd_u, atol=2e-6)
 
 

@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 
 from gpmpc_ros.core.adm import covariance
-from gpmpc_ros.core.costs import (N_ADM, stage_cost, stage_cost_derivatives, terminal_cost,
+from gpmpc_ros.core.costs import (EXACT, GAUSS_NEWTON, N_ADM, stage_cost, stage_cost_derivatives, terminal_cost,
                                   terminal_cost_derivatives, terminal_weight, visibility_barrier,
                                   visibility_barrier_derivatives)
 
@@ -97,3 +97,13 @@ def test_barrier_tightening_uses_standard_deviations():
     s[5] = 0.05                       # L[0,0]: std of x_i = 0.05, variance 0.0025
     f = visibility_barrier(s, BOX_LO, BOX_HI, 100.0, 100.0, 2.0)
     assert f == pytest.approx(100 * (0.50 + 2 * 0.05 - 0.58))
+
+
+def test_gauss_newton_terminal_curvature_is_psd_with_the_exact_gradient():
+    rng = np.random.default_rng(7)
+    s = random_state(rng, mu=O_STAR + 1e-3, scale=0.01)
+    g_exact, H_exact = terminal_cost_derivatives(s, O_STAR, Q, 1.0, 1.0, 1e-3, EXACT)
+    g_gn, H_gn = terminal_cost_derivatives(s, O_STAR, Q, 1.0, 1.0, 1e-3, GAUSS_NEWTON)
+    np.testing.assert_allclose(g_gn, g_exact)
+    assert np.linalg.eigvalsh(H_exact).min() < 0            # near the target the exact one is indefinite
+    assert np.linalg.eigvalsh(H_gn).min() >= -1e-9

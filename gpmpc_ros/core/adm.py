@@ -28,13 +28,31 @@ COMPLETE = 1   # erratum 5: J = d(m + mu_h)/do
 
 
 @njit(cache=True)
-def _cholesky_derivative(L: np.ndarray, L_inv: np.ndarray, dSigma: np.ndarray) -> np.ndarray:
-    X = L_inv @ dSigma @ L_inv.T
-    for i in range(N_STATE):
-        X[i, i] *= 0.5
-        for j in range(i + 1, N_STATE):
-            X[i, j] = 0.0
-    return L @ X
+def _cholesky_derivative(L: np.ndarray, L_inv: np.ndarray, dSigma: np.ndarray, out: np.ndarray) -> None:
+    """vec(dL) into out[5:], for dL = L Phi(L^-1 dSigma L^-T); explicit loops, 5x5 is below BLAS's break-even."""
+    n = N_STATE
+    A = np.zeros((n, n))                    # L^-1 dSigma (L^-1 is lower triangular)
+    for i in range(n):
+        for j in range(n):
+            acc = 0.0
+            for k in range(i + 1):
+                acc += L_inv[i, k] * dSigma[k, j]
+            A[i, j] = acc
+    X = np.zeros((n, n))                    # Phi(A L^-T): lower triangle, halved diagonal
+    for i in range(n):
+        for j in range(i + 1):
+            acc = 0.0
+            for k in range(j + 1):
+                acc += A[i, k] * L_inv[j, k]
+            X[i, j] = 0.5 * acc if i == j else acc
+    for j in range(n):                      # L X is lower triangular
+        for i in range(j, n):
+            acc = 0.0
+            for k in range(j, i + 1):
+                acc += L[i, k] * X[k, j]
+            out[N_STATE + N_STATE * j + i] = acc
+        for i in range(j):
+            out[N_STATE + N_STATE * j + i] = 0.0
 
 
 @njit(cache=True)
@@ -104,17 +122,19 @@ def propagate(s: np.ndarray, u: np.ndarray, T: float, y_c: float, noise_var: np.
         dSigma = HSJ + HSJ.T
         for i in range(N_STATE):
             dSigma[i, i] += dvar[i, a]
-        _write_vec(col, _cholesky_derivative(L_next, L_inv, dSigma))
+        _cholesky_derivative(L_next, L_inv, dSigma, col)
         if a < N_STATE:
             F_s[N_STATE:, a] = col[N_STATE:]
         else:
             F_u[N_STATE:, a - N_STATE] = col[N_STATE:]
-    for q in range(N_STATE):                    # directions of L[p, q]: dSigma = a b^T + b a^T
+    # Directions of L[p, q], p >= q: dSigma = a b^T + b a^T. The upper entries of vec(L) are
+    # structural zeros that every step keeps zero, so their columns of F_s stay 0.
+    for q in range(N_STATE):
         bq = JL[:, q].copy()
-        for p in range(N_STATE):
+        for p in range(q, N_STATE):
             ap = J[:, p].copy()
             dSigma = np.outer(ap, bq) + np.outer(bq, ap)
-            _write_vec(col, _cholesky_derivative(L_next, L_inv, dSigma))
+            _cholesky_derivative(L_next, L_inv, dSigma, col)
             F_s[N_STATE:, N_STATE + N_STATE * q + p] = col[N_STATE:]
     return s_next, F_s, F_u
 

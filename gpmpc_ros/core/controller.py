@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import math
 import time
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field, fields
 
 import numpy as np
@@ -26,6 +27,10 @@ from .nominal import N_INPUT, N_STATE, nominal_step
 
 KINDS = ('gpmpc', 'tmpc', 'qgpmpc')
 PROPAGATIONS = {'paper': PAPER, 'complete': COMPLETE}
+REFIT_MODES = ('inline', 'background')
+# One worker for every controller in the process: hyperparameter fits queue rather than compete
+# with the control loops for the cores.
+_REFIT_POOL = ThreadPoolExecutor(max_workers=1, thread_name_prefix='gp-refit')
 
 
 @dataclass(frozen=True)
@@ -57,6 +62,8 @@ class ControllerConfig:
     gp_budget: int = 200                                  # max GP training points
     gp_keep: str = 'informative'                          # eviction rule: informative | recent
     gp_refit_every: int = 10                              # refit hyperparameters every N new points
+    gp_refit: str = 'inline'                              # inline (reproducible) | background (off the control path)
+    gp_learn_noise: bool = True                           # fit the likelihood noise, starting from noise_var
     goal_tolerance: tuple[float, float, float] = (0.01, 0.01, 0.035)   # |e_x|, |e_y|, |e_theta|
 
     def __post_init__(self):
@@ -64,6 +71,7 @@ class ControllerConfig:
         _check(self.propagation in PROPAGATIONS, 'propagation', f'one of {tuple(PROPAGATIONS)}',
                self.propagation)
         _check(self.gp_keep in ('informative', 'recent'), 'gp_keep', "'informative' or 'recent'", self.gp_keep)
+        _check(self.gp_refit in REFIT_MODES, 'gp_refit', f'one of {REFIT_MODES}', self.gp_refit)
         for name in ('T', 'y_c', 'alpha'):
             value = getattr(self, name)
             _check(math.isfinite(value) and value > 0, name, '> 0', value)
@@ -155,7 +163,9 @@ class Controller:
         cfg = self.config
         if self.gp is None and cfg.kind != 'tmpc':
             self.gp = ResidualGP(budget=cfg.gp_budget, noise_var=np.asarray(cfg.noise_var, float),
-                                 refit_every=cfg.gp_refit_every, keep=cfg.gp_keep)
+                                 refit_every=cfg.gp_refit_every, keep=cfg.gp_keep,
+                                 learn_noise=cfg.gp_learn_noise)
+        self._refit: Future | None = None
         self._settings = ILQRSettings(max_iterations=cfg.iterations, tolerance=cfg.tolerance)
         self._weights = cfg.weights()
         self._u_min = np.asarray(cfg.u_min, float)
@@ -179,7 +189,21 @@ class Controller:
         cfg = self.config
         residual = o - nominal_step(o_prev, u_prev, cfg.T, cfg.y_c)
         self.gp.add(np.concatenate([o_prev, u_prev]), residual)
-        self.gp.maybe_refit()
+        self._refit_hyperparameters()
+
+    def _refit_hyperparameters(self) -> None:
+        """Refit when due: inline, or on a snapshot in the background, adopted once it is done."""
+        if self._refit is not None:
+            if self._refit.done():
+                self.gp.set_log_params(self._refit.result())
+                self._refit = None
+            return
+        if not self.gp.refit_due:
+            return
+        if self.config.gp_refit == 'inline':
+            self.gp.fit_hyperparameters()
+        else:
+            self._refit = _REFIT_POOL.submit(self.gp.optimise_log_params, data=self.gp.training_data)
 
     def step(self, o: np.ndarray) -> np.ndarray:
         """One control step from the measured o_k; returns the saturated u_k [v_d, w_d]."""

@@ -78,10 +78,21 @@ def terminal_cost(s: np.ndarray, o_star: np.ndarray, Q: np.ndarray, eta: float, 
     return eta * d2 + lam * np.log(d2 + alpha) + np.sum(L * (B @ L))
 
 
+EXACT = 0          # the Hessian of `terminal_cost`
+GAUSS_NEWTON = 1   # its positive semi-definite part, for the solver
+
+
 @njit(cache=True)
 def terminal_cost_derivatives(s: np.ndarray, o_star: np.ndarray, Q: np.ndarray, eta: float, lam: float,
-                              alpha: float):
-    """Exact gradient (30,) and Hessian (30,30) of `terminal_cost`, including B's dependence on mu."""
+                              alpha: float, curvature: int = EXACT):
+    """Gradient (30,) and Hessian (30,30) of `terminal_cost`.
+
+    The gradient is exact. With `curvature` EXACT so is the Hessian, including B's dependence on
+    mu; with GAUSS_NEWTON it keeps only the curvature of the rho-function's argument,
+    2 (eta + lambda / c) blockdiag(Q, ..., Q): near the target the exact Hessian's negative part
+    grows like 1/alpha^2, which no modest Levenberg-Marquardt shift makes definite (erratum 7), while
+    this is the robust-cost Gauss-Newton model of bundle adjustment (Triggs et al. 2000).
+    """
     mu = s[:N_STATE]
     e = mu - o_star
     g = Q @ e
@@ -99,6 +110,15 @@ def terminal_cost_derivatives(s: np.ndarray, o_star: np.ndarray, Q: np.ndarray, 
     grad = np.zeros(N_ADM)
     hess = np.zeros((N_ADM, N_ADM))
     grad[:N_STATE] = 2.0 * beta * g - 4.0 * lam / c ** 2 * h
+    if curvature == GAUSS_NEWTON:
+        BL = B @ L
+        for blk in range(N_STATE + 1):
+            o = blk * N_STATE
+            hess[o:o + N_STATE, o:o + N_STATE] = 2.0 * (eta + lam / c) * Q
+        for j in range(N_STATE):
+            o = N_STATE + N_STATE * j
+            grad[o:o + N_STATE] = 2.0 * BL[:, j]
+        return grad, hess
     hess[:N_STATE, :N_STATE] = (2.0 * beta * Q + 2.0 * np.outer(g, dbeta)
                                 - 4.0 * lam / c ** 2 * (Q @ S @ Q) + 16.0 * lam / c ** 3 * np.outer(h, g))
     BL = B @ L

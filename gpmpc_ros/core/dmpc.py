@@ -13,7 +13,7 @@ import numpy as np
 from numba import njit
 
 from .adm import propagate
-from .costs import (N_ADM, stage_cost, stage_cost_derivatives, terminal_cost, terminal_cost_derivatives,
+from .costs import (GAUSS_NEWTON, N_ADM, stage_cost, stage_cost_derivatives, terminal_cost, terminal_cost_derivatives,
                     visibility_barrier, visibility_barrier_derivatives)
 from .nominal import N_INPUT
 
@@ -33,6 +33,7 @@ class CostWeights:
     b_hi: float              # b_1 of (48)
     b_lo: float              # b_2 of (48)
     quantile: float          # std multiplier of the chance-constraint tightening (41)
+    curvature: int = GAUSS_NEWTON   # terminal Hessian the solver uses: EXACT or GAUSS_NEWTON
 
 
 @njit(cache=True)
@@ -57,7 +58,7 @@ def _rollout(s0, U, S_ref, k, K, alpha, T, y_c, noise_var, gp_arrays, use_gp, fo
 
 @njit(cache=True)
 def _linearize(S, U, T, y_c, noise_var, gp_arrays, use_gp, form,
-               Q, R, o_star, eta, lam, l_alpha, box_lo, box_hi, b_hi, b_lo, quantile):
+               Q, R, o_star, eta, lam, l_alpha, box_lo, box_hi, b_hi, b_lo, quantile, curvature):
     M = U.shape[0]
     F_s = np.zeros((M, N_ADM, N_ADM))
     F_u = np.zeros((M, N_ADM, N_INPUT))
@@ -73,7 +74,7 @@ def _linearize(S, U, T, y_c, noise_var, gp_arrays, use_gp, form,
             g, H = visibility_barrier_derivatives(S[t], box_lo, box_hi, b_hi, b_lo, quantile)
             l_s[t] += g
             l_ss[t] += H
-    lf_s, lf_ss = terminal_cost_derivatives(S[M], o_star, Q, eta, lam, l_alpha)
+    lf_s, lf_ss = terminal_cost_derivatives(S[M], o_star, Q, eta, lam, l_alpha, curvature)
     g, H = visibility_barrier_derivatives(S[M], box_lo, box_hi, b_hi, b_lo, quantile)
     return F_s, F_u, l_s, l_u, l_ss, l_uu, l_us, lf_s + g, lf_ss + H
 
@@ -87,6 +88,7 @@ class DMPCProblem:
         w = weights
         self._cost = (w.Q, w.R, w.o_star, w.eta, w.lam, w.alpha, w.box_lo, w.box_hi, w.b_hi, w.b_lo,
                       w.quantile)
+        self._curvature = w.curvature
 
     def rollout(self, s0, U, S_ref, k, K, alpha):
         """Forward pass (63) and the cost (54a) of the new trajectory."""
@@ -94,4 +96,4 @@ class DMPCProblem:
 
     def linearize(self, S, U):
         """F_s, F_u and the cost derivatives along (S, U) for the backward pass."""
-        return _linearize(S, U, *self._model, *self._cost)
+        return _linearize(S, U, *self._model, *self._cost, self._curvature)

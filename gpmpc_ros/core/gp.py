@@ -175,7 +175,7 @@ def _remove_from_inverse_factor(W: np.ndarray, n: int, j: int) -> None:
     W[n - 1, :n] = 0.0
 
 
-@njit(cache=True, fastmath=True)
+@njit(cache=True, fastmath=True, nogil=True)
 def _se_gram(Z: np.ndarray, inv_sq_lengthscales: np.ndarray, signal_var: float) -> np.ndarray:
     """Phi(Z, Z) of eq. (17) for one output, (n, n)."""
     n, d = Z.shape
@@ -190,7 +190,7 @@ def _se_gram(Z: np.ndarray, inv_sq_lengthscales: np.ndarray, signal_var: float) 
     return Phi
 
 
-@njit(cache=True, fastmath=True)
+@njit(cache=True, fastmath=True, nogil=True)
 def _weighted_sq_diff_sum(Z: np.ndarray, weights: np.ndarray) -> np.ndarray:
     """sum_jm weights_jm (Z_ja - Z_ma)^2 per input a, for a symmetric (n, n) ``weights``."""
     n, d = Z.shape
@@ -498,21 +498,29 @@ class ResidualGP:
         return ([tuple(ell_b)] * self._d + [tuple(np.log(self._bounds['signal_var_bounds']))]
                 + [tuple(np.log(self._bounds['noise_var_bounds']))])
 
-    def fit_hyperparameters(self, *, max_iter: int = 50) -> float:
-        """Maximise the LML by bounded L-BFGS-B on log-parameters, warm-started; returns the LML.
+    def optimise_log_params(self, *, max_iter: int = 50,
+                            data: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+        """Maximise the LML by bounded L-BFGS-B on log-parameters, warm-started; the model is unchanged.
 
         The outputs are independent, so each is fitted on its own (d + 1 or d + 2 parameters).
-        The noise variance stays fixed unless ``learn_noise``. W and alpha are rebuilt from scratch.
+        The noise variance stays fixed unless ``learn_noise``.
+
+        Args:
+            max_iter: L-BFGS-B iterations per output.
+            data: (Z, Y) to fit on instead of the current training set: a snapshot lets the fit
+                run in another thread while points keep arriving.
+
+        Returns:
+            (p, d + 2) fitted log-parameters, for ``set_log_params``.
         """
         _check_positive_int(max_iter, 'max_iter')
-        self._adds_since_fit = 0
-        if self._n == 0:
-            return 0.0
-        Z = self._Z[:self._n]
-        log_bounds = self._log_bounds()
+        Z, Y = self.training_data if data is None else data
         fitted = self._log_params.copy()
+        if Z.shape[0] == 0:
+            return fitted
+        log_bounds = self._log_bounds()
         for i in range(self._p):
-            y = self._Y[:self._n, i]
+            y = Y[:, i]
             bounds = list(log_bounds)
             if not self._learn_noise:   # equal bounds pin the variable in L-BFGS-B
                 bounds[-1] = (fitted[i, -1], fitted[i, -1])
@@ -526,13 +534,31 @@ class ResidualGP:
                               options={'maxiter': int(max_iter)})
             if -result.fun >= -negative_lml(x0)[0]:   # never accept a worse point
                 fitted[i] = result.x
-        self._set_log_params(fitted)
+        return fitted
+
+    def set_log_params(self, log_params: np.ndarray) -> None:
+        """Adopt hyperparameters (e.g. from ``optimise_log_params``); W and alpha are rebuilt from scratch."""
+        log_params = np.asarray(log_params, dtype=float)
+        if log_params.shape != self._log_params.shape or not np.all(np.isfinite(log_params)):
+            raise ValueError(f'log_params must be finite with shape {self._log_params.shape}, '
+                             f'got {log_params.shape}')
+        self._adds_since_fit = 0
+        self._set_log_params(log_params)
         self._refactorise()
+
+    def fit_hyperparameters(self, *, max_iter: int = 50) -> float:
+        """Optimise and adopt the hyperparameters on the current training set; returns the LML."""
+        self.set_log_params(self.optimise_log_params(max_iter=max_iter))
         return self.log_marginal_likelihood()[0]
+
+    @property
+    def refit_due(self) -> bool:
+        """Whether ``refit_every`` points were added since the last fit."""
+        return self._adds_since_fit >= self._refit_every
 
     def maybe_refit(self) -> bool:
         """Fit the hyperparameters if ``refit_every`` points were added since the last fit."""
-        if self._adds_since_fit < self._refit_every:
+        if not self.refit_due:
             return False
         self.fit_hyperparameters()
         return True

@@ -1,0 +1,172 @@
+"""The paper's Table 1 simulation study: GPMPC, T-MPC and Q-GPMPC on the eq. (64) plant.
+
+Each run closes the loop between a `Controller` and the core `Plant` from o_0 to o* (DESIGN.md §4)
+and keeps what the paper's Figs. 4-7 show: the image-plane and world trajectories, errors, inputs,
+and at a few steps the predicted horizon (mean and 95 % band) beside the real one, obtained by
+applying the same input sequence to a copy of the plant.
+"""
+from __future__ import annotations
+
+import copy
+import sys
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from gpmpc_ros.core.controller import Controller, ControllerConfig
+from gpmpc_ros.core.plant import Plant, PlantConfig
+
+O0_TABLE1 = np.array([0.5, 0.1, 0.0, 0.0, 0.0])     # Table 1 initial state
+STATIC_WINDOW_S = 2.0                               # [s] static error: mean |error| over the final 2 s
+EXPERIMENT_TOLERANCE = (0.01, 0.01, 0.035)          # |e_x|, |e_y|, |e_theta| [rad] (Section 5)
+PAPER_RESULTS = {                                   # Section 4 / DESIGN.md §4
+    'gpmpc': {'static_error': {'theta': 0.002, 'x': 0.002, 'y': 0.004}, 'control_period_s': 0.080,
+              'visibility': 'stays inside'},
+    'tmpc': {'static_error': None, 'control_period_s': 0.046, 'visibility': 'leaves the box'},
+    'qgpmpc': {'static_error': {'theta': 0.038, 'x': 0.022, 'y': 0.01}, 'control_period_s': None,
+               'visibility': None},
+}
+
+
+@dataclass
+class HorizonSnapshot:
+    """The predicted horizon at one step and the plant's real response to the same inputs."""
+
+    step: int
+    mean: np.ndarray       # (M+1, 5) predicted mean of o
+    std: np.ndarray        # (M+1, 5) predicted std of o
+    real: np.ndarray       # (M+1, 5) the plant's true o under the predicted inputs
+
+
+@dataclass
+class Run:
+    """One closed-loop run."""
+
+    kind: str
+    config: ControllerConfig
+    observations: np.ndarray                 # (K+1, 5) measured o_k
+    inputs: np.ndarray                       # (K, 2) applied u_k
+    poses: np.ndarray                        # (K+1, 3) world X, Y, yaw
+    step_s: np.ndarray                       # (K,) wall time of each controller step [s]
+    horizons: list[HorizonSnapshot] = field(default_factory=list)
+
+
+def simulate(config: ControllerConfig, plant_config: PlantConfig, *, steps: int, o0: np.ndarray = O0_TABLE1,
+             seed: int = 0, snapshot_steps: tuple[int, ...] = (), progress: bool = False) -> Run:
+    """Close the loop for `steps` samples."""
+    if steps < 1:
+        raise ValueError(f'steps: must be >= 1, got {steps}')
+    controller = Controller(config)
+    plant = Plant(plant_config, o0, seed=seed)
+    obs, inputs, poses, times, horizons = [plant.observe()], [], [plant.pose], [], []
+    for k in range(steps):
+        t0 = time.perf_counter()
+        u = controller.step(obs[-1])
+        times.append(time.perf_counter() - t0)
+        if k in snapshot_steps:
+            horizons.append(_snapshot(k, controller, plant))
+        obs.append(plant.step(u))
+        inputs.append(u)
+        poses.append(plant.pose)
+        if progress and (k + 1) % 100 == 0:
+            print(f'  {config.kind}: step {k + 1}/{steps}', file=sys.stderr, flush=True)
+    return Run(kind=config.kind, config=config, observations=np.array(obs), inputs=np.array(inputs),
+               poses=np.array(poses), step_s=np.array(times), horizons=horizons)
+
+
+def _snapshot(step: int, controller: Controller, plant: Plant) -> HorizonSnapshot:
+    twin = copy.deepcopy(plant)
+    real = [twin.true_observation()]
+    for u in np.clip(controller.prediction.inputs, controller.config.u_min, controller.config.u_max):
+        twin.step(u)
+        real.append(twin.true_observation())
+    return HorizonSnapshot(step=step, mean=controller.prediction.mean, std=controller.prediction.std,
+                           real=np.array(real))
+
+
+def box_violation(xy: np.ndarray, box_min, box_max) -> np.ndarray:
+    """Distance outside the visibility box per sample (0 inside), (K,)."""
+    below = np.asarray(box_min) - xy
+    above = xy - np.asarray(box_max)
+    return np.linalg.norm(np.maximum(np.maximum(below, above), 0.0), axis=-1)
+
+
+def settle_step(errors: np.ndarray, tolerance=EXPERIMENT_TOLERANCE) -> int | None:
+    """First step after which |error| stays inside `tolerance` (errors (K, 3) in x, y, theta)."""
+    inside = np.all(np.abs(errors) < np.asarray(tolerance), axis=1)
+    if not inside[-1]:
+        return None
+    outside = np.nonzero(~inside)[0]
+    return 0 if outside.size == 0 else int(outside[-1] + 1)
+
+
+def metrics(run: Run) -> dict:
+    """The results.json entry of one run."""
+    cfg = run.config
+    o = run.observations
+    err = o[:, :3] - np.asarray(cfg.o_star[:3])
+    window = max(1, int(round(STATIC_WINDOW_S / cfg.T)))
+    static = np.mean(np.abs(err[-window:]), axis=0)
+    violation = box_violation(o[:, :2], cfg.box_min, cfg.box_max)
+    return {
+        'static_error': {'theta': float(static[2]), 'x': float(static[0]), 'y': float(static[1])},
+        'visibility_violations': int(np.count_nonzero(violation > 0.0)),
+        'max_violation': float(violation.max()),
+        'settle_step': settle_step(err),
+        'control_period_s': {'mean': float(np.mean(run.step_s[1:])),
+                             'p95': float(np.percentile(run.step_s[1:], 95))},
+    }
+
+
+def run_study(*, steps: int = 400, seeds: int = 1, plant_config: PlantConfig | None = None,
+              overrides: dict | None = None, snapshot_steps: tuple[int, ...] = (20, 60, 102),
+              progress: bool = True) -> tuple[dict, dict[str, list[Run]]]:
+    """Run every controller `seeds` times; returns (results.json content, the runs)."""
+    plant_config = PlantConfig.table1() if plant_config is None else plant_config
+    runs: dict[str, list[Run]] = {}
+    for kind in ('gpmpc', 'tmpc', 'qgpmpc'):
+        config = ControllerConfig.table1(kind, **(overrides or {}))
+        if progress:
+            print(f'{kind}: {seeds} run(s) of {steps} steps', file=sys.stderr, flush=True)
+        runs[kind] = [simulate(config, plant_config, steps=steps, seed=seed, snapshot_steps=snapshot_steps,
+                               progress=progress) for seed in range(seeds)]
+    results = {'scenario': {'o0': O0_TABLE1.tolist(), 'steps': steps, 'seeds': seeds,
+                            'T': plant_config.T, 'plant': plant_config.to_dict()},
+               'paper': PAPER_RESULTS,
+               'controllers': {kind: _aggregate([metrics(r) for r in rs]) for kind, rs in runs.items()}}
+    return results, runs
+
+
+def _aggregate(per_seed: list[dict]) -> dict:
+    """One seed: its metrics; several: the mean of numbers (max for violations) plus the list."""
+    if len(per_seed) == 1:
+        return per_seed[0]
+    mean = lambda key, sub: float(np.mean([m[key][sub] for m in per_seed]))
+    return {
+        'static_error': {k: mean('static_error', k) for k in ('theta', 'x', 'y')},
+        'visibility_violations': int(max(m['visibility_violations'] for m in per_seed)),
+        'max_violation': float(max(m['max_violation'] for m in per_seed)),
+        'settle_step': None if any(m['settle_step'] is None for m in per_seed)
+        else int(max(m['settle_step'] for m in per_seed)),
+        'control_period_s': {k: mean('control_period_s', k) for k in ('mean', 'p95')},
+        'per_seed': per_seed,
+    }
+
+
+def format_table(results: dict) -> str:
+    """The study's table beside the paper's numbers, as plain text."""
+    lines = [f'{"controller":<9} {"e_theta":>9} {"e_x":>8} {"e_y":>8} {"viol":>5} {"max_viol":>9} '
+             f'{"settle":>7} {"period ms":>10} {"p95 ms":>7} | paper: e_theta e_x e_y, period']
+    for kind, m in results['controllers'].items():
+        se, cp = m['static_error'], m['control_period_s']
+        paper = PAPER_RESULTS[kind]
+        ps = paper['static_error']
+        paper_txt = (f'{ps["theta"]:.3f} {ps["x"]:.3f} {ps["y"]:.3f}' if ps else '   -')
+        paper_txt += f', {1e3 * paper["control_period_s"]:.0f} ms' if paper['control_period_s'] else ''
+        paper_txt += f' ({paper["visibility"]})' if paper['visibility'] else ''
+        settle = '-' if m['settle_step'] is None else str(m['settle_step'])
+        lines.append(f'{kind:<9} {se["theta"]:9.4f} {se["x"]:8.4f} {se["y"]:8.4f} {m["visibility_violations"]:5d} '
+                     f'{m["max_violation"]:9.4f} {settle:>7} {1e3 * cp["mean"]:10.2f} {1e3 * cp["p95"]:7.2f} | '
+                     f'{paper_txt}')
+    return '\n'.join(lines)
