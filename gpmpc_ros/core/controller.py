@@ -19,7 +19,7 @@ from dataclasses import asdict, dataclass, field, fields
 import numpy as np
 
 from .adm import COMPLETE, PAPER, covariance, initial_state
-from .costs import check_cost_inputs
+from .costs import EXACT, GAUSS_NEWTON, check_cost_inputs
 from .dmpc import CostWeights, DMPCProblem
 from .gp import ResidualGP
 from .ilqr import ILQRSettings, solve
@@ -28,6 +28,7 @@ from .nominal import N_INPUT, N_STATE, nominal_step
 KINDS = ('gpmpc', 'tmpc', 'qgpmpc')
 PROPAGATIONS = {'paper': PAPER, 'complete': COMPLETE}
 REFIT_MODES = ('inline', 'background')
+CURVATURES = {'gauss-newton': GAUSS_NEWTON, 'exact': EXACT}
 # One worker for every controller in the process: hyperparameter fits queue rather than compete
 # with the control loops for the cores.
 _REFIT_POOL = ThreadPoolExecutor(max_workers=1, thread_name_prefix='gp-refit')
@@ -59,6 +60,7 @@ class ControllerConfig:
     noise_var: tuple[float, ...] = (1e-3,) * 5            # GP likelihood noise variance (Table 1's Sigma_eps)
     process_noise_var: tuple[float, ...] = (0.0,) * 5     # Sigma_eps of eq. (39): the plant's own noise
     propagation: str = 'paper'                            # paper (eq. 39) | complete (erratum 5)
+    terminal_hessian: str = 'gauss-newton'                # solver's terminal curvature: gauss-newton | exact
     gp_budget: int = 200                                  # max GP training points
     gp_keep: str = 'informative'                          # eviction rule: informative | recent
     gp_refit_every: int = 10                              # refit hyperparameters every N new points
@@ -71,6 +73,8 @@ class ControllerConfig:
         _check(self.propagation in PROPAGATIONS, 'propagation', f'one of {tuple(PROPAGATIONS)}',
                self.propagation)
         _check(self.gp_keep in ('informative', 'recent'), 'gp_keep', "'informative' or 'recent'", self.gp_keep)
+        _check(self.terminal_hessian in CURVATURES, 'terminal_hessian', f'one of {tuple(CURVATURES)}',
+               self.terminal_hessian)
         _check(self.gp_refit in REFIT_MODES, 'gp_refit', f'one of {REFIT_MODES}', self.gp_refit)
         for name in ('T', 'y_c', 'alpha'):
             value = getattr(self, name)
@@ -128,7 +132,8 @@ class ControllerConfig:
         return CostWeights(Q=np.diag(self.Q).astype(float), R=np.diag(self.R).astype(float),
                            o_star=np.asarray(self.o_star, float), eta=eta, lam=lam, alpha=self.alpha,
                            box_lo=np.asarray(self.box_min, float), box_hi=np.asarray(self.box_max, float),
-                           b_hi=self.b1, b_lo=self.b2, quantile=self.quantile)
+                           b_hi=self.b1, b_lo=self.b2, quantile=self.quantile,
+                           curvature=CURVATURES[self.terminal_hessian])
 
     def goal_reached(self, o: np.ndarray) -> bool:
         """Whether o is inside the experiment's tolerance around o* (x_i, y_i, theta)."""
