@@ -1,0 +1,94 @@
+"""CasADi/IPOPT reference: the transcription is the iLQR's problem (54), and IPOPT solves it."""
+import numpy as np
+import pytest
+
+from gpmpc_ros.bench.reference import (
+    _nlp, _parameters, _step_function, compare, cost_ratio, ilqr_solve, record_states, solve_reference)
+from gpmpc_ros.core.adm import propagate
+from gpmpc_ros.core.controller import PROPAGATIONS, ControllerConfig
+
+N_GP, HORIZON = 8, 6
+
+
+@pytest.fixture(scope='module', params=['paper', 'complete'])
+def states(request):
+    cfg = ControllerConfig.table1('gpmpc', noise_var=(1e-6,) * 5, process_noise_var=(1e-6,) * 5, gp_budget=N_GP,
+                                  horizon=HORIZON, propagation=request.param)
+    return record_states(steps=20, every=4, config=cfg, skip=N_GP)
+
+
+def random_adm_state(rng):
+    L = np.tril(rng.normal(scale=0.03, size=(5, 5)))
+    L[np.diag_indices(5)] = np.abs(L[np.diag_indices(5)]) + 0.01
+    return np.concatenate([[0.3, 0.15, 0.2, 0.1, -0.05] + rng.normal(scale=0.1, size=5), L.ravel(order='F')])
+
+
+def test_recorded_states_hold_a_full_gp_and_the_warm_start(states):
+    assert len(states) == 3
+    for state in states:
+        assert state.n_points == N_GP
+        assert state.gp_arrays[1].shape == (5, N_GP, N_GP)
+        assert state.warm_start.shape == (HORIZON, 2)
+    assert np.any(states[-1].warm_start != 0.0)
+
+
+def test_step_matches_propagate(states):
+    rng = np.random.default_rng(0)
+    state = states[-1]
+    cfg = state.config
+    F = _step_function(cfg, state.n_points)
+    for _ in range(5):
+        s, u = random_adm_state(rng), rng.normal(scale=0.3, size=2)
+        expected = propagate(s, u, cfg.T, cfg.y_c, state.process_noise_var, state.gp_arrays, True,
+                             PROPAGATIONS[cfg.propagation], False)[0]
+        got = np.asarray(F(s, u, state.process_noise_var, *state.gp_arrays[:1], *state.gp_arrays[1],
+                           *state.gp_arrays[2:])).ravel()
+        np.testing.assert_allclose(got, expected, rtol=0, atol=1e-9)
+
+
+def test_nlp_cost_matches_rollout(states):
+    rng = np.random.default_rng(1)
+    active = 0.0
+    for state in states:
+        cfg = state.config
+        nlp, _ = _nlp(cfg, state.n_points, max_iter=200, tol=1e-8)
+        F = _step_function(cfg, state.n_points)
+        p = _parameters(state)
+        U = state.warm_start + rng.normal(scale=0.5, size=(HORIZON, 2))
+        S = [p[:30]]
+        for u in U:
+            S.append(np.asarray(F(S[-1], u, state.process_noise_var, state.gp_arrays[0], *state.gp_arrays[1],
+                                  *state.gp_arrays[2:])).ravel())
+        S = np.array(S[1:])
+        slack = np.maximum(np.asarray(nlp.barrier_args.map(HORIZON)(S.T)), 0.0)
+        active += slack.sum()
+        x = np.concatenate([U.ravel(), S.ravel(), slack.ravel(order='F')])
+        f = float(nlp.solver.get_function('nlp_f')(x, p))
+        assert f == pytest.approx(state.cost(U), rel=0, abs=1e-9)
+    assert active > 0.0     # some random sequence leaves the tightened box: the barrier is exercised
+
+
+def test_ipopt_improves_on_the_warm_start(states):
+    for state in states:
+        ref = solve_reference(state)
+        assert ref.status == 'Solve_Succeeded'
+        assert ref.U.shape == (HORIZON, 2)
+        assert ref.cost <= state.cost(state.warm_start) + 1e-12
+
+
+def test_converged_ilqr_reaches_ipopt_cost(states):
+    # The first state starts at the box edge, where the iLQR stalls on the barrier's kink (see
+    # docs/reference_solver.md); from the later ones it converges.
+    for state in states[1:]:
+        ref = solve_reference(state)
+        _, cost, _ = ilqr_solve(state, iterations=100)
+        assert cost_ratio(cost, ref.cost, state.config) == pytest.approx(1.0, abs=0.03)
+
+
+def test_compare_reports_both_solvers(states):
+    report = compare(states)
+    assert report['states'] == len(states) and report['ipopt_failures'] == 0
+    assert report['gp_points'] == [N_GP]
+    assert report['cost_ratio'] >= 0.99          # two iLQR iterations do not beat IPOPT's optimum
+    for key in ('step_ms', 'ilqr_step_ms'):
+        assert 0.0 < report[key]['median'] <= report[key]['p95']
