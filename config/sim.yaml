@@ -49,7 +49,14 @@ controller_node:
     horizon: 20                   # M
     iterations: 2                 # C
     timeout: 0.25                 # [s] stale feature / heading / odometry -> zero Twist
-    deadline: 0.0                 # [s] no deadline in lock-step (the sim waits for the solve)
+    deadline: 0.0                 # [s] none in lock-step: the sim waits for the solve, and a fallback taken
+                                  #     on wall time would make the run differ from its replay
+    deadline_fallback: tmpc       # with a deadline (real time): tmpc | zero
+    gp_refit: inline              # lock-step: inline refits (~50 ms each, the sim waits) make the run
+                                  #     deterministic, so `gpmpc replay` reproduces its commands;
+                                  #     --real-time runs use background (off the control path)
+    wait_for_stamps: true         # lock-step: each feature with the heading and odometry of its own frame,
+                                  #     whatever order they arrive in (as `gpmpc replay` pairs them)
     watchdog_period: 0.05         # [s]
     diagnostics_period: 1.0       # [s]
     gp_file: ''                   # '' = fresh GP each start; a path = load at start, save on shutdown

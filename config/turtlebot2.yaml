@@ -36,7 +36,10 @@ controller_node:
     horizon: 20
     iterations: 2
     timeout: 0.25                 # [s] stale camera / gyro / odometry -> zero Twist
-    deadline: 0.066               # [s] two frames; a slower solve publishes zero and is counted
+    deadline: 0.025               # [s] a 33 ms frame less ~6 ms of perception and a margin; a slower
+                                  #     step (GP update + solve) publishes the fallback, counted on diagnostics
+    deadline_fallback: tmpc       # tmpc: the nominal T-MPC's command for the same state (~1 ms) | zero
+    gp_refit: background          # hyperparameter refits in a worker thread, never on the control path
     watchdog_period: 0.05         # [s]
     diagnostics_period: 1.0       # [s]
     gp_file: ''                   # e.g. /home/turtlebot/gpmpc_gp.npz to keep the learned GP across runs

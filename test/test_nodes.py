@@ -1,22 +1,26 @@
 """The nodes in-process with rclpy: known input → expected output; bad input → skipped, node alive."""
+import dataclasses
 import math
 import time
 
 import numpy as np
 import pytest
 import rclpy
-from geometry_msgs.msg import PointStamped, Twist, Vector3Stamped
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+from geometry_msgs.msg import PointStamped, Twist, TwistStamped, Vector3Stamped
 from nav_msgs.msg import Odometry
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import CameraInfo, Image, Imu
 
+from gpmpc_ros.core.controller import Controller, ControllerConfig
 from gpmpc_ros.core.plant import PlantConfig
 from gpmpc_ros.nodes.common import COMMAND_QOS, SENSOR_QOS, STATE_QOS
 from gpmpc_ros.nodes.controller_node import ControllerNode
 from gpmpc_ros.nodes.gyro_node import GyroNode
 from gpmpc_ros.nodes.perception_node import PerceptionNode
+from gpmpc_ros.nodes.servo import Servo
 from gpmpc_ros.nodes.sim import SimRobot
 from gpmpc_ros.perception.image import array_to_image
 
@@ -158,3 +162,109 @@ def test_controller_stops_on_stale_input_and_nan(ros):
     send(10, x=math.nan)
     assert spin_until(executor, lambda: len(commands) > n)
     assert (commands[-1].linear.x, commands[-1].angular.z) == (0.0, 0.0)
+
+
+def _servo_inputs(servo, now):
+    servo.on_heading(now, -math.pi / 6)
+    servo.on_odom(now, 0.0, 0.0)
+
+
+def test_servo_deadline_falls_back_to_tmpc_and_counts():
+    """A deadline no step can meet: every command is the T-MPC's, as if T-MPC ran alone."""
+    config = ControllerConfig.experiment('gpmpc', horizon=10)
+    tmpc = dataclasses.replace(config, kind='tmpc')
+    late = Servo(Controller(config), fallback=Controller(tmpc), deadline_s=1e-9)
+    alone = Servo(Controller(tmpc))
+    for k in range(5):
+        now = 1.0 + k / 30
+        for servo in (late, alone):
+            _servo_inputs(servo, now)
+        fallback, reference = late.on_feature(now, 0.5, 0.07), alone.on_feature(now, 0.5, 0.07)
+        assert fallback.status.startswith('deadline fallback') and reference.status == 'servoing'
+        np.testing.assert_allclose(fallback.u, reference.u, atol=1e-12)
+        assert np.any(fallback.u)
+    c = late.counters
+    assert (c.steps, c.deadline_misses, c.deadline_fallbacks, c.zero_commands) == (5, 5, 5, 0)
+
+
+def test_servo_deadline_without_fallback_gives_zero():
+    servo = Servo(Controller(ControllerConfig.experiment('tmpc', horizon=10)), deadline_s=1e-9)
+    _servo_inputs(servo, 1.0)
+    command = servo.on_feature(1.0, 0.5, 0.07)
+    assert command.status.startswith('deadline missed')
+    assert not np.any(command.u)
+    assert (servo.counters.deadline_misses, servo.counters.deadline_fallbacks) == (1, 0)
+
+
+def test_controller_node_reports_deadline_fallbacks_and_skips_repeated_frames(ros):
+    context, executor, probe = ros
+    executor.add_node(ControllerNode(context=context, parameter_overrides=[
+        Parameter('kind', value='tmpc'), Parameter('deadline', value=1e-9), Parameter('horizon', value=10),
+        Parameter('diagnostics_period', value=0.1)]))
+    commands = collect(probe, TwistStamped, 'gpmpc/command')
+    diagnostics = collect(probe, DiagnosticArray, 'diagnostics')
+    feature_pub = probe.create_publisher(PointStamped, 'gpmpc/feature', STATE_QOS)
+    heading_pub = probe.create_publisher(Vector3Stamped, 'gpmpc/heading', STATE_QOS)
+    odom_pub = probe.create_publisher(Odometry, 'odom', STATE_QOS)
+    for pub in (feature_pub, heading_pub, odom_pub):
+        connected(executor, pub)
+    heading = Vector3Stamped()
+    heading.vector.z = -math.pi / 6
+    for k in (0, 1, 1, 2):  # frame 1 twice, as a lock-step resend delivers it
+        heading_pub.publish(heading)
+        odom_pub.publish(Odometry())
+        spin_until(executor, lambda: False, 0.05)
+        feature = PointStamped()
+        feature.header.stamp.sec, feature.header.stamp.nanosec = stamp(1.0 + k / 30).values()
+        feature.point.x, feature.point.y = 0.5, 0.07
+        feature_pub.publish(feature)
+        spin_until(executor, lambda: False, 0.1)
+    assert spin_until(executor, lambda: len(commands) >= 3)
+    spin_until(executor, lambda: False, 0.3)
+    assert len(commands) == 3
+
+    def values():
+        status = diagnostics[-1].status[0]
+        return status, {kv.key: kv.value for kv in status.values}
+
+    assert spin_until(executor, lambda: diagnostics and values()[1]['deadline_fallbacks'] == '3')
+    status, v = values()
+    assert v['deadline_misses'] == '3' and v['steps'] == '3'
+    assert status.level == DiagnosticStatus.WARN
+    assert v['image_to_twist_ms_n'] == '3'
+
+
+def test_controller_waits_for_the_heading_and_odometry_of_the_feature_stamp(ros):
+    context, executor, probe = ros
+    executor.add_node(ControllerNode(context=context, parameter_overrides=[
+        Parameter('kind', value='tmpc'), Parameter('horizon', value=10), Parameter('wait_for_stamps', value=True)]))
+    commands = collect(probe, TwistStamped, 'gpmpc/command')
+    feature_pub = probe.create_publisher(PointStamped, 'gpmpc/feature', STATE_QOS)
+    heading_pub = probe.create_publisher(Vector3Stamped, 'gpmpc/heading', STATE_QOS)
+    odom_pub = probe.create_publisher(Odometry, 'odom', STATE_QOS)
+    for pub in (feature_pub, heading_pub, odom_pub):
+        connected(executor, pub)
+
+    def inputs(t):
+        heading, odom = Vector3Stamped(), Odometry()
+        heading.vector.z = -math.pi / 6
+        for msg, pub in ((heading, heading_pub), (odom, odom_pub)):
+            msg.header.stamp.sec, msg.header.stamp.nanosec = stamp(t).values()
+            pub.publish(msg)
+        spin_until(executor, lambda: False, 0.05)
+
+    def feature(t):
+        msg = PointStamped()
+        msg.header.stamp.sec, msg.header.stamp.nanosec = stamp(t).values()
+        msg.point.x, msg.point.y = 0.5, 0.07
+        feature_pub.publish(msg)
+        spin_until(executor, lambda: False, 0.1)
+
+    inputs(1.0)
+    feature(1.0)
+    assert spin_until(executor, lambda: len(commands) == 1)
+    feature(1.1)  # before its heading and odometry: held
+    assert len(commands) == 1
+    inputs(1.1)
+    assert spin_until(executor, lambda: len(commands) == 2)
+    assert (commands[1].header.stamp.sec, commands[1].header.stamp.nanosec) == (1, 100_000_000)

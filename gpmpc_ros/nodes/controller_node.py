@@ -1,9 +1,9 @@
 """controller_node: one GPMPC step per feature message, with a watchdog that stops the base."""
 from __future__ import annotations
 
-from typing import Any
-
+import dataclasses
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
@@ -12,13 +12,15 @@ from nav_msgs.msg import Odometry
 from rclpy.node import Node
 from std_msgs.msg import Float64MultiArray, Header, MultiArrayDimension
 
-from gpmpc_ros.core.controller import KINDS, Controller, ControllerConfig
+from gpmpc_ros.core.controller import KINDS, REFIT_MODES, Controller, ControllerConfig
 from gpmpc_ros.io.messages import MessageError, odom_velocity, point_xy, stamp_to_ns
 from gpmpc_ros.nodes.common import (COMMAND_QOS, LATEST_QOS, STATE_QOS, WARN_PERIOD_S, check_choice, float_param,
                                     int_param, run, described)
-from gpmpc_ros.nodes.servo import Command, Servo, prediction_bands
+from gpmpc_ros.nodes.servo import Command, LatencyWindow, Servo, prediction_bands
 
 SCENARIOS = ('experiment', 'table1')
+FALLBACKS = ('tmpc', 'zero')
+DIAGNOSTICS_NAME = 'gpmpc: controller'
 
 
 class ControllerNode(Node):
@@ -27,7 +29,7 @@ class ControllerNode(Node):
     Also publishes `gpmpc/command` (TwistStamped: each command that answers a feature, with that
     feature's header, i.e. the image stamp; watchdog stops go to `cmd_vel` only),
     `gpmpc/prediction` (Float64MultiArray, layout band × step × state; band = mean, lower, upper of the
-    95 % interval) and `diagnostics` (DiagnosticArray).
+    95 % interval) and `diagnostics` (DiagnosticArray; WARN while steps miss the deadline).
     """
 
     def __init__(self, **kwargs: Any) -> None:
@@ -48,32 +50,54 @@ class ControllerNode(Node):
             'timeout', 0.25, float_param('maximum age of feature, heading and odometry before the '
                                          'command is zeroed [s]', 0.01, 5.0, read_only=True)).value
         deadline = self.declare_parameter(
-            'deadline', 0.0, float_param('maximum solve time, slower steps publish zero [s]; 0 = none',
-                                         0.0, 1.0, read_only=True)).value
+            'deadline', 0.0, float_param('maximum controller step time (GP update + solve), slower steps '
+                                         'publish the fallback [s]; 0 = none', 0.0, 1.0, read_only=True)).value
+        fallback = check_choice('deadline_fallback', self.declare_parameter(
+            'deadline_fallback', 'tmpc', described('command of a step that missed the deadline: the nominal '
+                                                   'T-MPC\'s for the same state, or zero',
+                                                   choices=FALLBACKS)).value, FALLBACKS)
+        gp_refit = check_choice('gp_refit', self.declare_parameter(
+            'gp_refit', 'background', described('GP hyperparameter refits: in a worker thread, off the control '
+                                                'path, or inline (reproducible by gpmpc replay)',
+                                                choices=REFIT_MODES)).value, REFIT_MODES)
         watchdog = self.declare_parameter(
             'watchdog_period', 0.05, float_param('period of the stale-input check [s]', 0.005, 1.0,
                                                  read_only=True)).value
         diagnostics = self.declare_parameter(
             'diagnostics_period', 1.0, float_param('period of the diagnostics message [s]', 0.05, 60.0,
                                                    read_only=True)).value
+        self._wait_for_stamps = self.declare_parameter(
+            'wait_for_stamps', False, described('lock-step: act on a feature only once the heading and odometry '
+                                                'of its stamp have arrived (the sim stamps a frame\'s messages '
+                                                'alike), so the run does not depend on arrival order')).value
         self._gp_file = self.declare_parameter(
             'gp_file', '', described('learned GP (npz): loaded at start if it exists, saved on shutdown; '
                                       'empty = start fresh, save nothing')).value
         make = ControllerConfig.experiment if scenario == 'experiment' else ControllerConfig.table1
-        config = make(kind, y_c=y_c, horizon=horizon, iterations=iterations)
-        self._servo = Servo(self._make_controller(config), timeout_s=timeout, deadline_s=deadline)
+        config = make(kind, y_c=y_c, horizon=horizon, iterations=iterations, gp_refit=gp_refit)
+        backup = None
+        if deadline and fallback == 'tmpc':
+            backup = Controller(dataclasses.replace(config, kind='tmpc'))
+            backup.step(np.asarray(config.o_star))  # load the compiled kernels now, not on the first miss
+        self._servo = Servo(self._make_controller(config), fallback=backup, timeout_s=timeout,
+                            deadline_s=deadline)
+        self._latency = LatencyWindow()  # [ms] image stamp -> cmd_vel publish, on this node's clock
+        self._reported_misses = 0        # deadline misses at the last diagnostics
+        self._input_stamps = {'heading': -1, 'odometry': -1}  # [ns] newest header stamps, -1 = none yet
+        self._held: PointStamped | None = None  # wait_for_stamps: the feature waiting for its inputs
         self._cmd_pub = self.create_publisher(Twist, 'cmd_vel', COMMAND_QOS)
         self._stamped_pub = self.create_publisher(TwistStamped, 'gpmpc/command', STATE_QOS)
         self._prediction_pub = self.create_publisher(Float64MultiArray, 'gpmpc/prediction', STATE_QOS)
         self._diag_pub = self.create_publisher(DiagnosticArray, 'diagnostics', STATE_QOS)
-        self.create_subscription(PointStamped, 'gpmpc/feature', self._on_feature, LATEST_QOS)
         self.create_subscription(Vector3Stamped, 'gpmpc/heading', self._on_heading, STATE_QOS)
         self.create_subscription(Odometry, 'odom', self._on_odom, STATE_QOS)
-        self._feature_stamp = -1  # [ns] of the last feature acted on: duplicates and old frames are skipped
+        # Last: the executor serves ready subscriptions in creation order, so a frame's heading and
+        # odometry that are waiting beside its feature are taken first.
+        self.create_subscription(PointStamped, 'gpmpc/feature', self._on_feature, LATEST_QOS)
         self.create_timer(watchdog, self._on_watchdog)
         self.create_timer(diagnostics, self._publish_diagnostics)
         self.get_logger().info(f'{kind} on the {scenario} parameters, target o* = {list(config.o_star)}, '
-                               f'timeout {timeout} s')
+                               f'timeout {timeout} s, deadline {deadline} s ({fallback}), {gp_refit} GP refits')
 
     def _make_controller(self, config: ControllerConfig) -> Controller:
         if self._gp_file and Path(self._gp_file).is_file() and config.kind != 'tmpc':
@@ -86,20 +110,42 @@ class ControllerNode(Node):
 
     def _on_heading(self, msg: Vector3Stamped) -> None:
         self._servo.on_heading(self._now(), float(msg.vector.z))
+        self._input_arrived('heading', msg.header)
 
     def _on_odom(self, msg: Odometry) -> None:
         try:
             self._servo.on_odom(self._now(), *odom_velocity(msg))
         except MessageError as exc:
             self.get_logger().warning(f'odom skipped: {exc}', throttle_duration_sec=WARN_PERIOD_S)
+            return
+        self._input_arrived('odometry', msg.header)
+
+    def _input_arrived(self, name: str, header: Header) -> None:
+        self._input_stamps[name] = stamp_to_ns(header.stamp)
+        if self._held is not None and not self._missing_inputs(self._held):
+            held, self._held = self._held, None
+            self._act(held)
+
+    def _missing_inputs(self, msg: PointStamped) -> bool:
+        """wait_for_stamps: whether a heading or odometry stream seen before has not reached the feature's stamp.
+
+        A stream not seen yet (the gyro's still period) is not waited for: its absence stops the base.
+        """
+        stamp = stamp_to_ns(msg.header.stamp)
+        return self._wait_for_stamps and any(0 <= s < stamp for s in self._input_stamps.values())
 
     def _on_feature(self, msg: PointStamped) -> None:
+        if self._missing_inputs(msg):
+            self._held = msg  # a newer feature replaces a held one, as the depth-1 queue would
+            return
+        self._act(msg)
+
+    def _act(self, msg: PointStamped) -> None:
         stamp = stamp_to_ns(msg.header.stamp)
-        if stamp <= self._feature_stamp:
-            self.get_logger().warning(f'feature skipped: stamp {stamp} ns not after {self._feature_stamp} ns',
+        if not self._servo.new_frame(stamp):
+            self.get_logger().warning(f'feature skipped: stamp {stamp} ns not after the last one',
                                       throttle_duration_sec=WARN_PERIOD_S)
             return
-        self._feature_stamp = stamp
         try:
             x, y = point_xy(msg)
         except MessageError as exc:
@@ -124,6 +170,8 @@ class ControllerNode(Node):
         twist.linear.x, twist.angular.z = float(command.u[0]), float(command.u[1])
         self._cmd_pub.publish(twist)
         if header is not None:
+            age_ns = self.get_clock().now().nanoseconds - stamp_to_ns(header.stamp)
+            self._latency.add(1e-6 * age_ns)
             self._stamped_pub.publish(TwistStamped(header=header, twist=twist))
 
     def _publish_prediction(self, bands: np.ndarray) -> None:
@@ -139,23 +187,33 @@ class ControllerNode(Node):
         servo = self._servo
         counters = servo.counters
         stats = servo.controller.stats
-        level = DiagnosticStatus.OK if counters.last_status in ('servoing', 'reached') else DiagnosticStatus.WARN
+        new_misses = counters.deadline_misses - self._reported_misses
+        self._reported_misses = counters.deadline_misses
+        level = DiagnosticStatus.OK
+        message = counters.last_status
+        if new_misses:
+            level = DiagnosticStatus.WARN
+            message = f'{new_misses} step(s) missed the {1e3 * servo.deadline_s:.0f} ms deadline'
+        elif counters.last_status not in ('servoing', 'reached'):
+            level = DiagnosticStatus.WARN
+        latency = self._latency.percentiles()
         values = {
             'status': counters.last_status,
             'solve_ms': f'{stats.get("solve_ms", float("nan")):.3f}',
             'step_ms': f'{stats.get("step_ms", float("nan")):.3f}',
-            'solve_ms_max': f'{counters.solve_ms_max:.3f}',
+            'step_ms_max': f'{counters.step_ms_max:.3f}',
             'gp_size': str(stats.get('gp_size', 0)),
             'iterations': str(stats.get('iterations', 0)),
             'cost': f'{stats.get("cost", float("nan")):.6g}',
             'steps': str(counters.steps),
             'zero_commands': str(counters.zero_commands),
             'deadline_misses': str(counters.deadline_misses),
+            'deadline_fallbacks': str(counters.deadline_fallbacks),
+            **{f'image_to_twist_ms_{k}': f'{v:.3f}' if k != 'n' else str(v) for k, v in latency.items()},
             'state': str(None if servo.last_state is None else np.round(servo.last_state, 5).tolist()),
         }
-        status = DiagnosticStatus(level=level, name='gpmpc: controller', hardware_id='gpmpc_ros',
-                                  message=counters.last_status,
-                                  values=[KeyValue(key=k, value=v) for k, v in values.items()])
+        status = DiagnosticStatus(level=level, name=DIAGNOSTICS_NAME, hardware_id='gpmpc_ros',
+                                  message=message, values=[KeyValue(key=k, value=v) for k, v in values.items()])
         array = DiagnosticArray(status=[status])
         array.header.stamp = self.get_clock().now().to_msg()
         self._diag_pub.publish(array)

@@ -5,12 +5,14 @@ what ran on the robot. Times are the receiving clock's [s] (sim time in the lock
 """
 from __future__ import annotations
 
-import time
+import math
+from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from gpmpc_ros.core.controller import Controller
+from gpmpc_ros.io.messages import clock_jumped
 
 #: Half-width of the published band: 95 % of a Gaussian lies within 1.96 standard deviations.
 BAND_Z = 1.96
@@ -30,8 +32,9 @@ class ServoCounters:
 
     steps: int = 0
     zero_commands: int = 0
-    deadline_misses: int = 0
-    solve_ms_max: float = 0.0
+    deadline_misses: int = 0      # steps slower than the deadline
+    deadline_fallbacks: int = 0   # of which answered by the fallback controller (the rest: zero)
+    step_ms_max: float = 0.0      # [ms] slowest controller step (GP update + solve)
     last_status: str = 'waiting'
     by_status: dict[str, int] = field(default_factory=dict)
 
@@ -42,19 +45,24 @@ ZERO = np.zeros(2)
 class Servo:
     """Latest feature, heading and odometry → o_k = [x, y, θ, v, w] → controller → command.
 
-    Safety: no feature, heading or odometry for longer than `timeout_s`, a non-finite value, or a
-    solve slower than `deadline_s` gives a zero command; so does the target within the controller's
-    goal tolerance. After any zero command the controller forgets its last transition (it did not
-    happen as planned) but keeps its GP.
+    Safety: no feature, heading or odometry for longer than `timeout_s`, or a non-finite value,
+    gives a zero command; so does the target within the controller's goal tolerance. A step slower
+    than `deadline_s` (the controller's own `step_ms`) publishes the `fallback` controller's
+    command for that state instead, or zero without one. After any command that is not the
+    controller's own, the controller forgets its last transition (it did not happen as planned) and
+    its warm start, but keeps its GP.
     """
 
-    def __init__(self, controller: Controller, *, timeout_s: float = 0.25, deadline_s: float = 0.0) -> None:
+    def __init__(self, controller: Controller, *, fallback: Controller | None = None,
+                 timeout_s: float = 0.25, deadline_s: float = 0.0) -> None:
         """Args:
             controller: the GPMPC (or T-MPC, Q-GPMPC) controller.
+            fallback: a fast controller (T-MPC) for steps that miss the deadline; None = zero.
             timeout_s: maximum age of each input [s].
-            deadline_s: maximum solve time [s], 0 = no deadline.
+            deadline_s: maximum controller step time [s], 0 = no deadline.
         """
         self.controller = controller
+        self.fallback = fallback
         if timeout_s <= 0.0 or deadline_s < 0.0:
             raise ValueError(f'timeout_s must be > 0 and deadline_s >= 0, got {timeout_s}, {deadline_s}')
         self.timeout_s = timeout_s
@@ -64,7 +72,20 @@ class Servo:
         self._heading: tuple[float, float] | None = None   # (receive time [s], θ [rad])
         self._odom: tuple[float, float, float] | None = None  # (receive time [s], v, w)
         self._feature_time: float | None = None
-        self._chained = False  # the last command was the controller's own
+        self._feature_stamp = -1  # [ns] of the last frame acted on
+        self._chained = False           # the last command was the controller's own
+        self._fallback_chained = False  # ... the fallback's own
+
+    def new_frame(self, stamp_ns: int) -> bool:
+        """Whether a feature stamped `stamp_ns` is newer than the last one acted on (then it is the last).
+
+        A resent or reordered frame is not acted on twice: the controller would learn a transition
+        of zero length. A stamp more than `CLOCK_JUMP_NS` older is a restarted clock and is new.
+        """
+        if stamp_ns <= self._feature_stamp and not clock_jumped(stamp_ns, self._feature_stamp):
+            return False
+        self._feature_stamp = stamp_ns
+        return True
 
     def on_heading(self, now: float, theta: float) -> None:
         """Latest heading θ [rad] received at `now` [s]."""
@@ -99,17 +120,24 @@ class Servo:
             return self._command(ZERO, 'reached')
         if not self._chained:
             self.controller.reset(keep_gp=True)
-        start = time.perf_counter()
-        u = np.asarray(self.controller.step(o), dtype=float)
-        solve_s = time.perf_counter() - start
-        self.counters.steps += 1
-        self.counters.solve_ms_max = max(self.counters.solve_ms_max, 1e3 * solve_s)
-        if not np.all(np.isfinite(u)) or u.shape != (2,):
-            return self._command(ZERO, 'non-finite command')
-        if self.deadline_s and solve_s > self.deadline_s:
-            self.counters.deadline_misses += 1
-            return self._command(ZERO, f'deadline missed ({1e3 * solve_s:.1f} ms)')
-        return self._command(u, 'servoing')
+        try:
+            u = np.asarray(self.controller.step(o), dtype=float)
+        except ValueError as exc:  # a state the solver cannot take (e.g. huge values): stop, stay alive
+            return self._command(ZERO, f'controller failed ({exc})')
+        step_ms = self.controller.stats['step_ms']
+        c = self.counters
+        c.steps += 1
+        c.step_ms_max = max(c.step_ms_max, step_ms)
+        if not self.deadline_s or step_ms <= 1e3 * self.deadline_s:
+            return self._command(u, 'servoing')
+        c.deadline_misses += 1
+        if self.fallback is None:
+            return self._command(ZERO, f'deadline missed ({step_ms:.1f} ms)')
+        if not self._fallback_chained:
+            self.fallback.reset()
+        c.deadline_fallbacks += 1
+        return self._command(np.asarray(self.fallback.step(o), dtype=float),
+                             f'deadline fallback ({step_ms:.1f} ms)')
 
     def watchdog(self, now: float) -> Command | None:
         """A zero command if the inputs went stale at `now` [s], else None (keep the last command)."""
@@ -117,14 +145,36 @@ class Servo:
         return None if reason is None else self._command(ZERO, reason)
 
     def _command(self, u: np.ndarray, status: str) -> Command:
+        if not np.all(np.isfinite(u)) or u.shape != (2,):
+            u, status = ZERO, 'non-finite command'
         c = self.counters
         c.last_status = status
         key = status.split(' (')[0]
         c.by_status[key] = c.by_status.get(key, 0) + 1
         self._chained = status == 'servoing'
-        if not self._chained:
+        self._fallback_chained = key == 'deadline fallback'
+        if not (self._chained or self._fallback_chained):
             c.zero_commands += 1
         return Command(u=u.copy(), status=status)
+
+
+class LatencyWindow:
+    """The last `size` latencies [ms] and their percentiles: bounded, for a node that runs for hours."""
+
+    def __init__(self, size: int = 10_000) -> None:
+        self._values: deque[float] = deque(maxlen=size)
+
+    def add(self, ms: float) -> None:
+        self._values.append(ms)
+
+    def percentiles(self) -> dict[str, float]:
+        """p50, p95, p99 and max [ms] (NaN before the first sample) and n."""
+        if not self._values:
+            return {'p50': math.nan, 'p95': math.nan, 'p99': math.nan, 'max': math.nan, 'n': 0}
+        values = np.fromiter(self._values, dtype=float)
+        p50, p95, p99 = np.percentile(values, [50, 95, 99])
+        return {'p50': float(p50), 'p95': float(p95), 'p99': float(p99), 'max': float(values.max()),
+                'n': int(values.size)}
 
 
 def prediction_bands(mean: np.ndarray, std: np.ndarray, z: float = BAND_Z) -> np.ndarray:
