@@ -20,8 +20,11 @@ def _header(ns):
                                     frame_id='camera')
 
 
-def _write_bag(path, frames=45):
-    """A bag as the sim would record it, with the robot creeping forward and turning."""
+def _write_bag(path, frames=45, *, disorder=False):
+    """A bag as the sim would record it, with the robot creeping forward and turning.
+
+    disorder: frame 10's image recorded twice (a lock-step resend), frame 20's IMU recorded after its image.
+    """
     sim = SimRobot(PlantConfig.experiment(), np.array([0.5, 0.07, -math.pi / 6, 0, 0]), tag_size=0.16, tag_id=0,
                    intrinsics=(607.5, 606.2, 325.5, 243.8))
     info = sim.camera_info()
@@ -35,7 +38,7 @@ def _write_bag(path, frames=45):
                 orientation_covariance=np.zeros(9), angular_velocity=vec(x=0., y=0., z=sim.plant.imu_rate()),
                 angular_velocity_covariance=np.zeros(9), linear_acceleration=vec(x=0., y=0., z=0.),
                 linear_acceleration_covariance=np.zeros(9))
-            writer.write(TOPICS['imu'], 'sensor_msgs/msg/Imu', ns, imu)
+            writer.write(TOPICS['imu'], 'sensor_msgs/msg/Imu', ns + (3 if disorder and k == 20 else 0), imu)
             fields = array_to_image(sim.image())
             fields['data'] = np.frombuffer(fields['data'], dtype=np.uint8)
             writer.write(TOPICS['info'], 'sensor_msgs/msg/CameraInfo', ns + 1, T['sensor_msgs/msg/CameraInfo'](
@@ -43,7 +46,10 @@ def _write_bag(path, frames=45):
                 d=np.array(info['d']), k=np.array(info['k']), r=np.array(info['r']), p=np.array(info['p']),
                 binning_x=0, binning_y=0, roi=T['sensor_msgs/msg/RegionOfInterest'](
                     x_offset=0, y_offset=0, height=0, width=0, do_rectify=False)))
-            writer.write(TOPICS['image'], 'sensor_msgs/msg/Image', ns + 2, T['sensor_msgs/msg/Image'](header=h, **fields))
+            image = T['sensor_msgs/msg/Image'](header=h, **fields)
+            writer.write(TOPICS['image'], 'sensor_msgs/msg/Image', ns + 2, image)
+            if disorder and k == 10:
+                writer.write(TOPICS['image'], 'sensor_msgs/msg/Image', ns + 4, image)
             sim.step(np.array([0.1, 0.1]), 1 / 30)
     return path
 
@@ -59,3 +65,15 @@ def test_replay_twice_gives_identical_commands(tmp_path):
     assert runs[0].command.shape == (45, 2)
     np.testing.assert_array_equal(runs[0].command, runs[1].command)
     np.testing.assert_array_equal(runs[0].feature, runs[1].feature)
+
+
+def test_replay_acts_on_a_resent_frame_once_and_in_stamp_order(tmp_path):
+    """A resent image and an IMU sample recorded after its image change nothing."""
+    params = config_file('sim.yaml')
+    replay(_write_bag(tmp_path / 'clean'), tmp_path / 'out_clean', params=params, topics=TOPICS)
+    counts = replay(_write_bag(tmp_path / 'disordered', disorder=True), tmp_path / 'out_disordered',
+                    params=params, topics=TOPICS)
+    assert counts['skipped'] == 1
+    clean, disordered = (load_run(tmp_path / name, prefix=PREFIX) for name in ('out_clean', 'out_disordered'))
+    np.testing.assert_array_equal(clean.command, disordered.command)
+    np.testing.assert_array_equal(clean.heading, disordered.heading)

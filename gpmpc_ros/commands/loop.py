@@ -17,6 +17,7 @@ import sys
 import tempfile
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -59,11 +60,12 @@ def node_executable(name: str) -> str:
     return found
 
 
-def write_params(path: Path, *, scenario: str, kind: str, real_time: bool) -> Path:
-    """config/sim.yaml with the scenario, controller kind and clock of this run, written to `path`."""
+def write_params(path: Path, *, scenario: str, kind: str, real_time: bool,
+                 overrides: dict[str, dict[str, object]] | None = None) -> Path:
+    """config/sim.yaml with the scenario, controller kind, clock and `overrides` (node -> parameters) of this run."""
     params = yaml.safe_load(config_file('sim.yaml').read_text())
     run_specific = {'sim_robot_node': {'lockstep': not real_time}, 'controller_node': {'kind': kind}}
-    for overrides in (SCENARIOS[scenario], run_specific):
+    for overrides in (SCENARIOS[scenario], run_specific, overrides or {}):
         for node, values in overrides.items():
             params[node]['ros__parameters'].update(values)
     params['/**']['ros__parameters']['use_sim_time'] = not real_time
@@ -88,6 +90,60 @@ def add_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--domain-id', type=int, help='ROS_DOMAIN_ID (default: derived from the pid)')
 
 
+@dataclass(frozen=True)
+class NodeLaunch:
+    """How one node's process starts: a command prefix (e.g. `ip netns exec NS`) and extra environment."""
+
+    prefix: tuple[str, ...] = ()
+    env: dict[str, str] = field(default_factory=dict)
+
+
+class NodeProcesses:
+    """The node processes of one run, each started by name from the run's parameter file; restartable."""
+
+    def __init__(self, *, params: Path, out: Path, env: dict[str, str],
+                 launch: dict[str, NodeLaunch] | None = None) -> None:
+        """Args: params: parameter YAML; out: directory of the node logs; env: environment of every node."""
+        self.params, self.out, self.env, self.launch = params, out, env, launch or {}
+        self.running: dict[str, subprocess.Popen] = {}
+
+    def start(self, name: str, *, parameters: dict[str, object] | None = None) -> subprocess.Popen:
+        """Start node `name` (log appended to out/NAME.log); `parameters` override the file's."""
+        launch = self.launch.get(name, NodeLaunch())
+        args = [*launch.prefix, node_executable(name), '--ros-args', '--params-file', str(self.params)]
+        if parameters:  # a later file, as `-p` loses to the node's own section of the first
+            extra = self.out / f'{name}.overrides.yaml'
+            extra.write_text(yaml.safe_dump({name: {'ros__parameters': parameters}}))
+            args += ['--params-file', str(extra)]
+        with open(self.out / f'{name}.log', 'a') as log:
+            self.running[name] = subprocess.Popen(args, env={**self.env, **launch.env}, stdout=log,
+                                                  stderr=subprocess.STDOUT, start_new_session=True)
+        return self.running[name]
+
+    def kill(self, name: str, sig: int = signal.SIGKILL) -> None:
+        """Send `sig` to node `name` and wait for it to exit; it no longer counts as running (nor as died)."""
+        process = self.running.pop(name)
+        process.send_signal(sig)
+        try:
+            process.wait(timeout=STOP_GRACE_S)
+        except subprocess.TimeoutExpired:
+            process.kill()
+            process.wait()
+
+    def died(self) -> list[str]:
+        """Nodes that exited on their own."""
+        return [name for name, p in self.running.items() if p.poll() is not None]
+
+    def stop(self) -> None:
+        """SIGINT every node still running, then terminate, then kill what is left."""
+        _stop(self.running)
+
+
+#: Called every supervision tick (0.1 s) with the processes and the recorder; returning True ends
+#: the run. For fault injection (`gpmpc stress`).
+LoopHook = Callable[[NodeProcesses, object], bool]
+
+
 @dataclass
 class LoopResult:
     """What one loop run produced."""
@@ -100,13 +156,19 @@ class LoopResult:
 def run_loop(*, scenario: str = 'experiment', kind: str = 'gpmpc', duration_s: float = 60.0,
              record: Path | None = None, out: Path, real_time: bool = False,
              stop_when_reached_s: float | None = None, domain_id: int | None = None,
-             progress: bool = True) -> LoopResult:
+             progress: bool = True, overrides: dict[str, dict[str, object]] | None = None,
+             env: dict[str, str] | None = None, launch: dict[str, NodeLaunch] | None = None,
+             hook: LoopHook | None = None) -> LoopResult:
     """Start the four nodes, record, stop them, and judge the run (see module docstring).
 
     Args:
         record: bag to write with images; None records everything but images to out/loop_bag.
         duration_s: simulated (lock-step) or wall (real-time) seconds of servoing.
         stop_when_reached_s: end early this long after the tolerance is first met.
+        overrides: node -> parameters on top of the scenario's.
+        env: DDS environment on top of the defaults (e.g. ROS_AUTOMATIC_DISCOVERY_RANGE), nodes and recorder.
+        launch: node -> how its process starts (command prefix, environment).
+        hook: see `LoopHook`.
     """
     import rclpy
     from rclpy.executors import SingleThreadedExecutor
@@ -120,14 +182,16 @@ def run_loop(*, scenario: str = 'experiment', kind: str = 'gpmpc', duration_s: f
         shutil.rmtree(bag)
     domain = domain_id if domain_id is not None else 120 + os.getpid() % 100
     dds = {'ROS_DOMAIN_ID': str(domain), 'ROS_AUTOMATIC_DISCOVERY_RANGE': 'LOCALHOST',
-           'FASTRTPS_DEFAULT_PROFILES_FILE': str(config_file('fastdds_loop.xml'))}
+           'FASTRTPS_DEFAULT_PROFILES_FILE': str(config_file('fastdds_loop.xml')), **(env or {})}
     os.environ.update(dds)  # the in-process recorder too
-    env = dict(os.environ, PYTHONUNBUFFERED='1')
-    params = write_params(out / 'params.yaml', scenario=scenario, kind=kind, real_time=real_time)
+    params = write_params(out / 'params.yaml', scenario=scenario, kind=kind, real_time=real_time,
+                          overrides=overrides)
+    for name in NODES:
+        (out / f'{name}.log').unlink(missing_ok=True)
+    nodes = NodeProcesses(params=params, out=out, env=dict(os.environ, PYTHONUNBUFFERED='1'), launch=launch)
     config = (ControllerConfig.experiment if scenario == 'experiment' else ControllerConfig.table1)(kind)
     context = rclpy.Context()
     rclpy.init(context=context, domain_id=domain)
-    processes: dict[str, subprocess.Popen] = {}
     died: list[str] = []
     try:
         with BagWriter(bag) as writer:
@@ -137,18 +201,15 @@ def run_loop(*, scenario: str = 'experiment', kind: str = 'gpmpc', duration_s: f
             spinner = threading.Thread(target=executor.spin, daemon=True)
             spinner.start()
             for name in NODES:
-                args = [node_executable(name), '--ros-args', '--params-file', str(params)]
-                log = open(out / f'{name}.log', 'w')
-                processes[name] = subprocess.Popen(args, env=env, stdout=log, stderr=subprocess.STDOUT,
-                                                   start_new_session=True)
-            died = _supervise(processes, recorder, config, duration_s=duration_s, real_time=real_time,
-                              stop_when_reached_s=stop_when_reached_s, progress=progress)
-            _stop(processes)
+                nodes.start(name)
+            died = _supervise(nodes, recorder, config, duration_s=duration_s, real_time=real_time,
+                              stop_when_reached_s=stop_when_reached_s, progress=progress, hook=hook)
+            nodes.stop()
             executor.shutdown(timeout_sec=1.0)
             spinner.join(timeout=2.0)
             recorder.destroy_node()
     finally:
-        _stop(processes)
+        nodes.stop()
         rclpy.try_shutdown(context=context)
     target = np.asarray(config.o_star)
     tolerance = np.asarray(config.goal_tolerance)
@@ -164,8 +225,8 @@ def run_loop(*, scenario: str = 'experiment', kind: str = 'gpmpc', duration_s: f
     return LoopResult(summary=summary, bag=bag, died=died)
 
 
-def _supervise(processes: dict[str, subprocess.Popen], recorder, config, *, duration_s: float,
-               real_time: bool, stop_when_reached_s: float | None, progress: bool) -> list[str]:
+def _supervise(nodes: NodeProcesses, recorder, config, *, duration_s: float, real_time: bool,
+               stop_when_reached_s: float | None, progress: bool, hook: LoopHook | None) -> list[str]:
     """Wait for the duration, printing progress; returns the nodes that exited on their own."""
     from rclpy.serialization import deserialize_message
     from geometry_msgs.msg import PointStamped, Vector3Stamped
@@ -178,9 +239,11 @@ def _supervise(processes: dict[str, subprocess.Popen], recorder, config, *, dura
     wall_limit = duration_s if real_time else max(60.0, 20.0 * duration_s)
     while True:
         time.sleep(0.1)
-        died = [name for name, p in processes.items() if p.poll() is not None]
+        died = nodes.died()
         if died:
             return died
+        if hook is not None and hook(nodes, recorder):
+            return []
         feature, heading = recorder.latest.get('/gpmpc/feature'), recorder.latest.get('/gpmpc/heading')
         elapsed = time.monotonic() - start_wall
         if feature is not None:

@@ -1,17 +1,21 @@
 """`gpmpc replay BAG`: a recording through perception → gyro → controller without DDS, in message-time order.
 
 The same ROS-free pieces the nodes call (perception pipeline, `HeadingIntegrator`, `Servo`) run
-on the bag's messages in recorded order, with their header stamps as the clock (the sim time of a
-lock-step recording), so the same bag gives the same commands every time. The output bag holds the recorded /gpmpc topics and the
+on the bag's messages in header-stamp order (IMU and odometry before the image of the same stamp,
+as the controller receives them in the lock-step loop), with the stamps as the clock, and with
+inline GP refits, so the same bag gives the same commands every time; a lock-step recording made
+with inline refits (config/sim.yaml) gives back its own commands. The output bag holds the recorded /gpmpc topics and the
 replayed ones under /replay; summary.json compares them. `--publish` instead plays the bag onto
 live topics at its recorded pace.
 """
 from __future__ import annotations
 
 import argparse
+import heapq
 import json
 import time
 from pathlib import Path
+from collections.abc import Iterable, Iterator
 from typing import Any
 
 import numpy as np
@@ -19,11 +23,13 @@ import yaml
 
 from gpmpc_ros.commands.loop import config_file
 from gpmpc_ros.io.bags import TYPESTORE, BagWriter, read_cdr, read_messages
-from gpmpc_ros.io.messages import NS_PER_S, MessageError, header_time, imu_yaw_rate, odom_velocity
+from gpmpc_ros.io.messages import NS_PER_S, MessageError, header_time, imu_yaw_rate, odom_velocity, stamp_to_ns
 from gpmpc_ros.io.report import COMMAND, FEATURE, HEADING, load_run, plot_run, summarise
 
 PREFIX = '/replay'
 RECORDED = (FEATURE, HEADING, COMMAND)
+#: Look-ahead of the stamp ordering [messages]: a lock-step frame is about ten (inputs and /gpmpc topics).
+REORDER_WINDOW = 64
 
 
 def add_parser(parser: argparse.ArgumentParser) -> None:
@@ -59,6 +65,22 @@ def _header(stamp_ns: int) -> Any:
                 frame_id='')
 
 
+def in_stamp_order(messages: Iterable[Any], *, rank: dict[str, int],
+                   window: int = REORDER_WINDOW) -> Iterator[Any]:
+    """Bag messages by header stamp, then the `rank` of their topic, then recorded order.
+
+    The recorder receives each topic on its own reader, so the IMU of a frame can land after its
+    image; the look-ahead of `window` messages bounds the images held in memory.
+    """
+    heap: list[tuple[int, int, int, Any]] = []
+    for seq, m in enumerate(messages):
+        heapq.heappush(heap, (stamp_to_ns(m.msg.header.stamp), rank.get(m.topic, 0), seq, m))
+        if len(heap) > window:
+            yield heapq.heappop(heap)[-1]
+    while heap:
+        yield heapq.heappop(heap)[-1]
+
+
 def replay(bag: Path, out_bag: Path, *, params: Path, topics: dict[str, str]) -> dict[str, int]:
     """Run the bag through the pipeline; write recorded and replayed /gpmpc topics to `out_bag`."""
     from gpmpc_ros.core.controller import Controller, ControllerConfig
@@ -73,14 +95,16 @@ def replay(bag: Path, out_bag: Path, *, params: Path, topics: dict[str, str]) ->
     detector = TagDetector(family=p.get('family', 'tag36h11'), nthreads=1, quad_decimate=p.get('quad_decimate', 2.0))
     gyro = HeadingIntegrator(initial_heading=g.get('initial_heading', 0.0), bias_duration_s=g.get('bias_duration', 1.0))
     make = ControllerConfig.experiment if c.get('scenario', 'experiment') == 'experiment' else ControllerConfig.table1
+    # Inline refits whatever the node used: background refits land at a wall-clock-dependent step.
     config = make(c.get('kind', 'gpmpc'), y_c=c.get('y_c', 0.2), horizon=c.get('horizon', 20),
-                  iterations=c.get('iterations', 2))
+                  iterations=c.get('iterations', 2), gp_refit='inline')
     servo = Servo(Controller(config), timeout_s=c.get('timeout', 0.25), deadline_s=0.0)  # deadlines: wall time
     camera = None
     counts = {'images': 0, 'features': 0, 'commands': 0, 'skipped': 0}
     wanted = set(topics.values()) | set(RECORDED)
     with BagWriter(out_bag) as writer:
-        for m in read_messages(bag, topics=wanted):
+        rank = {topics['imu']: 0, topics['odom']: 0, topics['info']: 1, topics['image']: 2}
+        for m in in_stamp_order(read_messages(bag, topics=wanted), rank=rank):
             try:
                 if m.topic in RECORDED:
                     writer.write(m.topic, m.msgtype, m.timestamp, m.msg)
@@ -104,6 +128,9 @@ def replay(bag: Path, out_bag: Path, *, params: Path, topics: dict[str, str]) ->
                     found = perceive(message_fields(m.msg), detector=detector, camera=camera,
                                      tag_id=p.get('tag_id', 0))
                     if found is None:
+                        continue
+                    if not servo.new_frame(stamp_to_ns(m.msg.header.stamp)):
+                        counts['skipped'] += 1  # a resent frame: the controller acts on it once
                         continue
                     counts['features'] += 1
                     x, y = (float(v) for v in found.feature)

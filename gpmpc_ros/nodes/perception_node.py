@@ -5,6 +5,7 @@ from typing import Any
 
 from geometry_msgs.msg import Point32, PointStamped, PolygonStamped
 from rclpy.node import Node
+from rclpy.qos import QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import CameraInfo, Image
 
 from gpmpc_ros.nodes.common import SENSOR_QOS, STATE_QOS, WARN_PERIOD_S, described, float_param, int_param, run
@@ -12,6 +13,10 @@ from gpmpc_ros.perception.camera_model import CameraModel
 from gpmpc_ros.perception.image import message_fields
 from gpmpc_ros.perception.pipeline import perceive
 from gpmpc_ros.perception.tags import TagDetector
+
+#: Images: best effort and only the newest. With the sensor-data depth of 5, a detector that fell
+#: behind worked through up to five old frames, adding ~5 frame periods of latency.
+IMAGE_QOS = QoSProfile(depth=1, reliability=ReliabilityPolicy.BEST_EFFORT)
 
 
 class PerceptionNode(Node):
@@ -37,7 +42,7 @@ class PerceptionNode(Node):
         self._feature_pub = self.create_publisher(PointStamped, 'gpmpc/feature', STATE_QOS)
         self._corners_pub = self.create_publisher(PolygonStamped, 'gpmpc/corners', STATE_QOS)
         self.create_subscription(CameraInfo, 'camera/color/camera_info', self._on_info, SENSOR_QOS)
-        self.create_subscription(Image, 'camera/color/image_raw', self._on_image, SENSOR_QOS)
+        self.create_subscription(Image, 'camera/color/image_raw', self._on_image, IMAGE_QOS)
 
     def _on_info(self, msg: CameraInfo) -> None:
         key = (tuple(msg.k), tuple(msg.d), msg.distortion_model)
