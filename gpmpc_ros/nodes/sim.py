@@ -26,14 +26,19 @@ class SimRobot:
             noise_std: pixel noise [grey levels].
             seed: of plant and pixel noise.
         """
-        self.plant = Plant(config, o0, seed=seed)
         self.intrinsics = tuple(float(v) for v in intrinsics)
         self.size = (int(width), int(height))
-        self.corners_world = tag_corners(self.plant.feature_world, size=tag_size,
-                                         facing=np.array([-1.0, 0.0, 0.0]), up=np.array([0.0, 0.0, 1.0]))
+        self._config, self._tag_size, self._seed = config, tag_size, seed
+        self.restart(o0)
         fx, fy, cx, cy = self.intrinsics
         self._renderer = TagRenderer(fx=fx, fy=fy, cx=cx, cy=cy, width=width, height=height,
                                      tag_id=tag_id, noise_std=noise_std, seed=seed)
+
+    def restart(self, o0: np.ndarray, *, seed_offset: int = 0) -> None:
+        """Start a new task: the robot at rest at o0 = [x, y, θ, v, w] before a tag placed accordingly."""
+        self.plant = Plant(self._config, o0, seed=self._seed + seed_offset)
+        self.corners_world = tag_corners(self.plant.feature_world, size=self._tag_size,
+                                         facing=np.array([-1.0, 0.0, 0.0]), up=np.array([0.0, 0.0, 1.0]))
 
     def step(self, u: np.ndarray, dt: float) -> None:
         """Apply the desired [v_d m/s, w_d rad/s] for dt [s]."""

@@ -6,10 +6,15 @@ has arrived (`gpmpc/command`, stamped with frame k's stamp), or `lockstep_timeou
 passed; so the closed loop does not depend on the machine's speed, and the other nodes run with
 `use_sim_time`. A frame that perception did not answer with a feature (`gpmpc/feature`) within
 `resend_period` is sent again: large best-effort images can be lost.
+
+For fault and soak runs: `mute` (settable at run time) stops chosen streams, and `task_period`
+moves the robot to the next of `task_starts` every so often (heading kept, so the gyro stays right).
 """
 from __future__ import annotations
 
 from typing import Any
+
+from rcl_interfaces.msg import SetParametersResult
 
 import math
 import time
@@ -30,8 +35,8 @@ from gpmpc_ros.nodes.sim import SimRobot
 from gpmpc_ros.perception.image import array_to_image
 
 PLANTS = ('experiment', 'table1', 'ideal')
+STREAMS = ('camera', 'imu', 'odom')  # what `mute` can silence
 START_NS = NS_PER_S  # sim time of frame 0: 1 s, as zero stamps read as "unset"
-STARTUP_SETTLE_S = 1.0  # [s wall] lock-step: from all nodes connected to frame 0 (a recorder looks every 0.2 s)
 
 
 class SimRobotNode(Node):
@@ -72,8 +77,22 @@ class SimRobotNode(Node):
                                                   read_only=True)).value
         seed = d('seed', 0, int_param('seed of plant and pixel noise', 0, 2**31 - 1, read_only=True)).value
         self._camera_frame = d('camera_frame', 'camera_color_optical_frame', described('camera frame id')).value
+        self._task_period_ns = int(NS_PER_S * d('task_period', 0.0, float_param(
+            'move the robot to the next of task_starts this often [s]; 0 = never', 0.0, 1e6,
+            read_only=True)).value)
+        starts = np.array(d('task_starts', [0.3, 0.08, 0.1, 0.11, -0.3, 0.09, 0.45, 0.12], described(
+            'task starts [x0, y0, x1, y1, ...] (normalised image point; heading kept, robot at rest)')).value,
+            dtype=float)
+        self._muted = _parse_mute(d('mute', '', described(
+            f'comma-separated streams not published, settable at run time (of: {", ".join(STREAMS)})',
+            read_only=False)).value)
+        self.add_on_set_parameters_callback(self._on_set_parameters)
         if o0.shape != (5,):
             raise ValueError(f'parameter initial_state must have 5 entries, got {o0.tolist()}')
+        if starts.size % 2 or np.any(starts[1::2] <= 0.0):
+            raise ValueError(f'parameter task_starts must be [x, y] pairs with y > 0, got {starts.tolist()}')
+        self._task_starts = starts.reshape(-1, 2)
+        self._tasks = 0
         config = PlantConfig.from_dict({**getattr(PlantConfig, plant)().to_dict(), 'y_c': y_c})
         self._sim = SimRobot(config, o0, tag_size=tag_size, tag_id=tag_id, intrinsics=intrinsics,
                              width=width, height=height, noise_std=noise, seed=seed)
@@ -89,20 +108,30 @@ class SimRobotNode(Node):
         self._cmd = np.zeros(2)
         self._cmd_ns = 0          # sim time of the latest command
         self._sim_ns = START_NS   # time of the latest frame
+        self._task_ns = START_NS  # time the current task began
         self._waiting_since: float | None = None  # lock-step: wall time since frame k went out
         self._sent_at = 0.0                       # lock-step: wall time frame k was last sent
         self._answered = False                    # lock-step: perception's feature of frame k arrived
-        self._connected_at: float | None = None   # lock-step: wall time the other nodes were all connected
         if self._lockstep:
             self._clock_pub = self.create_publisher(Clock, '/clock', STATE_QOS)
             self.create_subscription(TwistStamped, 'gpmpc/command', self._on_stamped_cmd, COMMAND_QOS)
             self.create_subscription(PointStamped, 'gpmpc/feature', self._on_feature, STATE_QOS)
             self.create_timer(0.005, self._on_lockstep_timer)
         else:
-            self._sim_ns = self.get_clock().now().nanoseconds
+            self._sim_ns = self._task_ns = self.get_clock().now().nanoseconds
             self.create_timer(self._period_ns / NS_PER_S, self._advance)
         self.get_logger().info(f'{plant} plant from o0 = {o0.tolist()}, {rate:g} fps, '
                                f'{"lock-step on /clock" if self._lockstep else "real time"}')
+
+    def _on_set_parameters(self, params: list) -> SetParametersResult:
+        for param in params:
+            if param.name == 'mute':
+                try:
+                    self._muted = _parse_mute(param.value)
+                except ValueError as exc:
+                    return SetParametersResult(successful=False, reason=str(exc))
+                self.get_logger().info(f'muted: {sorted(self._muted) or "nothing"}')
+        return SetParametersResult(successful=True)
 
     def _on_cmd(self, msg: Twist) -> None:
         u = np.array([msg.linear.x, msg.angular.z], dtype=float)
@@ -125,13 +154,8 @@ class SimRobotNode(Node):
     def _on_lockstep_timer(self) -> None:
         now = time.monotonic()
         if self._waiting_since is None:
-            # Frame 0 once perception, gyro and controller are connected, and STARTUP_SETTLE_S later,
-            # so that a recorder that subscribes late sees it too (a replay starts where the run did).
-            if not self._peers_connected():
-                self._connected_at = None
-            elif self._connected_at is None:
-                self._connected_at = now
-            elif now - self._connected_at >= STARTUP_SETTLE_S:
+            # First frame only once perception and the controller are connected.
+            if self._image_pub.get_subscription_count() and self.count_publishers('gpmpc/command'):
                 self._publish_frame()
         elif now - self._waiting_since > self._lockstep_timeout:
             self.get_logger().warning('no command for the last frame, stepping on',
@@ -139,12 +163,6 @@ class SimRobotNode(Node):
             self._advance()
         elif not self._answered and now - self._sent_at > self._resend_period:
             self._publish_camera(self._header())
-
-    def _peers_connected(self) -> bool:
-        """Lock-step: something subscribes image, IMU and odometry, and heading and commands are published."""
-        return bool(self._image_pub.get_subscription_count() and self._imu_pub.get_subscription_count()
-                    and self._odom_pub.get_subscription_count() and self.count_publishers('gpmpc/heading')
-                    and self.count_publishers('gpmpc/command'))
 
     def _advance(self) -> None:
         """Apply the command over one frame period, then publish the new frame."""
@@ -154,7 +172,16 @@ class SimRobotNode(Node):
             self._sim_ns += self._period_ns
         else:
             self._sim_ns = self.get_clock().now().nanoseconds
+        if self._task_period_ns and self._sim_ns - self._task_ns >= self._task_period_ns:
+            self._next_task()
         self._publish_frame()
+
+    def _next_task(self) -> None:
+        x, y = self._task_starts[self._tasks % len(self._task_starts)]
+        self._tasks += 1
+        self._sim.restart(np.array([x, y, self._sim.plant.pose[2], 0.0, 0.0]), seed_offset=self._tasks)
+        self._cmd, self._task_ns = np.zeros(2), self._sim_ns
+        self.get_logger().info(f'task {self._tasks}: robot moved to x = {x:g}, y = {y:g}')
 
     def _header(self) -> Header:
         header = Header(frame_id=self._camera_frame)
@@ -162,6 +189,8 @@ class SimRobotNode(Node):
         return header
 
     def _publish_camera(self, header: Header) -> None:
+        if 'camera' in self._muted:
+            return
         self._info.header = header
         self._info_pub.publish(self._info)
         self._image_pub.publish(Image(header=header, **array_to_image(self._sim.image())))
@@ -176,9 +205,11 @@ class SimRobotNode(Node):
         imu.header.stamp, imu.header.frame_id = header.stamp, 'gyro_link'
         imu.orientation_covariance[0] = -1.0  # no orientation estimate (REP-145)
         imu.angular_velocity.z = plant.imu_rate()
-        self._imu_pub.publish(imu)
+        if 'imu' not in self._muted:
+            self._imu_pub.publish(imu)
         v, w = plant.odom_velocity()
-        self._odom_pub.publish(_odometry(header, 'odom', plant.pose, v, w))
+        if 'odom' not in self._muted:
+            self._odom_pub.publish(_odometry(header, 'odom', plant.pose, v, w))
         truth = plant.true_observation()
         self._truth_pub.publish(_odometry(header, 'world', plant.pose, truth[3], truth[4]))
         feature = PointStamped()
@@ -189,6 +220,14 @@ class SimRobotNode(Node):
         if self._lockstep:
             self._waiting_since = time.monotonic()
             self._answered = False
+
+
+def _parse_mute(value: str) -> frozenset[str]:
+    """The streams named in a `mute` value such as 'camera,imu'; a ValueError names an unknown one."""
+    names = frozenset(n.strip() for n in value.split(',') if n.strip())
+    if names - set(STREAMS):
+        raise ValueError(f'parameter mute: unknown stream(s) {sorted(names - set(STREAMS))}, expected {list(STREAMS)}')
+    return names
 
 
 def _odometry(header: Header, frame: str, pose: np.ndarray, v: float, w: float) -> Odometry:
