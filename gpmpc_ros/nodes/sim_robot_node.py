@@ -37,6 +37,7 @@ from gpmpc_ros.perception.image import array_to_image
 PLANTS = ('experiment', 'table1', 'ideal')
 STREAMS = ('camera', 'imu', 'odom')  # what `mute` can silence
 START_NS = NS_PER_S  # sim time of frame 0: 1 s, as zero stamps read as "unset"
+STARTUP_SETTLE_S = 1.0  # [s wall] lock-step: from all nodes connected to frame 0 (a recorder looks every 0.2 s)
 
 
 class SimRobotNode(Node):
@@ -112,6 +113,7 @@ class SimRobotNode(Node):
         self._waiting_since: float | None = None  # lock-step: wall time since frame k went out
         self._sent_at = 0.0                       # lock-step: wall time frame k was last sent
         self._answered = False                    # lock-step: perception's feature of frame k arrived
+        self._connected_at: float | None = None   # lock-step: wall time the other nodes were all connected
         if self._lockstep:
             self._clock_pub = self.create_publisher(Clock, '/clock', STATE_QOS)
             self.create_subscription(TwistStamped, 'gpmpc/command', self._on_stamped_cmd, COMMAND_QOS)
@@ -154,8 +156,13 @@ class SimRobotNode(Node):
     def _on_lockstep_timer(self) -> None:
         now = time.monotonic()
         if self._waiting_since is None:
-            # First frame only once perception and the controller are connected.
-            if self._image_pub.get_subscription_count() and self.count_publishers('gpmpc/command'):
+            # Frame 0 once perception, gyro and controller are connected, and STARTUP_SETTLE_S later,
+            # so that a recorder that subscribes late sees it too (a replay starts where the run did).
+            if not self._peers_connected():
+                self._connected_at = None
+            elif self._connected_at is None:
+                self._connected_at = now
+            elif now - self._connected_at >= STARTUP_SETTLE_S:
                 self._publish_frame()
         elif now - self._waiting_since > self._lockstep_timeout:
             self.get_logger().warning('no command for the last frame, stepping on',
@@ -163,6 +170,12 @@ class SimRobotNode(Node):
             self._advance()
         elif not self._answered and now - self._sent_at > self._resend_period:
             self._publish_camera(self._header())
+
+    def _peers_connected(self) -> bool:
+        """Lock-step: something subscribes image, IMU and odometry, and heading and commands are published."""
+        return bool(self._image_pub.get_subscription_count() and self._imu_pub.get_subscription_count()
+                    and self._odom_pub.get_subscription_count() and self.count_publishers('gpmpc/heading')
+                    and self.count_publishers('gpmpc/command'))
 
     def _advance(self) -> None:
         """Apply the command over one frame period, then publish the new frame."""
