@@ -1,0 +1,107 @@
+"""gpmpc stress without the loop: the figures' arithmetic, the sim's mute and task restarts, the namespaces."""
+import os
+import shutil
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from gpmpc_ros.core.plant import PlantConfig
+from gpmpc_ros.nodes.sim import SimRobot
+from gpmpc_ros.stress import analysis
+from gpmpc_ros.stress.soak import summarise_soak, task_outcomes
+
+
+def test_stop_latency_from_last_input_to_first_zero():
+    cmd_t = np.arange(0.0, 2.0, 0.1)
+    cmd = np.ones((cmd_t.size, 2))
+    cmd[cmd_t > 1.25] = 0.0  # stops at 1.3
+    r = analysis.stop_latency(input_t=np.arange(0.0, 1.05, 0.05), cut_t=1.6, cmd_t=cmd_t, cmd=cmd)
+    assert r['moving'] and r['last_input_t'] == pytest.approx(1.0) and r['latency_s'] == pytest.approx(0.3)
+    assert analysis.resumed(cmd_t=cmd_t, cmd=cmd, start_t=0.5, end_t=1.0)
+    assert not analysis.resumed(cmd_t=cmd_t, cmd=cmd, start_t=1.3, end_t=2.0)
+    at_rest = analysis.stop_latency(input_t=np.array([0.5]), cut_t=1.0, cmd_t=cmd_t, cmd=np.zeros_like(cmd))
+    assert not at_rest['moving']  # a stop that was already there is not the cut's
+
+
+def test_settle_time_and_memory_growth():
+    t = np.linspace(0.0, 10.0, 101)
+    speed = np.where(t < 3.0, 2.0, 0.5)
+    assert analysis.settle_time(t=t, speed=speed, start_t=1.0, threshold=1.0) == pytest.approx(3.0)
+    assert analysis.settle_time(t=t, speed=np.full_like(t, 2.0), start_t=1.0, threshold=1.0) is None
+    flat = analysis.memory_growth(t=t, rss_mb=np.where(t < 2.0, 50.0 * t, 100.0), warmup_t=2.0)
+    assert flat['growth_mb'] == pytest.approx(0.0) and flat['start_mb'] == pytest.approx(100.0)
+    leak = analysis.memory_growth(t=t, rss_mb=100.0 + t, warmup_t=2.0)
+    assert leak['growth_mb'] > 5.0 and leak['slope_mb_per_h'] == pytest.approx(3600.0)
+    assert analysis.bounded(np.r_[np.arange(10), np.full(10, 9)])['bounded']
+    assert not analysis.bounded(np.arange(20))['bounded']
+
+
+def test_soak_summary_and_tasks():
+    samples = [{'sim_s': 10.0 * i, 'rss_mb': {'a': 100.0 + (i < 3) * 20.0, 'b': 50.0 + 0.5 * i},
+                'gp_size': min(20 * i, 200)} for i in range(40)]
+    s = summarise_soak(samples, warmup_s=30.0)
+    assert s['memory']['a']['growth_mb'] == pytest.approx(0.0)
+    assert s['max_growth_mb'] == pytest.approx(s['memory']['b']['growth_mb']) and not s['growth_ok']
+    assert s['gp_size']['bounded'] and s['gp_size_max'] == 200
+    t = np.arange(0.0, 25.0, 1.0)
+    state = np.where((t % 10 > 7)[:, None], 0.0, 1.0) * np.ones((t.size, 3))
+    assert task_outcomes(feature_t=t, state=state, task_period_s=10.0, reached=lambda o: o[0] == 0.0) == [True, True]
+
+
+def test_sim_restart_keeps_heading_and_places_the_robot():
+    sim = SimRobot(PlantConfig.ideal(), np.array([0.5, 0.07, -0.5, 0.0, 0.0]), tag_size=0.16, tag_id=0,
+                   intrinsics=(607.5, 606.2, 325.5, 243.8))
+    sim.step(np.array([0.1, 0.2]), 0.5)
+    yaw = sim.plant.pose[2]
+    sim.restart(np.array([0.3, 0.08, yaw, 0.0, 0.0]), seed_offset=1)
+    np.testing.assert_allclose(sim.plant.true_observation(), [0.3, 0.08, yaw, 0.0, 0.0], atol=1e-9)
+    assert sim.image().max() > 0  # the tag moved with the task
+
+
+def test_sim_mute_is_settable_at_run_time_and_checked():
+    import rclpy
+    from rclpy.parameter import Parameter
+
+    from gpmpc_ros.nodes.sim_robot_node import SimRobotNode
+
+    context = rclpy.Context()
+    rclpy.init(context=context)
+    try:
+        node = SimRobotNode(context=context)
+        images = []
+        node._image_pub.publish = images.append
+        node._publish_frame()
+        assert node.set_parameters([Parameter('mute', value='camera, odom')])[0].successful
+        node._publish_frame()
+        assert len(images) == 1
+        assert not node.set_parameters([Parameter('mute', value='lidar')])[0].successful
+        assert node.set_parameters([Parameter('mute', value='')])[0].successful
+        node._publish_frame()
+        assert len(images) == 2
+        node.destroy_node()
+    finally:
+        rclpy.try_shutdown(context=context)
+
+
+@pytest.mark.skipif(os.geteuid() != 0 or shutil.which('ip') is None, reason='needs root and iproute2')
+def test_namespaces_joined_by_veth_and_always_removed():
+    from gpmpc_ros.stress import two_hosts as th
+
+    server = (f"import socket; s = socket.create_server(('{th.OFFBOARD_IP}', 7411)); s.settimeout(10); "
+              "c, _ = s.accept(); c.sendall(c.recv(4))")
+    client = ("import socket, time\nfor _ in range(50):\n  try:\n"
+              f"    c = socket.create_connection(('{th.OFFBOARD_IP}', 7411), timeout=2); break\n"
+              "  except OSError: time.sleep(0.1)\nc.sendall(b'ping'); print(c.recv(4).decode())")
+    try:
+        th.create_namespaces()
+        echo = subprocess.Popen(['ip', 'netns', 'exec', th.OFFBOARD_NS, sys.executable, '-c', server])
+        reply = subprocess.run(['ip', 'netns', 'exec', th.ROBOT_NS, sys.executable, '-c', client],
+                               capture_output=True, text=True, timeout=20)
+        echo.wait(timeout=10)
+        assert reply.stdout.strip() == 'ping', reply.stderr
+    finally:
+        th.delete_namespaces()
+    names = subprocess.run(['ip', 'netns', 'list'], capture_output=True, text=True).stdout
+    assert th.ROBOT_NS not in names and th.OFFBOARD_NS not in names

@@ -1,0 +1,14 @@
+"""gpmpc stress kills, shortened: SIGKILL of perception stops the base and the loop resumes; the learned
+GP survives a controller restart with gp_file and starts fresh without."""
+from gpmpc_ros.stress.faults import run_faults
+
+
+def test_kill_restart_and_gp_file(tmp_path):
+    r = run_faults(out=tmp_path, item='kills', kills=('perception_node',), converge_limit_s=0.0)
+    assert r['nodes_died'] == []
+    perception = r['kills'][0]
+    assert perception['node'] == 'perception_node' and perception['latency_s'] is not None, perception
+    assert r['all_resumed'], r['kills']
+    kept, fresh = r['gp_size']['kept'], r['gp_size']['fresh']
+    assert kept['before'] > 1 and kept['after'] >= kept['before'], kept
+    assert fresh['after'] <= 1 < fresh['before'], fresh
