@@ -7,12 +7,11 @@ import sys
 import time
 from pathlib import Path
 
-import yaml
-
 from gpmpc_ros.analysis.mismatch import REFERENCES, AnalysisOptions, analyse
 from gpmpc_ros.analysis.recording import TopicNames, load_recording
 from gpmpc_ros.analysis.report import staged_directory, write_report
 from gpmpc_ros.core.plant import PlantConfig
+from gpmpc_ros.io.config import load_yaml
 
 
 def add_parser(parser: argparse.ArgumentParser) -> None:
@@ -57,8 +56,7 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError('give a BAG to analyse, or --demo')
     base = None
     if args.sim:
-        with open(args.sim) as f:
-            data = yaml.safe_load(f)
+        data = load_yaml(args.sim)
         try:
             base = PlantConfig.from_dict(data)
         except ValueError as exc:

@@ -542,6 +542,12 @@ class ResidualGP:
         if log_params.shape != self._log_params.shape or not np.all(np.isfinite(log_params)):
             raise ValueError(f'log_params must be finite with shape {self._log_params.shape}, '
                              f'got {log_params.shape}')
+        low, high = np.array(self._log_bounds()).T
+        if np.any(log_params < low - 1e-9) or np.any(log_params > high + 1e-9):
+            # beyond the bounds the Gram matrix over- or underflows (exp(710) = inf)
+            raise ValueError(f'log_params must lie within the log of lengthscale_bounds, signal_var_bounds '
+                             f'and noise_var_bounds (columns: {self._d} lengthscales, signal, noise), '
+                             f'got {log_params.tolist()}')
         self._adds_since_fit = 0
         self._set_log_params(log_params)
         self._refactorise()

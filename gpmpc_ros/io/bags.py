@@ -61,8 +61,12 @@ def _iterate(path: str | Path, topics: Iterable[str] | None, *, cdr: bool) -> It
     try:
         with AnyReader(_bag_paths(path), default_typestore=TYPESTORE) as reader:
             connections = [c for c in reader.connections if wanted is None or c.topic in wanted]
+            if not connections:  # rosbags reads every connection when given none
+                return
             cache: dict[str, object] = {}
+            expected, count = sum(c.msgcount for c in connections), 0
             for conn, timestamp, raw in reader.messages(connections=connections):
+                count += 1
                 if cdr and reader.is2:
                     data = bytes(raw)
                 elif cdr:  # ROS 1 -> Jazzy CDR, as `rosbags-convert` does it
@@ -71,6 +75,8 @@ def _iterate(path: str | Path, topics: Iterable[str] | None, *, cdr: bool) -> It
                 else:
                     data = reader.deserialize(raw, conn.msgtype)
                 yield BagMessage(conn.topic, conn.msgtype, timestamp, data)
+            if count != expected:  # a damaged chunk ends rosbags' iteration early, without an error
+                raise BagError(f'{path}: damaged bag: read {count} of the {expected} messages its index lists')
     except BagError:
         raise
     except Exception as exc:  # rosbags raises many types for damaged files: name the file once

@@ -9,6 +9,9 @@ import math
 from typing import Any
 
 NS_PER_S = 1_000_000_000
+#: Stamps further apart than this [ns] are a clock jump (a restarted sim or bag, a bogus stamp), not
+#: reordering: stream order restarts at the new stamp instead of rejecting everything older than it.
+CLOCK_JUMP_NS = NS_PER_S
 
 
 class MessageError(ValueError):
@@ -24,6 +27,11 @@ def ns_to_stamp(ns: int) -> tuple[int, int]:
     """Integer nanoseconds -> (sec, nanosec) of builtin_interfaces/Time."""
     sec, nanosec = divmod(int(ns), NS_PER_S)
     return sec, nanosec
+
+
+def clock_jumped(ns: int, last_ns: int | None) -> bool:
+    """Whether stamp `ns` is more than `CLOCK_JUMP_NS` away from the previous stamp `last_ns` (None: first)."""
+    return last_ns is not None and abs(ns - last_ns) > CLOCK_JUMP_NS
 
 
 def header_time(msg: Any) -> float:

@@ -11,6 +11,8 @@ from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
 
+from gpmpc_ros.io.config import check_params_files
+
 #: Camera images, camera_info and IMU: best effort, keep the newest (what drivers offer).
 SENSOR_QOS = qos_profile_sensor_data
 #: Velocity commands: reliable, depth 10, as kobuki_ros subscribes `commands/velocity`.
@@ -52,6 +54,11 @@ def check_choice(name: str, value: str, choices: Sequence[str]) -> str:
 
 def run(make_node: Callable[[], Node], args: list[str] | None = None) -> int:
     """Init rclpy, build the node, spin until Ctrl-C or shutdown, destroy it; 1 if it could not start."""
+    try:
+        check_params_files(sys.argv if args is None else args)
+    except ValueError as exc:
+        print(f'{getattr(make_node, "__name__", "node")}: cannot start: {exc}', file=sys.stderr)
+        return 1
     rclpy.init(args=args)
     try:
         node = make_node()

@@ -1,7 +1,12 @@
 """Heading θ from a yaw-rate gyro: bias estimated over a still period, then integrated by stamps (ROS-free)."""
 from __future__ import annotations
 
-from gpmpc_ros.io.messages import MessageError
+import math
+
+from gpmpc_ros.io.messages import CLOCK_JUMP_NS, NS_PER_S, MessageError
+
+#: Largest plausible yaw rate [rad/s]: 2000 °/s, the widest range of common MEMS gyros.
+MAX_RATE = 35.0
 
 
 class HeadingIntegrator:
@@ -10,15 +15,23 @@ class HeadingIntegrator:
     Each sample's rate is held over the interval that ends at its stamp (a gyro reports the mean
     rate since its previous sample), which is exact for the simulated robot's piecewise-constant
     yaw rate. Until `bias_duration_s` of samples has been seen the robot must stand still; the mean
-    rate over that period is the bias and no heading is available yet.
+    rate over that period is the bias and no heading is available yet. A rate beyond `max_rate` is
+    rejected; a stamp more than `CLOCK_JUMP_NS` from the previous one (a restarted clock or a bogus
+    stamp) restarts the integration there, so one bad stamp neither adds a long interval nor blocks
+    every later sample.
     """
 
-    def __init__(self, *, initial_heading: float = 0.0, bias_duration_s: float = 0.0) -> None:
-        """Args: initial_heading [rad]: θ at the first sample; bias_duration_s [s]: still period, 0 = no bias."""
+    def __init__(self, *, initial_heading: float = 0.0, bias_duration_s: float = 0.0,
+                 max_rate: float = MAX_RATE) -> None:
+        """Args: initial_heading [rad]: θ at the first sample; bias_duration_s [s]: still period, 0 = no bias;
+        max_rate [rad/s]: larger |rate| samples are rejected."""
         if bias_duration_s < 0.0:
             raise ValueError(f'bias_duration_s must be >= 0, got {bias_duration_s}')
+        if not max_rate > 0.0:
+            raise ValueError(f'max_rate must be > 0, got {max_rate}')
         self.initial_heading = float(initial_heading)
         self.bias_duration_s = float(bias_duration_s)
+        self.max_rate = float(max_rate)
         self.bias = 0.0  # [rad/s]
         self._start: float | None = None
         self._last: float | None = None
@@ -36,8 +49,16 @@ class HeadingIntegrator:
         """Add the sample `rate` [rad/s] stamped `t` [s]; return the heading (None while calibrating).
 
         Raises:
-            MessageError: `t` is not after the previous stamp (duplicate or out of order).
+            MessageError: `rate` is not finite or beyond `max_rate`; `t` is not after the previous
+                stamp (duplicate or out of order); `t` jumped (then the integration restarts at `t`).
         """
+        if not math.isfinite(rate) or abs(rate) > self.max_rate:
+            raise MessageError(f'yaw rate {rate} rad/s is beyond ±{self.max_rate} rad/s')
+        if self._last is not None and abs(t - self._last) > CLOCK_JUMP_NS / NS_PER_S:
+            jump, self._last = t - self._last, t
+            if not self.calibrated:
+                self._start, self._rate_sum, self._count = t, 0.0, 0
+            raise MessageError(f'stamp jumped by {jump:.3f} s: integration restarts at {t:.9f} s')
         if self._last is not None and t <= self._last:
             raise MessageError(f'stamp {t:.9f} s is not after the previous one {self._last:.9f} s')
         previous, self._last = self._last, t

@@ -11,6 +11,9 @@ from gpmpc_ros.perception.camera_model import CameraModel
 # The AprilTag library puts pixel centres at +0.5 (the top-left pixel spans [0, 1]); OpenCV and
 # CameraInfo's K put them at integers (AprilRobotics/apriltag#121, and test_render measures it).
 APRILTAG_PIXEL_OFFSET = 0.5  # [px], subtract to get OpenCV pixel coordinates
+# The library segfaults on images whose shorter side is at most 2 * quad_decimate px (measured by
+# test_fuzz_nodes); far below the ~10 px a tag needs, so smaller images are simply tagless.
+MIN_SIDE_PER_DECIMATE = 4  # [px]
 
 
 @dataclass(frozen=True)
@@ -54,14 +57,15 @@ class TagDetector:
         except Exception as exc:  # the binding raises a bare RuntimeError for an unknown family
             raise ValueError(f'family: {family!r} not available in pupil_apriltags ({exc})') from exc
         self.family = family
+        self._min_side = MIN_SIDE_PER_DECIMATE * quad_decimate
 
     def detect(self, grey: np.ndarray) -> Detections:
-        """Tags in a grey (H, W) uint8 image."""
+        """Tags in a grey (H, W) uint8 image; none in one too small to hold a tag."""
         grey = np.asarray(grey)
         if grey.ndim != 2 or grey.dtype != np.uint8 or 0 in grey.shape:
             raise ValueError(f'grey: expected a non-empty (H, W) uint8 image, got shape {grey.shape} '
                              f'of {grey.dtype.name}')
-        found = self._detector.detect(np.ascontiguousarray(grey))
+        found = [] if min(grey.shape) < self._min_side else self._detector.detect(np.ascontiguousarray(grey))
         return Detections(
             ids=np.array([d.tag_id for d in found], dtype=int),
             corners=np.array([d.corners for d in found], dtype=float).reshape(-1, 4, 2),
@@ -113,11 +117,19 @@ def tag_feature(detections: Detections, camera: CameraModel, *, tag_id: int = -1
     The corners are undistorted first and the centre is their diagonals' intersection: the
     detector's own centre is the homography centre of the *distorted* corners, which is off by the
     lens distortion across the tag.
+
+    Raises:
+        ValueError: the camera model maps the corners to non-finite coordinates (extreme K or D).
     """
     index = select_tag(detections, tag_id=tag_id)
     if index is None:
         return None
     pixel_corners = detections.corners[index]
-    corners = camera.to_normalised(pixel_corners - APRILTAG_PIXEL_OFFSET)
-    return TagFeature(tag_id=int(detections.ids[index]), feature=quad_centre(corners), corners=corners,
+    with np.errstate(all='ignore'):
+        corners = camera.to_normalised(pixel_corners - APRILTAG_PIXEL_OFFSET)
+        centre = quad_centre(corners)
+    if not (np.all(np.isfinite(corners)) and np.all(np.isfinite(centre))):
+        raise ValueError(f'camera_info: K {camera.K.ravel().tolist()}, D {camera.D.tolist()} give non-finite '
+                         f'normalised coordinates')
+    return TagFeature(tag_id=int(detections.ids[index]), feature=centre, corners=corners,
                       pixel_corners=pixel_corners)
