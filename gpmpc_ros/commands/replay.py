@@ -13,16 +13,17 @@ from __future__ import annotations
 import argparse
 import heapq
 import json
+import shutil
 import time
 from pathlib import Path
 from collections.abc import Iterable, Iterator
 from typing import Any
 
 import numpy as np
-import yaml
 
 from gpmpc_ros.commands.loop import config_file
-from gpmpc_ros.io.bags import TYPESTORE, BagWriter, read_cdr, read_messages
+from gpmpc_ros.io.bags import TYPESTORE, BagError, BagWriter, read_cdr, read_messages, topic_types
+from gpmpc_ros.io.config import node_parameters
 from gpmpc_ros.io.messages import NS_PER_S, MessageError, header_time, imu_yaw_rate, odom_velocity, stamp_to_ns
 from gpmpc_ros.io.report import COMMAND, FEATURE, HEADING, load_run, plot_run, summarise
 
@@ -43,16 +44,6 @@ def add_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--imu-topic', default='/imu')
     parser.add_argument('--odom-topic', default='/odom')
     parser.add_argument('--publish', action='store_true', help='play the bag onto live topics instead')
-
-
-def _node_params(path: Path, node: str) -> dict[str, Any]:
-    data = yaml.safe_load(path.read_text()) or {}
-    if not isinstance(data, dict):
-        raise ValueError(f'{path}: not a ROS 2 parameters file (expected a mapping of node names)')
-    merged: dict[str, Any] = {}
-    for key in ('/**', node):
-        merged.update((data.get(key) or {}).get('ros__parameters', {}))
-    return merged
 
 
 def _msg(msgtype: str, **fields: Any) -> Any:
@@ -91,7 +82,7 @@ def replay(bag: Path, out_bag: Path, *, params: Path, topics: dict[str, str]) ->
     from gpmpc_ros.perception.pipeline import perceive
     from gpmpc_ros.perception.tags import TagDetector
 
-    p, g, c = (_node_params(params, n) for n in ('perception_node', 'gyro_node', 'controller_node'))
+    p, g, c = (node_parameters(params, n) for n in ('perception_node', 'gyro_node', 'controller_node'))
     detector = TagDetector(family=p.get('family', 'tag36h11'), nthreads=1, quad_decimate=p.get('quad_decimate', 2.0))
     gyro = HeadingIntegrator(initial_heading=g.get('initial_heading', 0.0), bias_duration_s=g.get('bias_duration', 1.0))
     make = ControllerConfig.experiment if c.get('scenario', 'experiment') == 'experiment' else ControllerConfig.table1
@@ -196,22 +187,30 @@ def run(args: argparse.Namespace) -> int:
     if args.publish:
         return publish(args.bag)
     params = args.params or config_file('sim.yaml')
-    args.out.mkdir(parents=True, exist_ok=True)
+    c = node_parameters(params, 'controller_node')  # bad parameters or bag: fail before writing anything
+    recorded = topic_types(args.bag)
+    if args.image_topic not in recorded:
+        raise BagError(f'{args.bag}: no {args.image_topic} to replay (topics: {", ".join(sorted(recorded)) or "none"})')
     out_bag = args.out / 'replay_bag'
     if out_bag.exists():
         raise ValueError(f'{out_bag}: exists already; choose another --out')
+    created = not args.out.exists()
+    args.out.mkdir(parents=True, exist_ok=True)
     topics = {'image': args.image_topic, 'info': args.info_topic, 'imu': args.imu_topic, 'odom': args.odom_topic}
-    counts = replay(args.bag, out_bag, params=params, topics=topics)
-    c = _node_params(params, 'controller_node')
-    from gpmpc_ros.core.controller import ControllerConfig
-    config = (ControllerConfig.experiment if c.get('scenario', 'experiment') == 'experiment'
-              else ControllerConfig.table1)(c.get('kind', 'gpmpc'))
-    box = dict(target=np.asarray(config.o_star), tolerance=np.asarray(config.goal_tolerance),
-               box_min=np.asarray(config.box_min), box_max=np.asarray(config.box_max))
-    replayed = load_run(out_bag, prefix=PREFIX)
-    summary = {'bag': str(args.bag), 'counts': counts, 'commands': compare_commands(out_bag),
-               'replayed': summarise(replayed, latency=False, **box)}
-    plot_run(replayed, args.out, title='replay', **box)
-    (args.out / 'summary.json').write_text(json.dumps(summary, indent=2) + '\n')
+    try:
+        counts = replay(args.bag, out_bag, params=params, topics=topics)
+        from gpmpc_ros.core.controller import ControllerConfig
+        config = (ControllerConfig.experiment if c.get('scenario', 'experiment') == 'experiment'
+                  else ControllerConfig.table1)(c.get('kind', 'gpmpc'))
+        box = dict(target=np.asarray(config.o_star), tolerance=np.asarray(config.goal_tolerance),
+                   box_min=np.asarray(config.box_min), box_max=np.asarray(config.box_max))
+        replayed = load_run(out_bag, prefix=PREFIX)
+        summary = {'bag': str(args.bag), 'counts': counts, 'commands': compare_commands(out_bag),
+                   'replayed': summarise(replayed, latency=False, **box)}
+        plot_run(replayed, args.out, title='replay', **box)
+        (args.out / 'summary.json').write_text(json.dumps(summary, indent=2) + '\n')  # last: marks it complete
+    except BaseException:
+        shutil.rmtree(args.out if created else out_bag, ignore_errors=True)
+        raise
     print(json.dumps(summary, indent=2))
     return 0
