@@ -150,7 +150,8 @@ class ControllerNode(Node):
             x, y = point_xy(msg)
         except MessageError as exc:
             self.get_logger().warning(f'feature rejected, stopping: {exc}', throttle_duration_sec=WARN_PERIOD_S)
-            self._publish(Command(u=np.zeros(2), status='non-finite feature'), msg.header)
+            # through the Servo, so that its next step starts afresh (forgets the last transition)
+            self._publish(self._servo.on_feature(self._now(), np.nan, np.nan), msg.header)
             return
         command = self._servo.on_feature(self._now(), x, y)
         self._publish(command, msg.header)

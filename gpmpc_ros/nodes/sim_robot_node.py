@@ -37,6 +37,8 @@ from gpmpc_ros.perception.image import array_to_image
 PLANTS = ('experiment', 'table1', 'ideal')
 STREAMS = ('camera', 'imu', 'odom')  # what `mute` can silence
 START_NS = NS_PER_S  # sim time of frame 0: 1 s, as zero stamps read as "unset"
+#: [m/s, rad/s] larger commands are bad messages (no base follows them; the pose would overflow)
+MAX_COMMAND = 100.0
 STARTUP_SETTLE_S = 1.0  # [s wall] lock-step: from all nodes connected to frame 0 (a recorder looks every 0.2 s)
 
 
@@ -137,8 +139,9 @@ class SimRobotNode(Node):
 
     def _on_cmd(self, msg: Twist) -> None:
         u = np.array([msg.linear.x, msg.angular.z], dtype=float)
-        if not np.all(np.isfinite(u)):
-            self.get_logger().warning(f'cmd_vel skipped: not finite {u.tolist()}', throttle_duration_sec=WARN_PERIOD_S)
+        if not np.all(np.abs(u) <= MAX_COMMAND):  # also NaN
+            self.get_logger().warning(f'cmd_vel skipped: {u.tolist()} not finite or beyond ±{MAX_COMMAND:g}',
+                                      throttle_duration_sec=WARN_PERIOD_S)
             return
         self._cmd, self._cmd_ns = u, self._sim_ns
 
