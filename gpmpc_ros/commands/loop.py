@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from gpmpc_ros.io.bags import BagWriter
+from gpmpc_ros.io.bags import BagWriter, read_messages
 from gpmpc_ros.io.report import load_run, plot_run, summarise
 
 NODES = ('sim_robot_node', 'perception_node', 'gyro_node', 'controller_node')
@@ -64,7 +64,9 @@ def write_params(path: Path, *, scenario: str, kind: str, real_time: bool,
                  overrides: dict[str, dict[str, object]] | None = None) -> Path:
     """config/sim.yaml with the scenario, controller kind, clock and `overrides` (node -> parameters) of this run."""
     params = yaml.safe_load(config_file('sim.yaml').read_text())
-    run_specific = {'sim_robot_node': {'lockstep': not real_time}, 'controller_node': {'kind': kind}}
+    # Lock-step runs refit inline (deterministic, replayable); real-time ones keep refits off the control path.
+    run_specific = {'sim_robot_node': {'lockstep': not real_time},
+                    'controller_node': {'kind': kind, 'gp_refit': 'background' if real_time else 'inline'}}
     for overrides in (SCENARIOS[scenario], run_specific, overrides or {}):
         for node, values in overrides.items():
             params[node]['ros__parameters'].update(values)
@@ -288,13 +290,66 @@ def _stop(processes: dict[str, subprocess.Popen]) -> None:
                 pass
 
 
-def measure_image_to_twist(*, duration_s: float = 20.0, kind: str = 'gpmpc') -> dict[str, float | None]:
-    """Image stamp → Twist receipt latency [ms] (p50, p95, p99, max, n) of the real-time sim loop."""
+def last_diagnostics(bag: Path) -> dict[str, str]:
+    """Key-values of the controller's last /diagnostics message in a bag (empty if there is none)."""
+    from gpmpc_ros.nodes.controller_node import DIAGNOSTICS_NAME
+
+    values: dict[str, str] = {}
+    for m in read_messages(bag, topics=['/diagnostics']):
+        for status in m.msg.status:
+            if status.name == DIAGNOSTICS_NAME:
+                values = {kv.key: kv.value for kv in status.values}
+    return values
+
+
+def measure_image_to_twist(*, duration_s: float = 20.0, kind: str = 'gpmpc') -> dict[str, dict]:
+    """Image stamp → Twist latency [ms] (p50, p95, p99, max, n) of the real-time sim loop, two ways.
+
+    `at_publish`: measured by controller_node right after it publishes `cmd_vel` (its clock minus
+    the image stamp, the last 10 000 commands): rendering, DDS, perception, the controller step.
+    `at_recorder`: the recorder's receipt of `gpmpc/command`, i.e. one DDS hop more.
+    """
     with tempfile.TemporaryDirectory(prefix='gpmpc_latency_') as tmp:
         result = run_loop(kind=kind, duration_s=duration_s, out=Path(tmp), real_time=True, progress=False)
-    if result.died:
-        raise RuntimeError(f'image_to_twist: node(s) died: {", ".join(result.died)}')
-    return result.summary['image_to_twist_ms']
+        if result.died:
+            raise RuntimeError(f'image_to_twist: node(s) died: {", ".join(result.died)}')
+        diagnostics = last_diagnostics(result.bag)
+    prefix = 'image_to_twist_ms_'
+    at_publish = {k[len(prefix):]: float(v) for k, v in diagnostics.items() if k.startswith(prefix)}
+    return {'at_publish': at_publish, 'at_recorder': result.summary['image_to_twist_ms'],
+            'step_ms_max': float(diagnostics.get('step_ms_max', 'nan'))}
+
+
+def measure_deadlines(*, duration_s: float = 40.0, deadline_s: float = 0.025, fallback: str = 'tmpc',
+                      load_processes: int = 0, kind: str = 'gpmpc') -> dict[str, float | int]:
+    """Deadline misses and fallbacks per 1000 controller steps in the real-time sim loop.
+
+    Args:
+        duration_s: wall seconds of servoing (30 steps per second).
+        deadline_s: controller_node `deadline`; fallback: its `deadline_fallback` (tmpc | zero).
+        load_processes: busy-loop Python processes started beside the loop (and stopped after it).
+
+    Counters are the controller's last diagnostics (published every 0.5 s here).
+    """
+    load = [subprocess.Popen([sys.executable, '-c', 'while True: pass']) for _ in range(load_processes)]
+    try:
+        with tempfile.TemporaryDirectory(prefix='gpmpc_deadlines_') as tmp:
+            overrides = {'controller_node': {'deadline': deadline_s, 'deadline_fallback': fallback,
+                                             'diagnostics_period': 0.5}}
+            result = run_loop(kind=kind, duration_s=duration_s, out=Path(tmp), real_time=True, progress=False,
+                              overrides=overrides)
+            if result.died:
+                raise RuntimeError(f'deadlines: node(s) died: {", ".join(result.died)}')
+            d = last_diagnostics(result.bag)
+    finally:
+        for p in load:
+            p.kill()
+            p.wait()
+    steps, misses, fallbacks = (int(d.get(k, 0)) for k in ('steps', 'deadline_misses', 'deadline_fallbacks'))
+    per_1000 = 1000.0 / steps if steps else math.nan
+    return {'steps': steps, 'deadline_ms': 1e3 * deadline_s, 'load_processes': load_processes,
+            'misses_per_1000': misses * per_1000, 'fallbacks_per_1000': fallbacks * per_1000,
+            'step_ms_max': float(d.get('step_ms_max', 'nan')), 'load_average_1min': os.getloadavg()[0]}
 
 
 def run(args: argparse.Namespace) -> int:
