@@ -48,6 +48,8 @@ controller_node:
     kind: gpmpc                   # gpmpc | tmpc | qgpmpc
     horizon: 20                   # M
     iterations: 2                 # C
+    terminal_hessian: exact       # exact | gauss-newton; with gauss-newton the lock-step experiment stalled at
+                                  #     e_y = 0.016 (tolerance 0.01) for 60 s; exact reaches tolerance at ~12 s
     timeout: 0.25                 # [s] stale feature / heading / odometry -> zero Twist
     deadline: 0.0                 # [s] none in lock-step: the sim waits for the solve, and a fallback taken
                                   #     on wall time would make the run differ from its replay

@@ -35,6 +35,8 @@ controller_node:
     kind: gpmpc
     horizon: 20
     iterations: 2
+    terminal_hessian: exact       # exact | gauss-newton; with gauss-newton the lock-step experiment stalled at
+                                  #     e_y = 0.016 (tolerance 0.01) for 60 s; exact reaches tolerance at ~12 s
     timeout: 0.25                 # [s] stale camera / gyro / odometry -> zero Twist
     deadline: 0.025               # [s] a 33 ms frame less ~6 ms of perception and a margin; a slower
                                   #     step (GP update + solve) publishes the fallback, counted on diagnostics

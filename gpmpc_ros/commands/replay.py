@@ -88,7 +88,8 @@ def replay(bag: Path, out_bag: Path, *, params: Path, topics: dict[str, str]) ->
     make = ControllerConfig.experiment if c.get('scenario', 'experiment') == 'experiment' else ControllerConfig.table1
     # Inline refits whatever the node used: background refits land at a wall-clock-dependent step.
     config = make(c.get('kind', 'gpmpc'), y_c=c.get('y_c', 0.2), horizon=c.get('horizon', 20),
-                  iterations=c.get('iterations', 2), gp_refit='inline')
+                  iterations=c.get('iterations', 2), gp_refit='inline',
+                  terminal_hessian=c.get('terminal_hessian', ControllerConfig.terminal_hessian))
     servo = Servo(Controller(config), timeout_s=c.get('timeout', 0.25), deadline_s=0.0)  # deadlines: wall time
     camera = None
     counts = {'images': 0, 'features': 0, 'commands': 0, 'skipped': 0}

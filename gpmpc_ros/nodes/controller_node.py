@@ -12,7 +12,7 @@ from nav_msgs.msg import Odometry
 from rclpy.node import Node
 from std_msgs.msg import Float64MultiArray, Header, MultiArrayDimension
 
-from gpmpc_ros.core.controller import KINDS, REFIT_MODES, Controller, ControllerConfig
+from gpmpc_ros.core.controller import CURVATURES, KINDS, REFIT_MODES, Controller, ControllerConfig
 from gpmpc_ros.io.messages import MessageError, odom_velocity, point_xy, stamp_to_ns
 from gpmpc_ros.nodes.common import (COMMAND_QOS, LATEST_QOS, STATE_QOS, WARN_PERIOD_S, check_choice, float_param,
                                     int_param, run, described)
@@ -60,6 +60,10 @@ class ControllerNode(Node):
             'gp_refit', 'background', described('GP hyperparameter refits: in a worker thread, off the control '
                                                 'path, or inline (reproducible by gpmpc replay)',
                                                 choices=REFIT_MODES)).value, REFIT_MODES)
+        curvatures = tuple(CURVATURES)
+        terminal_hessian = check_choice('terminal_hessian', self.declare_parameter(
+            'terminal_hessian', ControllerConfig.terminal_hessian, described(
+                'the solver\'s curvature of the Lorentzian terminal cost', choices=curvatures)).value, curvatures)
         watchdog = self.declare_parameter(
             'watchdog_period', 0.05, float_param('period of the stale-input check [s]', 0.005, 1.0,
                                                  read_only=True)).value
@@ -74,7 +78,8 @@ class ControllerNode(Node):
             'gp_file', '', described('learned GP (npz): loaded at start if it exists, saved on shutdown; '
                                       'empty = start fresh, save nothing')).value
         make = ControllerConfig.experiment if scenario == 'experiment' else ControllerConfig.table1
-        config = make(kind, y_c=y_c, horizon=horizon, iterations=iterations, gp_refit=gp_refit)
+        config = make(kind, y_c=y_c, horizon=horizon, iterations=iterations, gp_refit=gp_refit,
+                      terminal_hessian=terminal_hessian)
         backup = None
         if deadline and fallback == 'tmpc':
             backup = Controller(dataclasses.replace(config, kind='tmpc'))
