@@ -118,6 +118,27 @@ def judge_cuts(bag: Path, events: list[dict], *, on_s: float) -> dict:
             'meets_target': bool(all_lat) and max(all_lat) <= STOP_TARGET_S, 'cuts': cuts}
 
 
+def plot_cuts(cuts: list[dict], path: Path, *, timeout_s: float) -> None:
+    """Stop latency of every cut of a moving robot, per stream, against the target."""
+    import matplotlib
+    matplotlib.use('Agg')
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for i, stream in enumerate(CUT_TOPICS):
+        lat = [c['latency_s'] for c in cuts if c['stream'] == stream and c['moving'] and c['latency_s'] is not None]
+        ax.scatter(np.full(len(lat), i) + np.linspace(-0.2, 0.2, len(lat)), lat, s=12, label=f'{stream} (n = {len(lat)})')
+    ax.axhline(STOP_TARGET_S, color='r', ls='--', lw=1, label=f'target {STOP_TARGET_S} s')
+    ax.axhline(timeout_s, color='grey', ls=':', lw=1, label=f'controller timeout {timeout_s} s')
+    ax.set_xticks(range(len(CUT_TOPICS)), list(CUT_TOPICS))
+    ax.set_ylabel('last good input -> zero Twist [s]')
+    ax.set_title('input cuts in the real-time loop')
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
 @dataclass
 class KillSchedule:
     """`LoopHook`: SIGKILL each node in turn and restart it once `dead_s` has passed, then the
@@ -275,6 +296,7 @@ def run_faults(*, out: Path, item: str, cuts: int = 20, timeout_s: float = 0.15,
                       overrides=overrides, hook=hook)
     if item == 'cuts':
         report = {'controller_timeout_s': timeout_s, **judge_cuts(result.bag, hook.events, on_s=hook.on_s)}
+        plot_cuts(report['cuts'], out / 'cuts.png', timeout_s=timeout_s)
     else:
         report = judge_kills(result.bag, hook.events)
     report.update(kind=kind, nodes_died=result.died, loop_dir=str(loop_out))

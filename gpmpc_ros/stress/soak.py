@@ -12,16 +12,22 @@ from gpmpc_ros.stress import analysis
 from gpmpc_ros.stress.probes import diagnostics, latest_stamp, progress, rss_mb
 
 SAMPLE_PERIOD_S = 5.0  # [s wall] between memory samples
+STALL_S = 60.0         # [s wall] without simulated time advancing ends the run (e.g. the tag lost)
 MAX_GROWTH_MB = 5.0    # the target: RSS growth after warm-up
 
 
 class SoakSampler:
-    """`LoopHook` recording, every SAMPLE_PERIOD_S of wall time, sim time, every node's RSS and gp_size."""
+    """`LoopHook` recording, every SAMPLE_PERIOD_S of wall time, sim time, every node's RSS and gp_size
+    (also appended to a JSON-lines file as they come); ends the run when sim time stalls for STALL_S."""
 
-    def __init__(self, *, duration_s: float) -> None:
-        """duration_s: simulated seconds of the run, for the progress line."""
+    def __init__(self, *, duration_s: float, samples_path: Path) -> None:
+        """duration_s: simulated seconds of the run, for the progress line; samples_path: JSON lines."""
         self.duration_s = duration_s
         self.samples: list[dict] = []
+        self.stalled_at_s: float | None = None  # [s sim]
+        self._path = samples_path
+        self._path.write_text('')
+        self._advanced = (None, time.monotonic())  # (sim stamp, wall time it was first seen)
         self._first: float | None = None
         self._next = 0.0
         self._start = time.monotonic()
@@ -34,6 +40,12 @@ class SoakSampler:
         if stamp is None or now < self._next:
             return False
         self._first = stamp if self._first is None else self._first
+        if stamp != self._advanced[0]:
+            self._advanced = (stamp, now)
+        elif now - self._advanced[1] > STALL_S:
+            self.stalled_at_s = stamp - self._first
+            progress(f'soak: simulated time stalled at {self.stalled_at_s:.1f} s for {STALL_S:.0f} s wall; ending')
+            return True
         self._next = now + SAMPLE_PERIOD_S
         rss = {name: rss_mb(p.pid) for name, p in nodes.running.items()}
         rss['recorder'] = rss_mb(os.getpid())
@@ -41,6 +53,8 @@ class SoakSampler:
         sample = {'wall_s': now - self._start, 'sim_s': stamp - self._first, 'rss_mb': rss,
                   'gp_size': None if gp_size is None else int(gp_size)}
         self.samples.append(sample)
+        with self._path.open('a') as f:
+            f.write(json.dumps(sample) + '\n')
         progress(f'soak: sim {sample["sim_s"] / 60:5.1f} / {self.duration_s / 60:.1f} min, wall '
                  f'{sample["wall_s"] / 60:5.1f} min, gp_size {sample["gp_size"]}, RSS [MB] '
                  + ' '.join(f'{k.split("_")[0]}={v:.0f}' for k, v in rss.items() if v is not None))
@@ -102,7 +116,7 @@ def run_soak(*, out: Path, sim_minutes: float, task_period_s: float = 20.0, warm
 
     out.mkdir(parents=True, exist_ok=True)
     duration_s = 60.0 * sim_minutes
-    sampler = SoakSampler(duration_s=duration_s)
+    sampler = SoakSampler(duration_s=duration_s, samples_path=out / 'soak_samples.jsonl')
     start = time.monotonic()
     result = run_loop(kind=kind, duration_s=duration_s, out=out / 'loop', progress=False, hook=sampler,
                       overrides={'sim_robot_node': {'task_period': task_period_s}})
@@ -114,6 +128,7 @@ def run_soak(*, out: Path, sim_minutes: float, task_period_s: float = 20.0, warm
     report = {'kind': kind, 'sim_minutes': float(run.feature_t[-1] - run.feature_t[0]) / 60.0 if run.feature_t.size
               else 0.0, 'wall_minutes': wall_s / 60.0, 'task_period_s': task_period_s, 'warmup_s': warmup_s,
               'tasks': len(tasks), 'tasks_reached': int(sum(tasks)), 'nodes_died': result.died,
+              'stalled_at_sim_s': sampler.stalled_at_s,
               **summarise_soak(sampler.samples, warmup_s=warmup_s), 'samples': sampler.samples}
     (out / 'soak.json').write_text(json.dumps(report, indent=2) + '\n')
     plot_soak(sampler.samples, out / 'soak.png', warmup_s=warmup_s)
