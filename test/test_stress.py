@@ -105,3 +105,13 @@ def test_namespaces_joined_by_veth_and_always_removed():
         th.delete_namespaces()
     names = subprocess.run(['ip', 'netns', 'list'], capture_output=True, text=True).stdout
     assert th.ROBOT_NS not in names and th.OFFBOARD_NS not in names
+
+
+def test_cli_items_default_to_all_and_are_checked():
+    from gpmpc_ros.cli import build_parser
+
+    parser = build_parser()
+    assert parser.parse_args(['stress']).items == []
+    assert parser.parse_args(['stress', 'cuts', 'two-hosts']).items == ['cuts', 'two-hosts']
+    with pytest.raises(SystemExit):
+        parser.parse_args(['stress', 'lidar'])

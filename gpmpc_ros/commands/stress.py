@@ -13,9 +13,16 @@ from pathlib import Path
 ITEMS = ('cuts', 'kills', 'soak', 'two-hosts')
 
 
+def _item(name: str) -> str:
+    """An item name, checked (argparse `choices` rejects an empty `nargs='*'`)."""
+    if name not in ITEMS:
+        raise argparse.ArgumentTypeError(f'invalid item {name!r} (choose from {", ".join(ITEMS)})')
+    return name
+
+
 def add_parser(parser: argparse.ArgumentParser) -> None:
     """Arguments of `gpmpc stress`."""
-    parser.add_argument('items', nargs='*', choices=ITEMS, metavar='ITEM',
+    parser.add_argument('items', nargs='*', type=_item, metavar='ITEM',
                         help=f'any of {", ".join(ITEMS)} (default: all)')
     parser.add_argument('--out', type=Path, default=Path('stress_out'), metavar='DIR', help='default ./stress_out')
     parser.add_argument('--kind', choices=('gpmpc', 'tmpc', 'qgpmpc'), default='gpmpc')
