@@ -31,8 +31,9 @@ class LinearQuadratic:
                 rep(2 * self.R), np.zeros((M, m, n)), 2 * self.P @ S[M], 2 * self.P)
 
 
+@pytest.mark.parametrize('regularisation', ['state', 'control'])
 @pytest.mark.parametrize('seed', range(3))
-def test_ilqr_matches_riccati_gain(seed):
+def test_ilqr_matches_riccati_gain(seed, regularisation):
     rng = np.random.default_rng(seed)
     n, m, M = 4, 2, 15
     A = np.eye(n) + 0.1 * rng.normal(size=(n, n))
@@ -44,7 +45,7 @@ def test_ilqr_matches_riccati_gain(seed):
     problem = LinearQuadratic(A, B, Q, R, P)
     x0 = rng.normal(size=n)
     result = solve(problem, x0, np.zeros((M, m)), settings=ILQRSettings(max_iterations=3, reg_init=1e-8,
-                                                                         reg_min=1e-8))
+                                                                         reg_min=1e-8, regularisation=regularisation))
     np.testing.assert_allclose(result.K[0], K_dare, rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(result.U[0], K_dare @ x0, rtol=1e-5, atol=1e-6)
     assert result.cost == pytest.approx(x0 @ P @ x0, rel=1e-6)   # the infinite-horizon cost-to-go
@@ -53,3 +54,5 @@ def test_ilqr_matches_riccati_gain(seed):
 def test_ilqr_rejects_bad_settings():
     with pytest.raises(ValueError, match='max_iterations'):
         ILQRSettings(max_iterations=0)
+    with pytest.raises(ValueError, match='regularisation'):
+        ILQRSettings(regularisation='diagonal')

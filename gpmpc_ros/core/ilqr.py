@@ -2,8 +2,9 @@
 
 The paper's iLQR takes full steps with no regularisation; near the target the Lorentzian terminal
 cost is concave in places, so Q_uu can be indefinite (DESIGN.md erratum 7). Following Tassa, Erez
-and Todorov (2012), the backward pass regularises V_ss by mu I (raising mu until every Q_uu is
-positive definite) and the forward pass backtracks on the step size alpha.
+and Todorov (2012) the backward pass regularises, raising mu until every Q_uu is positive definite,
+either V_ss + mu I (`regularisation='state'`, their choice, the default) or Q_uu + mu I ('control',
+plain Levenberg-Marquardt), and the forward pass backtracks on the step size alpha.
 
 The solver is problem-agnostic: a problem supplies `rollout` (the forward pass, eq. 63) and
 `linearize` (derivatives along a trajectory); `backward_pass` works on the stacked arrays.
@@ -29,8 +30,8 @@ class Problem(Protocol):
 
 
 @njit(cache=True)
-def backward_pass(F_s, F_u, l_s, l_u, l_ss, l_uu, l_us, lf_s, lf_ss, reg):
-    """Riccati-like recursion (59)-(62) with V_ss regularised by `reg` I.
+def backward_pass(F_s, F_u, l_s, l_u, l_ss, l_uu, l_us, lf_s, lf_ss, reg, state_reg):
+    """Riccati-like recursion (59)-(62), regularised by `reg` I on V_ss (`state_reg`) or on Q_uu.
 
     Returns (k (M,m), K (M,m,n), dV (2,), ok): dV holds the expected cost change's linear and
     quadratic coefficients in alpha; ok is False when some regularised Q_uu is not positive definite.
@@ -52,9 +53,13 @@ def backward_pass(F_s, F_u, l_s, l_u, l_ss, l_uu, l_us, lf_s, lf_ss, reg):
         Q_ss = l_ss[t] + A.T @ VA                    # (59c) without the F_ss term
         Q_uu = l_uu[t] + B.T @ VB                    # (59d)
         Q_us = l_us[t] + B.T @ VA                    # (59e)
-        V_reg = V_ss + reg * eye
-        Q_uu_reg = l_uu[t] + B.T @ V_reg @ B
-        Q_us_reg = l_us[t] + B.T @ V_reg @ A
+        if state_reg:       # Tassa et al.: V_ss + mu I, a shift seen through F_u
+            V_reg = V_ss + reg * eye
+            Q_uu_reg = l_uu[t] + B.T @ V_reg @ B
+            Q_us_reg = l_us[t] + B.T @ V_reg @ A
+        else:               # Levenberg-Marquardt on Q_uu itself
+            Q_uu_reg = Q_uu + reg * np.eye(m)
+            Q_us_reg = Q_us
         Q_uu_reg = 0.5 * (Q_uu_reg + Q_uu_reg.T)
         if np.linalg.eigvalsh(Q_uu_reg)[0] <= 0.0:
             return k, K, dV, False
@@ -83,10 +88,13 @@ class ILQRSettings:
     reg_factor: float = 10.0
     alphas: tuple[float, ...] = (1.0, 0.5, 0.25, 0.1, 0.03)
     armijo: float = 1e-4             # accept when actual decrease >= armijo * expected decrease
+    regularisation: str = 'state'    # state: V_ss + mu I | control: Q_uu + mu I
 
     def __post_init__(self):
         if self.max_iterations < 1:
             raise ValueError(f'max_iterations: must be >= 1, got {self.max_iterations}')
+        if self.regularisation not in ('state', 'control'):
+            raise ValueError(f"regularisation: must be 'state' or 'control', got {self.regularisation!r}")
         if not 0.0 < self.reg_min <= self.reg_init <= self.reg_max:
             raise ValueError('reg_init: need 0 < reg_min <= reg_init <= reg_max')
 
@@ -117,7 +125,7 @@ def solve(problem: Problem, s0: np.ndarray, U0: np.ndarray, *, settings: ILQRSet
     for _ in range(settings.max_iterations):
         derivs = problem.linearize(result.S, result.U)
         while True:
-            k, K, dV, ok = backward_pass(*derivs, reg)
+            k, K, dV, ok = backward_pass(*derivs, reg, settings.regularisation == 'state')
             if ok or reg >= settings.reg_max:
                 break
             reg = min(reg * settings.reg_factor, settings.reg_max)

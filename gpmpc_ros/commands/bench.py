@@ -1,0 +1,97 @@
+"""`gpmpc bench`: controller, GP, perception and loop speed, with the IPOPT reference side by side."""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+SECTIONS = ('controller', 'reference', 'perception', 'loop')
+
+
+def add_parser(parser: argparse.ArgumentParser) -> None:
+    """Options of `gpmpc bench`."""
+    parser.add_argument('--out', type=Path, default=Path('results/bench.json'), help='JSON file (a PNG beside it)')
+    parser.add_argument('--only', choices=SECTIONS, action='append', help='run only these sections (repeatable)')
+    parser.add_argument('--steps', type=int, default=300, help='timed controller steps per controller')
+    parser.add_argument('--reference-states', type=int, default=20, help='recorded states solved by IPOPT')
+    parser.add_argument('--loop-seconds', type=float, default=20.0, help='real-time sim loop for image_to_twist')
+
+
+def _progress(message: str) -> None:
+    print(f'[bench] {message}', file=sys.stderr, flush=True)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run the selected sections and write the JSON and a PNG summary."""
+    from gpmpc_ros.analysis.benchmarks import controller_timing, gp_refit_timing
+
+    sections = args.only or list(SECTIONS)
+    result: dict = {}
+    if 'controller' in sections:
+        step_ms, gp_ms = {}, {}
+        for kind in ('gpmpc', 'tmpc'):
+            _progress(f'{kind}: {args.steps} steps with the GP at its full budget')
+            timing = controller_timing(kind=kind, steps=args.steps)
+            step_ms[kind] = timing['solve_ms']
+            if kind == 'gpmpc':
+                gp_ms = {'add': timing['gp_add_ms'], 'gp_size': timing['gp_size']}
+        _progress('GP hyperparameter refit at 200 points')
+        gp_ms['refit'] = gp_refit_timing()
+        result['controller_step_ms'] = step_ms
+        result['gp_update_ms'] = gp_ms
+    if 'reference' in sections:
+        from gpmpc_ros.bench.reference import compare, record_states
+
+        _progress(f'recording {args.reference_states} closed-loop states for IPOPT')
+        states = record_states(steps=250 + 5 * args.reference_states, every=5)[-args.reference_states:]
+        _progress('solving them with iLQR and with CasADi/IPOPT')
+        result['reference_solver'] = compare(states)
+        ref = result['reference_solver']
+        ref['speedup_median'] = ref['step_ms']['median'] / ref['ilqr_step_ms']['median']
+    if 'perception' in sections:
+        from gpmpc_ros.perception.pipeline import benchmark_perception
+
+        _progress('perception on rendered 640x480 frames')
+        result['perception_ms'] = benchmark_perception()
+    if 'loop' in sections:
+        from gpmpc_ros.commands.loop import measure_image_to_twist
+
+        _progress(f'real-time sim loop, {args.loop_seconds:.0f} s, for image_to_twist')
+        result['image_to_twist_ms'] = measure_image_to_twist(duration_s=args.loop_seconds)
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(result, indent=2))
+    _plot(result, args.out.with_suffix('.png'))
+    print(json.dumps(result, indent=2))
+    return 0
+
+
+def _plot(result: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use('Agg')
+    import matplotlib.pyplot as plt
+
+    bars = {}
+    for kind, t in result.get('controller_step_ms', {}).items():
+        bars[f'{kind} step'] = t
+    if 'reference_solver' in result:
+        bars['iLQR (ref. states)'] = result['reference_solver']['ilqr_step_ms']
+        bars['IPOPT (ref. states)'] = result['reference_solver']['step_ms']
+    if 'perception_ms' in result:
+        bars['perception'] = {'median': result['perception_ms']['median_ms'], 'p95': result['perception_ms']['p95_ms']}
+    if not bars:
+        return
+    fig, ax = plt.subplots(figsize=(8, 4))
+    names = list(bars)
+    x = range(len(names))
+    ax.bar([i - 0.2 for i in x], [bars[n]['median'] for n in names], width=0.4, label='median')
+    ax.bar([i + 0.2 for i in x], [bars[n]['p95'] for n in names], width=0.4, label='p95')
+    ax.set_xticks(list(x), names, rotation=20, ha='right')
+    ax.set_yscale('log')
+    ax.set_ylabel('ms (log)')
+    ax.legend()
+    ax.grid(alpha=0.3, axis='y')
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
