@@ -1,0 +1,115 @@
+"""Controller: configuration errors, the Table 1 closed loop, and what the GP learns."""
+import numpy as np
+import pytest
+
+from gpmpc_ros.analysis.paper_study import O0_TABLE1, metrics, simulate
+from gpmpc_ros.core.controller import Controller, ControllerConfig
+from gpmpc_ros.core.gp import posterior
+from gpmpc_ros.core.nominal import nominal_step
+from gpmpc_ros.core.plant import Plant, PlantConfig
+
+
+@pytest.mark.parametrize('overrides, name', [
+    ({'horizon': -1}, 'horizon'),
+    ({'horizon': 2.5}, 'horizon'),
+    ({'Q': (1.0, -3.0, 0.5, 0.0, 0.0)}, 'Q'),
+    ({'R': (0.01,)}, 'R'),
+    ({'u_min': (1.0, -0.5), 'u_max': (-1.0, 0.5)}, 'u_min'),
+    ({'box_min': (0.6, 0.0)}, 'box'),
+    ({'o_star': (np.nan, 0.35, 0.5, 0.0, 0.0)}, 'o_star'),
+    ({'kind': 'mppi'}, 'kind'),
+    ({'propagation': 'exactish'}, 'propagation'),
+    ({'T': 0.0}, 'T'),
+])
+def test_bad_configuration_names_the_parameter(overrides, name):
+    with pytest.raises(ValueError, match=name):
+        ControllerConfig.table1(**overrides)
+
+
+def test_unknown_parameter_and_round_trip():
+    with pytest.raises(ValueError, match='horizn'):
+        ControllerConfig.from_dict({'horizn': 20})
+    cfg = ControllerConfig.experiment('qgpmpc')
+    assert ControllerConfig.from_dict(cfg.to_dict()) == cfg
+
+
+@pytest.mark.parametrize('o', [np.array([np.nan, 0.1, 0, 0, 0]), np.zeros(4), np.array([0, 0, np.inf, 0, 0])])
+def test_bad_state_is_a_clear_error(o):
+    with pytest.raises(ValueError, match='^o:'):
+        Controller(ControllerConfig.table1('tmpc')).step(o)
+
+
+@pytest.fixture(scope='module')
+def table1_runs():
+    plant = PlantConfig.table1()
+    return {kind: simulate(ControllerConfig.table1(kind), plant, steps=400) for kind in ('gpmpc', 'qgpmpc')}
+
+
+def test_gpmpc_reaches_the_table1_target_inside_the_box(table1_runs):
+    m = metrics(table1_runs['gpmpc'])
+    assert m['visibility_violations'] == 0
+    assert m['settle_step'] is not None                     # inside the experiment tolerance, and stays
+    assert all(v < 0.035 for v in m['static_error'].values())
+
+
+def test_quadratic_terminal_cost_leaves_a_larger_static_error(table1_runs):
+    gp, q = metrics(table1_runs['gpmpc'])['static_error'], metrics(table1_runs['qgpmpc'])['static_error']
+    assert q['theta'] > gp['theta']
+    assert np.hypot(q['x'], q['y']) > np.hypot(gp['x'], gp['y'])
+
+
+def test_gp_residual_converges_to_the_plant_residual():
+    """After learning, m + mu_h predicts the eq. (64) plant far better than m alone."""
+    cfg = ControllerConfig.table1('gpmpc')
+    ctrl = Controller(cfg)
+    plant = Plant(PlantConfig.table1(), O0_TABLE1)
+    o = plant.observe()
+    errors = []
+    for k in range(150):
+        u = ctrl.step(o)
+        o_next = plant.step(u)
+        if k >= 100:
+            z = np.concatenate([o, u])
+            mean = posterior(z, *ctrl.gp.kernel_arrays(), 0)[0]
+            nominal = nominal_step(o, u, cfg.T, cfg.y_c)
+            errors.append((np.abs(o_next - nominal), np.abs(o_next - nominal - mean)))
+        o = o_next
+    nominal_err, gp_err = np.mean(errors, axis=0)
+    assert nominal_err[3:].max() > 1e-2                      # the lag is there to be learned
+    assert np.all(gp_err[3:] < 0.2 * nominal_err[3:])        # velocities: the residual is learned
+    assert np.all(gp_err[:2] <= nominal_err[:2])
+
+
+def test_tmpc_has_no_gp_and_no_covariance():
+    ctrl = Controller(ControllerConfig.table1('tmpc'))
+    ctrl.step(O0_TABLE1)
+    assert ctrl.gp is None
+    np.testing.assert_array_equal(ctrl.prediction.std, 0.0)
+    with pytest.raises(ValueError, match='T-MPC'):
+        ctrl.save('x.npz')
+
+
+def test_saved_gp_survives_a_restart(tmp_path):
+    cfg = ControllerConfig.table1('gpmpc')
+    ctrl = Controller(cfg)
+    plant = Plant(PlantConfig.table1(), O0_TABLE1)
+    o = plant.observe()
+    for _ in range(30):
+        o = plant.step(ctrl.step(o))
+    ctrl.save(tmp_path / 'gp.npz')
+    restored = Controller.load(tmp_path / 'gp.npz', cfg)
+    assert restored.gp.n_points == ctrl.gp.n_points == 29
+    np.testing.assert_allclose(restored.solve(o), Controller.load(tmp_path / 'gp.npz', cfg).solve(o))
+
+
+def test_background_refit_is_adopted():
+    cfg = ControllerConfig.table1('gpmpc', gp_refit='background', gp_refit_every=5)
+    ctrl = Controller(cfg)
+    plant = Plant(PlantConfig.table1(), O0_TABLE1)
+    o = plant.observe()
+    start = ctrl.gp.log_params
+    for _ in range(40):
+        o = plant.step(ctrl.step(o))
+    ctrl._refit is None or ctrl._refit.result()       # let a pending fit finish
+    o = plant.step(ctrl.step(o))
+    assert not np.allclose(ctrl.gp.log_params, start)
