@@ -116,6 +116,7 @@ class SimRobotNode(Node):
         self._sent_at = 0.0                       # lock-step: wall time frame k was last sent
         self._answered = False                    # lock-step: perception's feature of frame k arrived
         self._connected_at: float | None = None   # lock-step: wall time the other nodes were all connected
+        self._image: Image | None = None          # the last frame rendered, for resends
         if self._lockstep:
             self._clock_pub = self.create_publisher(Clock, '/clock', STATE_QOS)
             self.create_subscription(TwistStamped, 'gpmpc/command', self._on_stamped_cmd, COMMAND_QOS)
@@ -172,7 +173,7 @@ class SimRobotNode(Node):
                                       throttle_duration_sec=WARN_PERIOD_S)
             self._advance()
         elif not self._answered and now - self._sent_at > self._resend_period:
-            self._publish_camera(self._header())
+            self._publish_camera()
 
     def _peers_connected(self) -> bool:
         """Lock-step: something subscribes image, IMU and odometry, and heading and commands are published."""
@@ -204,12 +205,16 @@ class SimRobotNode(Node):
         header.stamp.sec, header.stamp.nanosec = ns_to_stamp(self._sim_ns)
         return header
 
-    def _publish_camera(self, header: Header) -> None:
+    def _publish_camera(self, header: Header | None = None) -> None:
+        """Render and publish frame `header`; without one, send the last frame again (the same pixels,
+        noise included, so a lock-step run does not depend on which copy perception answered)."""
+        if header is not None:
+            self._info.header = header
+            self._image = Image(header=header, **array_to_image(self._sim.image()))
         if 'camera' in self._muted:
             return
-        self._info.header = header
         self._info_pub.publish(self._info)
-        self._image_pub.publish(Image(header=header, **array_to_image(self._sim.image())))
+        self._image_pub.publish(self._image)
         self._sent_at = time.monotonic()
 
     def _publish_frame(self) -> None:
