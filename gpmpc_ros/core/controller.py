@@ -175,6 +175,7 @@ class Controller:
         self._weights = cfg.weights()
         self._u_min = np.asarray(cfg.u_min, float)
         self._u_max = np.asarray(cfg.u_max, float)
+        # T-MPC never evaluates a GP, but the numba kernels are typed on a GP's arrays.
         self._no_gp = ResidualGP(budget=1).kernel_arrays()
         self.reset(keep_gp=True)
 
@@ -182,6 +183,7 @@ class Controller:
         """Forget the warm start and the last transition; also the GP unless `keep_gp`."""
         if self.gp is not None and not keep_gp:
             self.gp.reset()
+            self._refit = None          # a fit of the forgotten data must not be adopted
         self._U = np.zeros((self.config.horizon, N_INPUT))
         self._last: tuple[np.ndarray, np.ndarray] | None = None
         self._reg: float | None = None
