@@ -16,7 +16,7 @@ import numpy as np
 from gpmpc_ros.io.bags import read_messages
 from gpmpc_ros.io.messages import NS_PER_S, stamp_to_ns
 from gpmpc_ros.stress import analysis
-from gpmpc_ros.stress.probes import diagnostics, latest, latest_stamp, progress, set_parameter
+from gpmpc_ros.stress.probes import diagnostics, latest, progress, set_parameter
 
 #: Stream muted in the sim -> the topic whose last message is the last good input.
 CUT_TOPICS = {'camera': '/camera/color/camera_info', 'imu': '/imu', 'odom': '/odom'}
@@ -60,22 +60,20 @@ def _wait_moving(recorder, since: float) -> bool:
 
 @dataclass
 class CutSchedule:
-    """`LoopHook`: after `settle_s`, mute each stream `cuts` times for `off_s`, `on_s` apart."""
+    """`LoopHook`: `settle_s` after servoing began, mute each stream `cuts` times for `off_s`, `on_s` apart."""
 
     cuts: int
     off_s: float = 0.6
     on_s: float = 1.5
-    settle_s: float = 5.0
+    settle_s: float = 2.0
     streams: tuple[str, ...] = tuple(CUT_TOPICS)
     events: list[dict] = field(default_factory=list)  # stream, cut_t, restore_t [s, system clock]
     _next: float | None = None
 
     def __call__(self, nodes, recorder) -> bool:
-        from geometry_msgs.msg import PointStamped
-
         now = time.monotonic()
-        if self._next is None:
-            if latest_stamp(recorder, '/gpmpc/feature', PointStamped) is not None:
+        if self._next is None:  # the first faults once servoing (a cold numba cache takes a while)
+            if _wait_moving(recorder, 0.0):
                 self._next = now + self.settle_s
             return False
         if now < self._next:
@@ -164,11 +162,9 @@ class KillSchedule:
         self._plan += [('gp', str(self.gp_file)), ('gp', '')]  # survives when asked; fresh otherwise
 
     def __call__(self, nodes, recorder) -> bool:
-        from geometry_msgs.msg import PointStamped
-
         now = time.monotonic()
-        if self._next is None:
-            if latest_stamp(recorder, '/gpmpc/feature', PointStamped) is not None:
+        if self._next is None:  # the first faults once servoing (a cold numba cache takes a while)
+            if _wait_moving(recorder, 0.0):
                 self._next = now + self.settle_s
             return False
         if self._pending is not None:  # a restarted node: wait for commands to flow again
