@@ -5,10 +5,11 @@ import pytest
 from gpmpc_ros.core.adm import COMPLETE, PAPER, covariance, initial_state, propagate
 from gpmpc_ros.core.costs import N_ADM
 from gpmpc_ros.core.gp import ResidualGP, posterior
-from gpmpc_ros.core.nominal import nominal_jacobian, nominal_step
+from gpmpc_ros.core.nominal import lag_map, nominal_jacobian, nominal_step
 
 T, Y_C = 0.05, 0.2
 NOISE = np.full(5, 1e-3)
+EYE = np.eye(7)
 
 
 @pytest.fixture(scope='module')
@@ -33,7 +34,7 @@ def state_with_covariance(rng):
 def test_propagate_matches_eqs_34_and_39(gp, form):
     rng = np.random.default_rng(1)
     s, u = state_with_covariance(rng), np.array([0.3, -0.2])
-    s_next, _, _ = propagate(s, u, T, Y_C, NOISE, gp.kernel_arrays(), True, form, False)
+    s_next, _, _ = propagate(s, u, T, Y_C, EYE, NOISE, gp.kernel_arrays(), True, form, False)
     z = np.concatenate([s[:5], u])
     mean, dmean, _, var, _ = posterior(z, *gp.kernel_arrays(), 1)
     np.testing.assert_allclose(s_next[:5], nominal_step(s[:5], u, T, Y_C) + mean, atol=1e-12)   # (34)
@@ -44,15 +45,17 @@ def test_propagate_matches_eqs_34_and_39(gp, form):
     np.testing.assert_allclose(L, np.tril(L))                                                   # (42)
 
 
+@pytest.mark.parametrize('gain', [(1.0, 1.0), (0.5, 0.7)])
 @pytest.mark.parametrize('form', [PAPER, COMPLETE])
 @pytest.mark.parametrize('zero_cov', [False, True])
-def test_jacobians_against_finite_differences(gp, form, zero_cov):
+def test_jacobians_against_finite_differences(gp, form, zero_cov, gain):
+    LAG = lag_map(np.array(gain))
     rng = np.random.default_rng(2)
     s = initial_state(np.array([0.3, 0.15, 0.2, 0.1, -0.05])) if zero_cov else state_with_covariance(rng)
     u = np.array([0.3, -0.2])
     arrays = gp.kernel_arrays()
-    f = lambda s_, u_: propagate(s_, u_, T, Y_C, NOISE, arrays, True, form, False)[0]
-    _, F_s, F_u = propagate(s, u, T, Y_C, NOISE, arrays, True, form, True)
+    f = lambda s_, u_: propagate(s_, u_, T, Y_C, LAG, NOISE, arrays, True, form, False)[0]
+    _, F_s, F_u = propagate(s, u, T, Y_C, LAG, NOISE, arrays, True, form, True)
     eps = 1e-6
     fd_s = np.array([(f(s + eps * e, u) - f(s - eps * e, u)) / (2 * eps) for e in np.eye(N_ADM)]).T
     fd_u = np.array([(f(s, u + eps * e) - f(s, u - eps * e)) / (2 * eps) for e in np.eye(2)]).T
@@ -66,7 +69,7 @@ def test_jacobians_against_finite_differences(gp, form, zero_cov):
 
 def test_without_gp_is_the_nominal_model_with_zero_covariance(gp):
     s, u = initial_state(np.array([0.5, 0.1, 0.0, 0.0, 0.0])), np.array([0.5, 0.1])
-    s_next, F_s, F_u = propagate(s, u, T, Y_C, NOISE, gp.kernel_arrays(), False, PAPER, True)
+    s_next, F_s, F_u = propagate(s, u, T, Y_C, EYE, NOISE, gp.kernel_arrays(), False, PAPER, True)
     np.testing.assert_allclose(s_next[:5], nominal_step(s[:5], u, T, Y_C))
     assert not s_next[5:].any() and not F_s[5:].any()
     np.testing.assert_allclose(F_u[:5], nominal_jacobian(s[:5], u, T, Y_C)[:, 5:])

@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 
 from gpmpc_ros.core.camera import interaction_matrix, normalised_to_pixels, pixels_to_normalised, project
-from gpmpc_ros.core.nominal import nominal_hessian, nominal_jacobian, nominal_step
+from gpmpc_ros.core.nominal import lag_map, nominal_hessian, nominal_jacobian, nominal_step
 
 T, Y_C = 0.05, 0.2
 
@@ -51,3 +51,12 @@ def test_pixels_and_normalised_coordinates_round_trip_in_the_paper_convention():
     assert xy[0, 0] > 0 and xy[0, 1] > 0                       # top-left pixel: left and up
     np.testing.assert_allclose(xy[1], 0.0)
     np.testing.assert_allclose(normalised_to_pixels(xy, fx, fy, cx, cy), [[0.0, 0.0], [cx, cy]])
+
+
+def test_lag_map_applies_the_eq64_velocity():
+    o, u = np.array([0.3, 0.2, 0.1, 0.4, -0.2]), np.array([0.0, 0.2])
+    z = lag_map(np.array([0.5, 0.25])) @ np.concatenate([o, u])
+    np.testing.assert_allclose(z[5:], [0.4 + 0.5 * (0.0 - 0.4), -0.2 + 0.25 * (0.2 + 0.2)])
+    np.testing.assert_allclose(lag_map(np.ones(2)), np.eye(7))
+    with pytest.raises(ValueError, match='nominal_lag_gain'):
+        lag_map(np.array([0.0, 1.0]))

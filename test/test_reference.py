@@ -39,7 +39,7 @@ def test_step_matches_propagate(states):
     F = _step_function(cfg, state.n_points)
     for _ in range(5):
         s, u = random_adm_state(rng), rng.normal(scale=0.3, size=2)
-        expected = propagate(s, u, cfg.T, cfg.y_c, state.process_noise_var, state.gp_arrays, True,
+        expected = propagate(s, u, cfg.T, cfg.y_c, np.eye(7), state.process_noise_var, state.gp_arrays, True,
                              PROPAGATIONS[cfg.propagation], False)[0]
         got = np.asarray(F(s, u, state.process_noise_var, *state.gp_arrays[:1], *state.gp_arrays[1],
                            *state.gp_arrays[2:])).ravel()

@@ -63,12 +63,13 @@ def _write_vec(dst: np.ndarray, M: np.ndarray) -> None:
 
 
 @njit(cache=True)
-def propagate(s: np.ndarray, u: np.ndarray, T: float, y_c: float, noise_var: np.ndarray, gp_arrays: tuple,
-              use_gp: bool, form: int, with_jacobians: bool):
+def propagate(s: np.ndarray, u: np.ndarray, T: float, y_c: float, lag: np.ndarray, noise_var: np.ndarray,
+              gp_arrays: tuple, use_gp: bool, form: int, with_jacobians: bool):
     """One ADM step F(s, u); with `with_jacobians`, also F_s (30,30) and F_u (30,2), else zeros.
 
     Args:
         s: ADM state (30,). u: input (2,). T: sample time [s]. y_c: feature height [m].
+        lag: `nominal.lag_map` D (7,7) of the nominal model's actuator correction (identity: eq. 11).
         noise_var: Sigma_eps diagonal (5,). gp_arrays: `ResidualGP.kernel_arrays()`.
         use_gp: False gives the nominal model with zero covariance (T-MPC).
         form: PAPER or COMPLETE covariance propagation.
@@ -80,8 +81,11 @@ def propagate(s: np.ndarray, u: np.ndarray, T: float, y_c: float, noise_var: np.
     s_next = np.zeros(N_ADM)
     F_s = np.zeros((N_ADM, N_ADM))
     F_u = np.zeros((N_ADM, N_INPUT))
-    Jm = nominal_jacobian(mu, u, T, y_c)
-    s_next[:N_STATE] = nominal_step(mu, u, T, y_c)
+    zl = lag @ z                                 # the velocities the corrected nominal model applies
+    mu_l = zl[:N_STATE].copy()
+    u_l = zl[N_STATE:].copy()
+    Jm = nominal_jacobian(mu_l, u_l, T, y_c) @ lag
+    s_next[:N_STATE] = nominal_step(mu_l, u_l, T, y_c)
     if not use_gp:
         if with_jacobians:
             F_s[:N_STATE, :N_STATE] = Jm[:, :N_STATE]
@@ -110,7 +114,10 @@ def propagate(s: np.ndarray, u: np.ndarray, T: float, y_c: float, noise_var: np.
     Jfull = Jm + dmean                          # d mu' / dz
     F_s[:N_STATE, :N_STATE] = Jfull[:, :N_STATE]
     F_u[:N_STATE, :] = Jfull[:, N_STATE:]
-    Hprop = nominal_hessian(mu, u, T, y_c)      # d J / dz (only the o-columns matter)
+    Hl = nominal_hessian(mu_l, u_l, T, y_c)
+    Hprop = np.empty_like(Hl)                   # d J / dz (only the o-columns matter)
+    for i in range(N_STATE):
+        Hprop[i] = lag.T @ Hl[i] @ lag
     if form == COMPLETE:
         Hprop += d2mean
     L_inv = np.linalg.inv(L_next)

@@ -23,7 +23,7 @@ from .costs import EXACT, GAUSS_NEWTON, check_cost_inputs
 from .dmpc import CostWeights, DMPCProblem
 from .gp import ResidualGP
 from .ilqr import ILQRSettings, solve
-from .nominal import N_INPUT, N_STATE, nominal_step
+from .nominal import N_INPUT, N_STATE, lag_map, nominal_step
 
 KINDS = ('gpmpc', 'tmpc', 'qgpmpc')
 PROPAGATIONS = {'paper': PAPER, 'complete': COMPLETE}
@@ -59,6 +59,7 @@ class ControllerConfig:
     u_max: tuple[float, float] = (1.0, 0.5)               # [m/s, rad/s]
     noise_var: tuple[float, ...] = (1e-3,) * 5            # GP likelihood noise variance (Table 1's Sigma_eps)
     process_noise_var: tuple[float, ...] = (0.0,) * 5     # Sigma_eps of eq. (39): the plant's own noise
+    nominal_lag_gain: tuple[float, float] = (1.0, 1.0)    # known actuator lag a per channel in m (1: eq. 11)
     propagation: str = 'paper'                            # paper (eq. 39) | complete (erratum 5)
     terminal_hessian: str = 'gauss-newton'                # solver's terminal curvature: gauss-newton | exact
     gp_budget: int = 200                                  # max GP training points
@@ -91,6 +92,7 @@ class ControllerConfig:
             value = np.asarray(getattr(self, name), dtype=float)
             _check(value.shape == (n,) and bool(np.all(np.isfinite(value))), name, f'{n} finite numbers',
                    getattr(self, name))
+        lag_map(np.asarray(self.nominal_lag_gain, float))
         for name in ('Q', 'R', 'noise_var', 'process_noise_var', 'goal_tolerance'):
             _check(bool(np.all(np.asarray(getattr(self, name)) >= 0)), name,
                    'non-negative entries (a positive semi-definite diagonal)', getattr(self, name))
@@ -173,6 +175,7 @@ class Controller:
         self._refit: Future | None = None
         self._settings = ILQRSettings(max_iterations=cfg.iterations, tolerance=cfg.tolerance)
         self._weights = cfg.weights()
+        self._lag = lag_map(np.asarray(cfg.nominal_lag_gain, float))
         self._u_min = np.asarray(cfg.u_min, float)
         self._u_max = np.asarray(cfg.u_max, float)
         # T-MPC never evaluates a GP, but the numba kernels are typed on a GP's arrays.
@@ -194,7 +197,8 @@ class Controller:
         if self.gp is None:
             return
         cfg = self.config
-        residual = o - nominal_step(o_prev, u_prev, cfg.T, cfg.y_c)
+        zl = self._lag @ np.concatenate([o_prev, u_prev])
+        residual = o - nominal_step(zl[:N_STATE], zl[N_STATE:], cfg.T, cfg.y_c)
         self.gp.add(np.concatenate([o_prev, u_prev]), residual)
         self._refit_hyperparameters()
 
@@ -239,7 +243,7 @@ class Controller:
         use_gp = self.gp is not None
         return DMPCProblem(T=cfg.T, y_c=cfg.y_c, noise_var=np.asarray(cfg.process_noise_var, float),
                            weights=self._weights, gp_arrays=self.gp.kernel_arrays() if use_gp else self._no_gp,
-                           use_gp=use_gp, form=PROPAGATIONS[cfg.propagation])
+                           use_gp=use_gp, form=PROPAGATIONS[cfg.propagation], lag=self._lag)
 
     def solve(self, o: np.ndarray) -> np.ndarray:
         """Solve problem (54) from o without learning; updates the warm start and the prediction."""

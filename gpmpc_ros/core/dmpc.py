@@ -15,7 +15,7 @@ from numba import njit
 from .adm import propagate
 from .costs import (GAUSS_NEWTON, N_ADM, stage_cost, stage_cost_derivatives, terminal_cost, terminal_cost_derivatives,
                     visibility_barrier, visibility_barrier_derivatives)
-from .nominal import N_INPUT
+from .nominal import N_FEATURE, N_INPUT
 
 
 @dataclass(frozen=True)
@@ -37,7 +37,7 @@ class CostWeights:
 
 
 @njit(cache=True)
-def _rollout(s0, U, S_ref, k, K, alpha, T, y_c, noise_var, gp_arrays, use_gp, form,
+def _rollout(s0, U, S_ref, k, K, alpha, T, y_c, lag, noise_var, gp_arrays, use_gp, form,
              Q, R, o_star, eta, lam, l_alpha, box_lo, box_hi, b_hi, b_lo, quantile):
     M = U.shape[0]
     S = np.zeros((M + 1, N_ADM))
@@ -50,14 +50,14 @@ def _rollout(s0, U, S_ref, k, K, alpha, T, y_c, noise_var, gp_arrays, use_gp, fo
         cost += stage_cost(S[t], u, o_star, Q, R)
         if t > 0:
             cost += visibility_barrier(S[t], box_lo, box_hi, b_hi, b_lo, quantile)
-        S[t + 1] = propagate(S[t], u, T, y_c, noise_var, gp_arrays, use_gp, form, False)[0]
+        S[t + 1] = propagate(S[t], u, T, y_c, lag, noise_var, gp_arrays, use_gp, form, False)[0]
     cost += terminal_cost(S[M], o_star, Q, eta, lam, l_alpha)
     cost += visibility_barrier(S[M], box_lo, box_hi, b_hi, b_lo, quantile)
     return S, U_new, cost
 
 
 @njit(cache=True)
-def _linearize(S, U, T, y_c, noise_var, gp_arrays, use_gp, form,
+def _linearize(S, U, T, y_c, lag, noise_var, gp_arrays, use_gp, form,
                Q, R, o_star, eta, lam, l_alpha, box_lo, box_hi, b_hi, b_lo, quantile, curvature):
     M = U.shape[0]
     F_s = np.zeros((M, N_ADM, N_ADM))
@@ -68,7 +68,7 @@ def _linearize(S, U, T, y_c, noise_var, gp_arrays, use_gp, form,
     l_uu = np.zeros((M, N_INPUT, N_INPUT))
     l_us = np.zeros((M, N_INPUT, N_ADM))
     for t in range(M):
-        _, F_s[t], F_u[t] = propagate(S[t], U[t], T, y_c, noise_var, gp_arrays, use_gp, form, True)
+        _, F_s[t], F_u[t] = propagate(S[t], U[t], T, y_c, lag, noise_var, gp_arrays, use_gp, form, True)
         l_s[t], l_u[t], l_ss[t], l_uu[t] = stage_cost_derivatives(S[t], U[t], o_star, Q, R)
         if t > 0:
             g, H = visibility_barrier_derivatives(S[t], box_lo, box_hi, b_hi, b_lo, quantile)
@@ -83,8 +83,9 @@ class DMPCProblem:
     """Problem (54) for one control step: the ADM with the current GP, and the cost weights."""
 
     def __init__(self, *, T: float, y_c: float, noise_var: np.ndarray, weights: CostWeights,
-                 gp_arrays: tuple, use_gp: bool, form: int):
-        self._model = (T, y_c, np.ascontiguousarray(noise_var, dtype=float), gp_arrays, use_gp, form)
+                 gp_arrays: tuple, use_gp: bool, form: int, lag: np.ndarray | None = None):
+        lag = np.eye(N_FEATURE) if lag is None else np.ascontiguousarray(lag, dtype=float)
+        self._model = (T, y_c, lag, np.ascontiguousarray(noise_var, dtype=float), gp_arrays, use_gp, form)
         w = weights
         self._cost = (w.Q, w.R, w.o_star, w.eta, w.lam, w.alpha, w.box_lo, w.box_hi, w.b_hi, w.b_lo,
                       w.quantile)

@@ -2,6 +2,11 @@
 
 State o = [x, y, theta, v_prev, w_prev] (DESIGN.md §2), input u = [v_d, w_d]. The nominal model
 trusts the actuators: the actual velocity over the next interval equals the desired one.
+
+`lag_map` optionally corrects it with a known first-order lag per channel (what the mismatch
+analyser fits): the velocity applied is v = v_prev + a (v_d - v_prev), eq. (64)'s form, a = 1 being
+eq. (11). That is a linear map of z = [o; u], so m_a(z) = m(D z) with Jacobian (dm) D and
+Hessian D^T (d2m) D.
 """
 from __future__ import annotations
 
@@ -67,3 +72,15 @@ def nominal_hessian(o: np.ndarray, u: np.ndarray, T: float, y_c: float) -> np.nd
     H[1, 0, 6] = H[1, 6, 0] = -T * y
     H[1, 1, 6] = H[1, 6, 1] = -T * x
     return H
+
+
+def lag_map(gain: np.ndarray) -> np.ndarray:
+    """D (7x7) with D z = [o; v_prev + a (v_d - v_prev), w_prev + a (w_d - w_prev)], a = `gain` (2,)."""
+    gain = np.asarray(gain, dtype=float)
+    if gain.shape != (N_INPUT,) or not np.all((gain > 0.0) & (gain <= 1.0)):
+        raise ValueError(f'nominal_lag_gain: need two gains in (0, 1], got {gain}')
+    D = np.eye(N_FEATURE)
+    for j in range(N_INPUT):
+        D[N_STATE + j, N_STATE + j] = gain[j]
+        D[N_STATE + j, 3 + j] = 1.0 - gain[j]
+    return D
