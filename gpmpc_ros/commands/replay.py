@@ -91,6 +91,7 @@ def replay(bag: Path, out_bag: Path, *, params: Path, topics: dict[str, str]) ->
                   iterations=c.get('iterations', 2), gp_refit='inline',
                   terminal_hessian=c.get('terminal_hessian', ControllerConfig.terminal_hessian))
     servo = Servo(Controller(config), timeout_s=c.get('timeout', 0.25), deadline_s=0.0)  # deadlines: wall time
+    servo.warm_up()  # as the node does
     camera = None
     counts = {'images': 0, 'features': 0, 'commands': 0, 'skipped': 0}
     wanted = set(topics.values()) | set(RECORDED)

@@ -83,10 +83,7 @@ class ControllerNode(Node):
         backup = Controller(dataclasses.replace(config, kind='tmpc')) if deadline and fallback == 'tmpc' else None
         self._servo = Servo(self._make_controller(config), fallback=backup, timeout_s=timeout,
                             deadline_s=deadline)
-        for controller in filter(None, (self._servo.controller, backup)):
-            # Load the compiled kernels now: the first step took 1.6-2.3 s, a deadline miss and a stale frame.
-            controller.step(np.asarray(config.o_star))
-            controller.reset(keep_gp=True)
+        self._servo.warm_up()
         self._latency = LatencyWindow()  # [ms] image stamp -> cmd_vel publish, on this node's clock
         self._reported_misses = 0        # deadline misses at the last diagnostics
         self._input_stamps = {'heading': -1, 'odometry': -1}  # [ns] newest header stamps, -1 = none yet

@@ -76,6 +76,14 @@ class Servo:
         self._chained = False           # the last command was the controller's own
         self._fallback_chained = False  # ... the fallback's own
 
+    def warm_up(self) -> None:
+        """One step of each controller at o*, then forgotten: the compiled kernels load now, not in the
+        first control step (1.6-2.3 s). The node and `gpmpc replay` both call it, as it leaves the
+        controllers' numbers not bit-identical to fresh ones."""
+        for controller in filter(None, (self.controller, self.fallback)):
+            controller.step(np.asarray(controller.config.o_star, dtype=float))
+            controller.reset(keep_gp=True)
+
     def new_frame(self, stamp_ns: int) -> bool:
         """Whether a feature stamped `stamp_ns` is newer than the last one acted on (then it is the last).
 
