@@ -78,8 +78,8 @@ class Servo:
 
     def warm_up(self) -> None:
         """One step of each controller at o*, then forgotten: the compiled kernels load now, not in the
-        first control step (1.6-2.3 s). The node and `gpmpc replay` both call it, as it leaves the
-        controllers' numbers not bit-identical to fresh ones."""
+        first control step (1.6-2.3 s). The node and `gpmpc replay` both call it, so both run the
+        same sequence of solves."""
         for controller in filter(None, (self.controller, self.fallback)):
             controller.step(np.asarray(controller.config.o_star, dtype=float))
             controller.reset(keep_gp=True)
