@@ -35,10 +35,10 @@ def controller_timing(*, kind: str = 'gpmpc', warmup_steps: int = 250, steps: in
     o = plant.observe()
     solve, learn, refit = [], [], []
     for k in range(warmup_steps + steps):
-        refit_due = controller.gp is not None and controller.gp.refit_due
         u = controller.step(o)
         if k >= warmup_steps:
-            (refit if refit_due else learn).append(controller.stats['gp_update_ms'] / 1e3)
+            refitted = controller.stats.get('gp_refit') == 'inline'
+            (refit if refitted else learn).append(controller.stats['gp_update_ms'] / 1e3)
             solve.append(controller.stats['solve_ms'] / 1e3)
         o = plant.step(u)
         if config.goal_reached(o) and np.abs(o[3:]).max() < 1e-3:

@@ -200,21 +200,26 @@ class Controller:
         zl = self._lag @ np.concatenate([o_prev, u_prev])
         residual = o - nominal_step(zl[:N_STATE], zl[N_STATE:], cfg.T, cfg.y_c)
         self.gp.add(np.concatenate([o_prev, u_prev]), residual)
-        self._refit_hyperparameters()
+        self.stats['gp_refit'] = self._refit_hyperparameters()
 
-    def _refit_hyperparameters(self) -> None:
-        """Refit when due: inline, or on a snapshot in the background, adopted once it is done."""
+    def _refit_hyperparameters(self) -> str:
+        """Refit when due: inline, or on a snapshot in the background, adopted once it is done.
+
+        Returns what this step did: '' (nothing), 'inline', 'started' or 'adopted'.
+        """
         if self._refit is not None:
-            if self._refit.done():
-                self.gp.set_log_params(self._refit.result())
-                self._refit = None
-            return
+            if not self._refit.done():
+                return ''
+            self.gp.set_log_params(self._refit.result())
+            self._refit = None
+            return 'adopted'
         if not self.gp.refit_due:
-            return
+            return ''
         if self.config.gp_refit == 'inline':
             self.gp.fit_hyperparameters()
-        else:
-            self._refit = _REFIT_POOL.submit(self.gp.optimise_log_params, data=self.gp.training_data)
+            return 'inline'
+        self._refit = _REFIT_POOL.submit(self.gp.optimise_log_params, data=self.gp.training_data)
+        return 'started'
 
     def step(self, o: np.ndarray) -> np.ndarray:
         """One control step from the measured o_k; returns the saturated u_k [v_d, w_d]."""
