@@ -287,7 +287,8 @@ def run_faults(*, out: Path, item: str, cuts: int = 20, timeout_s: float = 0.15,
         hook = KillSchedule(gp_file=out / 'gp.npz', config=ControllerConfig.experiment(kind), kills=kills,
                             converge_limit_s=converge_limit_s)
         hook.gp_file.unlink(missing_ok=True)
-        overrides = {'controller_node': {**controller, 'gp_file': str(hook.gp_file)}}
+        overrides = {'controller_node': {**controller, 'gp_file': str(hook.gp_file)},
+                     'sim_robot_node': {'task_period': 15.0}}  # still servoing when the controller goes
     result = run_loop(kind=kind, duration_s=1e5, out=loop_out, real_time=True, progress=False,
                       overrides=overrides, hook=hook)
     if item == 'cuts':
