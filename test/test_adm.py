@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from gpmpc_ros.core.adm import COMPLETE, PAPER, covariance, initial_state, propagate
+from gpmpc_ros.core.adm import COMPLETE, PAPER, VARIANCE_FLOOR, covariance, initial_state, propagate
 from gpmpc_ros.core.costs import N_ADM
 from gpmpc_ros.core.gp import ResidualGP, posterior
 from gpmpc_ros.core.nominal import lag_map, nominal_jacobian, nominal_step
@@ -39,7 +39,7 @@ def test_propagate_matches_eqs_34_and_39(gp, form):
     mean, dmean, _, var, _ = posterior(z, *gp.kernel_arrays(), 1)
     np.testing.assert_allclose(s_next[:5], nominal_step(s[:5], u, T, Y_C) + mean, atol=1e-12)   # (34)
     J = nominal_jacobian(s[:5], u, T, Y_C)[:, :5] + (dmean[:, :5] if form == COMPLETE else 0.0)
-    expected = J @ covariance(s) @ J.T + np.diag(var + NOISE)                                    # (39)
+    expected = J @ covariance(s) @ J.T + np.diag(var + NOISE + VARIANCE_FLOOR)                   # (39)
     np.testing.assert_allclose(covariance(s_next), expected, atol=1e-12)
     L = s_next[5:].reshape(5, 5).T
     np.testing.assert_allclose(L, np.tril(L))                                                   # (42)
@@ -73,3 +73,14 @@ def test_without_gp_is_the_nominal_model_with_zero_covariance(gp):
     np.testing.assert_allclose(s_next[:5], nominal_step(s[:5], u, T, Y_C))
     assert not s_next[5:].any() and not F_s[5:].any()
     np.testing.assert_allclose(F_u[:5], nominal_jacobian(s[:5], u, T, Y_C)[:, 5:])
+
+
+def test_a_vanishing_gp_variance_still_has_a_cholesky_factor():
+    """Near its data a GP with learned, tiny noise predicts a latent variance of ~0."""
+    model = ResidualGP(budget=5, noise_var=1e-8, signal_var=1e-8)
+    z = np.array([0.3, 0.15, 0.2, 0.0, 0.0, 0.0, 0.0])
+    for _ in range(5):
+        model.add(z, np.zeros(5))
+    s_next, _, _ = propagate(initial_state(z[:5]), z[5:], T, Y_C, EYE, np.zeros(5), model.kernel_arrays(),
+                             True, PAPER, True)
+    assert np.all(np.isfinite(s_next))

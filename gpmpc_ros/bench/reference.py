@@ -25,7 +25,7 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
-from ..core.adm import COMPLETE, initial_state
+from ..core.adm import COMPLETE, VARIANCE_FLOOR, initial_state
 from ..core.controller import PROPAGATIONS, Controller, ControllerConfig
 from ..core.costs import N_ADM, N_BOX
 from ..core.dmpc import DMPCProblem
@@ -173,7 +173,7 @@ def _step_function(cfg: ControllerConfig, n: int) -> ca.Function:
     propagated = mu_next if PROPAGATIONS[cfg.propagation] == COMPLETE else _nominal(mu, u, cfg.T, cfg.y_c)
     J = ca.jacobian(propagated, s)[:, :N_STATE]     # MX differentiates w.r.t. whole symbols only
     JL = ca.mtimes(J, L)
-    L_next = _cholesky(ca.mtimes(JL, JL.T) + ca.diag(var + noise))
+    L_next = _cholesky(ca.mtimes(JL, JL.T) + ca.diag(var + noise + VARIANCE_FLOOR))
     Z, W, alpha, inv_sq_ell, sf2 = gp
     inputs = [s, u, noise, Z, *W, alpha, inv_sq_ell, sf2]
     # only s and u are decision variables: no derivative seeds for the N^2 entries of each W_i

@@ -25,6 +25,9 @@ from .nominal import N_FEATURE, N_INPUT, N_STATE, nominal_hessian, nominal_jacob
 
 PAPER = 0      # eq. (39): J = dm/do
 COMPLETE = 1   # erratum 5: J = d(m + mu_h)/do
+# Added to every propagated variance: near its data a GP with learned, vanishing noise has a
+# latent variance that rounds to 0, and Sigma' = diag(0) has no Cholesky factor (42).
+VARIANCE_FLOOR = 1e-12
 
 
 @njit(cache=True)
@@ -105,7 +108,7 @@ def propagate(s: np.ndarray, u: np.ndarray, T: float, y_c: float, lag: np.ndarra
     JL = J @ L
     Sigma = JL @ JL.T
     for i in range(N_STATE):
-        Sigma[i, i] += var[i] + noise_var[i]
+        Sigma[i, i] += var[i] + noise_var[i] + VARIANCE_FLOOR
     L_next = np.linalg.cholesky(Sigma)
     _write_vec(s_next, L_next)
     if not with_jacobians:
