@@ -15,7 +15,7 @@ from gpmpc_ros.io.bags import TYPESTORE, BagError, BagWriter, read_messages
 
 BIN = Path(sys.executable).parent
 NODES = ('perception_node', 'gyro_node', 'controller_node', 'sim_robot_node')
-TIMEOUT_S = 60
+TIMEOUT_S = 600   # [s] a fresh checkout's first replay also compiles the numba kernels (minutes under load)
 
 
 @pytest.fixture(scope='module')

@@ -11,4 +11,6 @@ def test_kill_restart_and_gp_file(tmp_path):
     assert r['all_resumed'], r['kills']
     kept, fresh = r['gp_size']['kept'], r['gp_size']['fresh']
     assert kept['before'] > 1 and kept['after'] >= kept['before'], kept
-    assert fresh['after'] <= 1 < fresh['before'], fresh
+    # 'after' is read from the first diagnostics after the restart (1 s period): a fresh GP holds only the
+    # points of those first steps, a kept one the loaded set plus them.
+    assert fresh['after'] < fresh['before'] and fresh['after'] < kept['after'], (fresh, kept)
