@@ -25,6 +25,7 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
+from ..analysis.paper_study import O0_TABLE1
 from ..core.adm import COMPLETE, VARIANCE_FLOOR, initial_state
 from ..core.controller import PROPAGATIONS, Controller, ControllerConfig
 from ..core.costs import N_ADM, N_BOX
@@ -33,7 +34,6 @@ from ..core.ilqr import ILQRSettings, solve
 from ..core.nominal import N_FEATURE, N_INPUT, N_STATE
 from ..core.plant import Plant, PlantConfig
 
-O0_TABLE1 = (0.5, 0.1, 0.0, 0.0, 0.0)   # initial o of the Table 1 simulation
 N_SLACK = 2 * N_BOX                     # upper and lower side of x_i and y_i (48)
 
 
@@ -99,7 +99,7 @@ def record_states(*, steps: int, every: int, config: ControllerConfig | None = N
     config = config or ControllerConfig.table1('gpmpc', noise_var=(1e-6,) * N_STATE)
     if config.kind == 'tmpc':
         raise ValueError("config.kind: the reference solves the GP problem; 'tmpc' has none")
-    plant = Plant(PlantConfig.table1(), np.array(O0_TABLE1), seed=seed)
+    plant = Plant(PlantConfig.table1(), O0_TABLE1, seed=seed)
     ctrl = Controller(config)
     o = plant.observe()
     states = []
