@@ -58,6 +58,18 @@ def _wait_moving(recorder, since: float) -> bool:
     return abs(msg.linear.x) > analysis.ZERO_EPS or abs(msg.angular.z) > analysis.ZERO_EPS
 
 
+def _armed(schedule, recorder, now: float) -> bool:
+    """False until servoing has begun; then the schedule's first fault is due `settle_s` later.
+
+    The first faults wait for servoing because a cold numba cache delays the first command.
+    """
+    if schedule._next is None:
+        if _wait_moving(recorder, 0.0):
+            schedule._next = now + schedule.settle_s
+        return False
+    return True
+
+
 @dataclass
 class CutSchedule:
     """`LoopHook`: `settle_s` after servoing began, mute each stream `cuts` times for `off_s`, `on_s` apart."""
@@ -72,9 +84,7 @@ class CutSchedule:
 
     def __call__(self, nodes, recorder) -> bool:
         now = time.monotonic()
-        if self._next is None:  # the first faults once servoing (a cold numba cache takes a while)
-            if _wait_moving(recorder, 0.0):
-                self._next = now + self.settle_s
+        if not _armed(self, recorder, now):
             return False
         if now < self._next:
             return False
@@ -163,9 +173,7 @@ class KillSchedule:
 
     def __call__(self, nodes, recorder) -> bool:
         now = time.monotonic()
-        if self._next is None:  # the first faults once servoing (a cold numba cache takes a while)
-            if _wait_moving(recorder, 0.0):
-                self._next = now + self.settle_s
+        if not _armed(self, recorder, now):
             return False
         if self._pending is not None:  # a restarted node: wait for commands to flow again
             e = self._pending
