@@ -78,7 +78,7 @@ def simulate(config: ControllerConfig, plant_config: PlantConfig, *, steps: int,
 def _snapshot(step: int, controller: Controller, plant: Plant) -> HorizonSnapshot:
     twin = copy.deepcopy(plant)
     real = [twin.true_observation()]
-    for u in np.clip(controller.prediction.inputs, controller.config.u_min, controller.config.u_max):
+    for u in controller.prediction.inputs:      # already saturated, as applied
         twin.step(u)
         real.append(twin.true_observation())
     return HorizonSnapshot(step=step, mean=controller.prediction.mean, std=controller.prediction.std,
