@@ -61,4 +61,5 @@ controller_node:
                                   #     whatever order they arrive in (as `gpmpc replay` pairs them)
     watchdog_period: 0.05         # [s]
     diagnostics_period: 1.0       # [s]
-    gp_file: ''                   # '' = fresh GP each start; a path = load at start, save on shutdown
+    gp_file: ''                   # '' = fresh GP each start; a path = load at start, save periodically and on shutdown
+    gp_save_period: 10.0          # [s] save the learned GP to gp_file this often (0 = on shutdown only)

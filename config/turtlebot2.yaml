@@ -45,3 +45,4 @@ controller_node:
     watchdog_period: 0.05         # [s]
     diagnostics_period: 1.0       # [s]
     gp_file: ''                   # e.g. /home/turtlebot/gpmpc_gp.npz to keep the learned GP across runs
+    gp_save_period: 10.0          # [s] save the learned GP to gp_file this often (0 = on shutdown only)

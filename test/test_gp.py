@@ -345,3 +345,19 @@ def test_bad_arguments_name_the_argument(call, name):
     with pytest.raises(ValueError, match=rf'\b{name}\b'):
         call(gp)
     assert gp.n_points == 3   # a rejected add leaves the model untouched
+
+
+@pytest.mark.parametrize('content', [b'', b'PK\x03\x04 truncated', b'not a model'])
+def test_load_of_a_damaged_file_names_it(tmp_path, content):
+    path = tmp_path / 'gp.npz'
+    path.write_bytes(content)
+    with pytest.raises(ValueError, match='gp.npz: not a GP model'):
+        ResidualGP.load(path)
+
+
+def test_save_replaces_the_file_whole(tmp_path):
+    path = tmp_path / 'gp.npz'
+    filled_gp(5).save(path)
+    filled_gp(12).save(path)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ['gp.npz']  # no partial file left beside it
+    assert ResidualGP.load(path).n_points == 12

@@ -267,3 +267,39 @@ def test_controller_waits_for_the_heading_and_odometry_of_the_feature_stamp(ros)
     inputs(1.1)
     assert spin_until(executor, lambda: len(commands) == 2)
     assert (commands[1].header.stamp.sec, commands[1].header.stamp.nanosec) == (1, 100_000_000)
+
+
+def test_controller_saves_the_learned_gp_periodically(ros, tmp_path):
+    context, executor, probe = ros
+    gp_file = tmp_path / 'gp.npz'
+    executor.add_node(ControllerNode(context=context, parameter_overrides=[
+        Parameter('horizon', value=5), Parameter('gp_file', value=str(gp_file)),
+        Parameter('gp_save_period', value=0.2)]))
+    # saved without a shutdown: what a SIGKILL leaves behind is the last period's model
+    assert spin_until(executor, gp_file.is_file, 5.0)
+    assert Controller.load(gp_file, ControllerConfig.experiment()).gp is not None
+
+
+def test_controller_refuses_a_damaged_gp_file(ros, tmp_path):
+    context, _, _ = ros
+    gp_file = tmp_path / 'gp.npz'
+    gp_file.write_bytes(b'PK\x03\x04 cut short')
+    with pytest.raises(ValueError, match='gp.npz: not a GP model'):
+        ControllerNode(context=context, parameter_overrides=[Parameter('gp_file', value=str(gp_file))])
+
+
+def test_ctrl_c_inside_compiled_code_counts_as_ctrl_c():
+    from gpmpc_ros.nodes.common import _interrupted
+
+    def raised(cause):
+        try:
+            try:
+                raise cause
+            except BaseException as exc:
+                raise SystemError('returned a result with an exception set') from exc
+        except SystemError as exc:
+            return exc
+
+    assert _interrupted(raised(KeyboardInterrupt()))
+    assert _interrupted(raised(raised(KeyboardInterrupt())))
+    assert not _interrupted(raised(ValueError('a real error')))

@@ -136,6 +136,12 @@ class NodeProcesses:
         """Nodes that exited on their own."""
         return [name for name, p in self.running.items() if p.poll() is not None]
 
+    def death_report(self, name: str, *, lines: int = 8) -> str:
+        """Exit code and the last `lines` of the log of node `name`, which has exited."""
+        tail = (self.out / f'{name}.log').read_text(errors='replace').splitlines()[-lines:]
+        return '\n'.join([f'{name} exited with code {self.running[name].returncode}; its log ends:',
+                          *(f'    {line}' for line in tail)])
+
     def stop(self) -> None:
         """SIGINT every node still running, then terminate, then kill what is left."""
         _stop(self.running)
@@ -206,6 +212,8 @@ def run_loop(*, scenario: str = 'experiment', kind: str = 'gpmpc', duration_s: f
                 nodes.start(name)
             died = _supervise(nodes, recorder, config, duration_s=duration_s, real_time=real_time,
                               stop_when_reached_s=stop_when_reached_s, progress=progress, hook=hook)
+            for name in died:
+                print(f'[loop] {nodes.death_report(name)}', file=sys.stderr, flush=True)
             nodes.stop()
             executor.shutdown(timeout_sec=1.0)
             spinner.join(timeout=2.0)

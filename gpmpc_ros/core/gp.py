@@ -26,6 +26,8 @@ sum_i sn2_i [K_i^-1]_jj = sum_i sn2_i / (leave-one-out predictive variance of y_
 from __future__ import annotations
 
 import math
+import os
+import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -576,17 +578,34 @@ class ResidualGP:
                     **self._bounds)
 
     def save(self, path: str | Path) -> None:
-        """Write data, factors and hyperparameters to an .npz file (exact round trip)."""
+        """Write data, factors and hyperparameters to an .npz file (exact round trip).
+
+        Written beside `path` and renamed over it, so a process killed mid-save leaves the previous
+        model, never a truncated one.
+        """
         n = self._n
         opts = self._options()
-        np.savez(path, Z=self._Z[:n], Y=self._Y[:n], W=self._W[:, :n, :n],
-                 log_params=self._log_params, initial_log_params=self._initial_log_params,
-                 adds_since_fit=self._adds_since_fit, keep=opts.pop('keep'),
-                 **{name: np.asarray(value) for name, value in opts.items()})
+        path = Path(path)
+        partial = path.with_name(f'.{path.name}.{os.getpid()}.partial')
+        with open(partial, 'wb') as f:
+            np.savez(f, Z=self._Z[:n], Y=self._Y[:n], W=self._W[:, :n, :n],
+                     log_params=self._log_params, initial_log_params=self._initial_log_params,
+                     adds_since_fit=self._adds_since_fit, keep=opts.pop('keep'),
+                     **{name: np.asarray(value) for name, value in opts.items()})
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(partial, path)
 
     @classmethod
     def load(cls, path: str | Path) -> ResidualGP:
-        """Read a model written by ``save``."""
+        """Read a model written by ``save``; a ValueError naming `path` if it is not one."""
+        try:
+            return cls._read(path)
+        except (OSError, EOFError, KeyError, ValueError, zipfile.BadZipFile) as exc:
+            raise ValueError(f'{path}: not a GP model saved by gpmpc_ros ({type(exc).__name__}: {exc})') from exc
+
+    @classmethod
+    def _read(cls, path: str | Path) -> ResidualGP:
         with np.load(path) as f:
             initial = f['initial_log_params']
             d = initial.shape[1] - 2

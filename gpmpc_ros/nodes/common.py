@@ -70,10 +70,21 @@ def run(make_node: Callable[[], Node], args: list[str] | None = None) -> int:
         rclpy.spin(node)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
-    except SystemError:  # Ctrl-C inside numba-compiled code surfaces as a SystemError
-        if rclpy.ok():
+    except SystemError as exc:  # Ctrl-C inside numba-compiled code surfaces as a SystemError
+        if not _interrupted(exc):
             raise
     finally:
         node.destroy_node()
         rclpy.try_shutdown()
     return 0
+
+
+def _interrupted(exc: BaseException) -> bool:
+    """Whether a KeyboardInterrupt is among the causes of `exc`."""
+    seen: set[int] = set()
+    while exc is not None and id(exc) not in seen:
+        if isinstance(exc, KeyboardInterrupt):
+            return True
+        seen.add(id(exc))
+        exc = exc.__cause__ or exc.__context__
+    return False

@@ -75,8 +75,12 @@ class ControllerNode(Node):
                                                 'of its stamp have arrived (the sim stamps a frame\'s messages '
                                                 'alike), so the run does not depend on arrival order')).value
         self._gp_file = self.declare_parameter(
-            'gp_file', '', described('learned GP (npz): loaded at start if it exists, saved on shutdown; '
-                                      'empty = start fresh, save nothing')).value
+            'gp_file', '', described('learned GP (npz): loaded at start if it exists, saved periodically and '
+                                      'on shutdown; empty = start fresh, save nothing')).value
+        gp_save_period = self.declare_parameter(
+            'gp_save_period', 10.0, float_param('period of saving the learned GP to gp_file, so that it survives '
+                                                'a crash or SIGKILL [s]; 0 = on shutdown only', 0.0, 3600.0,
+                                                read_only=True)).value
         make = ControllerConfig.experiment if scenario == 'experiment' else ControllerConfig.table1
         config = make(kind, y_c=y_c, horizon=horizon, iterations=iterations, gp_refit=gp_refit,
                       terminal_hessian=terminal_hessian)
@@ -99,6 +103,8 @@ class ControllerNode(Node):
         self.create_subscription(PointStamped, 'gpmpc/feature', self._on_feature, LATEST_QOS)
         self.create_timer(watchdog, self._on_watchdog)
         self.create_timer(diagnostics, self._publish_diagnostics)
+        if self._gp_file and gp_save_period > 0 and self._servo.controller.gp is not None:
+            self.create_timer(gp_save_period, self._save_gp)
         self.get_logger().info(f'{kind} on the {scenario} parameters, target o* = {list(config.o_star)}, '
                                f'timeout {timeout} s, deadline {deadline} s ({fallback}), {gp_refit} GP refits')
 
@@ -227,9 +233,17 @@ class ControllerNode(Node):
         if self.context.ok():
             self._publish(Command(u=np.zeros(2), status='shutdown'))
         if self._gp_file and self._servo.controller.gp is not None:
-            self._servo.controller.save(self._gp_file)
+            self._save_gp()
             self.get_logger().info(f'saved the learned GP to {self._gp_file}')
         super().destroy_node()
+
+    def _save_gp(self) -> None:
+        # On the executor thread, between steps, so the saved model is one the controller has used.
+        try:
+            self._servo.controller.save(self._gp_file)
+        except OSError as exc:
+            self.get_logger().error(f'cannot save the learned GP to {self._gp_file}: {exc}',
+                                    throttle_duration_sec=WARN_PERIOD_S)
 
 
 def main(args: list[str] | None = None) -> int:
