@@ -36,6 +36,7 @@ perception_node:
     tag_id: 0                     # -1 follows the largest tag
     quad_decimate: 2.0            # 2: ~6 ms per 640x480 frame; 1 finds tags below ~40 px but costs ~20 ms
     nthreads: 1
+    roi_margin: 0.5               # search 0.5 tag sizes around the last detection first (~1 ms); 0 = whole frame
 
 gyro_node:
   ros__parameters:

@@ -21,6 +21,7 @@ perception_node:
     tag_id: 0                     # id of the printed marker
     quad_decimate: 2.0            # ~6 ms per 640x480 frame at 30 fps
     nthreads: 1
+    roi_margin: 0.5               # search 0.5 tag sizes around the last detection first (~1 ms); 0 = whole frame
 
 gyro_node:
   ros__parameters:

@@ -6,7 +6,7 @@ import pytest
 from gpmpc_ros.core import camera
 from gpmpc_ros.perception.camera_model import CameraModel
 from gpmpc_ros.perception.render import tag_corners
-from gpmpc_ros.perception.tags import (APRILTAG_PIXEL_OFFSET, Detections, TagDetector, quad_area,
+from gpmpc_ros.perception.tags import (APRILTAG_PIXEL_OFFSET, Detections, TagDetector, TagTracker, quad_area,
                                        quad_centre, select_tag, tag_feature)
 
 UP = np.array([0.0, 1.0, 0.0])
@@ -100,3 +100,38 @@ def test_bad_detector_options_name_the_option(options, message):
 def test_detect_rejects_non_grey_images(grey):
     with pytest.raises(ValueError, match='grey'):
         TagDetector().detect(grey)
+
+
+def _frame(centre, tag_id=0):
+    from gpmpc_ros.perception.render import PAPER_INTRINSICS, TagRenderer, tag_corners
+    corners = tag_corners(np.array(centre, dtype=float), size=0.16, facing=np.array([0.0, 0.0, -1.0]),
+                          up=np.array([0.0, 1.0, 0.0]))
+    return TagRenderer(**PAPER_INTRINSICS, tag_id=tag_id, noise_std=2.0).render(corners)[..., 1].copy()
+
+
+def test_tracker_finds_what_the_whole_frame_search_finds_and_then_searches_a_window():
+    tracker, detector = TagTracker(TagDetector(), tag_id=0), TagDetector()
+    for x in np.linspace(0.1, 0.0, 6):  # the tag drifts across the view
+        grey = _frame((x, 0.05, 1.0))
+        tracked, whole = tracker.detect(grey), detector.detect(grey)
+        assert list(tracked.ids) == list(whole.ids) == [0]
+        assert np.max(np.abs(tracked.corners - whole.corners)) < 0.3  # [px] same pixels, other threshold tiles
+        r0, r1, c0, c1 = tracker.window
+        assert (r1 - r0) * (c1 - c0) < 0.25 * grey.size
+        assert np.all(tracked.corners.min(axis=1) >= (c0, r0)) and np.all(tracked.corners.max(axis=1) <= (c1, r1))
+
+
+def test_tracker_searches_the_whole_frame_when_the_tag_left_the_window_or_the_view():
+    tracker = TagTracker(TagDetector(), tag_id=0)
+    assert len(tracker.detect(_frame((0.25, 0.1, 1.0)))) == 1
+    jumped = tracker.detect(_frame((-0.25, -0.1, 1.0)))          # far outside the last window
+    assert len(jumped) == 1 and jumped.corners[0, :, 0].min() > 320
+    assert len(tracker.detect(np.full((480, 640), 128, np.uint8))) == 0 and tracker.window is None
+    assert len(tracker.detect(_frame((0.0, 0.0, 1.0)))) == 1 and tracker.window is not None
+
+
+def test_tracker_follows_only_its_tag_and_rejects_a_bad_margin():
+    tracker = TagTracker(TagDetector(), tag_id=7)
+    assert len(tracker.detect(_frame((0.0, 0.0, 1.0), tag_id=3))) == 1 and tracker.window is None
+    with pytest.raises(ValueError, match='margin'):
+        TagTracker(TagDetector(), margin=0.0)

@@ -80,10 +80,12 @@ def replay(bag: Path, out_bag: Path, *, params: Path, topics: dict[str, str]) ->
     from gpmpc_ros.perception.camera_model import CameraModel
     from gpmpc_ros.perception.image import message_fields
     from gpmpc_ros.perception.pipeline import perceive
-    from gpmpc_ros.perception.tags import TagDetector
+    from gpmpc_ros.perception.tags import TagDetector, finder
 
     p, g, c = (node_parameters(params, n) for n in ('perception_node', 'gyro_node', 'controller_node'))
-    detector = TagDetector(family=p.get('family', 'tag36h11'), nthreads=1, quad_decimate=p.get('quad_decimate', 2.0))
+    detector = finder(TagDetector(family=p.get('family', 'tag36h11'), nthreads=1,
+                                  quad_decimate=p.get('quad_decimate', 2.0)),
+                      tag_id=p.get('tag_id', 0), roi_margin=p.get('roi_margin', 0.5))
     gyro = HeadingIntegrator(initial_heading=g.get('initial_heading', 0.0), bias_duration_s=g.get('bias_duration', 1.0))
     make = ControllerConfig.experiment if c.get('scenario', 'experiment') == 'experiment' else ControllerConfig.table1
     # Inline refits whatever the node used: background refits land at a wall-clock-dependent step.

@@ -109,7 +109,11 @@ def propagate(s: np.ndarray, u: np.ndarray, T: float, y_c: float, lag: np.ndarra
     Sigma = JL @ JL.T
     for i in range(N_STATE):
         Sigma[i, i] += var[i] + noise_var[i] + VARIANCE_FLOOR
-    L_next = np.linalg.cholesky(Sigma)
+    try:
+        L_next = np.linalg.cholesky(Sigma)
+    except Exception:  # noqa: BLE001 - a diverging trial step lost definiteness in rounding: NaN, which
+        s_next[:] = np.nan  # the line search rejects, instead of an exception that stops the controller
+        return s_next, F_s, F_u
     _write_vec(s_next, L_next)
     if not with_jacobians:
         return s_next, F_s, F_u

@@ -12,7 +12,7 @@ from gpmpc_ros.nodes.common import SENSOR_QOS, STATE_QOS, WARN_PERIOD_S, describ
 from gpmpc_ros.perception.camera_model import CameraModel
 from gpmpc_ros.perception.image import message_fields
 from gpmpc_ros.perception.pipeline import perceive
-from gpmpc_ros.perception.tags import TagDetector
+from gpmpc_ros.perception.tags import TagDetector, finder
 
 #: Images: best effort and only the newest. With the sensor-data depth of 5, a detector that fell
 #: behind worked through up to five old frames, adding ~5 frame periods of latency.
@@ -36,7 +36,12 @@ class PerceptionNode(Node):
             'detector input decimation, 1 = full resolution (slower, finds smaller tags)', 1.0, 8.0,
             read_only=True)).value
         threads = d('nthreads', 1, int_param('detector threads', 1, 16, read_only=True)).value
-        self._detector = TagDetector(family=family, nthreads=threads, quad_decimate=decimate)
+        margin = d('roi_margin', 0.5, float_param(
+            'search a window this many tag sizes around the last detection first, the whole frame when the '
+            'tag is not there (~1 ms instead of ~6 ms at 640x480); 0 = always the whole frame', 0.0, 10.0,
+            read_only=True)).value
+        self._detector = finder(TagDetector(family=family, nthreads=threads, quad_decimate=decimate),
+                                tag_id=self._tag_id, roi_margin=margin)
         self._camera: CameraModel | None = None
         self._info_key: tuple | None = None
         self._feature_pub = self.create_publisher(PointStamped, 'gpmpc/feature', STATE_QOS)

@@ -56,7 +56,7 @@ class TagDetector:
                 refine_edges=int(refine_edges), decode_sharpening=decode_sharpening)
         except Exception as exc:  # the binding raises a bare RuntimeError for an unknown family
             raise ValueError(f'family: {family!r} not available in pupil_apriltags ({exc})') from exc
-        self.family = family
+        self.family, self.quad_decimate = family, quad_decimate
         self._min_side = MIN_SIDE_PER_DECIMATE * quad_decimate
 
     def detect(self, grey: np.ndarray) -> Detections:
@@ -72,6 +72,69 @@ class TagDetector:
             centers=np.array([d.center for d in found], dtype=float).reshape(-1, 2),
             decision_margins=np.array([d.decision_margin for d in found], dtype=float),
         )
+
+
+class TagTracker:
+    """A `TagDetector` that searches a window around where the followed tag was last seen first.
+
+    The window is the tag's bounding box grown by `margin` times its larger side on every side; a
+    0.16 m tag at 1 m covers ~100 px of a 640x480 frame, so the window is about a tenth of the frame
+    and detection time falls with it. When the tag is not in the window, the whole frame is searched.
+    Other tags outside the window go unseen while the followed one is tracked.
+    """
+
+    def __init__(self, detector: TagDetector, *, tag_id: int = -1, margin: float = 0.5) -> None:
+        """Args: detector: the detector; tag_id: as `select_tag`'s; margin: > 0, in tag sizes."""
+        if not margin > 0.0:
+            raise ValueError(f'margin: must be > 0, got {margin}')
+        self.family = detector.family
+        self._detector, self._tag_id, self._margin = detector, tag_id, margin
+        # The window's corner on the grid of the detector's decimation, so the window samples the
+        # same pixels as the whole frame would.
+        self._grid = 2 * int(np.ceil(detector.quad_decimate))
+        self._window: tuple[int, int, int, int] | None = None   # rows r0:r1, columns c0:c1
+
+    @property
+    def window(self) -> tuple[int, int, int, int] | None:
+        """Rows r0:r1 and columns c0:c1 searched first in the next image; None: the whole image."""
+        return self._window
+
+    def detect(self, grey: np.ndarray) -> Detections:
+        """Tags in a grey (H, W) uint8 image: those in the window if the followed tag is among them."""
+        if self._window is not None and np.ndim(grey) == 2:
+            r0, r1, c0, c1 = self._window
+            found = _shifted(self._detector.detect(grey[r0:r1, c0:c1]), np.array([c0, r0], dtype=float))
+            if self._follow(found, np.shape(grey)):
+                return found
+        found = self._detector.detect(grey)
+        self._follow(found, np.shape(grey))
+        return found
+
+    def _follow(self, found: Detections, shape: tuple[int, ...]) -> bool:
+        """Move the window onto the followed tag in `found`; False (and no window) if it is not there."""
+        index = select_tag(found, tag_id=self._tag_id)
+        if index is None:
+            self._window = None
+            return False
+        corners = found.corners[index]
+        grow = self._margin * float(np.max(np.ptp(corners, axis=0)))
+        (c0, r0), (c1, r1) = corners.min(axis=0) - grow, corners.max(axis=0) + grow
+        g = self._grid
+        r0, c0 = (max(0, int(v) // g * g) for v in (r0, c0))
+        r1, c1 = min(shape[0], int(np.ceil(r1))), min(shape[1], int(np.ceil(c1)))
+        self._window = (r0, r1, c0, c1)
+        return True
+
+
+def finder(detector: TagDetector, *, tag_id: int, roi_margin: float) -> TagDetector | TagTracker:
+    """What perception searches with: a `TagTracker` with `roi_margin`, or the detector alone for 0."""
+    return TagTracker(detector, tag_id=tag_id, margin=roi_margin) if roi_margin > 0.0 else detector
+
+
+def _shifted(found: Detections, offset: np.ndarray) -> Detections:
+    """`found` with its pixel coordinates moved by `offset` (x, y) [px]."""
+    return Detections(ids=found.ids, corners=found.corners + offset, centers=found.centers + offset,
+                      decision_margins=found.decision_margins)
 
 
 @dataclass(frozen=True)
