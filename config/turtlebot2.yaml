@@ -42,7 +42,7 @@ controller_node:
     deadline: 0.025               # [s] a 33 ms frame less ~6 ms of perception and a margin; a slower
                                   #     step (GP update + solve) publishes the fallback, counted on diagnostics
     deadline_fallback: tmpc       # tmpc: the nominal T-MPC's command for the same state (~1 ms) | zero
-    gp_refit: background          # hyperparameter refits in a worker thread, never on the control path
+    gp_refit: background          # hyperparameter refits in a worker process, never on the control path
     watchdog_period: 0.05         # [s]
     diagnostics_period: 1.0       # [s]
     gp_file: ''                   # e.g. /home/turtlebot/gpmpc_gp.npz to keep the learned GP across runs

@@ -1,4 +1,9 @@
 """Controller: configuration errors, the Table 1 closed loop, and what the GP learns."""
+import contextlib
+import os
+import signal
+import time
+
 import numpy as np
 import pytest
 
@@ -46,15 +51,14 @@ def table1_runs():
 
 
 def test_gpmpc_reaches_the_table1_target_and_respects_the_box_better_than_tmpc(table1_runs):
-    """The closed loop is chaotic in its last bits: GPMPC had 0 samples outside the box in some
-    runs, 1-8 (by up to 0.008) in others; T-MPC 24 (by 0.012) in all. The test asserts what held in
+    """The closed loop is chaotic in its last bits: over starts 1e-6 apart GPMPC had 0-6 samples
+    outside the box (by at most 0.0013), T-MPC 4-11 (by 0.0075-0.013). The test asserts what held in
     every run, the README reports the counts measured."""
     m, t = metrics(table1_runs['gpmpc']), metrics(table1_runs['tmpc'])
     assert m['settle_step'] is not None, m                  # inside the experiment tolerance, and stays
     assert all(v < 0.035 for v in m['static_error'].values()), m
-    assert t['visibility_violations'] >= 10, t              # T-MPC leaves the box (paper, Fig. 4a)
-    assert m['visibility_violations'] < t['visibility_violations'], (m, t)
-    assert m['max_violation'] < t['max_violation'], (m, t)
+    assert t['max_violation'] > 0.005, t                    # T-MPC leaves the box (paper, Fig. 4a)
+    assert m['max_violation'] < 0.5 * t['max_violation'], (m, t)   # GPMPC leaves it by far less
 
 
 def test_quadratic_terminal_cost_leaves_a_larger_static_error(table1_runs):
@@ -118,3 +122,39 @@ def test_background_refit_is_adopted():
     ctrl._refit is None or ctrl._refit.result()       # let a pending fit finish
     o = plant.step(ctrl.step(o))
     assert not np.allclose(ctrl.gp.log_params, start)
+
+
+def test_background_refit_runs_in_another_process_and_matches_the_inline_fit():
+    from gpmpc_ros.core import controller as controller_module
+
+    cfg = ControllerConfig.table1('gpmpc', gp_refit='background', gp_refit_every=10 ** 6)
+    ctrl = Controller(cfg)
+    plant = Plant(PlantConfig.table1(), O0_TABLE1)
+    o = plant.observe()
+    for _ in range(30):
+        o = plant.step(ctrl.step(o))
+    job = ctrl.gp.refit_job()
+    expected = ctrl.gp.optimise_log_params()
+    pool = controller_module._refit_pool()
+    np.testing.assert_allclose(pool.submit(job).result(), expected, rtol=1e-9, atol=1e-12)
+    assert pool.submit(os.getpid).result() != os.getpid()
+
+
+def test_a_dead_refit_worker_is_reported_and_replaced():
+    from gpmpc_ros.core import controller as controller_module
+
+    cfg = ControllerConfig.table1('gpmpc', gp_refit='background', gp_refit_every=5)
+    ctrl = Controller(cfg)
+    plant = Plant(PlantConfig.table1(), O0_TABLE1)
+    o = plant.observe()
+    worker = controller_module._refit_pool().submit(os.getpid).result()
+    ctrl._refit = controller_module._refit_pool().submit(time.sleep, 5.0)
+    os.kill(worker, signal.SIGKILL)
+    with contextlib.suppress(Exception):
+        ctrl._refit.exception(timeout=10.0)
+    assert ctrl.adopt_refit() == 'failed'
+    for _ in range(20):  # the next refits run in a new worker
+        o = plant.step(ctrl.step(o))
+    ctrl._refit is None or ctrl._refit.result(timeout=30.0)
+    assert ctrl.adopt_refit() in ('adopted', None) and ctrl.stats['gp_refit'] in ('', 'started', 'adopted')
+    assert controller_module._refit_pool().submit(os.getpid).result() != worker

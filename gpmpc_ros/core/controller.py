@@ -12,8 +12,11 @@ every step; adding a point is an O(N^2) update.
 from __future__ import annotations
 
 import math
+import multiprocessing
+import signal
 import time
-from concurrent.futures import Future, ThreadPoolExecutor
+from concurrent.futures import Future, ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import asdict, dataclass, field, fields
 
 import numpy as np
@@ -31,7 +34,28 @@ REFIT_MODES = ('inline', 'background')
 CURVATURES = {'gauss-newton': GAUSS_NEWTON, 'exact': EXACT}
 # One worker for every controller in the process: hyperparameter fits queue rather than compete
 # with the control loops for the cores.
-_REFIT_POOL = ThreadPoolExecutor(max_workers=1, thread_name_prefix='gp-refit')
+_REFIT_POOL: ProcessPoolExecutor | None = None
+
+
+def _refit_pool() -> ProcessPoolExecutor:
+    """The one worker process of background refits, started on first use.
+
+    A process, not a thread: a refit is ~30-60 ms of Python and numpy, and a thread's share of the GIL
+    delayed the control steps beside it (solve median +1.5 ms, max 10 -> 24 ms, measured). Spawned,
+    not forked: the parent may be running DDS threads.
+    """
+    global _REFIT_POOL
+    if _REFIT_POOL is None:
+        _REFIT_POOL = ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context('spawn'),
+                                          initializer=signal.signal, initargs=(signal.SIGINT, signal.SIG_IGN))
+    return _REFIT_POOL
+
+
+def _discard_refit_pool() -> None:
+    global _REFIT_POOL
+    if _REFIT_POOL is not None:
+        _REFIT_POOL.shutdown(wait=False, cancel_futures=True)
+    _REFIT_POOL = None
 
 
 @dataclass(frozen=True)
@@ -61,7 +85,7 @@ class ControllerConfig:
     process_noise_var: tuple[float, ...] = (0.0,) * 5     # Sigma_eps of eq. (39): the plant's own noise
     nominal_lag_gain: tuple[float, float] = (1.0, 1.0)    # known actuator lag a per channel in m (1: eq. 11)
     propagation: str = 'paper'                            # paper (eq. 39) | complete (erratum 5)
-    terminal_hessian: str = 'gauss-newton'                # solver's terminal curvature: gauss-newton | exact
+    terminal_hessian: str = 'exact'                       # solver's terminal curvature: exact | gauss-newton
     gp_budget: int = 200                                  # max GP training points
     gp_keep: str = 'informative'                          # eviction rule: informative | recent
     gp_refit_every: int = 10                              # refit hyperparameters every N new points
@@ -205,21 +229,34 @@ class Controller:
     def _refit_hyperparameters(self) -> str:
         """Refit when due: inline, or on a snapshot in the background, adopted once it is done.
 
-        Returns what this step did: '' (nothing), 'inline', 'started' or 'adopted'.
+        Returns what this step did: '' (nothing), 'inline', 'started', 'adopted' or 'failed'.
         """
         if self._refit is not None:
-            if not self._refit.done():
-                return ''
-            self.gp.set_log_params(self._refit.result())
-            self._refit = None
-            return 'adopted'
+            return self.adopt_refit() or ''
         if not self.gp.refit_due:
             return ''
         if self.config.gp_refit == 'inline':
             self.gp.fit_hyperparameters()
             return 'inline'
-        self._refit = _REFIT_POOL.submit(self.gp.optimise_log_params, data=self.gp.training_data)
+        self._refit = _refit_pool().submit(self.gp.refit_job())
         return 'started'
+
+    def adopt_refit(self) -> str | None:
+        """Adopt a finished background refit now (~6 ms: the factors are rebuilt), e.g. right after a
+        command went out rather than at the start of the next step; None if none has finished.
+
+        Returns 'adopted', or 'failed' when the worker process died (a new one serves the next refit).
+        """
+        if self._refit is None or not self._refit.done():
+            return None
+        future, self._refit = self._refit, None
+        try:
+            log_params = future.result()
+        except BrokenProcessPool:
+            _discard_refit_pool()
+            return 'failed'
+        self.gp.set_log_params(log_params)
+        return 'adopted'
 
     def step(self, o: np.ndarray) -> np.ndarray:
         """One control step from the measured o_k; returns the saturated u_k [v_d, w_d]."""

@@ -36,7 +36,7 @@ class CostWeights:
     curvature: int = GAUSS_NEWTON   # terminal Hessian the solver uses: EXACT or GAUSS_NEWTON
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _rollout(s0, U, S_ref, k, K, alpha, T, y_c, lag, noise_var, gp_arrays, use_gp, form,
              Q, R, o_star, eta, lam, l_alpha, box_lo, box_hi, b_hi, b_lo, quantile):
     M = U.shape[0]
@@ -56,7 +56,7 @@ def _rollout(s0, U, S_ref, k, K, alpha, T, y_c, lag, noise_var, gp_arrays, use_g
     return S, U_new, cost
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _linearize(S, U, T, y_c, lag, noise_var, gp_arrays, use_gp, form,
                Q, R, o_star, eta, lam, l_alpha, box_lo, box_hi, b_hi, b_lo, quantile, curvature):
     M = U.shape[0]

@@ -28,6 +28,8 @@ from __future__ import annotations
 import math
 import os
 import zipfile
+from collections.abc import Callable
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -246,6 +248,61 @@ def _finite_vector(value, size: int, name: str) -> np.ndarray:
     return arr
 
 
+def gram(Z: np.ndarray, log_params_row: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """K = Phi + sn2 I of one output on inputs Z (n, d), and Phi; log_params_row = [log ell, log sf2, log sn2]."""
+    d = Z.shape[1]
+    Phi = _se_gram(Z, np.exp(-2.0 * log_params_row[:d]), math.exp(log_params_row[d]))
+    return Phi + math.exp(log_params_row[d + 1]) * np.eye(len(Z)), Phi
+
+
+def log_marginal_likelihood_one(Z: np.ndarray, y: np.ndarray,
+                                log_params_row: np.ndarray) -> tuple[float, np.ndarray]:
+    """LML of erratum 1 for one output and its gradient w.r.t. [log ell, log sf2, log sn2]."""
+    n, d = Z.shape
+    K, Phi = gram(Z, log_params_row)
+    L = np.linalg.cholesky(K)
+    K_inv = lapack.dpotri(L, lower=1)[0]   # lower triangle of K^-1 from the factor
+    K_inv = K_inv + np.tril(K_inv, -1).T
+    alpha = K_inv @ y
+    lml = -0.5 * y @ alpha - np.log(np.diag(L)).sum() - 0.5 * n * _LOG_2PI
+    # d LML / d theta = 1/2 tr((alpha alpha^T - K^-1) dK/dtheta)
+    A = np.outer(alpha, alpha) - K_inv
+    APhi = A * Phi
+    grad = np.empty(d + 2)
+    # dPhi/dlog ell_a = Phi * (z_a - z'_a)^2 / ell_a^2
+    grad[:d] = 0.5 * _weighted_sq_diff_sum(Z, APhi) * np.exp(-2.0 * log_params_row[:d])
+    grad[d] = 0.5 * APhi.sum()
+    grad[d + 1] = 0.5 * math.exp(log_params_row[d + 1]) * np.trace(A)
+    return float(lml), grad
+
+
+def fit_log_params(Z: np.ndarray, Y: np.ndarray, *, initial: np.ndarray, log_bounds: list[tuple[float, float]],
+                   learn_noise: bool, max_iter: int = 50) -> np.ndarray:
+    """Maximise each output's LML by bounded L-BFGS-B from `initial` (p, d + 2); never returns a worse row.
+
+    A plain function of arrays, so a refit can run in another process (`ResidualGP.optimise_log_params`).
+    """
+    fitted = np.array(initial, dtype=float)
+    if Z.shape[0] == 0:
+        return fitted
+    for i in range(fitted.shape[0]):
+        y = Y[:, i]
+        bounds = list(log_bounds)
+        if not learn_noise:   # equal bounds pin the variable in L-BFGS-B
+            bounds[-1] = (fitted[i, -1], fitted[i, -1])
+        x0 = np.clip(fitted[i], [b[0] for b in bounds], [b[1] for b in bounds])
+
+        def negative_lml(x, y=y):
+            lml, grad = log_marginal_likelihood_one(Z, y, x)
+            return -lml, -grad
+
+        result = minimize(negative_lml, x0, jac=True, method='L-BFGS-B', bounds=bounds,
+                          options={'maxiter': int(max_iter)})
+        if -result.fun >= -negative_lml(x0)[0]:   # never accept a worse point
+            fitted[i] = result.x
+    return fitted
+
+
 class ResidualGP:
     """Independent SE-ARD GPs, one per residual output, on a bounded online training set.
 
@@ -420,7 +477,7 @@ class ResidualGP:
         self._W[:] = 0.0
         Z = self._Z[:n]
         for i in range(self._p):
-            L = np.linalg.cholesky(self._gram(Z, self._log_params[i])[0])
+            L = np.linalg.cholesky(gram(Z, self._log_params[i])[0])
             self._W[i, :n, :n] = solve_triangular(L, np.eye(n), lower=True)
         self._update_alpha()
 
@@ -443,31 +500,6 @@ class ResidualGP:
         return mean, var
 
     # ------------------------------------------------------------------ hyperparameters
-    def _gram(self, Z: np.ndarray, log_params_row: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """K = Phi + sn2 I for one output, and Phi."""
-        d = self._d
-        Phi = _se_gram(Z, np.exp(-2.0 * log_params_row[:d]), math.exp(log_params_row[d]))
-        return Phi + math.exp(log_params_row[d + 1]) * np.eye(len(Z)), Phi
-
-    def _lml_one(self, Z: np.ndarray, y: np.ndarray,
-                 log_params_row: np.ndarray) -> tuple[float, np.ndarray]:
-        """LML of erratum 1 for one output and its gradient w.r.t. [log ell, log sf2, log sn2]."""
-        n, d = y.shape[0], self._d
-        K, Phi = self._gram(Z, log_params_row)
-        L = np.linalg.cholesky(K)
-        K_inv = lapack.dpotri(L, lower=1)[0]   # lower triangle of K^-1 from the factor
-        K_inv = K_inv + np.tril(K_inv, -1).T
-        alpha = K_inv @ y
-        lml = -0.5 * y @ alpha - np.log(np.diag(L)).sum() - 0.5 * n * _LOG_2PI
-        # d LML / d theta = 1/2 tr((alpha alpha^T - K^-1) dK/dtheta)
-        A = np.outer(alpha, alpha) - K_inv
-        APhi = A * Phi
-        grad = np.empty(d + 2)
-        # dPhi/dlog ell_a = Phi * (z_a - z'_a)^2 / ell_a^2
-        grad[:d] = 0.5 * _weighted_sq_diff_sum(Z, APhi) * np.exp(-2.0 * log_params_row[:d])
-        grad[d] = 0.5 * APhi.sum()
-        grad[d + 1] = 0.5 * math.exp(log_params_row[d + 1]) * np.trace(A)
-        return float(lml), grad
 
     def log_marginal_likelihood(self, log_params: np.ndarray | None = None
                                 ) -> tuple[float, np.ndarray]:
@@ -491,7 +523,7 @@ class ResidualGP:
         Z = self._Z[:self._n]
         total = 0.0
         for i in range(self._p):
-            lml, grad[i] = self._lml_one(Z, self._Y[:self._n, i], log_params[i])
+            lml, grad[i] = log_marginal_likelihood_one(Z, self._Y[:self._n, i], log_params[i])
             total += lml
         return total, grad
 
@@ -499,6 +531,14 @@ class ResidualGP:
         ell_b = np.log(self._bounds['lengthscale_bounds'])
         return ([tuple(ell_b)] * self._d + [tuple(np.log(self._bounds['signal_var_bounds']))]
                 + [tuple(np.log(self._bounds['noise_var_bounds']))])
+
+    def refit_job(self, *, max_iter: int = 50) -> Callable[[], np.ndarray]:
+        """The refit of ``optimise_log_params`` on a snapshot of the training set, as a picklable call
+        (it can run in another process while points keep arriving); its result goes to ``set_log_params``."""
+        _check_positive_int(max_iter, 'max_iter')
+        Z, Y = self.training_data
+        return partial(fit_log_params, Z, Y, initial=self._log_params.copy(), log_bounds=self._log_bounds(),
+                       learn_noise=self._learn_noise, max_iter=max_iter)
 
     def optimise_log_params(self, *, max_iter: int = 50,
                             data: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
@@ -517,26 +557,8 @@ class ResidualGP:
         """
         _check_positive_int(max_iter, 'max_iter')
         Z, Y = self.training_data if data is None else data
-        fitted = self._log_params.copy()
-        if Z.shape[0] == 0:
-            return fitted
-        log_bounds = self._log_bounds()
-        for i in range(self._p):
-            y = Y[:, i]
-            bounds = list(log_bounds)
-            if not self._learn_noise:   # equal bounds pin the variable in L-BFGS-B
-                bounds[-1] = (fitted[i, -1], fitted[i, -1])
-            x0 = np.clip(fitted[i], [b[0] for b in bounds], [b[1] for b in bounds])
-
-            def negative_lml(x, y=y):
-                lml, grad = self._lml_one(Z, y, x)
-                return -lml, -grad
-
-            result = minimize(negative_lml, x0, jac=True, method='L-BFGS-B', bounds=bounds,
-                              options={'maxiter': int(max_iter)})
-            if -result.fun >= -negative_lml(x0)[0]:   # never accept a worse point
-                fitted[i] = result.x
-        return fitted
+        return fit_log_params(Z, Y, initial=self._log_params, log_bounds=self._log_bounds(),
+                              learn_noise=self._learn_noise, max_iter=max_iter)
 
     def set_log_params(self, log_params: np.ndarray) -> None:
         """Adopt hyperparameters (e.g. from ``optimise_log_params``); W and alpha are rebuilt from scratch."""

@@ -29,7 +29,7 @@ class Problem(Protocol):
         """(F_s, F_u, l_s, l_u, l_ss, l_uu, l_us, lf_s, lf_ss) stacked along the horizon."""
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def backward_pass(F_s, F_u, l_s, l_u, l_ss, l_uu, l_us, lf_s, lf_ss, reg, state_reg):
     """Riccati-like recursion (59)-(62), regularised by `reg` I on V_ss (`state_reg`) or on Q_uu.
 

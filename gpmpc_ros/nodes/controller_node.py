@@ -57,7 +57,7 @@ class ControllerNode(Node):
                                                    'T-MPC\'s for the same state, or zero',
                                                    choices=FALLBACKS)).value, FALLBACKS)
         gp_refit = check_choice('gp_refit', self.declare_parameter(
-            'gp_refit', 'background', described('GP hyperparameter refits: in a worker thread, off the control '
+            'gp_refit', 'background', described('GP hyperparameter refits: in a worker process, off the control '
                                                 'path, or inline (reproducible by gpmpc replay)',
                                                 choices=REFIT_MODES)).value, REFIT_MODES)
         curvatures = tuple(CURVATURES)
@@ -167,6 +167,7 @@ class ControllerNode(Node):
         prediction = self._servo.controller.prediction
         if command.status == 'servoing' and prediction is not None:
             self._publish_prediction(prediction_bands(prediction.mean, prediction.std))
+        self._servo.controller.adopt_refit()  # the command is out: rebuild the GP's factors now, not in the next step
 
     def _on_watchdog(self) -> None:
         command = self._servo.watchdog(self._now())
