@@ -59,7 +59,8 @@ controller_node:
                                   #     deterministic, so `gpmpc replay` reproduces its commands;
                                   #     --real-time runs use background (off the control path)
     wait_for_stamps: true         # lock-step: each feature with the heading and odometry of its own frame,
-                                  #     whatever order they arrive in (as `gpmpc replay` pairs them)
+                                  #     whatever order they arrive in (as `gpmpc replay` pairs them);
+                                  #     --real-time runs act on each feature at once, as on the robot
     watchdog_period: 0.05         # [s]
     diagnostics_period: 1.0       # [s]
     gp_file: ''                   # '' = fresh GP each start; a path = load at start, save periodically and on shutdown

@@ -65,8 +65,10 @@ def write_params(path: Path, *, scenario: str, kind: str, real_time: bool,
     """config/sim.yaml with the scenario, controller kind, clock and `overrides` (node -> parameters) of this run."""
     params = yaml.safe_load(config_file('sim.yaml').read_text())
     # Lock-step runs refit inline (deterministic, replayable); real-time ones keep refits off the control path.
+    # Real-time ones act on each feature at once, as on the robot, whose sensors do not share stamps.
     run_specific = {'sim_robot_node': {'lockstep': not real_time},
-                    'controller_node': {'kind': kind, 'gp_refit': 'background' if real_time else 'inline'}}
+                    'controller_node': {'kind': kind, 'gp_refit': 'background' if real_time else 'inline',
+                                        'wait_for_stamps': not real_time}}
     for overrides in (SCENARIOS[scenario], run_specific, overrides or {}):
         for node, values in overrides.items():
             params[node]['ros__parameters'].update(values)

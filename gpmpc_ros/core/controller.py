@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import math
 import multiprocessing
+import os
 import signal
 import time
 from concurrent.futures import Future, ProcessPoolExecutor
@@ -35,6 +36,7 @@ CURVATURES = {'gauss-newton': GAUSS_NEWTON, 'exact': EXACT}
 # One worker for every controller in the process: hyperparameter fits queue rather than compete
 # with the control loops for the cores.
 _REFIT_POOL: ProcessPoolExecutor | None = None
+REFIT_NICENESS = 10  # added to the refit worker's nice value: below perception and the controller
 
 
 def _refit_pool() -> ProcessPoolExecutor:
@@ -47,8 +49,14 @@ def _refit_pool() -> ProcessPoolExecutor:
     global _REFIT_POOL
     if _REFIT_POOL is None:
         _REFIT_POOL = ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context('spawn'),
-                                          initializer=signal.signal, initargs=(signal.SIGINT, signal.SIG_IGN))
+                                          initializer=_init_refit_worker)
     return _REFIT_POOL
+
+
+def _init_refit_worker() -> None:
+    """Ctrl-C is the parent's to handle; and a refit takes only the CPU the control path leaves."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    os.nice(REFIT_NICENESS)
 
 
 def _discard_refit_pool() -> None:

@@ -1,6 +1,7 @@
 """What the four nodes share: parameter descriptors, QoS profiles and the init/spin/shutdown of `main`."""
 from __future__ import annotations
 
+import gc
 import sys
 from collections.abc import Callable, Sequence
 
@@ -66,6 +67,10 @@ def run(make_node: Callable[[], Node], args: list[str] | None = None) -> int:
         print(f'{getattr(make_node, "__name__", "node")}: cannot start: {exc}', file=sys.stderr)
         rclpy.try_shutdown()
         return 1
+    # Start-up objects (modules, compiled kernels, parameters) never die: out of the collector's
+    # generations, so that its full passes stay short while the node serves messages.
+    gc.collect()
+    gc.freeze()
     try:
         rclpy.spin(node)
     except (KeyboardInterrupt, ExternalShutdownException):

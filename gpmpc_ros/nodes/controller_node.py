@@ -89,6 +89,7 @@ class ControllerNode(Node):
                             deadline_s=deadline)
         self._servo.warm_up()
         self._latency = LatencyWindow()  # [ms] image stamp -> cmd_vel publish, on this node's clock
+        self._step_times = LatencyWindow()  # [ms] controller steps (GP update + solve)
         self._reported_misses = 0        # deadline misses at the last diagnostics
         self._input_stamps = {'heading': -1, 'odometry': -1}  # [ns] newest header stamps, -1 = none yet
         self._held: PointStamped | None = None  # wait_for_stamps: the feature waiting for its inputs
@@ -162,8 +163,11 @@ class ControllerNode(Node):
             # through the Servo, so that its next step starts afresh (forgets the last transition)
             self._publish(self._servo.on_feature(self._now(), np.nan, np.nan), msg.header)
             return
+        steps = self._servo.counters.steps
         command = self._servo.on_feature(self._now(), x, y)
         self._publish(command, msg.header)
+        if self._servo.counters.steps > steps:
+            self._step_times.add(self._servo.controller.stats['step_ms'])
         prediction = self._servo.controller.prediction
         if command.status == 'servoing' and prediction is not None:
             self._publish_prediction(prediction_bands(prediction.mean, prediction.std))
@@ -220,6 +224,7 @@ class ControllerNode(Node):
             'zero_commands': str(counters.zero_commands),
             'deadline_misses': str(counters.deadline_misses),
             'deadline_fallbacks': str(counters.deadline_fallbacks),
+            **{f'step_ms_{k}': f'{v:.3f}' for k, v in self._step_times.percentiles().items() if k in ('p50', 'p99')},
             **{f'image_to_twist_ms_{k}': f'{v:.3f}' if k != 'n' else str(v) for k, v in latency.items()},
             'state': str(None if servo.last_state is None else np.round(servo.last_state, 5).tolist()),
         }

@@ -59,6 +59,21 @@ class TagDetector:
         self.family, self.quad_decimate = family, quad_decimate
         self._min_side = MIN_SIDE_PER_DECIMATE * quad_decimate
 
+    def __del__(self) -> None:
+        # pupil-apriltags 1.0.4 frees the tag families before the detector that still points into
+        # them, an intermittent segfault at exit (pupil-labs/apriltags#46; 1 in ~6 runs of
+        # test_replay here): free them in the library's own order, then disarm the binding's __del__.
+        detector = getattr(self, '_detector', None)
+        if detector is None or getattr(detector, 'tag_detector_ptr', None) is None:
+            return
+        detector.libc.apriltag_detector_destroy.restype = None
+        detector.libc.apriltag_detector_destroy(detector.tag_detector_ptr)
+        for family, tag_family in detector.tag_families.items():
+            destroy = getattr(detector.libc, f'{family}_destroy')
+            destroy.restype = None
+            destroy(tag_family)
+        detector.tag_detector_ptr = None
+
     def detect(self, grey: np.ndarray) -> Detections:
         """Tags in a grey (H, W) uint8 image; none in one too small to hold a tag."""
         grey = np.asarray(grey)
