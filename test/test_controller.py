@@ -158,3 +158,14 @@ def test_a_dead_refit_worker_is_reported_and_replaced():
     ctrl._refit is None or ctrl._refit.result(timeout=30.0)
     assert ctrl.adopt_refit() in ('adopted', None) and ctrl.stats['gp_refit'] in ('', 'started', 'adopted')
     assert controller_module._refit_pool().submit(os.getpid).result() != worker
+
+
+def test_study_seeds_start_a_little_apart_and_aggregate(tmp_path):
+    from gpmpc_ros.analysis.paper_study import START_SPREAD, run_study, start
+
+    np.testing.assert_array_equal(start(0), O0_TABLE1)
+    assert start(3)[0] - O0_TABLE1[0] == pytest.approx(3 * START_SPREAD)
+    results, runs = run_study(steps=3, seeds=2, snapshot_steps=(), progress=False)
+    for kind, m in results['controllers'].items():
+        assert len(m['per_seed']) == 2 and len(runs[kind]) == 2
+        assert m['visibility_violations'] == max(s['visibility_violations'] for s in m['per_seed'])

@@ -18,6 +18,7 @@ from gpmpc_ros.core.controller import Controller, ControllerConfig
 from gpmpc_ros.core.plant import Plant, PlantConfig
 
 O0_TABLE1 = np.array([0.5, 0.1, 0.0, 0.0, 0.0])     # Table 1 initial state
+START_SPREAD = 1e-6                                 # [-] x_i between the starts of successive seeds
 STATIC_WINDOW_S = 2.0                               # [s] static error: mean |error| over the final 2 s
 EXPERIMENT_TOLERANCE = (0.01, 0.01, 0.035)          # |e_x|, |e_y|, |e_theta| [rad] (Section 5)
 PAPER_RESULTS = {                                   # Section 4 / DESIGN.md §4
@@ -119,6 +120,17 @@ def metrics(run: Run) -> dict:
     }
 
 
+def start(seed: int) -> np.ndarray:
+    """o_0 of run `seed`: Table 1's, moved START_SPREAD * seed in x_i.
+
+    The Table 1 plant is noise-free, so its seed alone changes nothing; the closed loop is sensitive
+    to its last bits, and starts this close apart show the spread of what it does.
+    """
+    o0 = O0_TABLE1.copy()
+    o0[0] += START_SPREAD * seed
+    return o0
+
+
 def run_study(*, steps: int = 400, seeds: int = 1, plant_config: PlantConfig | None = None,
               overrides: dict | None = None, snapshot_steps: tuple[int, ...] = (20, 60, 102),
               progress: bool = True) -> tuple[dict, dict[str, list[Run]]]:
@@ -129,9 +141,9 @@ def run_study(*, steps: int = 400, seeds: int = 1, plant_config: PlantConfig | N
         config = ControllerConfig.table1(kind, **(overrides or {}))
         if progress:
             print(f'{kind}: {seeds} run(s) of {steps} steps', file=sys.stderr, flush=True)
-        runs[kind] = [simulate(config, plant_config, steps=steps, seed=seed, snapshot_steps=snapshot_steps,
-                               progress=progress) for seed in range(seeds)]
-    results = {'scenario': {'o0': O0_TABLE1.tolist(), 'steps': steps, 'seeds': seeds,
+        runs[kind] = [simulate(config, plant_config, steps=steps, o0=start(seed), seed=seed,
+                               snapshot_steps=snapshot_steps, progress=progress) for seed in range(seeds)]
+    results = {'scenario': {'o0': O0_TABLE1.tolist(), 'start_spread': START_SPREAD, 'steps': steps, 'seeds': seeds,
                             'T': plant_config.T, 'plant': plant_config.to_dict()},
                'paper': PAPER_RESULTS,
                'controllers': {kind: _aggregate([metrics(r) for r in rs]) for kind, rs in runs.items()}}

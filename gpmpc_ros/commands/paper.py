@@ -13,7 +13,7 @@ from gpmpc_ros.io.config import load_yaml
 def add_parser(parser: argparse.ArgumentParser) -> None:
     """Options of `gpmpc paper`."""
     parser.add_argument('--out', type=Path, default=Path('results/paper'), help='output directory')
-    parser.add_argument('--seeds', type=int, default=1, help='runs per controller (plant seeds)')
+    parser.add_argument('--seeds', type=int, default=1, help='runs per controller: plant seed k, started 1e-6·k from o_0 in x_i (the spread of a chaotic loop)')
     parser.add_argument('--steps', type=int, default=400, help='samples per run (T = 0.05 s)')
     parser.add_argument('--plant', type=Path, help='plant configuration YAML instead of Table 1 (eq. 64)')
     parser.add_argument('--set', action='append', default=[], metavar='NAME=VALUE',
