@@ -303,3 +303,11 @@ def test_ctrl_c_inside_compiled_code_counts_as_ctrl_c():
     assert _interrupted(raised(KeyboardInterrupt()))
     assert _interrupted(raised(raised(KeyboardInterrupt())))
     assert not _interrupted(raised(ValueError('a real error')))
+
+
+@pytest.mark.parametrize('o0, visible', [((0.5, 0.07), True), ((0.0, 0.1), True), ((0.56, 0.07), False),
+                                         ((-0.6, 0.1), False), ((0.0, 0.4), False)])
+def test_sim_knows_whether_its_tag_is_in_view(o0, visible):
+    sim = SimRobot(PlantConfig.experiment(), np.array([*o0, -math.pi / 6, 0.0, 0.0]), tag_size=0.16, tag_id=0,
+                   intrinsics=INTRINSICS)
+    assert sim.tag_in_view() is visible

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from gpmpc_ros.core import camera
 from gpmpc_ros.core.plant import Plant, PlantConfig
 from gpmpc_ros.perception.render import TagRenderer, tag_corners
 
@@ -47,6 +48,16 @@ class SimRobot:
     def corners_camera(self) -> np.ndarray:
         """(4, 3) tag corners in the camera frame (left, up, forward) [m]."""
         return self.plant.points_in_camera(self.corners_world)
+
+    def tag_in_view(self) -> bool:
+        """Whether the tag's four corners project into the image (in front of the camera), i.e. whether
+        a detector can find it; a frame without it has no feature, and no command, to wait for."""
+        corners = self.corners_camera()
+        if np.any(corners[:, 2] <= 0.0):
+            return False
+        pixels = camera.normalised_to_pixels(camera.project(corners), *self.intrinsics)
+        width, height = self.size
+        return bool(np.all((pixels >= 0.0) & (pixels <= (width - 1, height - 1))))
 
     def image(self) -> np.ndarray:
         """(height, width, 3) uint8 RGB camera image; black when the tag is behind the camera."""

@@ -3,8 +3,8 @@
 Two clocks (DESIGN.md §5a). Real time: a frame every 1/frame_rate s of wall time, stamped with it.
 Lock-step: the node publishes `/clock` and renders frame k+1 only once the command answering frame k
 has arrived (`gpmpc/command`, stamped with frame k's stamp), or `lockstep_timeout` of wall time has
-passed; so the closed loop does not depend on the machine's speed, and the other nodes run with
-`use_sim_time`. A frame that perception did not answer with a feature (`gpmpc/feature`) within
+passed (at once when the tag is out of view: no feature, so no command, can answer that frame); so
+the closed loop does not depend on the machine's speed, and the other nodes run with `use_sim_time`. A frame that perception did not answer with a feature (`gpmpc/feature`) within
 `resend_period` is sent again: large best-effort images can be lost.
 
 For fault and soak runs: `mute` (settable at run time) stops chosen streams, and `task_period`
@@ -115,6 +115,7 @@ class SimRobotNode(Node):
         self._waiting_since: float | None = None  # lock-step: wall time since frame k went out
         self._sent_at = 0.0                       # lock-step: wall time frame k was last sent
         self._answered = False                    # lock-step: perception's feature of frame k arrived
+        self._wait_limit_s = 0.0                  # lock-step: wall time to wait for the command of frame k
         self._connected_at: float | None = None   # lock-step: wall time the other nodes were all connected
         self._image: Image | None = None          # the last frame rendered, for resends
         if self._lockstep:
@@ -168,9 +169,10 @@ class SimRobotNode(Node):
                 self._connected_at = now
             elif now - self._connected_at >= STARTUP_SETTLE_S:
                 self._publish_frame()
-        elif now - self._waiting_since > self._lockstep_timeout:
-            self.get_logger().warning('no command for the last frame, stepping on',
-                                      throttle_duration_sec=WARN_PERIOD_S)
+        elif now - self._waiting_since > self._wait_limit_s:
+            if self._wait_limit_s:
+                self.get_logger().warning('no command for the last frame, stepping on',
+                                          throttle_duration_sec=WARN_PERIOD_S)
             self._advance()
         elif not self._answered and now - self._sent_at > self._resend_period:
             self._publish_camera()
@@ -241,6 +243,10 @@ class SimRobotNode(Node):
         if self._lockstep:
             self._waiting_since = time.monotonic()
             self._answered = False
+            # Nothing can answer a frame without the tag: step on at once rather than after
+            # lockstep_timeout of wall time, so sim time (and the controller's watchdog, and the next
+            # task) go on while the tag is lost.
+            self._wait_limit_s = self._lockstep_timeout if self._sim.tag_in_view() else 0.0
 
 
 def _parse_mute(value: str) -> frozenset[str]:
