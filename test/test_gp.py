@@ -361,3 +361,18 @@ def test_save_replaces_the_file_whole(tmp_path):
     filled_gp(12).save(path)
     assert sorted(p.name for p in tmp_path.iterdir()) == ['gp.npz']  # no partial file left beside it
     assert ResidualGP.load(path).n_points == 12
+
+
+def test_load_refuses_factors_that_do_not_fit_the_budget(tmp_path):
+    path = tmp_path / 'gp.npz'
+    filled_gp(6, budget=5).save(path)
+    with np.load(path) as f:
+        fields = dict(f)
+    n = fields['Z'].shape[0]
+    # what a save in the middle of an add used to write: one point over the budget, its row unset
+    fields['Z'] = np.vstack([fields['Z'], fields['Z'][-1:]])
+    fields['Y'] = np.vstack([fields['Y'], fields['Y'][-1:]])
+    fields['W'] = np.pad(fields['W'], ((0, 0), (0, 1), (0, 1)))
+    np.savez(path, **fields)
+    with pytest.raises(ValueError, match=f'gp.npz: not a GP model.*{n + 1} points for a budget of 5'):
+        ResidualGP.load(path)

@@ -1,6 +1,8 @@
 """The nodes in-process with rclpy: known input → expected output; bad input → skipped, node alive."""
 import dataclasses
 import math
+import signal
+import subprocess
 import time
 
 import numpy as np
@@ -288,26 +290,49 @@ def test_controller_refuses_a_damaged_gp_file(ros, tmp_path):
         ControllerNode(context=context, parameter_overrides=[Parameter('gp_file', value=str(gp_file))])
 
 
-def test_ctrl_c_inside_compiled_code_counts_as_ctrl_c():
-    from gpmpc_ros.nodes.common import _interrupted
-
-    def raised(cause):
-        try:
-            try:
-                raise cause
-            except BaseException as exc:
-                raise SystemError('returned a result with an exception set') from exc
-        except SystemError as exc:
-            return exc
-
-    assert _interrupted(raised(KeyboardInterrupt()))
-    assert _interrupted(raised(raised(KeyboardInterrupt())))
-    assert not _interrupted(raised(ValueError('a real error')))
-
-
 @pytest.mark.parametrize('o0, visible', [((0.5, 0.07), True), ((0.0, 0.1), True), ((0.56, 0.07), False),
                                          ((-0.6, 0.1), False), ((0.0, 0.4), False)])
 def test_sim_knows_whether_its_tag_is_in_view(o0, visible):
     sim = SimRobot(PlantConfig.experiment(), np.array([*o0, -math.pi / 6, 0.0, 0.0]), tag_size=0.16, tag_id=0,
                    intrinsics=INTRINSICS)
     assert sim.tag_in_view() is visible
+
+
+@pytest.mark.parametrize('sig', [signal.SIGINT, signal.SIGTERM])
+def test_a_signal_stops_a_node_cleanly_after_its_callback(tmp_path, sig):
+    """The controller, mid-servo, saves a consistent GP and exits 0 on SIGINT or SIGTERM."""
+    from gpmpc_ros.commands.loop import node_executable
+
+    gp_file = tmp_path / 'gp.npz'
+    node = subprocess.Popen([node_executable('controller_node'), '--ros-args', '-p', f'gp_file:={gp_file}',
+                             '-p', 'horizon:=5'], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    context = rclpy.Context()
+    rclpy.init(context=context)
+    probe = Node('probe', context=context)
+    executor = SingleThreadedExecutor(context=context)
+    executor.add_node(probe)
+    try:
+        pubs = [probe.create_publisher(t, name, STATE_QOS) for t, name in
+                ((Vector3Stamped, 'gpmpc/heading'), (Odometry, 'odom'), (PointStamped, 'gpmpc/feature'))]
+        commands = collect(probe, Twist, 'cmd_vel', COMMAND_QOS)
+        # up once its watchdog's zero commands arrive (other subscribers may share the domain)
+        assert spin_until(executor, lambda: len(commands) > 0, 60.0), 'node not up'
+        for k in range(60):  # steps in flight when the signal comes
+            t = time.time()
+            for pub, msg in zip(pubs, (Vector3Stamped(), Odometry(), PointStamped())):
+                msg.header.stamp.sec, msg.header.stamp.nanosec = stamp(t).values()
+                if isinstance(msg, PointStamped):
+                    msg.point.x, msg.point.y = 0.5 - 0.001 * k, 0.07
+                pub.publish(msg)
+            spin_until(executor, lambda: False, 0.02)
+        assert any(c.linear.x or c.angular.z for c in commands), 'never servoed'
+        node.send_signal(sig)
+        output, _ = node.communicate(timeout=10.0)
+    finally:
+        node.kill()
+        executor.shutdown()
+        probe.destroy_node()
+        rclpy.try_shutdown(context=context)
+    assert node.returncode == 0, output
+    assert 'Traceback' not in output, output
+    assert Controller.load(gp_file, ControllerConfig.experiment()).gp.n_points > 0, output

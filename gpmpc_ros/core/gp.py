@@ -640,9 +640,14 @@ class ResidualGP:
                      lengthscales=np.exp(initial[:, :d]), signal_var=np.exp(initial[:, d]),
                      noise_var=np.exp(initial[:, d + 1]))
             n = f['Z'].shape[0]
+            W = f['W']
+            diagonal = np.diagonal(W, axis1=1, axis2=2)
+            if n > gp.budget or W.shape != (gp._p, n, n) or not (np.all(np.isfinite(W)) and np.all(diagonal > 0)):
+                raise ValueError(f'inconsistent factors: {n} points for a budget of {gp.budget}, W of shape '
+                                 f'{W.shape}, smallest diagonal {float(diagonal.min()) if diagonal.size else 0.0}')
             gp._Z[:n] = f['Z']
             gp._Y[:n] = f['Y']
-            gp._W[:, :n, :n] = f['W']
+            gp._W[:, :n, :n] = W
             gp._n = n
             gp._adds_since_fit = int(f['adds_since_fit'])
             gp._set_log_params(f['log_params'])

@@ -2,15 +2,18 @@
 from __future__ import annotations
 
 import gc
+import signal
 import sys
+import threading
 from collections.abc import Callable, Sequence
 
 import rclpy
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
 from rclpy.exceptions import ParameterException
-from rclpy.executors import ExternalShutdownException
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
+from rclpy.signals import SignalHandlerOptions
 
 from gpmpc_ros.io.config import check_params_files
 
@@ -24,6 +27,8 @@ STATE_QOS = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
 LATEST_QOS = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE)
 #: Bad-message warnings repeat at most this often [s].
 WARN_PERIOD_S = 2.0
+#: A stop signal is acted on within this [s] (the spin loop's wait).
+STOP_POLL_S = 0.1
 
 
 def float_param(description: str, low: float, high: float, *, read_only: bool = False) -> ParameterDescriptor:
@@ -54,13 +59,22 @@ def check_choice(name: str, value: str, choices: Sequence[str]) -> str:
 
 
 def run(make_node: Callable[[], Node], args: list[str] | None = None) -> int:
-    """Init rclpy, build the node, spin until Ctrl-C or shutdown, destroy it; 1 if it could not start."""
+    """Init rclpy, build the node, spin until SIGINT/SIGTERM or shutdown, destroy it; 1 if it could not start.
+
+    The signals only ask the spin loop to stop: rclpy's own handlers raise KeyboardInterrupt
+    wherever the main thread is, which could abort a controller step half-way through a GP update,
+    and destroy_node then saved that half-updated model (a restart died on it). Here the callback
+    that is running completes, then the node shuts down (within `STOP_POLL_S`).
+    """
     try:
         check_params_files(sys.argv if args is None else args)
     except ValueError as exc:
         print(f'{getattr(make_node, "__name__", "node")}: cannot start: {exc}', file=sys.stderr)
         return 1
-    rclpy.init(args=args)
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     try:
         node = make_node()
     except (ParameterException, ValueError, OSError) as exc:
@@ -71,25 +85,15 @@ def run(make_node: Callable[[], Node], args: list[str] | None = None) -> int:
     # generations, so that its full passes stay short while the node serves messages.
     gc.collect()
     gc.freeze()
+    executor = SingleThreadedExecutor()
+    executor.add_node(node)
     try:
-        rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
+        while not stop.is_set() and executor.context.ok():
+            executor.spin_once(timeout_sec=STOP_POLL_S)
+    except ExternalShutdownException:
         pass
-    except SystemError as exc:  # Ctrl-C inside numba-compiled code surfaces as a SystemError
-        if not _interrupted(exc):
-            raise
     finally:
+        executor.remove_node(node)
         node.destroy_node()
         rclpy.try_shutdown()
     return 0
-
-
-def _interrupted(exc: BaseException) -> bool:
-    """Whether a KeyboardInterrupt is among the causes of `exc`."""
-    seen: set[int] = set()
-    while exc is not None and id(exc) not in seen:
-        if isinstance(exc, KeyboardInterrupt):
-            return True
-        seen.add(id(exc))
-        exc = exc.__cause__ or exc.__context__
-    return False
