@@ -61,6 +61,15 @@ def connected(executor, publisher):
     assert spin_until(executor, lambda: publisher.get_subscription_count() > 0), 'no subscriber matched'
 
 
+def controller_inputs(executor, probe):
+    """Publishers of the controller's feature, heading and odometry, each matched with a subscriber."""
+    pubs = tuple(probe.create_publisher(msg_type, topic, STATE_QOS) for msg_type, topic in
+                 ((PointStamped, 'gpmpc/feature'), (Vector3Stamped, 'gpmpc/heading'), (Odometry, 'odom')))
+    for pub in pubs:
+        connected(executor, pub)
+    return pubs
+
+
 def stamp(t):
     sec = int(t)
     return {'sec': sec, 'nanosec': int(round((t - sec) * 1e9))}
@@ -136,11 +145,7 @@ def test_controller_stops_on_stale_input_and_nan(ros):
     executor.add_node(ControllerNode(context=context, parameter_overrides=[
         Parameter('kind', value='tmpc'), Parameter('timeout', value=0.25)]))
     commands = collect(probe, Twist, 'cmd_vel', COMMAND_QOS)
-    feature_pub = probe.create_publisher(PointStamped, 'gpmpc/feature', STATE_QOS)
-    heading_pub = probe.create_publisher(Vector3Stamped, 'gpmpc/heading', STATE_QOS)
-    odom_pub = probe.create_publisher(Odometry, 'odom', STATE_QOS)
-    for pub in (feature_pub, heading_pub, odom_pub):
-        connected(executor, pub)
+    feature_pub, heading_pub, odom_pub = controller_inputs(executor, probe)
 
     def send(k, x=0.5, y=0.07):
         t = 1.0 + k / 30
@@ -204,11 +209,7 @@ def test_controller_node_reports_deadline_fallbacks_and_skips_repeated_frames(ro
         Parameter('diagnostics_period', value=0.1)]))
     commands = collect(probe, TwistStamped, 'gpmpc/command')
     diagnostics = collect(probe, DiagnosticArray, 'diagnostics')
-    feature_pub = probe.create_publisher(PointStamped, 'gpmpc/feature', STATE_QOS)
-    heading_pub = probe.create_publisher(Vector3Stamped, 'gpmpc/heading', STATE_QOS)
-    odom_pub = probe.create_publisher(Odometry, 'odom', STATE_QOS)
-    for pub in (feature_pub, heading_pub, odom_pub):
-        connected(executor, pub)
+    feature_pub, heading_pub, odom_pub = controller_inputs(executor, probe)
     heading = Vector3Stamped()
     heading.vector.z = -math.pi / 6
     for k in (0, 1, 1, 2):  # frame 1 twice, as a lock-step resend delivers it
@@ -240,11 +241,7 @@ def test_controller_waits_for_the_heading_and_odometry_of_the_feature_stamp(ros)
     executor.add_node(ControllerNode(context=context, parameter_overrides=[
         Parameter('kind', value='tmpc'), Parameter('horizon', value=10), Parameter('wait_for_stamps', value=True)]))
     commands = collect(probe, TwistStamped, 'gpmpc/command')
-    feature_pub = probe.create_publisher(PointStamped, 'gpmpc/feature', STATE_QOS)
-    heading_pub = probe.create_publisher(Vector3Stamped, 'gpmpc/heading', STATE_QOS)
-    odom_pub = probe.create_publisher(Odometry, 'odom', STATE_QOS)
-    for pub in (feature_pub, heading_pub, odom_pub):
-        connected(executor, pub)
+    feature_pub, heading_pub, odom_pub = controller_inputs(executor, probe)
 
     def inputs(t):
         heading, odom = Vector3Stamped(), Odometry()

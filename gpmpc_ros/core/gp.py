@@ -540,8 +540,7 @@ class ResidualGP:
         return partial(fit_log_params, Z, Y, initial=self._log_params.copy(), log_bounds=self._log_bounds(),
                        learn_noise=self._learn_noise, max_iter=max_iter)
 
-    def optimise_log_params(self, *, max_iter: int = 50,
-                            data: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+    def optimise_log_params(self, *, max_iter: int = 50) -> np.ndarray:
         """Maximise the LML by bounded L-BFGS-B on log-parameters, warm-started; the model is unchanged.
 
         The outputs are independent, so each is fitted on its own (d + 1 or d + 2 parameters).
@@ -549,16 +548,11 @@ class ResidualGP:
 
         Args:
             max_iter: L-BFGS-B iterations per output.
-            data: (Z, Y) to fit on instead of the current training set: a snapshot lets the fit
-                run in another thread while points keep arriving.
 
         Returns:
             (p, d + 2) fitted log-parameters, for ``set_log_params``.
         """
-        _check_positive_int(max_iter, 'max_iter')
-        Z, Y = self.training_data if data is None else data
-        return fit_log_params(Z, Y, initial=self._log_params, log_bounds=self._log_bounds(),
-                              learn_noise=self._learn_noise, max_iter=max_iter)
+        return self.refit_job(max_iter=max_iter)()
 
     def set_log_params(self, log_params: np.ndarray) -> None:
         """Adopt hyperparameters (e.g. from ``optimise_log_params``); W and alpha are rebuilt from scratch."""
@@ -608,15 +602,15 @@ class ResidualGP:
         n = self._n
         opts = self._options()
         path = Path(path)
-        partial = path.with_name(f'.{path.name}.{os.getpid()}.partial')
-        with open(partial, 'wb') as f:
+        staged = path.with_name(f'.{path.name}.{os.getpid()}.partial')
+        with open(staged, 'wb') as f:
             np.savez(f, Z=self._Z[:n], Y=self._Y[:n], W=self._W[:, :n, :n],
                      log_params=self._log_params, initial_log_params=self._initial_log_params,
                      adds_since_fit=self._adds_since_fit, keep=opts.pop('keep'),
                      **{name: np.asarray(value) for name, value in opts.items()})
             f.flush()
             os.fsync(f.fileno())
-        os.replace(partial, path)
+        os.replace(staged, path)
 
     @classmethod
     def load(cls, path: str | Path) -> ResidualGP:

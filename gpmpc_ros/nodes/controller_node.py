@@ -238,18 +238,19 @@ class ControllerNode(Node):
         """Send a last zero command (unless Ctrl-C already shut the context down) and save the GP if asked to."""
         if self.context.ok():
             self._publish(Command(u=np.zeros(2), status='shutdown'))
-        if self._gp_file and self._servo.controller.gp is not None:
-            self._save_gp()
+        if self._gp_file and self._servo.controller.gp is not None and self._save_gp():
             self.get_logger().info(f'saved the learned GP to {self._gp_file}')
         super().destroy_node()
 
-    def _save_gp(self) -> None:
+    def _save_gp(self) -> bool:
         # On the executor thread, between steps, so the saved model is one the controller has used.
         try:
             self._servo.controller.save(self._gp_file)
         except OSError as exc:
             self.get_logger().error(f'cannot save the learned GP to {self._gp_file}: {exc}',
                                     throttle_duration_sec=WARN_PERIOD_S)
+            return False
+        return True
 
 
 def main(args: list[str] | None = None) -> int:

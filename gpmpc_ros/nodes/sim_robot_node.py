@@ -4,8 +4,9 @@ Two clocks (DESIGN.md §5a). Real time: a frame every 1/frame_rate s of wall tim
 Lock-step: the node publishes `/clock` and renders frame k+1 only once the command answering frame k
 has arrived (`gpmpc/command`, stamped with frame k's stamp), or `lockstep_timeout` of wall time has
 passed (at once when the tag is out of view: no feature, so no command, can answer that frame); so
-the closed loop does not depend on the machine's speed, and the other nodes run with `use_sim_time`. A frame that perception did not answer with a feature (`gpmpc/feature`) within
-`resend_period` is sent again: large best-effort images can be lost.
+the closed loop does not depend on the machine's speed, and the other nodes run with `use_sim_time`.
+A frame that perception did not answer with a feature (`gpmpc/feature`) within `resend_period` is
+sent again: large best-effort images can be lost.
 
 For fault and soak runs: `mute` (settable at run time) stops chosen streams, and `task_period`
 moves the robot to the next of `task_starts` every so often (heading kept, so the gyro stays right).

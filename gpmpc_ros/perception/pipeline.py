@@ -58,12 +58,12 @@ def benchmark_perception(*, n: int = 200, quad_decimate: float = 2.0, noise_std:
     images = [array_to_image(renderer.render(tag_corners(centre, size=0.16, facing=facing,
                                                          up=np.array([0.0, 1.0, 0.0]))))
               for centre, facing in zip(centres, facings)]
-    finder = TagTracker(detector) if track else detector
+    search = TagTracker(detector) if track else detector
     elapsed_ms = np.empty(n)
     found = 0
     for k in range(n):
         start = time.perf_counter()
-        feature = perceive(images[k % len(images)], detector=finder, camera=camera)
+        feature = perceive(images[k % len(images)], detector=search, camera=camera)
         elapsed_ms[k] = 1e3 * (time.perf_counter() - start)
         found += feature is not None
     return {'median_ms': float(np.median(elapsed_ms)), 'p95_ms': float(np.percentile(elapsed_ms, 95)),

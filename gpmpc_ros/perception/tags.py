@@ -102,7 +102,6 @@ class TagTracker:
         """Args: detector: the detector; tag_id: as `select_tag`'s; margin: > 0, in tag sizes."""
         if not margin > 0.0:
             raise ValueError(f'margin: must be > 0, got {margin}')
-        self.family = detector.family
         self._detector, self._tag_id, self._margin = detector, tag_id, margin
         # The window's corner on the grid of the detector's decimation, so the window samples the
         # same pixels as the whole frame would.
