@@ -12,7 +12,7 @@ class LinearQuadratic:
     def __init__(self, A, B, Q, R, P):
         self.A, self.B, self.Q, self.R, self.P = A, B, Q, R, P
 
-    def rollout(self, s0, U, S_ref, k, K, alpha):
+    def rollout(self, s0, U, S_ref, k, K, alpha, linearize=False):
         M = U.shape[0]
         S = np.zeros((M + 1, s0.size))
         U_new = np.zeros_like(U)
@@ -22,9 +22,9 @@ class LinearQuadratic:
             U_new[t] = U[t] + alpha * k[t] + K[t] @ (S[t] - S_ref[t])
             cost += S[t] @ self.Q @ S[t] + U_new[t] @ self.R @ U_new[t]
             S[t + 1] = self.A @ S[t] + self.B @ U_new[t]
-        return S, U_new, cost + S[M] @ self.P @ S[M]
+        return S, U_new, cost + S[M] @ self.P @ S[M], self._derivatives(S, U_new) if linearize else None
 
-    def linearize(self, S, U):
+    def _derivatives(self, S, U):
         M, n, m = U.shape[0], S.shape[1], U.shape[1]
         rep = lambda X: np.repeat(X[None], M, axis=0)
         return (rep(self.A), rep(self.B), 2 * S[:M] @ self.Q, 2 * U @ self.R, rep(2 * self.Q),

@@ -127,7 +127,11 @@ def propagate(s: np.ndarray, u: np.ndarray, T: float, y_c: float, lag: np.ndarra
         Hprop[i] = lag.T @ Hl[i] @ lag
     if form == COMPLETE:
         Hprop += d2mean
-    L_inv = np.linalg.inv(L_next)
+    try:
+        L_inv = np.linalg.inv(L_next)
+    except Exception:  # noqa: BLE001 - as for the Cholesky factor above (seen at |s| ~ 1e120)
+        s_next[:] = np.nan
+        return s_next, F_s, F_u
     S_o = L @ L.T
     col = np.empty(N_ADM)
     for a in range(N_FEATURE):                  # directions of mu and u

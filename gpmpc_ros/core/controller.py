@@ -222,6 +222,7 @@ class Controller:
         self._U = np.zeros((self.config.horizon, N_INPUT))
         self._last: tuple[np.ndarray, np.ndarray] | None = None
         self._reg: float | None = None
+        self._first_alpha = 0
         self.prediction = None
 
     def learn(self, o_prev: np.ndarray, u_prev: np.ndarray, o: np.ndarray) -> None:
@@ -297,8 +298,9 @@ class Controller:
 
     def solve(self, o: np.ndarray) -> np.ndarray:
         """Solve problem (54) from o without learning; updates the warm start and the prediction."""
-        result = solve(self.problem(), initial_state(o), self._U, settings=self._settings, reg=self._reg)
-        self._reg = result.reg
+        result = solve(self.problem(), initial_state(o), self._U, settings=self._settings, reg=self._reg,
+                       first_alpha=self._first_alpha)
+        self._reg, self._first_alpha = result.reg, result.first_alpha
         U = np.clip(result.U, self._u_min, self._u_max)
         self._U = np.vstack([U[1:], U[-1:]])           # warm start of the next step: shifted
         self.prediction = Prediction(mean=result.S[:, :N_STATE].copy(),

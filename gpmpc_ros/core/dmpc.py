@@ -37,46 +37,48 @@ class CostWeights:
 
 
 @njit(cache=True, nogil=True)
-def _rollout(s0, U, S_ref, k, K, alpha, T, y_c, lag, noise_var, gp_arrays, use_gp, form,
-             Q, R, o_star, eta, lam, l_alpha, box_lo, box_hi, b_hi, b_lo, quantile):
+def _rollout(s0, U, S_ref, k, K, alpha, linearize, T, y_c, lag, noise_var, gp_arrays, use_gp, form,
+             Q, R, o_star, eta, lam, l_alpha, box_lo, box_hi, b_hi, b_lo, quantile, curvature):
     M = U.shape[0]
     S = np.zeros((M + 1, N_ADM))
     U_new = np.zeros((M, N_INPUT))
+    L = M if linearize else 0      # derivative arrays are empty unless asked for
+    F_s = np.zeros((L, N_ADM, N_ADM))
+    F_u = np.zeros((L, N_ADM, N_INPUT))
+    l_s = np.zeros((L, N_ADM))
+    l_u = np.zeros((L, N_INPUT))
+    l_ss = np.zeros((L, N_ADM, N_ADM))
+    l_uu = np.zeros((L, N_INPUT, N_INPUT))
+    l_us = np.zeros((L, N_INPUT, N_ADM))
+    lf_s = np.zeros(N_ADM)
+    lf_ss = np.zeros((N_ADM, N_ADM))
     S[0] = s0
     cost = 0.0
     for t in range(M):
+        if not np.all(np.isfinite(S[t])):   # a diverged trial (see `propagate`): its cost is NaN
+            S[t:] = np.nan
+            return S, U_new, np.nan, (F_s, F_u, l_s, l_u, l_ss, l_uu, l_us, lf_s, lf_ss)
         u = U[t] + alpha * k[t] + K[t] @ (S[t] - S_ref[t])
         U_new[t] = u
         cost += stage_cost(S[t], u, o_star, Q, R)
         if t > 0:
             cost += visibility_barrier(S[t], box_lo, box_hi, b_hi, b_lo, quantile)
-        S[t + 1] = propagate(S[t], u, T, y_c, lag, noise_var, gp_arrays, use_gp, form, False)[0]
+        S[t + 1], F_t, F_ut = propagate(S[t], u, T, y_c, lag, noise_var, gp_arrays, use_gp, form, linearize)
+        if linearize:
+            F_s[t], F_u[t] = F_t, F_ut
+            l_s[t], l_u[t], l_ss[t], l_uu[t] = stage_cost_derivatives(S[t], u, o_star, Q, R)
+            if t > 0:
+                g, H = visibility_barrier_derivatives(S[t], box_lo, box_hi, b_hi, b_lo, quantile)
+                l_s[t] += g
+                l_ss[t] += H
     cost += terminal_cost(S[M], o_star, Q, eta, lam, l_alpha)
     cost += visibility_barrier(S[M], box_lo, box_hi, b_hi, b_lo, quantile)
-    return S, U_new, cost
-
-
-@njit(cache=True, nogil=True)
-def _linearize(S, U, T, y_c, lag, noise_var, gp_arrays, use_gp, form,
-               Q, R, o_star, eta, lam, l_alpha, box_lo, box_hi, b_hi, b_lo, quantile, curvature):
-    M = U.shape[0]
-    F_s = np.zeros((M, N_ADM, N_ADM))
-    F_u = np.zeros((M, N_ADM, N_INPUT))
-    l_s = np.zeros((M, N_ADM))
-    l_u = np.zeros((M, N_INPUT))
-    l_ss = np.zeros((M, N_ADM, N_ADM))
-    l_uu = np.zeros((M, N_INPUT, N_INPUT))
-    l_us = np.zeros((M, N_INPUT, N_ADM))
-    for t in range(M):
-        _, F_s[t], F_u[t] = propagate(S[t], U[t], T, y_c, lag, noise_var, gp_arrays, use_gp, form, True)
-        l_s[t], l_u[t], l_ss[t], l_uu[t] = stage_cost_derivatives(S[t], U[t], o_star, Q, R)
-        if t > 0:
-            g, H = visibility_barrier_derivatives(S[t], box_lo, box_hi, b_hi, b_lo, quantile)
-            l_s[t] += g
-            l_ss[t] += H
-    lf_s, lf_ss = terminal_cost_derivatives(S[M], o_star, Q, eta, lam, l_alpha, curvature)
-    g, H = visibility_barrier_derivatives(S[M], box_lo, box_hi, b_hi, b_lo, quantile)
-    return F_s, F_u, l_s, l_u, l_ss, l_uu, l_us, lf_s + g, lf_ss + H
+    if linearize:
+        lf_s, lf_ss = terminal_cost_derivatives(S[M], o_star, Q, eta, lam, l_alpha, curvature)
+        g, H = visibility_barrier_derivatives(S[M], box_lo, box_hi, b_hi, b_lo, quantile)
+        lf_s += g
+        lf_ss += H
+    return S, U_new, cost, (F_s, F_u, l_s, l_u, l_ss, l_uu, l_us, lf_s, lf_ss)
 
 
 class DMPCProblem:
@@ -91,10 +93,9 @@ class DMPCProblem:
                       w.quantile)
         self._curvature = w.curvature
 
-    def rollout(self, s0, U, S_ref, k, K, alpha):
-        """Forward pass (63) and the cost (54a) of the new trajectory."""
-        return _rollout(s0, U, S_ref, k, K, alpha, *self._model, *self._cost)
-
-    def linearize(self, S, U):
-        """F_s, F_u and the cost derivatives along (S, U) for the backward pass."""
-        return _linearize(S, U, *self._model, *self._cost, self._curvature)
+    def rollout(self, s0, U, S_ref, k, K, alpha, linearize=False):
+        """Forward pass (63), the cost (54a) of the new trajectory and, with `linearize`, F_s, F_u and
+        the cost derivatives along it for the backward pass (else None)."""
+        S, U_new, cost, derivs = _rollout(s0, U, S_ref, k, K, alpha, linearize, *self._model, *self._cost,
+                                          self._curvature)
+        return S, U_new, cost, derivs if linearize else None

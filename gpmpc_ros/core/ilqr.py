@@ -6,8 +6,10 @@ and Todorov (2012) the backward pass regularises, raising mu until every Q_uu is
 either V_ss + mu I (`regularisation='state'`, their choice, the default) or Q_uu + mu I ('control',
 plain Levenberg-Marquardt), and the forward pass backtracks on the step size alpha.
 
-The solver is problem-agnostic: a problem supplies `rollout` (the forward pass, eq. 63) and
-`linearize` (derivatives along a trajectory); `backward_pass` works on the stacked arrays.
+The solver is problem-agnostic: a problem supplies `rollout` (the forward pass, eq. 63, and on request
+the derivatives along the new trajectory); `backward_pass` works on the stacked arrays. The first
+trial step of each line search also linearises, since it is usually the one accepted; the last
+iteration's never does.
 """
 from __future__ import annotations
 
@@ -22,11 +24,13 @@ class Problem(Protocol):
     """What `solve` needs from a trajectory-optimisation problem."""
 
     def rollout(self, s0: np.ndarray, U: np.ndarray, S_ref: np.ndarray, k: np.ndarray, K: np.ndarray,
-                alpha: float) -> tuple[np.ndarray, np.ndarray, float]:
-        """Forward pass (63): u_t = U_t + alpha k_t + K_t (s_t - S_ref_t); returns (S, U_new, cost)."""
+                alpha: float, linearize: bool = False) -> tuple[np.ndarray, np.ndarray, float, tuple | None]:
+        """Forward pass (63): u_t = U_t + alpha k_t + K_t (s_t - S_ref_t); returns (S, U_new, cost, derivs).
 
-    def linearize(self, S: np.ndarray, U: np.ndarray) -> tuple[np.ndarray, ...]:
-        """(F_s, F_u, l_s, l_u, l_ss, l_uu, l_us, lf_s, lf_ss) stacked along the horizon."""
+        derivs, with `linearize` (else None): (F_s, F_u, l_s, l_u, l_ss, l_uu, l_us, lf_s, lf_ss)
+        along the new trajectory, stacked along the horizon. One pass computes both because the
+        derivatives need the same GP evaluations as the states.
+        """
 
 
 @njit(cache=True, nogil=True)
@@ -86,7 +90,7 @@ class ILQRSettings:
     reg_min: float = 1e-8
     reg_max: float = 1e8
     reg_factor: float = 10.0
-    alphas: tuple[float, ...] = (1.0, 0.5, 0.25, 0.1, 0.03)
+    alphas: tuple[float, ...] = (1.0, 0.5, 0.25, 0.1, 0.03, 0.01, 0.003, 0.001)
     armijo: float = 1e-4             # accept when actual decrease >= armijo * expected decrease
     regularisation: str = 'state'    # state: V_ss + mu I | control: Q_uu + mu I
 
@@ -109,44 +113,59 @@ class ILQRResult:
     iterations: int
     reg: float
     accepted: list[float] = field(default_factory=list)   # accepted step size per iteration (0: rejected)
+    first_alpha: int = 0      # index into `alphas` where the next solve's line search should start
     K: np.ndarray | None = None
 
 
 def solve(problem: Problem, s0: np.ndarray, U0: np.ndarray, *, settings: ILQRSettings = ILQRSettings(),
-          reg: float | None = None) -> ILQRResult:
-    """Optimise the input sequence from the warm start `U0` (M, m)."""
+          reg: float | None = None, first_alpha: int = 0) -> ILQRResult:
+    """Optimise the input sequence from the warm start `U0` (M, m).
+
+    `reg` and `first_alpha` carry the previous solve's mu and step size over (its result's `reg`,
+    `first_alpha`): the line search starts one size above the last accepted one, so the trials that
+    recent steps showed too long are skipped; a step accepted at its first trial lets the next start
+    larger.
+    """
     M, m = U0.shape
     n = s0.shape[0]
     zero_k = np.zeros((M, m))
     zero_K = np.zeros((M, m, n))
-    S, U, cost = problem.rollout(s0, U0, np.zeros((M + 1, n)), zero_k, zero_K, 0.0)
+    S, U, cost, derivs = problem.rollout(s0, U0, np.zeros((M + 1, n)), zero_k, zero_K, 0.0, linearize=True)
     reg = settings.reg_init if reg is None else float(np.clip(reg, settings.reg_min, settings.reg_max))
     result = ILQRResult(S=S, U=U, cost=cost, iterations=0, reg=reg)
-    for _ in range(settings.max_iterations):
-        derivs = problem.linearize(result.S, result.U)
+    first = int(np.clip(first_alpha, 0, len(settings.alphas) - 1))
+    for iteration in range(settings.max_iterations):
+        if derivs is None:      # the accepted trial was not the linearised one
+            derivs = problem.rollout(s0, result.U, result.S, zero_k, zero_K, 0.0, linearize=True)[3]
         while True:
             k, K, dV, ok = backward_pass(*derivs, reg, settings.regularisation == 'state')
             if ok or reg >= settings.reg_max:
                 break
             reg = min(reg * settings.reg_factor, settings.reg_max)
         result.iterations += 1
+        another = iteration + 1 < settings.max_iterations
         accepted = 0.0
         if ok:
-            for alpha in settings.alphas:
-                S_new, U_new, cost_new = problem.rollout(s0, result.U, result.S, k, K, alpha)
+            for i in range(first, len(settings.alphas)):
+                alpha = settings.alphas[i]
+                S_new, U_new, cost_new, derivs_new = problem.rollout(s0, result.U, result.S, k, K, alpha,
+                                                                     linearize=another and i == first)
                 expected = -(alpha * dV[0] + alpha * alpha * dV[1])
                 if np.isfinite(cost_new) and result.cost - cost_new >= settings.armijo * max(expected, 0.0) \
                         and cost_new < result.cost:
                     accepted = alpha
+                    first = max(i - 1, 0)
                     break
         result.accepted.append(accepted)
         if accepted:
             decrease = result.cost - cost_new
             result.S, result.U, result.cost, result.K = S_new, U_new, cost_new, K
+            derivs = derivs_new
             reg = max(reg / settings.reg_factor, settings.reg_min)
             if decrease <= settings.tolerance * max(abs(cost_new), 1.0):
                 break
         else:
             reg = min(reg * settings.reg_factor, settings.reg_max)
     result.reg = reg
+    result.first_alpha = first
     return result
