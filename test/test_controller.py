@@ -51,13 +51,14 @@ def table1_runs():
 
 
 def test_gpmpc_reaches_the_table1_target_and_respects_the_box_better_than_tmpc(table1_runs):
-    """The closed loop is chaotic in its last bits: over starts 1e-6 apart GPMPC had 0-6 samples
-    outside the box (by at most 0.0013), T-MPC 4-11 (by 0.0075-0.013). The test asserts what held in
-    every run, the README reports the counts measured."""
+    """The closed loop is chaotic in its last bits: over 8 starts 1e-6 apart GPMPC had 0-3 samples
+    outside the box (by at most 0.0041), T-MPC 4-16 (by 0.0023-0.051), and in each start GPMPC
+    fewer, by less than half as much. The test asserts what held in every run, the README reports
+    the counts measured."""
     m, t = metrics(table1_runs['gpmpc']), metrics(table1_runs['tmpc'])
     assert m['settle_step'] is not None, m                  # inside the experiment tolerance, and stays
     assert all(v < 0.035 for v in m['static_error'].values()), m
-    assert t['max_violation'] > 0.005, t                    # T-MPC leaves the box (paper, Fig. 4a)
+    assert t['visibility_violations'] > m['visibility_violations'], (m, t)   # T-MPC leaves the box (Fig. 4a)
     assert m['max_violation'] < 0.5 * t['max_violation'], (m, t)   # GPMPC leaves it by far less
 
 
@@ -74,10 +75,10 @@ def test_gp_residual_converges_to_the_plant_residual():
     plant = Plant(PlantConfig.table1(), O0_TABLE1)
     o = plant.observe()
     errors = []
-    for k in range(150):
+    for k in range(100):       # by step 100 some starts are at rest, with no lag left to see
         u = ctrl.step(o)
         o_next = plant.step(u)
-        if k >= 100:
+        if k >= 50:
             z = np.concatenate([o, u])
             mean = posterior(z, *ctrl.gp.kernel_arrays(), 0)[0]
             nominal = nominal_step(o, u, cfg.T, cfg.y_c)

@@ -31,27 +31,43 @@ VARIANCE_FLOOR = 1e-12
 
 
 @njit(cache=True)
-def _cholesky_derivative(L: np.ndarray, L_inv: np.ndarray, dSigma: np.ndarray, out: np.ndarray) -> None:
-    """vec(dL) into out[5:], for dL = L Phi(L^-1 dSigma L^-T); explicit loops, 5x5 is below BLAS's break-even."""
+def _matmul(A: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """A @ B for the ADM's 5x5 and 5x7 matrices: loops, since a BLAS call costs more than the product."""
+    n, k = A.shape
+    m = B.shape[1]
+    C = np.zeros((n, m))
+    for i in range(n):
+        for p in range(k):
+            a = A[i, p]
+            if a != 0.0:
+                for j in range(m):
+                    C[i, j] += a * B[p, j]
+    return C
+
+
+@njit(cache=True)
+def _lower_inverse(L: np.ndarray) -> np.ndarray:
+    """L^-1 of a lower-triangular L by forward substitution (NaN if a pivot is 0)."""
+    n = L.shape[0]
+    X = np.zeros((n, n))
+    for j in range(n):
+        X[j, j] = 1.0 / L[j, j]
+        for i in range(j + 1, n):
+            acc = 0.0
+            for k in range(j, i):
+                acc += L[i, k] * X[k, j]
+            X[i, j] = -acc / L[i, i]
+    return X
+
+
+@njit(cache=True)
+def _factor_derivative(L: np.ndarray, X: np.ndarray, out: np.ndarray) -> None:
+    """vec(L Phi(X)) into out[5:]: Phi takes the lower triangle of the symmetric X, halving its diagonal."""
     n = N_STATE
-    A = np.zeros((n, n))                    # L^-1 dSigma (L^-1 is lower triangular)
-    for i in range(n):
-        for j in range(n):
-            acc = 0.0
-            for k in range(i + 1):
-                acc += L_inv[i, k] * dSigma[k, j]
-            A[i, j] = acc
-    X = np.zeros((n, n))                    # Phi(A L^-T): lower triangle, halved diagonal
-    for i in range(n):
-        for j in range(i + 1):
-            acc = 0.0
-            for k in range(j + 1):
-                acc += A[i, k] * L_inv[j, k]
-            X[i, j] = 0.5 * acc if i == j else acc
-    for j in range(n):                      # L X is lower triangular
+    for j in range(n):
         for i in range(j, n):
-            acc = 0.0
-            for k in range(j, i + 1):
+            acc = 0.5 * L[i, j] * X[j, j]
+            for k in range(j + 1, i + 1):
                 acc += L[i, k] * X[k, j]
             out[N_STATE + N_STATE * j + i] = acc
         for i in range(j):
@@ -84,10 +100,10 @@ def propagate(s: np.ndarray, u: np.ndarray, T: float, y_c: float, lag: np.ndarra
     s_next = np.zeros(N_ADM)
     F_s = np.zeros((N_ADM, N_ADM))
     F_u = np.zeros((N_ADM, N_INPUT))
-    zl = lag @ z                                 # the velocities the corrected nominal model applies
+    zl = _matmul(lag, z.reshape(N_FEATURE, 1))[:, 0]   # the velocities the corrected nominal model applies
     mu_l = zl[:N_STATE].copy()
     u_l = zl[N_STATE:].copy()
-    Jm = nominal_jacobian(mu_l, u_l, T, y_c) @ lag
+    Jm = _matmul(nominal_jacobian(mu_l, u_l, T, y_c), lag)
     s_next[:N_STATE] = nominal_step(mu_l, u_l, T, y_c)
     if not use_gp:
         if with_jacobians:
@@ -105,8 +121,8 @@ def propagate(s: np.ndarray, u: np.ndarray, T: float, y_c: float, lag: np.ndarra
     for j in range(N_STATE):
         for i in range(N_STATE):
             L[i, j] = s[N_STATE + N_STATE * j + i]
-    JL = J @ L
-    Sigma = JL @ JL.T
+    JL = _matmul(J, L)
+    Sigma = _matmul(JL, JL.T)
     for i in range(N_STATE):
         Sigma[i, i] += var[i] + noise_var[i] + VARIANCE_FLOOR
     try:
@@ -124,35 +140,42 @@ def propagate(s: np.ndarray, u: np.ndarray, T: float, y_c: float, lag: np.ndarra
     Hl = nominal_hessian(mu_l, u_l, T, y_c)
     Hprop = np.empty_like(Hl)                   # d J / dz (only the o-columns matter)
     for i in range(N_STATE):
-        Hprop[i] = lag.T @ Hl[i] @ lag
+        Hprop[i] = _matmul(_matmul(lag.T, Hl[i]), lag)
     if form == COMPLETE:
         Hprop += d2mean
-    try:
-        L_inv = np.linalg.inv(L_next)
-    except Exception:  # noqa: BLE001 - as for the Cholesky factor above (seen at |s| ~ 1e120)
+    L_inv = _lower_inverse(L_next)
+    if not np.all(np.isfinite(L_inv)):          # as for the Cholesky factor above (seen at |s| ~ 1e120)
         s_next[:] = np.nan
         return s_next, F_s, F_u
-    S_o = L @ L.T
+    # dL = L_next Phi(L_next^-1 dSigma L_next^-T) for each direction of s and u.
+    SJt = _matmul(_matmul(L, L.T), J.T)         # Sigma_o J^T
     col = np.empty(N_ADM)
-    for a in range(N_FEATURE):                  # directions of mu and u
-        Ha = Hprop[:, :N_STATE, a].copy()
-        HSJ = Ha @ S_o @ J.T
-        dSigma = HSJ + HSJ.T
+    Ha = np.empty((N_STATE, N_STATE))
+    for a in range(N_FEATURE):                  # directions of mu and u: dSigma = H_a Sigma_o J^T + (.)^T + diag(dvar)
+        for i in range(N_STATE):
+            for j in range(N_STATE):
+                Ha[i, j] = Hprop[i, j, a]
+        dSigma = _matmul(Ha, SJt)
+        dSigma += dSigma.T.copy()
         for i in range(N_STATE):
             dSigma[i, i] += dvar[i, a]
-        _cholesky_derivative(L_next, L_inv, dSigma, col)
+        _factor_derivative(L_next, _matmul(_matmul(L_inv, dSigma), L_inv.T), col)
         if a < N_STATE:
             F_s[N_STATE:, a] = col[N_STATE:]
         else:
             F_u[N_STATE:, a - N_STATE] = col[N_STATE:]
-    # Directions of L[p, q], p >= q: dSigma = a b^T + b a^T. The upper entries of vec(L) are
-    # structural zeros that every step keeps zero, so their columns of F_s stay 0.
+    # Directions of L[p, q], p >= q: dSigma = a b^T + b a^T with a = J[:, p], b = (J L)[:, q], so
+    # L_next^-1 dSigma L_next^-T = a' b'^T + b' a'^T with a' = L_next^-1 a, b' = L_next^-1 b. The upper
+    # entries of vec(L) are structural zeros that every step keeps zero, so their columns of F_s stay 0.
+    A_hat = _matmul(L_inv, J)
+    B_hat = _matmul(L_inv, JL)
+    X = np.empty((N_STATE, N_STATE))
     for q in range(N_STATE):
-        bq = JL[:, q].copy()
         for p in range(q, N_STATE):
-            ap = J[:, p].copy()
-            dSigma = np.outer(ap, bq) + np.outer(bq, ap)
-            _cholesky_derivative(L_next, L_inv, dSigma, col)
+            for i in range(N_STATE):
+                for j in range(i + 1):
+                    X[i, j] = X[j, i] = A_hat[i, p] * B_hat[j, q] + B_hat[i, q] * A_hat[j, p]
+            _factor_derivative(L_next, X, col)
             F_s[N_STATE:, N_STATE + N_STATE * q + p] = col[N_STATE:]
     return s_next, F_s, F_u
 

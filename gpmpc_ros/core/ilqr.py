@@ -113,7 +113,7 @@ class ILQRResult:
     iterations: int
     reg: float
     accepted: list[float] = field(default_factory=list)   # accepted step size per iteration (0: rejected)
-    first_alpha: int = 0      # index into `alphas` where the next solve's line search should start
+    first_alpha: int = 0      # index into `alphas` where the next solve's line search starts
     K: np.ndarray | None = None
 
 
@@ -122,9 +122,10 @@ def solve(problem: Problem, s0: np.ndarray, U0: np.ndarray, *, settings: ILQRSet
     """Optimise the input sequence from the warm start `U0` (M, m).
 
     `reg` and `first_alpha` carry the previous solve's mu and step size over (its result's `reg`,
-    `first_alpha`): the line search starts one size above the last accepted one, so the trials that
-    recent steps showed too long are skipped; a step accepted at its first trial lets the next start
-    larger.
+    `first_alpha`): each line search starts at the step size last accepted, skipping the trials that
+    recent steps showed too long; a step accepted at its first trial lets the next search start one
+    size longer. Measured on Table 1 transients: accepted steps are mostly 0.003-0.1, so starting
+    at 1 wasted two or three rollouts per iteration.
     """
     M, m = U0.shape
     n = s0.shape[0]
@@ -146,15 +147,16 @@ def solve(problem: Problem, s0: np.ndarray, U0: np.ndarray, *, settings: ILQRSet
         another = iteration + 1 < settings.max_iterations
         accepted = 0.0
         if ok:
-            for i in range(first, len(settings.alphas)):
+            start = first
+            for i in range(start, len(settings.alphas)):
                 alpha = settings.alphas[i]
                 S_new, U_new, cost_new, derivs_new = problem.rollout(s0, result.U, result.S, k, K, alpha,
-                                                                     linearize=another and i == first)
+                                                                     linearize=another and i == start)
                 expected = -(alpha * dV[0] + alpha * alpha * dV[1])
                 if np.isfinite(cost_new) and result.cost - cost_new >= settings.armijo * max(expected, 0.0) \
                         and cost_new < result.cost:
                     accepted = alpha
-                    first = max(i - 1, 0)
+                    first = max(i - 1, 0) if i == start else i
                     break
         result.accepted.append(accepted)
         if accepted:
