@@ -4,6 +4,7 @@ import pytest
 
 from gpmpc_ros.bench.reference import (
     _nlp, _parameters, _step_function, compare, cost_ratio, ilqr_solve, record_states, solve_reference)
+from gpmpc_ros.analysis.paper_study import O0_TABLE1
 from gpmpc_ros.core.adm import propagate
 from gpmpc_ros.core.controller import PROPAGATIONS, ControllerConfig
 
@@ -30,6 +31,15 @@ def test_recorded_states_hold_a_full_gp_and_the_warm_start(states):
         assert state.gp_arrays[1].shape == (5, N_GP, N_GP)
         assert state.warm_start.shape == (HORIZON, 2)
     assert np.any(states[-1].warm_start != 0.0)
+
+
+def test_a_restart_records_a_transient_with_the_gp_kept():
+    cfg = ControllerConfig.table1('gpmpc', gp_budget=N_GP, horizon=HORIZON)
+    restarted, later = record_states(steps=N_GP + 7, every=5, config=cfg, skip=N_GP + 1, restart_at=N_GP + 1)
+    np.testing.assert_array_equal(restarted.o, O0_TABLE1)          # back at o_0 ...
+    np.testing.assert_array_equal(restarted.warm_start, 0.0)       # ... with the warm start forgotten
+    assert restarted.n_points == later.n_points == N_GP            # and the GP kept
+    assert np.linalg.norm(later.o[:2] - O0_TABLE1[:2]) > 1e-3      # moving again
 
 
 def test_step_matches_propagate(states):

@@ -84,7 +84,7 @@ class ReferenceSolution:
 
 
 def record_states(*, steps: int, every: int, config: ControllerConfig | None = None, seed: int = 0,
-                  skip: int = 0) -> list[RecordedState]:
+                  skip: int = 0, restart_at: int | None = None) -> list[RecordedState]:
     """Run GPMPC on the Table 1 plant and snapshot the problem of every `every`-th step from `skip` on.
 
     Args:
@@ -93,6 +93,9 @@ def record_states(*, steps: int, every: int, config: ControllerConfig | None = N
         config: controller configuration (default: Table 1 GPMPC with GP noise 1e-6).
         seed: plant noise stream.
         skip: first step that may be snapshot (e.g. once the GP holds its full budget).
+        restart_at: step at which the plant starts again from o_0 and the controller forgets its warm
+            start, keeping its GP: snapshots after it are of a transient with the GP learned, where
+            the loop would otherwise be at rest once the GP is full.
     """
     if steps < 1 or every < 1 or skip < 0:
         raise ValueError(f'record_states: need steps >= 1, every >= 1, skip >= 0; got {steps}, {every}, {skip}')
@@ -104,6 +107,10 @@ def record_states(*, steps: int, every: int, config: ControllerConfig | None = N
     o = plant.observe()
     states = []
     for k in range(steps):
+        if k == restart_at:
+            plant = Plant(PlantConfig.table1(), O0_TABLE1, seed=seed)
+            ctrl.reset(keep_gp=True)
+            o = plant.observe()
         warm_start = ctrl.warm_start
         u = ctrl.step(o)
         if k >= skip and (k - skip) % every == 0:

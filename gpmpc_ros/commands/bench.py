@@ -7,6 +7,8 @@ import sys
 from pathlib import Path
 
 SECTIONS = ('controller', 'reference', 'perception', 'loop')
+REFERENCE_RESTART = 210   # [step] the Table 1 loop starts again from o_0 here, its GP full (200 points)
+REFERENCE_SKIP = 215      # [step] first state solved by IPOPT: 0.25 s into that second approach
 
 
 def add_parser(parser: argparse.ArgumentParser) -> None:
@@ -44,7 +46,10 @@ def run(args: argparse.Namespace) -> int:
         from gpmpc_ros.bench.reference import compare, record_states
 
         _progress(f'recording {args.reference_states} closed-loop states for IPOPT')
-        states = record_states(steps=250 + 5 * args.reference_states, every=5)[-args.reference_states:]
+        # The Table 1 loop is at rest by the time the GP is full (step ~200): start it again from o_0
+        # at step 210, GP kept, and take states of that second approach, where the solver has work.
+        states = record_states(steps=REFERENCE_SKIP + 5 * args.reference_states, every=5, skip=REFERENCE_SKIP,
+                               restart_at=REFERENCE_RESTART)
         _progress('solving them with iLQR and with CasADi/IPOPT')
         result['reference_solver'] = compare(states)
         ref = result['reference_solver']
