@@ -56,3 +56,43 @@ def test_ilqr_rejects_bad_settings():
         ILQRSettings(max_iterations=0)
     with pytest.raises(ValueError, match='regularisation'):
         ILQRSettings(regularisation='diagonal')
+
+
+class Recording(LinearQuadratic):
+    """The LQ problem, remembering the step size and linearisation request of every forward pass."""
+
+    def __init__(self, *args):
+        super().__init__(*args)
+        self.trials = []
+
+    def rollout(self, s0, U, S_ref, k, K, alpha, linearize=False):
+        self.trials.append((alpha, linearize))
+        return super().rollout(s0, U, S_ref, k, K, alpha, linearize)
+
+
+def lq_problem(cls=LinearQuadratic):
+    rng = np.random.default_rng(3)
+    n, m = 3, 2
+    A = np.eye(n) + 0.1 * rng.normal(size=(n, n))
+    B = rng.normal(size=(n, m))
+    return cls(A, B, np.eye(n), 0.1 * np.eye(m), np.eye(n)), rng.normal(size=n)
+
+
+@pytest.mark.parametrize('first_alpha', [0, 3])
+def test_line_search_starts_at_the_carried_step_size(first_alpha):
+    problem, x0 = lq_problem(Recording)
+    settings = ILQRSettings(max_iterations=2)
+    result = solve(problem, x0, np.zeros((10, 2)), settings=settings, first_alpha=first_alpha)
+    alpha = settings.alphas[first_alpha]
+    longer = settings.alphas[max(first_alpha - 1, 0)]     # accepted at once: the next search starts one size longer
+    # the initial pass linearises; each search's first trial does too, except in the last iteration
+    assert problem.trials[:3] == [(0.0, True), (alpha, True), (longer, False)]
+    assert result.accepted[0] == alpha
+
+
+def test_an_accepted_later_trial_is_linearised_before_the_next_iteration():
+    problem, x0 = lq_problem(Recording)
+    settings = ILQRSettings(max_iterations=2, alphas=(10.0, 1.0))   # 10 overshoots an LQ problem
+    result = solve(problem, x0, np.zeros((10, 2)), settings=settings)
+    assert result.accepted[0] == 1.0
+    assert problem.trials[:5] == [(0.0, True), (10.0, True), (1.0, False), (0.0, True), (1.0, False)]
