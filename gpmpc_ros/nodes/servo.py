@@ -7,12 +7,14 @@ from __future__ import annotations
 
 import math
 from collections import deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
 from gpmpc_ros.core.controller import Controller
 from gpmpc_ros.io.messages import clock_jumped
+
+WARM_UP_STEPS = 4   # a two-point GP evicts at the fourth step (it learns from the second on)
 
 #: Half-width of the published band: 95 % of a Gaussian lies within 1.96 standard deviations.
 BAND_Z = 1.96
@@ -79,10 +81,22 @@ class Servo:
     def warm_up(self) -> None:
         """One step of each controller at o*, then forgotten: the compiled kernels load now, not in the
         first control step (1.6-2.3 s). The node and `gpmpc replay` both call it, so both run the
-        same sequence of solves."""
+        same sequence of solves.
+
+        A throwaway GPMPC with a two-point budget also learns three transitions, so that the GP's
+        add and eviction kernels load now too: with empty numba caches the first eviction, ~7 s into
+        a run, compiled inside a control step (one of 2.3 s seen), during which the single-threaded
+        node could not stop the base.
+        """
         for controller in filter(None, (self.controller, self.fallback)):
             controller.step(np.asarray(controller.config.o_star, dtype=float))
             controller.reset(keep_gp=True)
+        if self.controller.gp is not None:
+            scratch = Controller(replace(self.controller.config, gp_budget=2, gp_refit='inline',
+                                         gp_refit_every=WARM_UP_STEPS))
+            o = np.asarray(scratch.config.o_star, dtype=float)
+            for k in range(WARM_UP_STEPS):
+                scratch.step(o + 1e-3 * k)
 
     def new_frame(self, stamp_ns: int) -> bool:
         """Whether a feature stamped `stamp_ns` is newer than the last one acted on (then it is the last).
