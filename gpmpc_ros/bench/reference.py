@@ -102,12 +102,10 @@ def record_states(*, steps: int, every: int, config: ControllerConfig | None = N
     config = config or ControllerConfig.table1('gpmpc', noise_var=(1e-6,) * N_STATE)
     if config.kind == 'tmpc':
         raise ValueError("config.kind: the reference solves the GP problem; 'tmpc' has none")
-    plant = Plant(PlantConfig.table1(), O0_TABLE1, seed=seed)
     ctrl = Controller(config)
-    o = plant.observe()
     states = []
     for k in range(steps):
-        if k == restart_at:
+        if k in (0, restart_at):     # the start, and the restart with the GP kept
             plant = Plant(PlantConfig.table1(), O0_TABLE1, seed=seed)
             ctrl.reset(keep_gp=True)
             o = plant.observe()

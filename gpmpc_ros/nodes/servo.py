@@ -92,6 +92,7 @@ class Servo:
             controller.step(np.asarray(controller.config.o_star, dtype=float))
             controller.reset(keep_gp=True)
         if self.controller.gp is not None:
+            # Three points never make a refit of WARM_UP_STEPS due: no fit, no worker process.
             scratch = Controller(replace(self.controller.config, gp_budget=2, gp_refit='inline',
                                          gp_refit_every=WARM_UP_STEPS))
             o = np.asarray(scratch.config.o_star, dtype=float)
