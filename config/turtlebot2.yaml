@@ -36,6 +36,10 @@ controller_node:
     kind: gpmpc
     horizon: 20
     iterations: 2
+    cold_start_iterations: 50     # from no warm start (first step, after any stop): to convergence (0 = the
+                                  #     scenario's: 50 experiment, C table1);
+                                  #     C = 2 from zeros planned out of the box at o0 and reversed the tag
+                                  #     out of the image (~35 ms once, exempt from the deadline)
     terminal_hessian: exact       # exact | gauss-newton; with gauss-newton the lock-step experiment stalled at
                                   #     e_y = 0.016 (tolerance 0.01) for 60 s; exact reaches tolerance at ~12 s
     timeout: 0.25                 # [s] stale camera / gyro / odometry -> zero Twist

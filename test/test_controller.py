@@ -25,6 +25,7 @@ from gpmpc_ros.core.plant import Plant, PlantConfig
     ({'kind': 'mppi'}, 'kind'),
     ({'propagation': 'exactish'}, 'propagation'),
     ({'T': 0.0}, 'T'),
+    ({'cold_start_iterations': -1}, 'cold_start_iterations'),
 ])
 def test_bad_configuration_names_the_parameter(overrides, name):
     with pytest.raises(ValueError, match=name):
@@ -170,3 +171,31 @@ def test_study_seeds_start_a_little_apart_and_aggregate(tmp_path):
     for kind, m in results['controllers'].items():
         assert len(m['per_seed']) == 2 and len(runs[kind]) == 2
         assert m['visibility_violations'] == max(s['visibility_violations'] for s in m['per_seed'])
+
+
+def test_a_cold_solve_converges_and_keeps_the_experiment_start_inside_the_box():
+    """From no warm start, C = 2 iterations planned the experiment's o_0 out of the box; the cold
+    solve runs `cold_start_iterations`, after which steps are C iterations again."""
+    o0 = np.array([0.5, 0.07, -np.pi / 6, 0.0, 0.0])
+    plans = {}
+    for cold in (2, 50):
+        controller = Controller(ControllerConfig.experiment('gpmpc', cold_start_iterations=cold))
+        controller.step(o0)
+        assert controller.stats['cold']
+        plans[cold] = (controller.prediction.mean[1:, 0].max(), controller.stats['cost'],
+                       controller.stats['iterations'])
+        controller.step(o0)
+        assert not controller.stats['cold'] and controller.stats['iterations'] <= 2
+        controller.reset(keep_gp=True)
+        controller.step(o0)
+        assert controller.stats['cold']
+    box_max = ControllerConfig.experiment().box_max[0]
+    assert plans[2][0] > box_max and plans[50][0] <= box_max, plans
+    assert plans[50][1] < plans[2][1] and plans[50][2] > 2, plans
+
+
+def test_cold_start_iterations_default_to_c_outside_the_experiment_preset():
+    assert ControllerConfig.experiment().cold_start_iterations == 50
+    controller = Controller(ControllerConfig.table1('gpmpc'))
+    controller.step(O0_TABLE1)
+    assert controller.stats['cold'] and controller.stats['iterations'] <= ControllerConfig.iterations

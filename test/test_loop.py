@@ -1,7 +1,7 @@
 """The four-process loop over real DDS, lock-step: from the paper's experiment start to its tolerance."""
 import pytest
 
-from gpmpc_ros.commands.loop import run_loop
+from gpmpc_ros.commands.loop import NodeLaunch, run_loop
 
 
 def test_experiment_loop_reaches_tolerance_inside_the_box(tmp_path):
@@ -14,3 +14,14 @@ def test_experiment_loop_reaches_tolerance_inside_the_box(tmp_path):
     assert s['converged']
     for name in ('trajectory.png', 'errors.png', 'commands.png', 'summary.json'):
         assert (tmp_path / name).is_file()
+
+
+def test_real_time_servoing_is_timed_from_the_first_feature(tmp_path):
+    # perception starts 6 s late, past the whole 3 s duration: the run still servos for 3 s
+    late = NodeLaunch(prefix=('sh', '-c', 'sleep 6; exec "$0" "$@"'))
+    result = run_loop(scenario='experiment', duration_s=3.0, out=tmp_path, real_time=True, progress=False,
+                      launch={'perception_node': late})
+    s = result.summary
+    assert result.died == []
+    assert s['duration_s'] >= 2.5, s
+    assert s['commands'] >= 30, s

@@ -176,12 +176,16 @@ def _servo_inputs(servo, now):
 
 
 def test_servo_deadline_falls_back_to_tmpc_and_counts():
-    """A deadline no step can meet: every command is the T-MPC's, as if T-MPC ran alone."""
+    """A deadline no step can meet: after the first (cold, exempt) step every command is the T-MPC's,
+    as if T-MPC had taken over alone; the controller's own solves then stay C iterations long."""
     config = ControllerConfig.experiment('gpmpc', horizon=10)
     tmpc = dataclasses.replace(config, kind='tmpc')
     late = Servo(Controller(config), fallback=Controller(tmpc), deadline_s=1e-9)
     alone = Servo(Controller(tmpc))
-    for k in range(5):
+    _servo_inputs(late, 1.0)
+    first = late.on_feature(1.0, 0.5, 0.07)
+    assert first.status == 'servoing' and late.controller.stats['cold']
+    for k in range(1, 5):
         now = 1.0 + k / 30
         for servo in (late, alone):
             _servo_inputs(servo, now)
@@ -189,14 +193,18 @@ def test_servo_deadline_falls_back_to_tmpc_and_counts():
         assert fallback.status.startswith('deadline fallback') and reference.status == 'servoing'
         np.testing.assert_allclose(fallback.u, reference.u, atol=1e-12)
         assert np.any(fallback.u)
+        assert not late.controller.stats['cold']
+        assert late.controller.stats['iterations'] <= config.iterations
     c = late.counters
-    assert (c.steps, c.deadline_misses, c.deadline_fallbacks, c.zero_commands) == (5, 5, 5, 0)
+    assert (c.steps, c.deadline_misses, c.deadline_fallbacks, c.zero_commands) == (5, 4, 4, 0)
 
 
 def test_servo_deadline_without_fallback_gives_zero():
     servo = Servo(Controller(ControllerConfig.experiment('tmpc', horizon=10)), deadline_s=1e-9)
     _servo_inputs(servo, 1.0)
-    command = servo.on_feature(1.0, 0.5, 0.07)
+    assert servo.on_feature(1.0, 0.5, 0.07).status == 'servoing'   # the cold first solve: no deadline
+    _servo_inputs(servo, 1.0 + 1 / 30)
+    command = servo.on_feature(1.0 + 1 / 30, 0.5, 0.07)
     assert command.status.startswith('deadline missed')
     assert not np.any(command.u)
     assert (servo.counters.deadline_misses, servo.counters.deadline_fallbacks) == (1, 0)
@@ -229,9 +237,11 @@ def test_controller_node_reports_deadline_fallbacks_and_skips_repeated_frames(ro
         status = diagnostics[-1].status[0]
         return status, {kv.key: kv.value for kv in status.values}
 
-    assert spin_until(executor, lambda: diagnostics and values()[1]['deadline_fallbacks'] == '3')
+    # Cold solves (no warm start) have no deadline: the first one, and frame 2's, after the watchdog
+    # stopped the base in the 0.3 s without a new frame; only frame 1 (warm) falls back.
+    assert spin_until(executor, lambda: diagnostics and values()[1]['deadline_fallbacks'] == '1')
     status, v = values()
-    assert v['deadline_misses'] == '3' and v['steps'] == '3'
+    assert v['deadline_misses'] == '1' and v['steps'] == '3'
     assert status.level == DiagnosticStatus.WARN
     assert v['image_to_twist_ms_n'] == '3'
 

@@ -30,6 +30,7 @@ from gpmpc_ros.io.report import load_run, plot_run, summarise
 NODES = ('sim_robot_node', 'perception_node', 'gyro_node', 'controller_node')
 IMAGE_TOPICS = r'image_raw$'
 STOP_GRACE_S = 5.0  # [s] after SIGINT before terminate, and again before kill
+START_UP_LIMIT_S = 60.0  # [s] wall time the nodes may take to the first feature (real time)
 
 # Per scenario: node parameters on top of config/sim.yaml (the experiment).
 SCENARIOS: dict[str, dict[str, dict[str, object]]] = {
@@ -247,8 +248,10 @@ def _supervise(nodes: NodeProcesses, recorder, config, *, duration_s: float, rea
     first_stamp: float | None = None
     reached_at: float | None = None
     last_print = 0.0
-    # Lock-step time can stall on a dead controller; never wait more than this in wall time.
-    wall_limit = duration_s if real_time else max(60.0, 20.0 * duration_s)
+    # Servoing time counts from the first feature, so a slow start-up (imports, numba caches loading,
+    # the controller's warm-up) never eats into it; lock-step time can also stall on a dead
+    # controller. Never wait more than this in wall time.
+    wall_limit = duration_s + START_UP_LIMIT_S if real_time else max(60.0, 20.0 * duration_s)
     while True:
         time.sleep(0.1)
         died = nodes.died()
@@ -324,6 +327,9 @@ def measure_image_to_twist(*, duration_s: float = 20.0, kind: str = 'gpmpc') -> 
         if result.died:
             raise RuntimeError(f'image_to_twist: node(s) died: {", ".join(result.died)}')
         diagnostics = last_diagnostics(result.bag)
+    if 'image_to_twist_ms' not in result.summary:
+        raise RuntimeError(f'image_to_twist: the real-time loop published no command in {duration_s:.0f} s '
+                           f'(+{START_UP_LIMIT_S:.0f} s allowed for start-up)')
     prefix = 'image_to_twist_ms_'
     at_publish = {k[len(prefix):]: float(v) for k, v in diagnostics.items() if k.startswith(prefix)}
     return {'at_publish': at_publish, 'at_recorder': result.summary['image_to_twist_ms'],

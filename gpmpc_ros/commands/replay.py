@@ -74,7 +74,7 @@ def in_stamp_order(messages: Iterable[Any], *, rank: dict[str, int],
 
 def replay(bag: Path, out_bag: Path, *, params: Path, topics: dict[str, str]) -> dict[str, int]:
     """Run the bag through the pipeline; write recorded and replayed /gpmpc topics to `out_bag`."""
-    from gpmpc_ros.core.controller import Controller, ControllerConfig
+    from gpmpc_ros.core.controller import Controller, ControllerConfig, cold_start
     from gpmpc_ros.nodes.heading import HeadingIntegrator
     from gpmpc_ros.nodes.servo import Servo
     from gpmpc_ros.perception.camera_model import CameraModel
@@ -91,6 +91,7 @@ def replay(bag: Path, out_bag: Path, *, params: Path, topics: dict[str, str]) ->
     # Inline refits whatever the node used: background refits land at a wall-clock-dependent step.
     config = make(c.get('kind', 'gpmpc'), y_c=c.get('y_c', 0.2), horizon=c.get('horizon', 20),
                   iterations=c.get('iterations', 2), gp_refit='inline',
+                  **cold_start(c.get('cold_start_iterations', 0)),
                   terminal_hessian=c.get('terminal_hessian', ControllerConfig.terminal_hessian))
     servo = Servo(Controller(config), timeout_s=c.get('timeout', 0.25), deadline_s=0.0)  # deadlines: wall time
     servo.warm_up()  # as the node does

@@ -75,6 +75,7 @@ class ControllerConfig:
     y_c: float = 0.2                                      # [m] feature height above the optical axis
     horizon: int = 20                                     # M
     iterations: int = 2                                   # C, iLQR iterations per step
+    cold_start_iterations: int = 0                        # iLQR iterations without a warm start; 0 = iterations
     tolerance: float = 1e-6                               # iLQR early stop on relative cost decrease
     Q: tuple[float, ...] = (1.0, 3.0, 0.5, 0.0, 0.0)      # diag of Q
     R: tuple[float, ...] = (0.01, 0.01)                   # diag of R
@@ -115,7 +116,8 @@ class ControllerConfig:
         for name in ('eta', 'lam', 'b1', 'b2', 'quantile', 'tolerance'):
             value = getattr(self, name)
             _check(math.isfinite(value) and value >= 0, name, '>= 0', value)
-        for name, low in (('horizon', 1), ('iterations', 1), ('gp_budget', 1), ('gp_refit_every', 1)):
+        for name, low in (('horizon', 1), ('iterations', 1), ('cold_start_iterations', 0), ('gp_budget', 1),
+                          ('gp_refit_every', 1)):
             value = getattr(self, name)
             _check(isinstance(value, int) and value >= low, name, f'an integer >= {low}', value)
         for name, n in (('Q', N_STATE), ('R', N_INPUT), ('o_star', N_STATE), ('noise_var', N_STATE), ('process_noise_var', N_STATE),
@@ -140,7 +142,11 @@ class ControllerConfig:
     @classmethod
     def experiment(cls, kind: str = 'gpmpc', **overrides) -> ControllerConfig:
         """The paper's TurtleBot2 experiment parameters (Section 5), at the 30 fps camera rate."""
-        params = dict(T=1.0 / 30.0, Q=(0.1, 0.4, 0.05, 0.0, 0.0), R=(0.003, 0.003),
+        # From zeros, C = 2 iterations end far from a minimum: at o_0 the first plan left the box (x_i to
+        # 0.75, cost 2706 against 737 converged) and its first command, reversing, pushed the tag out of
+        # the image (corner at 0.532 of 0.536) in 1 of 3 real-time starts. On Table 1 the converged first
+        # plan is the worse one (GPMPC then stalled at e_theta 0.23-0.34 in 4 of 9 starts): C there.
+        params = dict(T=1.0 / 30.0, Q=(0.1, 0.4, 0.05, 0.0, 0.0), R=(0.003, 0.003), cold_start_iterations=50,
                       o_star=(-0.15, 0.2, 0.0, 0.0, 0.0), box_min=(-0.38, 0.0), box_max=(0.58, 0.26),
                       u_min=(-0.2, -0.2), u_max=(0.2, 0.2))
         params.update(overrides)
@@ -175,6 +181,11 @@ class ControllerConfig:
         return bool(np.all(err < np.asarray(self.goal_tolerance)))
 
 
+def cold_start(iterations: int) -> dict[str, int]:
+    """Override of a preset's `cold_start_iterations` by a node parameter: none for 0 (the preset's)."""
+    return {'cold_start_iterations': int(iterations)} if iterations else {}
+
+
 def _check(ok: bool, name: str, allowed: str, value) -> None:
     if not ok:
         raise ValueError(f'{name}: must be {allowed}, got {value!r}')
@@ -206,6 +217,8 @@ class Controller:
                                  learn_noise=cfg.gp_learn_noise)
         self._refit: Future | None = None
         self._settings = ILQRSettings(max_iterations=cfg.iterations, tolerance=cfg.tolerance)
+        self._cold_settings = ILQRSettings(max_iterations=cfg.cold_start_iterations or cfg.iterations,
+                                           tolerance=cfg.tolerance)
         self._weights = cfg.weights()
         self._lag = lag_map(np.asarray(cfg.nominal_lag_gain, float))
         self._u_min = np.asarray(cfg.u_min, float)
@@ -214,12 +227,14 @@ class Controller:
         self._no_gp = ResidualGP(budget=1).kernel_arrays()
         self.reset(keep_gp=True)
 
-    def reset(self, *, keep_gp: bool = False) -> None:
-        """Forget the warm start and the last transition; also the GP unless `keep_gp`."""
+    def reset(self, *, keep_gp: bool = False, cold: bool = True) -> None:
+        """Forget the warm start and the last transition; also the GP unless `keep_gp`. The next solve
+        runs `cold_start_iterations` if `cold`, else C (e.g. when another controller is driving)."""
         if self.gp is not None and not keep_gp:
             self.gp.reset()
             self._refit = None          # a fit of the forgotten data must not be adopted
         self._U = np.zeros((self.config.horizon, N_INPUT))
+        self._cold = cold
         self._last: tuple[np.ndarray, np.ndarray] | None = None
         self._reg: float | None = None
         self._first_alpha = 0
@@ -298,7 +313,9 @@ class Controller:
 
     def solve(self, o: np.ndarray) -> np.ndarray:
         """Solve problem (54) from o without learning; updates the warm start and the prediction."""
-        result = solve(self.problem(), initial_state(o), self._U, settings=self._settings, reg=self._reg,
+        cold, self._cold = self._cold, False
+        settings = self._cold_settings if cold else self._settings
+        result = solve(self.problem(), initial_state(o), self._U, settings=settings, reg=self._reg,
                        first_alpha=self._first_alpha)
         self._reg, self._first_alpha = result.reg, result.first_alpha
         U = np.clip(result.U, self._u_min, self._u_max)
@@ -307,7 +324,7 @@ class Controller:
                                      std=np.sqrt(np.diagonal(covariance(result.S), axis1=-2, axis2=-1)),
                                      inputs=U)
         self.stats.update(iterations=result.iterations, cost=result.cost, reg=result.reg,
-                          step_sizes=list(result.accepted))
+                          step_sizes=list(result.accepted), cold=cold)
         return U[0].copy()
 
     def save(self, path) -> None:

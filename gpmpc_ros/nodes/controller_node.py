@@ -12,7 +12,7 @@ from nav_msgs.msg import Odometry
 from rclpy.node import Node
 from std_msgs.msg import Float64MultiArray, Header, MultiArrayDimension
 
-from gpmpc_ros.core.controller import CURVATURES, KINDS, REFIT_MODES, Controller, ControllerConfig
+from gpmpc_ros.core.controller import CURVATURES, KINDS, REFIT_MODES, Controller, ControllerConfig, cold_start
 from gpmpc_ros.io.messages import MessageError, odom_velocity, point_xy, stamp_to_ns
 from gpmpc_ros.nodes.common import (COMMAND_QOS, LATEST_QOS, STATE_QOS, WARN_PERIOD_S, check_choice, float_param,
                                     int_param, run, described)
@@ -46,6 +46,11 @@ class ControllerNode(Node):
             'horizon', 20, int_param('prediction horizon M [steps]', 1, 200, read_only=True)).value
         iterations = self.declare_parameter(
             'iterations', 2, int_param('iLQR iterations C per step', 1, 50, read_only=True)).value
+        cold_iterations = self.declare_parameter(
+            'cold_start_iterations', 0, int_param(
+                'iLQR iterations of a solve without a warm start: the first, and the first after any stop '
+                '(exempt from the deadline); 0 = the scenario\'s (experiment 50, table1 C)', 0, 500,
+                read_only=True)).value
         timeout = self.declare_parameter(
             'timeout', 0.25, float_param('maximum age of feature, heading and odometry before the '
                                          'command is zeroed [s]', 0.01, 5.0, read_only=True)).value
@@ -83,8 +88,10 @@ class ControllerNode(Node):
                                                 read_only=True)).value
         make = ControllerConfig.experiment if scenario == 'experiment' else ControllerConfig.table1
         config = make(kind, y_c=y_c, horizon=horizon, iterations=iterations, gp_refit=gp_refit,
-                      terminal_hessian=terminal_hessian)
-        backup = Controller(dataclasses.replace(config, kind='tmpc')) if deadline and fallback == 'tmpc' else None
+                      terminal_hessian=terminal_hessian, **cold_start(cold_iterations))
+        # The fallback answers within the deadline even from cold: C iterations only.
+        backup = (Controller(dataclasses.replace(config, kind='tmpc', cold_start_iterations=iterations))
+                  if deadline and fallback == 'tmpc' else None)
         self._servo = Servo(self._make_controller(config), fallback=backup, timeout_s=timeout,
                             deadline_s=deadline)
         self._servo.warm_up()

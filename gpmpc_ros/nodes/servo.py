@@ -52,7 +52,9 @@ class Servo:
     than `deadline_s` (the controller's own `step_ms`) publishes the `fallback` controller's
     command for that state instead, or zero without one. After any command that is not the
     controller's own, the controller forgets its last transition (it did not happen as planned) and
-    its warm start, but keeps its GP.
+    its warm start, but keeps its GP. After a zero command (the base at rest or stopping), its next
+    solve is a cold one of `cold_start_iterations`, which no deadline applies to; after a fallback
+    command it is one of C iterations, under the deadline.
     """
 
     def __init__(self, controller: Controller, *, fallback: Controller | None = None,
@@ -142,7 +144,8 @@ class Servo:
         if self.controller.config.goal_reached(o):
             return self._command(ZERO, 'reached')
         if not self._chained:
-            self.controller.reset(keep_gp=True)
+            # after a fallback the base is moving: no long cold solve (and no deadline exemption)
+            self.controller.reset(keep_gp=True, cold=not self._fallback_chained)
         try:
             u = np.asarray(self.controller.step(o), dtype=float)
         except ValueError as exc:  # a state the solver cannot take (e.g. huge values): stop, stay alive
@@ -151,7 +154,8 @@ class Servo:
         c = self.counters
         c.steps += 1
         c.step_ms_max = max(c.step_ms_max, step_ms)
-        if not self.deadline_s or step_ms <= 1e3 * self.deadline_s:
+        # A cold solve (the first after a stop) may take longer: the base is at rest or stopping.
+        if not self.deadline_s or step_ms <= 1e3 * self.deadline_s or self.controller.stats.get('cold'):
             return self._command(u, 'servoing')
         c.deadline_misses += 1
         if self.fallback is None:
