@@ -65,6 +65,10 @@ class ControllerNode(Node):
             'gp_refit', 'background', described('GP hyperparameter refits: in a worker process, off the control '
                                                 'path, or inline (reproducible by gpmpc replay)',
                                                 choices=REFIT_MODES)).value, REFIT_MODES)
+        refit_every = self.declare_parameter(
+            'gp_refit_every', ControllerConfig.gp_refit_every, int_param(
+                'refit the GP hyperparameters every this many new points (a refit at 200 points: ~70-150 ms '
+                'of CPU)', 1, 100000, read_only=True)).value
         curvatures = tuple(CURVATURES)
         terminal_hessian = check_choice('terminal_hessian', self.declare_parameter(
             'terminal_hessian', ControllerConfig.terminal_hessian, described(
@@ -88,7 +92,7 @@ class ControllerNode(Node):
                                                 read_only=True)).value
         make = ControllerConfig.experiment if scenario == 'experiment' else ControllerConfig.table1
         config = make(kind, y_c=y_c, horizon=horizon, iterations=iterations, gp_refit=gp_refit,
-                      terminal_hessian=terminal_hessian, **cold_start(cold_iterations))
+                      gp_refit_every=refit_every, terminal_hessian=terminal_hessian, **cold_start(cold_iterations))
         # The fallback answers within the deadline even from cold: C iterations only.
         backup = (Controller(dataclasses.replace(config, kind='tmpc', cold_start_iterations=iterations))
                   if deadline and fallback == 'tmpc' else None)
