@@ -53,6 +53,13 @@ controller_node:
                                   #     scenario's: 50 experiment, C table1);
                                   #     C = 2 from zeros planned out of the box at o0 and reversed the tag
                                   #     out of the image (~35 ms once, exempt from the deadline)
+    solve_ahead: false            # true: answer each feature at once from a solution prepared for its predicted
+                                  #     state (iLQR gain on the difference) and solve after the command is out;
+                                  #     measured in 30 s real-time sim runs: image->Twist p99 26-62 ms (40-60
+                                  #     without), but 3 of 5 reached the tolerance (at 12.6-18.0 s; without: 4 of
+                                  #     4, at 12.8-16.9 s), so Algorithm 1's order stays the default
+    ahead_tolerance: 0.05         # solve_ahead: a state further than this from its prediction is solved in full
+    gp_refit_every: 10            # refit the GP hyperparameters every 10 new points (~3 per second at 30 fps)
     terminal_hessian: exact       # exact | gauss-newton; with gauss-newton the lock-step experiment stalled at
                                   #     e_y = 0.016 (tolerance 0.01) for 60 s; exact reaches tolerance at ~12 s
     timeout: 0.25                 # [s] stale feature / heading / odometry -> zero Twist

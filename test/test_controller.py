@@ -199,3 +199,55 @@ def test_cold_start_iterations_default_to_c_outside_the_experiment_preset():
     controller = Controller(ControllerConfig.table1('gpmpc'))
     controller.step(O0_TABLE1)
     assert controller.stats['cold'] and controller.stats['iterations'] <= ControllerConfig.iterations
+
+
+def _experiment_transitions(controller: Controller, steps: int, *, ahead: bool) -> Plant:
+    plant = Plant(PlantConfig.experiment(), np.array([0.5, 0.07, -np.pi / 6, 0.0, 0.0]))
+    o = plant.observe()
+    for _ in range(steps):
+        if ahead:
+            u = controller.act(o)
+            controller.prepare()
+        else:
+            u = controller.step(o)
+        o = plant.step(u)
+    return plant
+
+
+def test_act_answers_the_predicted_state_with_the_prepared_input_and_learns_in_prepare():
+    controller = Controller(ControllerConfig.experiment('gpmpc'))
+    _experiment_transitions(controller, 20, ahead=True)
+    assert controller.stats['ahead']
+    prepared, points = controller.prepared, controller.gp.n_points
+    cfg = controller.config
+    u = controller.act(prepared.o)
+    np.testing.assert_allclose(u, np.clip(prepared.u, cfg.u_min, cfg.u_max), atol=1e-12)
+    assert controller.gp.n_points == points          # nothing learnt before the command is out
+    controller.prepare()
+    assert controller.gp.n_points == points + 1
+    # the feedback is the iLQR gain on the difference, saturated
+    prepared = controller.prepared
+    delta = np.array([2e-3, -1e-3, 3e-3, 0.0, 0.0])
+    u = controller.act(prepared.o + delta)
+    np.testing.assert_allclose(u, np.clip(prepared.u + prepared.gain @ delta, cfg.u_min, cfg.u_max), atol=1e-12)
+    assert np.any(prepared.gain)
+
+
+def test_act_solves_in_full_when_the_state_is_far_from_its_prediction():
+    controller = Controller(ControllerConfig.experiment('gpmpc', ahead_tolerance=0.01))
+    _experiment_transitions(controller, 20, ahead=True)
+    o = controller.prepared.o + np.array([0.0, 0.0, 0.02, 0.0, 0.0])
+    controller.act(o)
+    assert not controller.stats['ahead'] and controller.stats['iterations'] >= 1
+    assert controller.prediction.mean[0] == pytest.approx(o)
+
+
+def test_solving_ahead_learns_the_same_transitions_and_reaches_the_experiment_tolerance():
+    ahead, plain = (Controller(ControllerConfig.experiment('gpmpc')) for _ in range(2))
+    plant = _experiment_transitions(ahead, 400, ahead=True)
+    assert ahead.config.goal_reached(plant.observe())
+    _experiment_transitions(plain, 30, ahead=False)
+    other = Controller(ControllerConfig.experiment('gpmpc'))
+    _experiment_transitions(other, 30, ahead=True)
+    # every observed transition is learnt once, whichever way the steps were split
+    assert other.gp.n_points == plain.gp.n_points == 29

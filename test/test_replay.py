@@ -2,6 +2,8 @@
 import math
 
 import numpy as np
+import pytest
+import yaml
 
 from gpmpc_ros.commands.loop import config_file
 from gpmpc_ros.commands.replay import PREFIX, replay
@@ -54,9 +56,13 @@ def _write_bag(path, frames=45, *, disorder=False):
     return path
 
 
-def test_replay_twice_gives_identical_commands(tmp_path):
+@pytest.mark.parametrize('solve_ahead', [False, True])
+def test_replay_twice_gives_identical_commands(tmp_path, solve_ahead):
     bag = _write_bag(tmp_path / 'in')
-    params = config_file('sim.yaml')
+    values = yaml.safe_load(config_file('sim.yaml').read_text())
+    values['controller_node']['ros__parameters']['solve_ahead'] = solve_ahead
+    params = tmp_path / 'params.yaml'
+    params.write_text(yaml.safe_dump(values))
     runs = []
     for i in range(2):
         counts = replay(bag, tmp_path / f'out{i}', params=params, topics=TOPICS)

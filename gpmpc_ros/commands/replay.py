@@ -92,8 +92,11 @@ def replay(bag: Path, out_bag: Path, *, params: Path, topics: dict[str, str]) ->
     config = make(c.get('kind', 'gpmpc'), y_c=c.get('y_c', 0.2), horizon=c.get('horizon', 20),
                   iterations=c.get('iterations', 2), gp_refit='inline',
                   **cold_start(c.get('cold_start_iterations', 0)),
-                  terminal_hessian=c.get('terminal_hessian', ControllerConfig.terminal_hessian))
-    servo = Servo(Controller(config), timeout_s=c.get('timeout', 0.25), deadline_s=0.0)  # deadlines: wall time
+                  terminal_hessian=c.get('terminal_hessian', ControllerConfig.terminal_hessian),
+                  gp_refit_every=c.get('gp_refit_every', ControllerConfig.gp_refit_every),
+                  ahead_tolerance=c.get('ahead_tolerance', ControllerConfig.ahead_tolerance))
+    servo = Servo(Controller(config), timeout_s=c.get('timeout', 0.25), deadline_s=0.0,  # deadlines: wall time
+                  solve_ahead=c.get('solve_ahead', False))
     servo.warm_up()  # as the node does
     camera = None
     counts = {'images': 0, 'features': 0, 'commands': 0, 'skipped': 0}
@@ -140,6 +143,7 @@ def replay(bag: Path, out_bag: Path, *, params: Path, topics: dict[str, str]) ->
                                  angular=_msg(vec, x=0.0, y=0.0, z=float(command.u[1])))
                     writer.write(PREFIX + COMMAND, 'geometry_msgs/msg/TwistStamped', m.timestamp,
                                  _msg('geometry_msgs/msg/TwistStamped', header=m.msg.header, twist=twist))
+                    servo.prepare_next()  # as the node does once the command is out
             except (MessageError, ValueError):
                 counts['skipped'] += 1  # as the nodes do: a bad message is skipped
     return counts

@@ -8,6 +8,11 @@ One `Controller.step(o_k)` is one pass of Algorithm 1: learn the transition obse
 step, warm-start from the shifted previous solution, run C iLQR iterations, saturate, apply u_k.
 Unlike Algorithm 1, the GP hyperparameters are refitted every `gp_refit_every` new points, not at
 every step; adding a point is an O(N^2) update.
+
+`act(o_k)` then `prepare()` split that pass in two for a camera loop (a real-time iteration,
+Diehl et al. 2005): `prepare` learns and solves for the model's prediction of o_{k+1} while the next
+frame is on its way, and `act` answers the measured o_{k+1} at once with the prepared first input
+and the iLQR's feedback gain, so the solve is no longer between image and command.
 """
 from __future__ import annotations
 
@@ -26,7 +31,7 @@ from .adm import COMPLETE, PAPER, covariance, initial_state
 from .costs import EXACT, GAUSS_NEWTON, check_cost_inputs
 from .dmpc import CostWeights, DMPCProblem
 from .gp import ResidualGP
-from .ilqr import ILQRSettings, solve
+from .ilqr import ILQRResult, ILQRSettings, solve
 from .nominal import N_INPUT, N_STATE, lag_map, nominal_step
 
 KINDS = ('gpmpc', 'tmpc', 'qgpmpc')
@@ -100,6 +105,7 @@ class ControllerConfig:
     gp_refit_every: int = 10                              # refit hyperparameters every N new points
     gp_refit: str = 'inline'                              # inline (reproducible) | background (off the control path)
     gp_learn_noise: bool = True                           # fit the likelihood noise, starting from noise_var
+    ahead_tolerance: float = 0.05                         # act: largest |o_k - predicted o_k| answered by feedback
     goal_tolerance: tuple[float, float, float] = (0.01, 0.01, 0.035)   # |e_x|, |e_y|, |e_theta|
 
     def __post_init__(self):
@@ -113,7 +119,7 @@ class ControllerConfig:
         for name in ('T', 'y_c', 'alpha'):
             value = getattr(self, name)
             _check(math.isfinite(value) and value > 0, name, '> 0', value)
-        for name in ('eta', 'lam', 'b1', 'b2', 'quantile', 'tolerance'):
+        for name in ('eta', 'lam', 'b1', 'b2', 'quantile', 'tolerance', 'ahead_tolerance'):
             value = getattr(self, name)
             _check(math.isfinite(value) and value >= 0, name, '>= 0', value)
         for name, low in (('horizon', 1), ('iterations', 1), ('cold_start_iterations', 0), ('gp_budget', 1),
@@ -181,6 +187,13 @@ class ControllerConfig:
         return bool(np.all(err < np.asarray(self.goal_tolerance)))
 
 
+def _checked_state(o: np.ndarray) -> np.ndarray:
+    o = np.asarray(o, dtype=float)
+    if o.shape != (N_STATE,) or not np.all(np.isfinite(o)):
+        raise ValueError(f'o: expected {N_STATE} finite values [x, y, theta, v, w], got {o}')
+    return o
+
+
 def cold_start(iterations: int) -> dict[str, int]:
     """Override of a preset's `cold_start_iterations` by a node parameter: none for 0 (the preset's)."""
     return {'cold_start_iterations': int(iterations)} if iterations else {}
@@ -198,6 +211,16 @@ class Prediction:
     mean: np.ndarray
     std: np.ndarray
     inputs: np.ndarray
+
+
+@dataclass(frozen=True)
+class Prepared:
+    """A solution made in advance for the predicted next state (`Controller.prepare`)."""
+
+    o: np.ndarray       # (5,) the predicted o_{k+1} it was solved for
+    u: np.ndarray       # (2,) its first input, before saturation
+    gain: np.ndarray    # (2, 5) du/do of the iLQR's last backward pass (K_0 on the mean)
+    U: np.ndarray       # (M, 2) the saturated solution, warm start of a full solve at o_{k+1}
 
 
 @dataclass
@@ -238,6 +261,8 @@ class Controller:
         self._last: tuple[np.ndarray, np.ndarray] | None = None
         self._reg: float | None = None
         self._first_alpha = 0
+        self._acted: tuple[np.ndarray, np.ndarray] | None = None   # (o_k, u_k) of `act`, not learnt yet
+        self.prepared: Prepared | None = None
         self.prediction = None
 
     def learn(self, o_prev: np.ndarray, u_prev: np.ndarray, o: np.ndarray) -> None:
@@ -284,9 +309,9 @@ class Controller:
 
     def step(self, o: np.ndarray) -> np.ndarray:
         """One control step from the measured o_k; returns the saturated u_k [v_d, w_d]."""
-        o = np.asarray(o, dtype=float)
-        if o.shape != (N_STATE,) or not np.all(np.isfinite(o)):
-            raise ValueError(f'o: expected {N_STATE} finite values [x, y, theta, v, w], got {o}')
+        o = _checked_state(o)
+        self._learn_acted()
+        self.prepared = None
         t0 = time.perf_counter()
         if self._last is not None:
             self.learn(*self._last, o)
@@ -297,6 +322,60 @@ class Controller:
         self.stats.update(gp_update_ms=1e3 * (t1 - t0), solve_ms=1e3 * (t2 - t1), step_ms=1e3 * (t2 - t0),
                           gp_size=0 if self.gp is None else self.gp.n_points)
         return u
+
+    def act(self, o: np.ndarray) -> np.ndarray:
+        """u_k for the measured o_k from the solution `prepare` made for its prediction ô_k:
+
+            u_k = sat(u_0 + K_0 (o_k - ô_k))     (the iLQR's policy (63) at the first step)
+
+        when every |o_k - ô_k| <= `ahead_tolerance`; otherwise (nothing prepared, a surprise) a full
+        `step`, warm-started as it would have been. `stats['ahead']` says which.
+        """
+        o = _checked_state(o)
+        self._learn_acted()
+        prepared, self.prepared = self.prepared, None
+        if prepared is None or np.max(np.abs(o - prepared.o)) > self.config.ahead_tolerance:
+            if prepared is not None:
+                self._U = prepared.U.copy()
+            u = self.step(o)
+            self.stats['ahead'] = False
+            return u
+        t0 = time.perf_counter()
+        u = np.clip(prepared.u + prepared.gain @ (o - prepared.o), self._u_min, self._u_max)
+        self._acted = (o, u)
+        self.stats.update(ahead=True, gp_update_ms=0.0, solve_ms=0.0, step_ms=1e3 * (time.perf_counter() - t0))
+        return u
+
+    def prepare(self) -> None:
+        """After the command of `act` (or `step`) is out: learn the transition that ended at o_k,
+        then solve for ô_{k+1} = E[F(o_k, u_k)], the model's mean of the next state (33).
+
+        The warm start is the previous solution shifted, as for `step`; `stats['prepare_ms']`.
+        """
+        t0 = time.perf_counter()
+        self._learn_acted()
+        if self._last is None:
+            return
+        o, u = self._last
+        problem = self.problem()
+        o_next = problem.predict(initial_state(o), u)[:N_STATE]
+        if not np.all(np.isfinite(o_next)):
+            return
+        result = self._solve(problem, o_next)
+        K = np.zeros((N_INPUT, N_STATE)) if result.K is None else result.K[0, :, :N_STATE]
+        self.prepared = Prepared(o=o_next, u=result.U[0].copy(), gain=K.copy(), U=self.prediction.inputs.copy())
+        self.stats['prepare_ms'] = 1e3 * (time.perf_counter() - t0)
+
+    def _learn_acted(self) -> None:
+        """Learn the transition into the o_k that `act` answered by feedback (learning waits until
+        the command is out), and make (o_k, u_k) the last transition."""
+        if self._acted is None:
+            return
+        o, u = self._acted
+        self._acted = None
+        if self._last is not None:
+            self.learn(*self._last, o)
+        self._last = (o, u)
 
     @property
     def warm_start(self) -> np.ndarray:
@@ -313,9 +392,13 @@ class Controller:
 
     def solve(self, o: np.ndarray) -> np.ndarray:
         """Solve problem (54) from o without learning; updates the warm start and the prediction."""
+        self._solve(self.problem(), o)
+        return self.prediction.inputs[0].copy()
+
+    def _solve(self, problem: DMPCProblem, o: np.ndarray) -> ILQRResult:
         cold, self._cold = self._cold, False
         settings = self._cold_settings if cold else self._settings
-        result = solve(self.problem(), initial_state(o), self._U, settings=settings, reg=self._reg,
+        result = solve(problem, initial_state(o), self._U, settings=settings, reg=self._reg,
                        first_alpha=self._first_alpha)
         self._reg, self._first_alpha = result.reg, result.first_alpha
         U = np.clip(result.U, self._u_min, self._u_max)
@@ -325,7 +408,7 @@ class Controller:
                                      inputs=U)
         self.stats.update(iterations=result.iterations, cost=result.cost, reg=result.reg,
                           step_sizes=list(result.accepted), cold=cold)
-        return U[0].copy()
+        return result
 
     def save(self, path) -> None:
         """Save the learned GP (npz); T-MPC has nothing to save."""

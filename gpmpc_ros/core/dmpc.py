@@ -93,6 +93,11 @@ class DMPCProblem:
                       w.quantile)
         self._curvature = w.curvature
 
+    def predict(self, s: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """One ADM step F(s, u) (33)-(42): the model's distribution of the next state."""
+        return propagate(np.ascontiguousarray(s, dtype=float), np.ascontiguousarray(u, dtype=float),
+                         *self._model, False)[0]
+
     def rollout(self, s0, U, S_ref, k, K, alpha, linearize=False):
         """Forward pass (63), the cost (54a) of the new trajectory and, with `linearize`, F_s, F_u and
         the cost derivatives along it for the backward pass (else None)."""

@@ -73,6 +73,17 @@ class ControllerNode(Node):
         terminal_hessian = check_choice('terminal_hessian', self.declare_parameter(
             'terminal_hessian', ControllerConfig.terminal_hessian, described(
                 'the solver\'s curvature of the Lorentzian terminal cost', choices=curvatures)).value, curvatures)
+        solve_ahead = self.declare_parameter(
+            'solve_ahead', False, described('answer each feature at once from a solution prepared for its '
+                                            'predicted state (iLQR feedback on the difference), and learn and '
+                                            'solve for the next one after the command is out; false = learn '
+                                            'and solve between feature and command, as Algorithm 1',
+                                            read_only=True)).value
+        ahead_tolerance = self.declare_parameter(
+            'ahead_tolerance', ControllerConfig.ahead_tolerance, float_param(
+                'solve_ahead: largest difference between a measured state and its prediction (any of x_i, '
+                'y_i, theta [rad], v [m/s], w [rad/s]) that the feedback answers; beyond it, a full solve',
+                0.0, 10.0, read_only=True)).value
         watchdog = self.declare_parameter(
             'watchdog_period', 0.05, float_param('period of the stale-input check [s]', 0.005, 1.0,
                                                  read_only=True)).value
@@ -92,12 +103,13 @@ class ControllerNode(Node):
                                                 read_only=True)).value
         make = ControllerConfig.experiment if scenario == 'experiment' else ControllerConfig.table1
         config = make(kind, y_c=y_c, horizon=horizon, iterations=iterations, gp_refit=gp_refit,
-                      gp_refit_every=refit_every, terminal_hessian=terminal_hessian, **cold_start(cold_iterations))
+                      gp_refit_every=refit_every, terminal_hessian=terminal_hessian, ahead_tolerance=ahead_tolerance,
+                      **cold_start(cold_iterations))
         # The fallback answers within the deadline even from cold: C iterations only.
         backup = (Controller(dataclasses.replace(config, kind='tmpc', cold_start_iterations=iterations))
                   if deadline and fallback == 'tmpc' else None)
         self._servo = Servo(self._make_controller(config), fallback=backup, timeout_s=timeout,
-                            deadline_s=deadline)
+                            deadline_s=deadline, solve_ahead=solve_ahead)
         self._servo.warm_up()
         self._latency = LatencyWindow()  # [ms] image stamp -> cmd_vel publish, on this node's clock
         self._step_times = LatencyWindow()  # [ms] controller steps (GP update + solve)
@@ -179,6 +191,7 @@ class ControllerNode(Node):
         self._publish(command, msg.header)
         if self._servo.counters.steps > steps:
             self._step_times.add(self._servo.controller.stats['step_ms'])
+        self._servo.prepare_next()
         prediction = self._servo.controller.prediction
         if command.status == 'servoing' and prediction is not None:
             self._publish_prediction(prediction_bands(prediction.mean, prediction.std))
@@ -235,6 +248,9 @@ class ControllerNode(Node):
             'zero_commands': str(counters.zero_commands),
             'deadline_misses': str(counters.deadline_misses),
             'deadline_fallbacks': str(counters.deadline_fallbacks),
+            'ahead': str(counters.ahead),
+            'prepare_ms': f'{stats.get("prepare_ms", float("nan")):.3f}',
+            'prepare_ms_max': f'{counters.prepare_ms_max:.3f}',
             **{f'step_ms_{k}': f'{v:.3f}' for k, v in self._step_times.percentiles().items() if k in ('p50', 'p99')},
             **{f'image_to_twist_ms_{k}': f'{v:.3f}' if k != 'n' else str(v) for k, v in latency.items()},
             'state': str(None if servo.last_state is None else np.round(servo.last_state, 5).tolist()),

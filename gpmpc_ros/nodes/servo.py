@@ -36,7 +36,9 @@ class ServoCounters:
     zero_commands: int = 0
     deadline_misses: int = 0      # steps slower than the deadline
     deadline_fallbacks: int = 0   # of which answered by the fallback controller (the rest: zero)
-    step_ms_max: float = 0.0      # [ms] slowest controller step (GP update + solve)
+    step_ms_max: float = 0.0      # [ms] slowest controller step (GP update + solve, or the feedback)
+    ahead: int = 0                # steps answered by the solution prepared ahead (solve_ahead)
+    prepare_ms_max: float = 0.0   # [ms] slowest preparation (GP update + solve for the next state)
     last_status: str = 'waiting'
     by_status: dict[str, int] = field(default_factory=dict)
 
@@ -55,18 +57,23 @@ class Servo:
     its warm start, but keeps its GP. After a zero command (the base at rest or stopping), its next
     solve is a cold one of `cold_start_iterations`, which no deadline applies to; after a fallback
     command it is one of C iterations, under the deadline.
+
+    With `solve_ahead`, a command is the controller's `act` (feedback on the solution prepared for
+    this state) and `prepare_next`, called once the command is out, does the learning and solving.
     """
 
     def __init__(self, controller: Controller, *, fallback: Controller | None = None,
-                 timeout_s: float = 0.25, deadline_s: float = 0.0) -> None:
+                 timeout_s: float = 0.25, deadline_s: float = 0.0, solve_ahead: bool = False) -> None:
         """Args:
             controller: the GPMPC (or T-MPC, Q-GPMPC) controller.
             fallback: a fast controller (T-MPC) for steps that miss the deadline; None = zero.
             timeout_s: maximum age of each input [s].
             deadline_s: maximum controller step time [s], 0 = no deadline.
+            solve_ahead: answer each feature from a solution prepared for it (`Controller.act`).
         """
         self.controller = controller
         self.fallback = fallback
+        self.solve_ahead = bool(solve_ahead)
         if timeout_s <= 0.0 or deadline_s < 0.0:
             raise ValueError(f'timeout_s must be > 0 and deadline_s >= 0, got {timeout_s}, {deadline_s}')
         self.timeout_s = timeout_s
@@ -92,6 +99,7 @@ class Servo:
         """
         for controller in filter(None, (self.controller, self.fallback)):
             controller.step(np.asarray(controller.config.o_star, dtype=float))
+            controller.prepare()   # learns nothing after a `step`
             controller.reset(keep_gp=True)
         if self.controller.gp is not None:
             # Three points never make a refit of WARM_UP_STEPS due: no fit, no worker process.
@@ -147,12 +155,13 @@ class Servo:
             # after a fallback the base is moving: no long cold solve (and no deadline exemption)
             self.controller.reset(keep_gp=True, cold=not self._fallback_chained)
         try:
-            u = np.asarray(self.controller.step(o), dtype=float)
+            u = np.asarray(self.controller.act(o) if self.solve_ahead else self.controller.step(o), dtype=float)
         except ValueError as exc:  # a state the solver cannot take (e.g. huge values): stop, stay alive
             return self._command(ZERO, f'controller failed ({exc})')
         step_ms = self.controller.stats['step_ms']
         c = self.counters
         c.steps += 1
+        c.ahead += bool(self.solve_ahead and self.controller.stats.get('ahead'))
         c.step_ms_max = max(c.step_ms_max, step_ms)
         # A cold solve (the first after a stop) may take longer: the base is at rest or stopping.
         if not self.deadline_s or step_ms <= 1e3 * self.deadline_s or self.controller.stats.get('cold'):
@@ -165,6 +174,19 @@ class Servo:
         c.deadline_fallbacks += 1
         return self._command(np.asarray(self.fallback.step(o), dtype=float),
                              f'deadline fallback ({step_ms:.1f} ms)')
+
+    def prepare_next(self) -> None:
+        """solve_ahead: after a command of the controller's own is out, learn and solve for the next
+        state (`Controller.prepare`); nothing otherwise (the next step starts afresh anyway)."""
+        if not (self.solve_ahead and self._chained):
+            return
+        try:
+            self.controller.prepare()
+        except ValueError:  # as in on_feature: the next step then solves in full
+            self.controller.reset(keep_gp=True)
+            return
+        c = self.counters
+        c.prepare_ms_max = max(c.prepare_ms_max, self.controller.stats.get('prepare_ms', 0.0))
 
     def watchdog(self, now: float) -> Command | None:
         """A zero command if the inputs went stale at `now` [s], else None (keep the last command)."""

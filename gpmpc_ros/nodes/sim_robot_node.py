@@ -64,6 +64,9 @@ class SimRobotNode(Node):
         self._lockstep_timeout = d('lockstep_timeout', 10.0, float_param(
             'lock-step: wall time to wait for a command before stepping anyway [s]', 0.01, 60.0,
             read_only=True)).value
+        self._wait_for_recorder = d('wait_for_recorder', False, described(
+            'lock-step: frame 0 also waits for a subscriber of sim/ground_truth (the recorder of gpmpc loop), '
+            'so that the recording starts where the run does')).value
         self._resend_period = d('resend_period', 0.1, float_param(
             'lock-step: wall time after which a frame without a feature is sent again [s]', 0.01, 10.0,
             read_only=True)).value
@@ -179,10 +182,15 @@ class SimRobotNode(Node):
             self._publish_camera()
 
     def _peers_connected(self) -> bool:
-        """Lock-step: something subscribes image, IMU and odometry, and heading and commands are published."""
-        return bool(self._image_pub.get_subscription_count() and self._imu_pub.get_subscription_count()
-                    and self._odom_pub.get_subscription_count() and self.count_publishers('gpmpc/heading')
-                    and self.count_publishers('gpmpc/command'))
+        """Lock-step: something subscribes image, IMU and odometry (and ground truth, if waiting for a
+        recorder), and heading and commands are published."""
+        # With a recorder, IMU and odometry have two readers each: a gyro that missed IMU samples the
+        # recorder kept estimated another bias than a replay of the recording does.
+        readers = 2 if self._wait_for_recorder else 1
+        return bool(self._image_pub.get_subscription_count() and self._imu_pub.get_subscription_count() >= readers
+                    and self._odom_pub.get_subscription_count() >= readers and self.count_publishers('gpmpc/heading')
+                    and self.count_publishers('gpmpc/command')
+                    and (self._truth_pub.get_subscription_count() or not self._wait_for_recorder))
 
     def _advance(self) -> None:
         """Apply the command over one frame period, then publish the new frame."""
