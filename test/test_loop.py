@@ -2,6 +2,7 @@
 import pytest
 
 from gpmpc_ros.commands.loop import NodeLaunch, run_loop
+from gpmpc_ros.commands.replay import compare_commands, replay
 
 
 def test_experiment_loop_reaches_tolerance_inside_the_box(tmp_path):
@@ -25,3 +26,16 @@ def test_real_time_servoing_is_timed_from_the_first_feature(tmp_path):
     assert result.died == []
     assert s['duration_s'] >= 2.5, s
     assert s['commands'] >= 30, s
+
+
+def test_a_lock_step_recording_replays_to_the_same_commands(tmp_path):
+    """The recorder sees the run from frame 0 and the gyro the same IMU samples: replay = run."""
+    bag = tmp_path / 'bag'
+    result = run_loop(scenario='experiment', duration_s=4.0, out=tmp_path / 'run', record=bag, progress=False)
+    assert result.died == []
+    topics = {'image': '/camera/color/image_raw', 'info': '/camera/color/camera_info', 'imu': '/imu',
+              'odom': '/odom'}
+    replay(bag, tmp_path / 'replay', params=tmp_path / 'run' / 'params.yaml', topics=topics)
+    diff = compare_commands(tmp_path / 'replay')
+    assert diff['matched'] == diff.get('recorded') >= 100, diff
+    assert diff['max_abs_diff_v'] == diff['max_abs_diff_w'] == 0.0, diff
