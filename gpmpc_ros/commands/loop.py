@@ -86,7 +86,8 @@ def add_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--scenario', choices=sorted(SCENARIOS), default='experiment')
     parser.add_argument('--kind', choices=('gpmpc', 'tmpc', 'qgpmpc'), default='gpmpc')
     parser.add_argument('--duration', type=float, default=60.0, metavar='S',
-                        help='simulated seconds (lock-step) or wall seconds (--real-time); default 60')
+                        help='seconds of servoing from the first feature, simulated (lock-step) or wall '
+                             '(--real-time); start-up may take up to 60 s more; default 60')
     parser.add_argument('--record', type=Path, metavar='BAG', help='record every topic, images included, here')
     parser.add_argument('--out', type=Path, default=Path('loop_out'), metavar='DIR',
                         help='figures, summary.json and node logs (default ./loop_out)')
