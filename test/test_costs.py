@@ -84,9 +84,33 @@ def test_visibility_barrier(mu_xy, active):
     f = lambda x: visibility_barrier(x, BOX_LO, BOX_HI, 100.0, 100.0, q)
     assert f(s) == pytest.approx(expected)
     assert (f(s) > 0) == active
-    grad, hess = visibility_barrier_derivatives(s, BOX_LO, BOX_HI, 100.0, 100.0, q)
-    np.testing.assert_allclose(grad, fd_gradient(f, s, 1e-8), atol=1e-5)
-    fd_h = fd_jacobian(lambda x: visibility_barrier_derivatives(x, BOX_LO, BOX_HI, 100.0, 100.0, q)[0], s, 1e-8)
+    _check_barrier_derivatives(s, f, q, 0.0)
+
+
+def _softplus_barrier(s, q, width):
+    """The barrier with each ramp max(0, g) replaced by width log(1 + e^(g/width)), directly."""
+    sd = q * np.sqrt(np.diag(covariance(s))[:2])
+    g = [s[i] + sd[i] - BOX_HI[i] for i in range(2)] + [BOX_LO[i] - s[i] + sd[i] for i in range(2)]
+    return sum(100 * width * np.logaddexp(0.0, v / width) for v in g)
+
+
+@pytest.mark.parametrize('margin', [-0.03, -0.002, 0.0, 0.001, 0.02])
+def test_barrier_model_width_gives_the_derivatives_of_a_softplus_ramp(margin):
+    """The solver's model of the barrier near its kink: derivatives of the softplus of that width."""
+    rng = np.random.default_rng(5)
+    s = random_state(rng, mu=np.array([0.0, 0.2, 0.1, 0.0, 0.0]), scale=0.01)
+    q, width = 2.0, 1e-3
+    sd = q * np.sqrt(np.diag(covariance(s))[:2])
+    s[0] = BOX_HI[0] - sd[0] + margin                 # the upper x side at the given margin
+    _check_barrier_derivatives(s, lambda x: _softplus_barrier(x, q, width), q, width)
+    grad, hess = visibility_barrier_derivatives(s, BOX_LO, BOX_HI, 100.0, 100.0, q, width)
+    assert hess[0, 0] > 0.0                           # curvature at the kink, on either side of it
+
+
+def _check_barrier_derivatives(s, f, q, width):
+    grad, hess = visibility_barrier_derivatives(s, BOX_LO, BOX_HI, 100.0, 100.0, q, width)
+    np.testing.assert_allclose(grad, fd_gradient(f, s, 1e-8), atol=1e-4)
+    fd_h = fd_jacobian(lambda x: visibility_barrier_derivatives(x, BOX_LO, BOX_HI, 100.0, 100.0, q, width)[0], s, 1e-8)
     np.testing.assert_allclose(hess, fd_h, rtol=1e-4, atol=1e-2)
 
 

@@ -3,7 +3,8 @@ import numpy as np
 import pytest
 
 from gpmpc_ros.bench.reference import (
-    _nlp, _parameters, _step_function, compare, cost_ratio, ilqr_solve, record_states, solve_reference)
+    KINK_MODEL_WIDTH, _nlp, _parameters, _step_function, compare, cost_ratio, ilqr_solve, record_states,
+    solve_reference)
 from gpmpc_ros.analysis.paper_study import O0_TABLE1
 from gpmpc_ros.core.adm import propagate
 from gpmpc_ros.core.controller import PROPAGATIONS, ControllerConfig
@@ -97,10 +98,22 @@ def test_converged_ilqr_reaches_ipopt_cost(states):
         assert 0.99 <= cost_ratio(cost, ref.cost, state.config) <= 1.10
 
 
+def test_a_softplus_model_of_the_barrier_kink_lets_the_ilqr_reach_ipopt_cost(states):
+    """IPOPT's solutions sit on the ramp's kink; with curvature there the iLQR gets to them (within 1 %
+    measured, 1.0-1.0089), from every state, the box-edge one included. The cost is still (54)'s."""
+    for state in states:
+        ref = solve_reference(state)
+        _, cost, _ = ilqr_solve(state, iterations=100, barrier_model_width=KINK_MODEL_WIDTH)
+        assert 0.99 <= cost_ratio(cost, ref.cost, state.config) <= 1.02
+
+
 def test_compare_reports_both_solvers(states):
     report = compare(states)
     assert report['states'] == len(states) and report['ipopt_failures'] == 0
     assert report['gp_points'] == [N_GP]
     assert report['cost_ratio'] >= 0.99          # two iLQR iterations do not beat IPOPT's optimum
+    converged = report['converged_cost_ratio']
+    assert set(converged) == {'ramp', f'softplus_model_{KINK_MODEL_WIDTH:g}'}
+    assert converged[f'softplus_model_{KINK_MODEL_WIDTH:g}'] <= converged['ramp'] <= report['cost_ratio'] + 1e-9
     for key in ('step_ms', 'ilqr_step_ms'):
         assert 0.0 < report[key]['median'] <= report[key]['p95']

@@ -20,7 +20,7 @@ and 3.6 GB).
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import casadi as ca
 import numpy as np
@@ -35,6 +35,10 @@ from ..core.nominal import N_FEATURE, N_INPUT, N_STATE
 from ..core.plant import Plant, PlantConfig
 
 N_SLACK = 2 * N_BOX                     # upper and lower side of x_i and y_i (48)
+# IPOPT's solutions ride the ramp's kink (max(0, g) with g = 0 at 4-11 stages of 20, measured); the iLQR's
+# quadratic model has no curvature there and stalls short of them, unless given a softplus model.
+CONVERGED_ITERATIONS = 100
+KINK_MODEL_WIDTH = 1e-3                 # [-] softplus width of the barrier model in converged_cost_ratio
 
 
 @dataclass(frozen=True)
@@ -280,8 +284,14 @@ def solve_reference(state: RecordedState, *, max_iter: int = 200, tol: float = 1
                              iterations=int(stats['iter_count']), status=str(stats['return_status']))
 
 
-def ilqr_solve(state: RecordedState, *, iterations: int) -> tuple[np.ndarray, float, float]:
-    """The controller's solve of the recorded step: (U (M, 2), cost, ms) after `iterations` iLQR iterations."""
+def ilqr_solve(state: RecordedState, *, iterations: int,
+               barrier_model_width: float | None = None) -> tuple[np.ndarray, float, float]:
+    """The controller's solve of the recorded step: (U (M, 2), cost, ms) after `iterations` iLQR iterations.
+
+    `barrier_model_width` overrides the configured one (the cost is always problem (54)'s).
+    """
+    if barrier_model_width is not None:
+        state = replace(state, config=replace(state.config, barrier_model_width=barrier_model_width))
     t0 = time.perf_counter()
     result = solve(state.problem(), initial_state(state.o), state.warm_start,
                    settings=ILQRSettings(max_iterations=iterations, tolerance=state.config.tolerance))
@@ -317,12 +327,15 @@ def compare(states: list[RecordedState], *, ilqr_iterations: int | None = None, 
         {'name', 'step_ms' (IPOPT solve {median, p95}), 'ilqr_step_ms' ({median, p95}), 'build_ms'
         (NLP builds, total), 'cost_ratio' (mean of `cost_ratio`, iLQR over IPOPT), 'cost_ratio_max',
         'ipopt_iterations' (median), 'ipopt_failures' (neither solved nor at IPOPT's acceptable level),
-        'states', 'gp_points'}.
+        'states', 'gp_points', 'converged_cost_ratio' (mean ratio after CONVERGED_ITERATIONS iLQR
+        iterations, with the ramp's own derivatives and with a softplus model of KINK_MODEL_WIDTH at
+        the barrier's kink, where IPOPT's solutions sit)}.
     """
     if not states:
         raise ValueError('compare: need at least one recorded state')
     ilqr_solve(states[0], iterations=1)       # load the numba kernels outside the timing
     ilqr_ms, ref_ms, ratios, iters = [], [], [], []
+    converged: dict[str, list[float]] = {'ramp': [], f'softplus_model_{KINK_MODEL_WIDTH:g}': []}
     build_ms, failures = 0.0, 0
     for state in states:
         _, cost, ms = ilqr_solve(state, iterations=ilqr_iterations or state.config.iterations)
@@ -330,10 +343,14 @@ def compare(states: list[RecordedState], *, ilqr_iterations: int | None = None, 
         ilqr_ms.append(ms)
         ref_ms.append(ref.solve_ms)
         ratios.append(cost_ratio(cost, ref.cost, state.config))
+        for key, width in zip(converged, (0.0, KINK_MODEL_WIDTH)):
+            long_cost = ilqr_solve(state, iterations=CONVERGED_ITERATIONS, barrier_model_width=width)[1]
+            converged[key].append(cost_ratio(long_cost, ref.cost, state.config))
         iters.append(ref.iterations)
         build_ms += ref.build_ms
         failures += ref.status not in ('Solve_Succeeded', 'Solved_To_Acceptable_Level')
     return {'name': 'casadi-ipopt', 'step_ms': _summary(ref_ms), 'ilqr_step_ms': _summary(ilqr_ms),
             'build_ms': build_ms, 'cost_ratio': float(np.mean(ratios)), 'cost_ratio_max': float(np.max(ratios)),
             'ipopt_iterations': float(np.median(iters)), 'ipopt_failures': failures, 'states': len(states),
-            'gp_points': sorted({s.n_points for s in states})}
+            'gp_points': sorted({s.n_points for s in states}),
+            'converged_cost_ratio': {key: float(np.mean(v)) for key, v in converged.items()}}

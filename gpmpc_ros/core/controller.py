@@ -93,6 +93,7 @@ class ControllerConfig:
     b1: float = 100.0                                     # upper barrier weight (48)
     b2: float = 100.0                                     # lower barrier weight (48)
     quantile: float = 2.0                                 # std multiplier of the tightening (41)
+    barrier_model_width: float = 0.0                      # solver: softplus curvature at the barrier kink
     u_min: tuple[float, float] = (-1.0, -0.5)             # [m/s, rad/s]
     u_max: tuple[float, float] = (1.0, 0.5)               # [m/s, rad/s]
     noise_var: tuple[float, ...] = (1e-3,) * 5            # GP likelihood noise variance (Table 1's Sigma_eps)
@@ -119,7 +120,7 @@ class ControllerConfig:
         for name in ('T', 'y_c', 'alpha'):
             value = getattr(self, name)
             _check(math.isfinite(value) and value > 0, name, '> 0', value)
-        for name in ('eta', 'lam', 'b1', 'b2', 'quantile', 'tolerance', 'ahead_tolerance'):
+        for name in ('eta', 'lam', 'b1', 'b2', 'quantile', 'tolerance', 'ahead_tolerance', 'barrier_model_width'):
             value = getattr(self, name)
             _check(math.isfinite(value) and value >= 0, name, '>= 0', value)
         for name, low in (('horizon', 1), ('iterations', 1), ('cold_start_iterations', 0), ('gp_budget', 1),
@@ -178,7 +179,7 @@ class ControllerConfig:
         return CostWeights(Q=np.diag(self.Q).astype(float), R=np.diag(self.R).astype(float),
                            o_star=np.asarray(self.o_star, float), eta=eta, lam=lam, alpha=self.alpha,
                            box_lo=np.asarray(self.box_min, float), box_hi=np.asarray(self.box_max, float),
-                           b_hi=self.b1, b_lo=self.b2, quantile=self.quantile,
+                           b_hi=self.b1, b_lo=self.b2, quantile=self.quantile, barrier_model_width=self.barrier_model_width,
                            curvature=CURVATURES[self.terminal_hessian])
 
     def goal_reached(self, o: np.ndarray) -> bool:

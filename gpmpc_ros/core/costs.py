@@ -148,6 +148,22 @@ def _row_std(s: np.ndarray, i: int) -> float:
 
 
 @njit(cache=True)
+def _ramp_model(g: float, width: float):
+    """Slope and curvature the solver takes for the ramp max(0, g) of (48): its own for width 0, else
+    those of the softplus width log(1 + e^(g / width)), which has curvature on both sides of the kink."""
+    if width == 0.0:
+        return (1.0 if g > 0.0 else 0.0), 0.0
+    z = g / width
+    if z > 30.0:
+        return 1.0, 0.0
+    if z < -30.0:
+        e = np.exp(z)
+        return e, e / width
+    slope = 1.0 / (1.0 + np.exp(-z))
+    return slope, slope * (1.0 - slope) / width
+
+
+@njit(cache=True)
 def visibility_barrier(s: np.ndarray, box_lo: np.ndarray, box_hi: np.ndarray, b_hi: float, b_lo: float,
                        quantile: float) -> float:
     """l_bs of eq. (48) with r of eq. (50), on x_i and y_i tightened by `quantile` std (erratum 6)."""
@@ -160,21 +176,34 @@ def visibility_barrier(s: np.ndarray, box_lo: np.ndarray, box_hi: np.ndarray, b_
 
 @njit(cache=True)
 def visibility_barrier_derivatives(s: np.ndarray, box_lo: np.ndarray, box_hi: np.ndarray, b_hi: float,
-                                   b_lo: float, quantile: float):
-    """Gradient (30,) and Hessian (30,30) of `visibility_barrier` where it is smooth."""
+                                   b_lo: float, quantile: float, width: float):
+    """Gradient (30,) and Hessian (30,30) of `visibility_barrier` where it is smooth (width 0), or of
+    its ramps smoothed to softplus functions of `width` (`ControllerConfig.barrier_model_width`)."""
     grad = np.zeros(N_ADM)
     hess = np.zeros((N_ADM, N_ADM))
+    dg = np.zeros(N_ADM)              # gradient of a side's argument g
     for i in range(N_BOX):
         sigma = _row_std(s, i)
         sd = quantile * sigma
-        w_sd = 0.0                     # weight of the std term over the active sides
-        if s[i] + sd - box_hi[i] > 0.0:
-            grad[i] += b_hi
-            w_sd += b_hi
-        if box_lo[i] - s[i] + sd > 0.0:
-            grad[i] -= b_lo
-            w_sd += b_lo
-        if w_sd == 0.0 or sigma < _SIGMA_FLOOR:
+        has_sd = sigma >= _SIGMA_FLOOR
+        w_sd = 0.0                     # weight of the std term over the sides
+        for sign, g, b in ((1.0, s[i] + sd - box_hi[i], b_hi), (-1.0, box_lo[i] - s[i] + sd, b_lo)):
+            slope, curvature = _ramp_model(g, width)
+            grad[i] += sign * b * slope
+            w_sd += b * slope
+            if curvature > 0.0:        # smoothed: b r''(g) dg dg^T
+                dg[:] = 0.0
+                dg[i] = sign
+                if has_sd:
+                    for j in range(N_STATE):
+                        p = N_STATE + N_STATE * j + i
+                        dg[p] = quantile * s[p] / sigma
+                c = b * curvature
+                for a in range(N_ADM):
+                    if dg[a] != 0.0:
+                        for e in range(N_ADM):
+                            hess[a, e] += c * dg[a] * dg[e]
+        if w_sd == 0.0 or not has_sd:
             continue
         w = w_sd * quantile
         for j in range(N_STATE):       # d sigma / d L_ij = L_ij / sigma

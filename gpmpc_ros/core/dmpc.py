@@ -33,12 +33,13 @@ class CostWeights:
     b_hi: float              # b_1 of (48)
     b_lo: float              # b_2 of (48)
     quantile: float          # std multiplier of the chance-constraint tightening (41)
+    barrier_model_width: float = 0.0   # softplus width of the solver's barrier derivatives; 0 = the ramp's
     curvature: int = GAUSS_NEWTON   # terminal Hessian the solver uses: EXACT or GAUSS_NEWTON
 
 
 @njit(cache=True, nogil=True)
 def _rollout(s0, U, S_ref, k, K, alpha, linearize, T, y_c, lag, noise_var, gp_arrays, use_gp, form,
-             Q, R, o_star, eta, lam, l_alpha, box_lo, box_hi, b_hi, b_lo, quantile, curvature):
+             Q, R, o_star, eta, lam, l_alpha, box_lo, box_hi, b_hi, b_lo, quantile, width, curvature):
     M = U.shape[0]
     S = np.zeros((M + 1, N_ADM))
     U_new = np.zeros((M, N_INPUT))
@@ -68,14 +69,14 @@ def _rollout(s0, U, S_ref, k, K, alpha, linearize, T, y_c, lag, noise_var, gp_ar
             F_s[t], F_u[t] = F_t, F_ut
             l_s[t], l_u[t], l_ss[t], l_uu[t] = stage_cost_derivatives(S[t], u, o_star, Q, R)
             if t > 0:
-                g, H = visibility_barrier_derivatives(S[t], box_lo, box_hi, b_hi, b_lo, quantile)
+                g, H = visibility_barrier_derivatives(S[t], box_lo, box_hi, b_hi, b_lo, quantile, width)
                 l_s[t] += g
                 l_ss[t] += H
     cost += terminal_cost(S[M], o_star, Q, eta, lam, l_alpha)
     cost += visibility_barrier(S[M], box_lo, box_hi, b_hi, b_lo, quantile)
     if linearize:
         lf_s, lf_ss = terminal_cost_derivatives(S[M], o_star, Q, eta, lam, l_alpha, curvature)
-        g, H = visibility_barrier_derivatives(S[M], box_lo, box_hi, b_hi, b_lo, quantile)
+        g, H = visibility_barrier_derivatives(S[M], box_lo, box_hi, b_hi, b_lo, quantile, width)
         lf_s += g
         lf_ss += H
     return S, U_new, cost, (F_s, F_u, l_s, l_u, l_ss, l_uu, l_us, lf_s, lf_ss)
@@ -90,7 +91,7 @@ class DMPCProblem:
         self._model = (T, y_c, lag, np.ascontiguousarray(noise_var, dtype=float), gp_arrays, use_gp, form)
         w = weights
         self._cost = (w.Q, w.R, w.o_star, w.eta, w.lam, w.alpha, w.box_lo, w.box_hi, w.b_hi, w.b_lo,
-                      w.quantile)
+                      w.quantile, w.barrier_model_width)
         self._curvature = w.curvature
 
     def predict(self, s: np.ndarray, u: np.ndarray) -> np.ndarray:
