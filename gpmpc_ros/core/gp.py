@@ -39,9 +39,14 @@ from scipy.optimize import minimize
 
 KEEP_RULES = ('informative', 'recent')
 _LOG_2PI = math.log(2.0 * math.pi)
+# fastmath without 'reassoc': with it, LLVM may split the kernels' sums into vector lanes in an order
+# that depends on where the arrays start in memory, so the same inputs gave results differing in the
+# last bits between processes (a live lock-step run and its replay parted at step ~20 when the nodes
+# had compiled their kernels from cold caches, measured).
+FASTMATH = {'nnan', 'ninf', 'nsz', 'arcp', 'contract', 'afn'}
 
 
-@njit(cache=True, fastmath=True)
+@njit(cache=True, fastmath=FASTMATH)
 def _inverse_factor_pass(W: np.ndarray, k: np.ndarray, n: int, beta: np.ndarray,
                          with_beta: bool) -> float:
     """|W k|^2 and, if ``with_beta``, beta = W^T W k = K^-1 k, in one pass over W's rows.
@@ -79,7 +84,7 @@ def _inverse_factor_pass(W: np.ndarray, k: np.ndarray, n: int, beta: np.ndarray,
     return norm_sq
 
 
-@njit(cache=True, fastmath=True)
+@njit(cache=True, fastmath=FASTMATH)
 def posterior(z: np.ndarray, Z: np.ndarray, W: np.ndarray, alpha: np.ndarray,
               inv_sq_lengthscales: np.ndarray, signal_var: np.ndarray, order: int):
     """Posterior of every output at one test input, with derivatives w.r.t. the input.
@@ -179,7 +184,7 @@ def _remove_from_inverse_factor(W: np.ndarray, n: int, j: int) -> None:
     W[n - 1, :n] = 0.0
 
 
-@njit(cache=True, fastmath=True, nogil=True)
+@njit(cache=True, fastmath=FASTMATH, nogil=True)
 def _se_gram(Z: np.ndarray, inv_sq_lengthscales: np.ndarray, signal_var: float) -> np.ndarray:
     """Phi(Z, Z) of eq. (17) for one output, (n, n)."""
     n, d = Z.shape
@@ -194,7 +199,7 @@ def _se_gram(Z: np.ndarray, inv_sq_lengthscales: np.ndarray, signal_var: float) 
     return Phi
 
 
-@njit(cache=True, fastmath=True, nogil=True)
+@njit(cache=True, fastmath=FASTMATH, nogil=True)
 def _weighted_sq_diff_sum(Z: np.ndarray, weights: np.ndarray) -> np.ndarray:
     """sum_jm weights_jm (Z_ja - Z_ma)^2 per input a, for a symmetric (n, n) ``weights``."""
     n, d = Z.shape
