@@ -7,7 +7,7 @@ import time
 import numpy as np
 import pytest
 
-from gpmpc_ros.analysis.paper_study import O0_TABLE1, metrics, simulate
+from gpmpc_ros.analysis.paper_study import O0_TABLE1, metrics, simulate, start
 from gpmpc_ros.core.controller import Controller, ControllerConfig
 from gpmpc_ros.core.gp import posterior
 from gpmpc_ros.core.nominal import nominal_step
@@ -52,15 +52,21 @@ def table1_runs():
 
 
 def test_gpmpc_reaches_the_table1_target_and_respects_the_box_better_than_tmpc(table1_runs):
-    """The closed loop is chaotic in its last bits: over 8 starts 1e-6 apart GPMPC had 0-3 samples
-    outside the box (by at most 0.0041), T-MPC 4-16 (by 0.0023-0.051), and in each start GPMPC
-    fewer, by less than half as much. The test asserts what held in every run, the README reports
-    the counts measured."""
-    m, t = metrics(table1_runs['gpmpc']), metrics(table1_runs['tmpc'])
+    """The closed loop is chaotic in its last bits (BLAS sums depend on memory layout, so one start
+    ends differently in another process): over nine starts 1e-6 apart GPMPC had 0-5 samples outside
+    the box (by at most 0.0041), T-MPC 4-16 (by 0.0023-0.051), and seed 0 alone once had GPMPC 5
+    against T-MPC's 4. So the box is judged over three starts, which held by a wide margin in every
+    measured run; the README reports the counts."""
+    m = metrics(table1_runs['gpmpc'])
     assert m['settle_step'] is not None, m                  # inside the experiment tolerance, and stays
     assert all(v < 0.035 for v in m['static_error'].values()), m
-    assert t['visibility_violations'] > m['visibility_violations'], (m, t)   # T-MPC leaves the box (Fig. 4a)
-    assert m['max_violation'] < 0.5 * t['max_violation'], (m, t)   # GPMPC leaves it by far less
+    plant = PlantConfig.table1()
+    starts = {kind: [metrics(simulate(ControllerConfig.table1(kind), plant, steps=400, o0=start(seed), seed=seed))
+                     for seed in range(3)] for kind in ('gpmpc', 'tmpc')}
+    outside = {kind: sum(r['visibility_violations'] for r in runs) for kind, runs in starts.items()}
+    furthest = {kind: max(r['max_violation'] for r in runs) for kind, runs in starts.items()}
+    assert outside['tmpc'] > 2 * outside['gpmpc'], outside            # T-MPC leaves the box (Fig. 4a)
+    assert furthest['gpmpc'] < 0.5 * furthest['tmpc'], furthest       # GPMPC leaves it by far less
 
 
 def test_quadratic_terminal_cost_leaves_a_larger_static_error(table1_runs):
