@@ -3,5 +3,5 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh
-.venv/bin/gpmpc paper --out results/paper
+.venv/bin/gpmpc paper --seeds 9 --out results/paper
 .venv/bin/gpmpc loop --scenario experiment --duration 30 --record results/loop/loop.mcap --out results/loop
