@@ -52,8 +52,8 @@ def table1_runs():
 
 
 def test_gpmpc_reaches_the_table1_target_and_respects_the_box_better_than_tmpc(table1_runs):
-    """The closed loop is chaotic in its last bits (BLAS sums depend on memory layout, so one start
-    ends differently in another process): over nine starts 1e-6 apart GPMPC had 0-5 samples outside
+    """The closed loop is chaotic in its last bits (one start ends differently in another
+    process; likeliest source: alignment-dependent BLAS paths): over nine starts 1e-6 apart GPMPC had 0-5 samples outside
     the box (by at most 0.0041), T-MPC 4-16 (by 0.0023-0.051), and seed 0 alone once had GPMPC 5
     against T-MPC's 4. So the box is judged over three starts, which held by a wide margin in every
     measured run; the README reports the counts."""
