@@ -363,3 +363,29 @@ def test_servo_solving_ahead_prepares_only_after_its_own_commands():
     _servo_inputs(servo, 2.0)
     assert servo.on_feature(2.0, 0.5, 0.07).status == 'servoing'
     assert servo.counters.ahead == 1 and servo.controller.stats['cold']
+
+
+def test_controller_node_solving_ahead_answers_a_predicted_state_by_feedback(ros):
+    context, executor, probe = ros
+    node = ControllerNode(context=context, parameter_overrides=[
+        Parameter('solve_ahead', value=True), Parameter('horizon', value=10), Parameter('diagnostics_period', value=0.1)])
+    executor.add_node(node)
+    commands = collect(probe, TwistStamped, 'gpmpc/command')
+    diagnostics = collect(probe, DiagnosticArray, 'diagnostics')
+    feature_pub, heading_pub, odom_pub = controller_inputs(executor, probe)
+    o = np.array([0.5, 0.07, -math.pi / 6, 0.0, 0.0])
+    for k in range(2):
+        heading, odom, feature = Vector3Stamped(), Odometry(), PointStamped()
+        heading.vector.z = float(o[2])
+        odom.twist.twist.linear.x, odom.twist.twist.angular.z = float(o[3]), float(o[4])
+        feature.header.stamp.sec, feature.header.stamp.nanosec = stamp(1.0 + k / 30).values()
+        feature.point.x, feature.point.y = float(o[0]), float(o[1])
+        heading_pub.publish(heading)
+        odom_pub.publish(odom)
+        spin_until(executor, lambda: False, 0.05)
+        feature_pub.publish(feature)
+        assert spin_until(executor, lambda: len(commands) > k)
+        o = node._servo.controller.prepared.o     # the next frame exactly where the model predicts it
+    values = lambda: {kv.key: kv.value for kv in diagnostics[-1].status[0].values}
+    assert spin_until(executor, lambda: diagnostics and values()['steps'] == '2')
+    assert values()['ahead'] == '1' and float(values()['prepare_ms']) > 0.0
