@@ -16,6 +16,8 @@ sim_robot_node:
     frame_rate: 30.0              # [Hz] D435 colour stream rate of the paper
     lockstep: true                # publish /clock, wait for each command (DESIGN.md §5a); false = real time
     lockstep_timeout: 10.0        # [s wall] step on without a command after this long (a GP refit can take seconds)
+    wait_for_recorder: false      # lock-step: frame 0 also waits for a recorder (gpmpc loop sets true), so a
+                                  #     recording starts where the run does and the gyro sees its IMU samples
     resend_period: 0.1            # [s wall] resend a frame perception did not answer (lost best-effort image)
     cmd_timeout: 0.6              # [s] stop on a stale command, as kobuki_ros' stock YAML
     tag_size: 0.16                # [m] black square; with y_c = 0.2 all four corners stay in the 640x480
