@@ -187,7 +187,7 @@ def run_loop(*, scenario: str = 'experiment', kind: str = 'gpmpc', duration_s: f
     import rclpy
     from rclpy.executors import SingleThreadedExecutor
 
-    from gpmpc_ros.core.controller import ControllerConfig
+    from gpmpc_ros.core.controller import scenario_config
     from gpmpc_ros.nodes.recorder import Recorder
 
     out.mkdir(parents=True, exist_ok=True)
@@ -203,7 +203,7 @@ def run_loop(*, scenario: str = 'experiment', kind: str = 'gpmpc', duration_s: f
     for name in NODES:
         (out / f'{name}.log').unlink(missing_ok=True)
     nodes = NodeProcesses(params=params, out=out, env=dict(os.environ, PYTHONUNBUFFERED='1'), launch=launch)
-    config = (ControllerConfig.experiment if scenario == 'experiment' else ControllerConfig.table1)(kind)
+    config = scenario_config(scenario, kind)
     context = rclpy.Context()
     rclpy.init(context=context, domain_id=domain)
     died: list[str] = []

@@ -179,7 +179,8 @@ class ControllerConfig:
         return CostWeights(Q=np.diag(self.Q).astype(float), R=np.diag(self.R).astype(float),
                            o_star=np.asarray(self.o_star, float), eta=eta, lam=lam, alpha=self.alpha,
                            box_lo=np.asarray(self.box_min, float), box_hi=np.asarray(self.box_max, float),
-                           b_hi=self.b1, b_lo=self.b2, quantile=self.quantile, barrier_model_width=self.barrier_model_width,
+                           b_hi=self.b1, b_lo=self.b2, quantile=self.quantile,
+                           barrier_model_width=self.barrier_model_width,
                            curvature=CURVATURES[self.terminal_hessian])
 
     def goal_reached(self, o: np.ndarray) -> bool:
@@ -195,9 +196,13 @@ def _checked_state(o: np.ndarray) -> np.ndarray:
     return o
 
 
-def cold_start(iterations: int) -> dict[str, int]:
-    """Override of a preset's `cold_start_iterations` by a node parameter: none for 0 (the preset's)."""
-    return {'cold_start_iterations': int(iterations)} if iterations else {}
+def scenario_config(scenario: str, kind: str = 'gpmpc', **values) -> ControllerConfig:
+    """The `scenario` preset (experiment | table1) of `kind` with parameter values on top, as the
+    controller node and `gpmpc replay` take them; a `cold_start_iterations` of 0 keeps the preset's."""
+    make = ControllerConfig.experiment if scenario == 'experiment' else ControllerConfig.table1
+    if values.get('cold_start_iterations') == 0:
+        del values['cold_start_iterations']
+    return make(kind, **values)
 
 
 def _check(ok: bool, name: str, allowed: str, value) -> None:

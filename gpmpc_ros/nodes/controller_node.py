@@ -12,7 +12,7 @@ from nav_msgs.msg import Odometry
 from rclpy.node import Node
 from std_msgs.msg import Float64MultiArray, Header, MultiArrayDimension
 
-from gpmpc_ros.core.controller import CURVATURES, KINDS, REFIT_MODES, Controller, ControllerConfig, cold_start
+from gpmpc_ros.core.controller import CURVATURES, KINDS, REFIT_MODES, Controller, ControllerConfig, scenario_config
 from gpmpc_ros.io.messages import MessageError, odom_velocity, point_xy, stamp_to_ns
 from gpmpc_ros.nodes.common import (COMMAND_QOS, LATEST_QOS, STATE_QOS, WARN_PERIOD_S, check_choice, float_param,
                                     int_param, run, described)
@@ -101,10 +101,9 @@ class ControllerNode(Node):
             'gp_save_period', 10.0, float_param('period of saving the learned GP to gp_file, so that it survives '
                                                 'a crash or SIGKILL [s]; 0 = on shutdown only', 0.0, 3600.0,
                                                 read_only=True)).value
-        make = ControllerConfig.experiment if scenario == 'experiment' else ControllerConfig.table1
-        config = make(kind, y_c=y_c, horizon=horizon, iterations=iterations, gp_refit=gp_refit,
-                      gp_refit_every=refit_every, terminal_hessian=terminal_hessian, ahead_tolerance=ahead_tolerance,
-                      **cold_start(cold_iterations))
+        config = scenario_config(scenario, kind, y_c=y_c, horizon=horizon, iterations=iterations, gp_refit=gp_refit,
+                                 gp_refit_every=refit_every, terminal_hessian=terminal_hessian,
+                                 ahead_tolerance=ahead_tolerance, cold_start_iterations=cold_iterations)
         # The fallback answers within the deadline even from cold: C iterations only.
         backup = (Controller(dataclasses.replace(config, kind='tmpc', cold_start_iterations=iterations))
                   if deadline and fallback == 'tmpc' else None)
