@@ -115,3 +115,73 @@ def test_cli_items_default_to_all_and_are_checked():
     assert parser.parse_args(['stress', 'cuts', 'two-hosts']).items == ['cuts', 'two-hosts']
     with pytest.raises(SystemExit):
         parser.parse_args(['stress', 'lidar'])
+
+
+class _Clock:
+    """Stands in for `time` in gpmpc_ros.stress.faults: wall and monotonic time advance only by sleep()."""
+
+    def __init__(self) -> None:
+        self.t = 1000.0
+
+    def time(self) -> float:
+        return self.t
+
+    monotonic = time
+
+    def sleep(self, s: float) -> None:
+        self.t += s
+
+
+class _Nodes:
+    def __init__(self) -> None:
+        self.calls = []
+
+    def kill(self, name, sig):
+        self.calls.append(('kill', name, sig))
+
+    def start(self, name, *, parameters=None):
+        self.calls.append(('start', name, parameters))
+
+
+class _Recorder:
+    def __init__(self) -> None:
+        self.latest = {}
+
+    def command(self, t: float, v: float) -> None:
+        from geometry_msgs.msg import Twist
+        from rclpy.serialization import serialize_message
+
+        msg = Twist()
+        msg.linear.x = v
+        self.latest['/cmd_vel'] = (int(t * 1e9), serialize_message(msg))
+
+
+def test_a_restart_that_brings_no_command_back_is_repeated_once(monkeypatch, tmp_path):
+    import signal
+
+    from gpmpc_ros.stress import faults
+
+    clock, nodes, recorder = _Clock(), _Nodes(), _Recorder()
+    monkeypatch.setattr(faults, 'time', clock)
+    schedule = faults.KillSchedule(gp_file=tmp_path / 'gp.npz', config=None, kills=('perception_node',))
+    recorder.command(clock.t, 0.1)
+    assert schedule(nodes, recorder) is False  # servoing: armed, first fault settle_s later
+    clock.sleep(schedule.settle_s + 0.1)
+    schedule(nodes, recorder)
+    assert nodes.calls == [('kill', 'perception_node', signal.SIGKILL), ('start', 'perception_node', {})]
+    restart_t = schedule.events[0]['restart_t']
+    clock.sleep(faults.RESTART_RETRY_S - 1.0)
+    schedule(nodes, recorder)
+    assert len(nodes.calls) == 2  # not yet
+    clock.sleep(2.0)
+    schedule(nodes, recorder)
+    assert nodes.calls[2:] == [('kill', 'perception_node', signal.SIGINT), ('start', 'perception_node', {})]
+    retry = schedule.events[0]['retry']
+    assert retry['received']['/cmd_vel'] is None and retry['received']['/gpmpc/feature'] is None
+    clock.sleep(1.0)
+    schedule(nodes, recorder)
+    assert len(nodes.calls) == 4  # retried once only
+    recorder.command(clock.t - 0.05, 0.1)  # the retried node brings commands back
+    schedule(nodes, recorder)
+    assert schedule.events[0]['resumed_after_s'] == pytest.approx(clock.t - restart_t)
+    assert schedule._pending is None

@@ -8,7 +8,7 @@ def test_kill_restart_and_gp_file(tmp_path):
     assert r['nodes_died'] == []
     perception = r['kills'][0]
     assert perception['node'] == 'perception_node' and perception['latency_s'] is not None, perception
-    assert r['all_resumed'], r['kills']
+    assert r['all_resumed'], [{k: e.get(k) for k in ('node', 'signal', 'resumed_after_s', 'retry')} for e in r['kills']]
     kept, fresh = r['gp_size']['kept'], r['gp_size']['fresh']
     assert kept['before'] > 1 and kept['after'] >= kept['before'], kept
     # 'after' is read from the first diagnostics after the restart (1 s period): a fresh GP holds only the

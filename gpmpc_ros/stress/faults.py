@@ -27,6 +27,13 @@ STOP_TARGET_S = 0.25       # [s] last good input -> zero Twist
 KOBUKI_TIMEOUT_S = 0.6     # [s] the sim's cmd_timeout, as kobuki_ros
 STILL_V, STILL_W = 0.005, 0.01  # [m/s], [rad/s] ground-truth speeds below which the base has stopped
 RESTART_LIMIT_S = 60.0     # [s wall] for a restarted node to bring commands back
+#: [s wall] after which a restart that brought no command back is repeated, once. Fast DDS 2.14 can
+#: leave a writer pushing into the shared-memory port of a reader killed by SIGKILL after the restarted
+#: reader recreated it (eProsima/Fast-DDS#5469, fix #4728 not released): the new reader gets nothing.
+RESTART_RETRY_S = 20.0
+#: Topics whose newest receipt tells, for a restart that brought nothing back, which input is missing.
+WATCHED_TOPICS = ('/camera/color/camera_info', '/gpmpc/feature', '/gpmpc/heading', '/odom', '/diagnostics',
+                  '/cmd_vel')
 NODES = ('perception_node', 'gyro_node', 'sim_robot_node', 'controller_node')
 
 
@@ -56,6 +63,16 @@ def _wait_moving(recorder, since: float) -> bool:
         return False
     msg = latest(recorder, '/cmd_vel', Twist)
     return abs(msg.linear.x) > analysis.ZERO_EPS or abs(msg.angular.z) > analysis.ZERO_EPS
+
+
+def _received_since(recorder, since: float) -> dict[str, float | None]:
+    """Per watched topic: seconds from `since` [s, system clock] to its newest receipt, None if none since."""
+    out = {}
+    for topic in WATCHED_TOPICS:
+        newest = recorder.latest.get(topic)
+        t = None if newest is None else newest[0] / NS_PER_S - since
+        out[topic] = None if t is None or t <= 0.0 else round(t, 3)
+    return out
 
 
 def _armed(schedule, recorder, now: float) -> bool:
@@ -182,12 +199,15 @@ class KillSchedule:
                 values = diagnostics(recorder)
                 if d is not None and d[0] / NS_PER_S > e['restart_t'] and int(values['steps']) > 0:
                     e['gp_size_after'] = int(values['gp_size'])  # after its first step: loaded + 1, or fresh
+            since = time.time() - e['restart_t']
             if _wait_moving(recorder, e['restart_t']) and e.get('gp_size_after', 0) is not None:
-                e['resumed_after_s'] = time.time() - e['restart_t']
+                e['resumed_after_s'] = since
                 self._pending, self._next = None, now + self.settle_s
-            elif time.time() - e['restart_t'] > RESTART_LIMIT_S:
+            elif since > RESTART_LIMIT_S:
                 e['resumed_after_s'] = None
                 self._pending, self._next = None, now + self.settle_s
+            elif since > RESTART_RETRY_S and 'retry' not in e:
+                self._retry(nodes, recorder, e)
             return False
         if now < self._next:
             return False
@@ -199,6 +219,14 @@ class KillSchedule:
         else:
             self._gp_restart(nodes, recorder, arg)
         return False
+
+    def _retry(self, nodes, recorder, e: dict) -> None:
+        """Restart the node of event `e` again, as a supervisor's liveness check would, noting what was missing."""
+        e['retry'] = {'t': time.time(), 'received': _received_since(recorder, e['restart_t'])}
+        progress(f"no command {RESTART_RETRY_S:g} s after restarting {e['node']} (received since: "
+                 f"{e['retry']['received']}); restarting it once more")
+        nodes.kill(e['node'], signal.SIGINT)
+        nodes.start(e['node'], parameters=e['parameters'])
 
     def _converged(self, recorder) -> bool:
         from geometry_msgs.msg import PointStamped, Vector3Stamped
@@ -241,8 +269,9 @@ class KillSchedule:
         nodes.kill('controller_node', signal.SIGINT)  # graceful: saves the GP to the gp_file it started with
         progress(f'SIGINT controller_node (gp_size {before}); restart with gp_file={gp_file!r}')
         event = {'node': 'controller_node', 'signal': 'SIGINT', 'kill_t': kill_t, 'restart_t': time.time(),
-                 'gp_file': gp_file, 'gp_size_before': before, 'gp_size_after': None}
-        nodes.start('controller_node', parameters={'gp_file': gp_file})
+                 'parameters': {'gp_file': gp_file}, 'gp_file': gp_file, 'gp_size_before': before,
+                 'gp_size_after': None}
+        nodes.start('controller_node', parameters=event['parameters'])
         self.events.append(event)
         self._pending = event
 
@@ -272,6 +301,7 @@ def judge_kills(bag: Path, events: list[dict]) -> dict:
     gp = {('kept' if e['gp_file'] else 'fresh'): {'before': e['gp_size_before'], 'after': e['gp_size_after']}
           for e in kills if 'gp_file' in e}
     return {'kills': kills, 'gp_size': gp, 'all_resumed': all(k.get('resumed_after_s') is not None for k in kills),
+            'retried': [k['node'] for k in kills if 'retry' in k],
             'converged_after_faults': any(e.get('converged_t') for e in events)}
 
 
