@@ -47,7 +47,10 @@ gyro_node:
 
 controller_node:
   ros__parameters:
-    scenario: experiment          # ControllerConfig.experiment: Q, R, box, |v|, |w| <= 0.2, T = 1/30 s
+    scenario: experiment          # ControllerConfig.experiment: Q, R, box, |v|, |w| <= 0.2, T = 1/30 s;
+                                  #     Q, R, o_star, box_min, box_max, b1, b2, quantile, u_min, u_max and
+                                  #     gp_budget take the scenario's values unless set here (see
+                                  #     config/turtlebot2.yaml); `gpmpc loop --scenario table1` swaps the preset
     kind: gpmpc                   # gpmpc | tmpc | qgpmpc
     horizon: 20                   # M
     iterations: 2                 # C

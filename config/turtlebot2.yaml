@@ -34,6 +34,19 @@ controller_node:
                                   # R = diag(0.003, 0.003), x in [-0.38, 0.58], y in [0, 0.26],
                                   # |v|, |w| <= 0.2, T = 1/30 s, tolerance (0.01, 0.01, 0.035 rad)
     kind: gpmpc
+    # The experiment's cost, target and limits, written out to be tuned here (floats: 1.0, not 1).
+    # Left out, each takes the scenario's value.
+    Q: [0.1, 0.4, 0.05, 0.0, 0.0] # diag Q of (43) on [x_i, y_i, theta, v, w]
+    R: [0.003, 0.003]             # diag R of (43) on [v, w]
+    o_star: [-0.15, 0.2, 0.0, 0.0, 0.0]  # target [x_i, y_i, theta [rad], v [m/s], w [rad/s]]
+    box_min: [-0.38, 0.0]         # visibility box (47) [x_i, y_i]: keep the tag's corners in the image
+    box_max: [0.58, 0.26]
+    b1: 100.0                     # upper / lower barrier weights (48)
+    b2: 100.0
+    quantile: 2.0                 # the barriers tighten the box by this many predicted std (41)
+    u_min: [-0.2, -0.2]           # [m/s, rad/s] commands are saturated to [u_min, u_max]
+    u_max: [0.2, 0.2]
+    gp_budget: 200                # GP training points kept
     horizon: 20
     iterations: 2
     cold_start_iterations: 50     # from no warm start (first step, after any stop): to convergence (0 = the

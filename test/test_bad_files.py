@@ -154,3 +154,28 @@ def test_replay_into_existing_directory_leaves_no_partial_bag(good_bag, tmp_path
     rc, err = _run([BIN / 'gpmpc', 'replay', bad, '--out', out])
     _assert_one_error_line(rc, err, bad)
     assert sorted(p.name for p in out.iterdir()) == ['notes.txt']
+
+
+@pytest.mark.parametrize(('node', 'args', 'named'), [
+    ('controller_node', ['-p', 'horizon:=0'], ['horizon', 'Min: 1, Max: 200']),
+    ('controller_node', ['-p', 'Q:=[1.0,-1.0,0.5,0.0,0.0]'], ['Q', 'non-negative']),
+    ('controller_node', ['-p', 'u_min:=[0.3,0.0]'], ['u_min', '< u_max']),
+    ('controller_node', ['-p', 'Q:=[1,2,3,4,5]'], ['Q', 'DOUBLE_ARRAY']),
+    ('controller_node', ['-p', 'horizn:=20'], ['unknown parameter(s) horizn', 'horizon']),
+    ('perception_node', ['-p', 'tag_idd:=3'], ['unknown parameter(s) tag_idd', 'tag_id']),
+    ('gyro_node', ['-p', 'bias_durtion:=1.0'], ['unknown parameter(s) bias_durtion', 'bias_duration']),
+    ('sim_robot_node', ['-p', 'fps:=30.0'], ['unknown parameter(s) fps', 'frame_rate']),
+])
+def test_bad_parameter_stops_the_node_at_start_naming_it(node, args, named):
+    rc, err = _run([BIN / node, '--ros-args', *args])
+    assert rc == 1
+    line = next((e for e in err if 'cannot start' in e), None)
+    assert line is not None and all(n in line for n in named), err
+
+
+def test_unknown_key_in_a_nodes_section_is_an_error_but_not_in_the_shared_one(tmp_path):
+    path = tmp_path / 'params.yaml'
+    path.write_text('/**:\n  ros__parameters:\n    y_c: 0.2\n'  # shared: gyro_node declares no y_c
+                    'gyro_node:\n  ros__parameters:\n    bias_duration: 1.0\n    initial_headng: 0.0\n')
+    rc, err = _run([BIN / 'gyro_node', '--ros-args', '--params-file', path])
+    assert rc == 1 and any('unknown parameter(s) initial_headng;' in e for e in err), err  # y_c not listed

@@ -260,3 +260,14 @@ def test_solving_ahead_learns_the_same_transitions_and_servos_towards_the_target
     _experiment_transitions(other, 30, ahead=True)
     # every observed transition is learnt once, whichever way the steps were split
     assert other.gp.n_points == plain.gp.n_points == 29
+
+
+def test_node_config_reads_the_nodes_parameters_over_the_scenario_preset():
+    from gpmpc_ros.core.controller import node_config
+
+    config = node_config({'scenario': 'table1', 'kind': 'qgpmpc', 'horizon': 5, 'Q': [1.0, 2.0, 0.0, 0.0, 0.0],
+                          'timeout': 0.1}, gp_refit='inline')  # timeout: a node parameter outside the config
+    assert config == ControllerConfig.table1('qgpmpc', horizon=5, Q=(1.0, 2.0, 0.0, 0.0, 0.0), gp_refit='inline')
+    assert node_config({}) == ControllerConfig.experiment()
+    with pytest.raises(ValueError, match='box_min'):
+        node_config({'box_min': [0.1]})

@@ -297,6 +297,24 @@ def test_controller_refuses_a_damaged_gp_file(ros, tmp_path):
         ControllerNode(context=context, parameter_overrides=[Parameter('gp_file', value=str(gp_file))])
 
 
+@pytest.mark.parametrize('scenario', ['experiment', 'table1'])
+def test_controller_tuning_parameters_default_to_the_scenario_and_override_it(ros, scenario):
+    context, _, _ = ros
+    make = ControllerConfig.experiment if scenario == 'experiment' else ControllerConfig.table1
+    preset = make(gp_refit='background')  # the node's default
+    default = ControllerNode(context=context, parameter_overrides=[Parameter('scenario', value=scenario)])
+    assert default._servo.controller.config == preset
+    assert list(default.get_parameter('R').value) == list(preset.R)
+    tuned = ControllerNode(context=context, parameter_overrides=[
+        Parameter('scenario', value=scenario), Parameter('Q', value=[1.0, 2.0, 0.3, 0.0, 0.0]),
+        Parameter('o_star', value=[0.0, 0.1, 0.0, 0.0, 0.0]), Parameter('gp_budget', value=50)])
+    config = tuned._servo.controller.config
+    assert (config.Q, config.o_star, config.gp_budget) == ((1.0, 2.0, 0.3, 0.0, 0.0), (0.0, 0.1, 0.0, 0.0, 0.0), 50)
+    assert config == dataclasses.replace(preset, Q=config.Q, o_star=config.o_star, gp_budget=50)
+    for node in (default, tuned):
+        node.destroy_node()
+
+
 @pytest.mark.parametrize('o0, visible', [((0.5, 0.07), True), ((0.0, 0.1), True), ((0.56, 0.07), False),
                                          ((-0.6, 0.1), False), ((0.0, 0.4), False)])
 def test_sim_knows_whether_its_tag_is_in_view(o0, visible):

@@ -187,7 +187,8 @@ def run_loop(*, scenario: str = 'experiment', kind: str = 'gpmpc', duration_s: f
     import rclpy
     from rclpy.executors import SingleThreadedExecutor
 
-    from gpmpc_ros.core.controller import scenario_config
+    from gpmpc_ros.core.controller import node_config
+    from gpmpc_ros.io.config import node_parameters
     from gpmpc_ros.nodes.recorder import Recorder
 
     out.mkdir(parents=True, exist_ok=True)
@@ -203,7 +204,7 @@ def run_loop(*, scenario: str = 'experiment', kind: str = 'gpmpc', duration_s: f
     for name in NODES:
         (out / f'{name}.log').unlink(missing_ok=True)
     nodes = NodeProcesses(params=params, out=out, env=dict(os.environ, PYTHONUNBUFFERED='1'), launch=launch)
-    config = scenario_config(scenario, kind)
+    config = node_config(node_parameters(params, 'controller_node'))  # the target and box it judges by
     context = rclpy.Context()
     rclpy.init(context=context, domain_id=domain)
     died: list[str] = []

@@ -31,11 +31,6 @@ PREFIX = '/replay'
 RECORDED = (FEATURE, HEADING, COMMAND)
 #: Look-ahead of the stamp ordering [messages]: a lock-step frame is about ten (inputs and /gpmpc topics).
 REORDER_WINDOW = 64
-#: controller_node parameters that go into its ControllerConfig (`scenario_config`), read from the YAML.
-CONTROLLER_PARAMETERS = ('y_c', 'horizon', 'iterations', 'cold_start_iterations', 'terminal_hessian',
-                         'gp_refit_every', 'ahead_tolerance')
-
-
 def add_parser(parser: argparse.ArgumentParser) -> None:
     """Arguments of `gpmpc replay`."""
     parser.add_argument('bag', type=Path, help='ROS 2 bag (MCAP or sqlite3) or ROS 1 .bag')
@@ -77,7 +72,7 @@ def in_stamp_order(messages: Iterable[Any], *, rank: dict[str, int],
 
 def replay(bag: Path, out_bag: Path, *, params: Path, topics: dict[str, str]) -> dict[str, int]:
     """Run the bag through the pipeline; write recorded and replayed /gpmpc topics to `out_bag`."""
-    from gpmpc_ros.core.controller import Controller, scenario_config
+    from gpmpc_ros.core.controller import Controller, node_config
     from gpmpc_ros.nodes.heading import HeadingIntegrator
     from gpmpc_ros.nodes.servo import Servo
     from gpmpc_ros.perception.camera_model import CameraModel
@@ -92,8 +87,7 @@ def replay(bag: Path, out_bag: Path, *, params: Path, topics: dict[str, str]) ->
     gyro = HeadingIntegrator(initial_heading=g.get('initial_heading', 0.0), bias_duration_s=g.get('bias_duration', 1.0))
     # The controller parameters the node passes on (absent ones: the preset's, as the node's defaults);
     # inline refits whatever the node used: background refits land at a wall-clock-dependent step.
-    config = scenario_config(c.get('scenario', 'experiment'), c.get('kind', 'gpmpc'), gp_refit='inline',
-                             **{k: c[k] for k in CONTROLLER_PARAMETERS if k in c})
+    config = node_config(c, gp_refit='inline')
     servo = Servo(Controller(config), timeout_s=c.get('timeout', 0.25), deadline_s=0.0,  # deadlines: wall time
                   solve_ahead=c.get('solve_ahead', False))
     servo.warm_up()  # as the node does
@@ -207,8 +201,8 @@ def run(args: argparse.Namespace) -> int:
     topics = {'image': args.image_topic, 'info': args.info_topic, 'imu': args.imu_topic, 'odom': args.odom_topic}
     try:
         counts = replay(args.bag, out_bag, params=params, topics=topics)
-        from gpmpc_ros.core.controller import scenario_config
-        config = scenario_config(c.get('scenario', 'experiment'), c.get('kind', 'gpmpc'))
+        from gpmpc_ros.core.controller import node_config
+        config = node_config(c)
         box = dict(target=np.asarray(config.o_star), tolerance=np.asarray(config.goal_tolerance),
                    box_min=np.asarray(config.box_min), box_max=np.asarray(config.box_max))
         replayed = load_run(out_bag, prefix=PREFIX)

@@ -196,13 +196,44 @@ def _checked_state(o: np.ndarray) -> np.ndarray:
     return o
 
 
+#: ControllerConfig fields the controller node declares as parameters (with their descriptions) and
+#: `gpmpc replay` reads from its YAML. Cost, target, limits and GP budget: declared with the scenario's values as defaults, checked by
+#: ControllerConfig (a bad value stops the node at start with the parameter's name).
+TUNABLE = {
+    'Q': 'diagonal of the stage weight Q of (43) on [x_i, y_i, theta, v, w]',
+    'R': 'diagonal of the input weight R of (43) on [v, w]',
+    'o_star': 'target o* = [x_i, y_i, theta [rad], v [m/s], w [rad/s]]',
+    'box_min': 'visibility box (47), lower [x_i, y_i]',
+    'box_max': 'visibility box (47), upper [x_i, y_i]',
+    'b1': 'weight of the upper visibility barrier (48)',
+    'b2': 'weight of the lower visibility barrier (48)',
+    'quantile': 'standard deviations by which the barriers tighten the box (41), DESIGN.md erratum 6',
+    'u_min': 'lower input bounds [v [m/s], w [rad/s]]; commands are saturated to them',
+    'u_max': 'upper input bounds [v [m/s], w [rad/s]]',
+    'gp_budget': 'GP training points kept (the least informative is dropped beyond it)',
+}
+
+
 def scenario_config(scenario: str, kind: str = 'gpmpc', **values) -> ControllerConfig:
     """The `scenario` preset (experiment | table1) of `kind` with parameter values on top, as the
     controller node and `gpmpc replay` take them; a `cold_start_iterations` of 0 keeps the preset's."""
     make = ControllerConfig.experiment if scenario == 'experiment' else ControllerConfig.table1
     if values.get('cold_start_iterations') == 0:
         del values['cold_start_iterations']
-    return make(kind, **values)
+    # ROS array parameters arrive as lists or array.array, YAML ones as lists: the config holds tuples.
+    return make(kind, **{k: v if isinstance(v, (str, bool, int, float)) else tuple(v) for k, v in values.items()})
+
+
+#: controller_node parameters that go into its ControllerConfig, besides scenario and kind.
+NODE_PARAMETERS = ('y_c', 'horizon', 'iterations', 'cold_start_iterations', 'terminal_hessian', 'gp_refit_every',
+                   'ahead_tolerance', *TUNABLE)
+
+
+def node_config(parameters: dict, **values) -> ControllerConfig:
+    """The ControllerConfig controller_node builds from `parameters` (its YAML section; absent ones
+    take the preset's values, as the node's defaults do), with `values` on top."""
+    return scenario_config(parameters.get('scenario', 'experiment'), parameters.get('kind', 'gpmpc'),
+                           **{k: parameters[k] for k in NODE_PARAMETERS if k in parameters}, **values)
 
 
 def _check(ok: bool, name: str, allowed: str, value) -> None:

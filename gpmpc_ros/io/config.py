@@ -1,7 +1,7 @@
 """YAML configuration files: one clear error naming the file when it is missing or malformed."""
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -68,6 +68,23 @@ def node_parameters(path: str | Path, node: str) -> dict[str, Any]:
     for key in ('/**', node, f'/{node}'):
         merged.update(sections.get(key, {}))
     return merged
+
+
+def unknown_parameters(argv: Sequence[str], node: str, declared: Callable[[str], bool]) -> list[str]:
+    """Parameters a command line sets for `node` by name that it does not declare (rcl ignores them).
+
+    Counted: the node's own sections (`node`, `/node`) of every `--params-file`, and `-p NAME:=VALUE`.
+    The '/**' section is not: it is shared by nodes that each declare only some of its names.
+    """
+    names: list[str] = []
+    for flag, value in zip(argv, argv[1:]):
+        if flag == '--params-file':
+            sections = load_params_file(value)
+            names += [name for key in (node, f'/{node}') for name in sections.get(key, {})]
+        elif flag in ('-p', '--param') and ':=' in value:
+            target, _, name = value.split(':=', 1)[0].rpartition(':')
+            names += [name] if target in ('', node, f'/{node}') else []
+    return sorted({name for name in names if not declared(name)})
 
 
 def check_params_files(argv: Sequence[str]) -> None:

@@ -15,7 +15,7 @@ from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
 from rclpy.signals import SignalHandlerOptions
 
-from gpmpc_ros.io.config import check_params_files
+from gpmpc_ros.io.config import check_params_files, unknown_parameters
 
 #: Camera images, camera_info and IMU: best effort, keep the newest (what drivers offer).
 SENSOR_QOS = qos_profile_sensor_data
@@ -66,8 +66,9 @@ def run(make_node: Callable[[], Node], args: list[str] | None = None) -> int:
     and destroy_node then saved that half-updated model (a restart died on it). Here the callback
     that is running completes, then the node shuts down (within `STOP_POLL_S`).
     """
+    argv = sys.argv if args is None else args
     try:
-        check_params_files(sys.argv if args is None else args)
+        check_params_files(argv)
     except ValueError as exc:
         print(f'{getattr(make_node, "__name__", "node")}: cannot start: {exc}', file=sys.stderr)
         return 1
@@ -77,6 +78,11 @@ def run(make_node: Callable[[], Node], args: list[str] | None = None) -> int:
     rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     try:
         node = make_node()
+        name, declared = node.get_name(), sorted(node.get_parameters_by_prefix(''))
+        unknown = unknown_parameters(argv, name, node.has_parameter)
+        if unknown:  # a misspelt or unsupported key would otherwise be ignored without a word
+            node.destroy_node()
+            raise ValueError(f'unknown parameter(s) {", ".join(unknown)}; {name} declares: {", ".join(declared)}')
     except (ParameterException, ValueError, OSError) as exc:
         print(f'{getattr(make_node, "__name__", "node")}: cannot start: {exc}', file=sys.stderr)
         rclpy.try_shutdown()

@@ -12,7 +12,8 @@ from nav_msgs.msg import Odometry
 from rclpy.node import Node
 from std_msgs.msg import Float64MultiArray, Header, MultiArrayDimension
 
-from gpmpc_ros.core.controller import CURVATURES, KINDS, REFIT_MODES, Controller, ControllerConfig, scenario_config
+from gpmpc_ros.core.controller import (CURVATURES, KINDS, REFIT_MODES, TUNABLE, Controller, ControllerConfig,
+                                       scenario_config)
 from gpmpc_ros.io.messages import MessageError, odom_velocity, point_xy, stamp_to_ns
 from gpmpc_ros.nodes.common import (COMMAND_QOS, LATEST_QOS, STATE_QOS, WARN_PERIOD_S, check_choice, float_param,
                                     int_param, run, described)
@@ -21,6 +22,11 @@ from gpmpc_ros.nodes.servo import Command, LatencyWindow, Servo, prediction_band
 SCENARIOS = ('experiment', 'table1')
 FALLBACKS = ('tmpc', 'zero')
 DIAGNOSTICS_NAME = 'gpmpc: controller'
+
+
+def _parameter_value(value: object) -> object:
+    """A ControllerConfig value as a ROS parameter default: tuples as float lists (DOUBLE_ARRAY)."""
+    return [float(v) for v in value] if isinstance(value, tuple) else value
 
 
 class ControllerNode(Node):
@@ -101,9 +107,12 @@ class ControllerNode(Node):
             'gp_save_period', 10.0, float_param('period of saving the learned GP to gp_file, so that it survives '
                                                 'a crash or SIGKILL [s]; 0 = on shutdown only', 0.0, 3600.0,
                                                 read_only=True)).value
+        preset = scenario_config(scenario, kind)
+        tuning = {name: self.declare_parameter(name, _parameter_value(getattr(preset, name)),
+                                               described(text)).value for name, text in TUNABLE.items()}
         config = scenario_config(scenario, kind, y_c=y_c, horizon=horizon, iterations=iterations, gp_refit=gp_refit,
                                  gp_refit_every=refit_every, terminal_hessian=terminal_hessian,
-                                 ahead_tolerance=ahead_tolerance, cold_start_iterations=cold_iterations)
+                                 ahead_tolerance=ahead_tolerance, cold_start_iterations=cold_iterations, **tuning)
         # The fallback answers within the deadline even from cold: C iterations only.
         backup = (Controller(dataclasses.replace(config, kind='tmpc', cold_start_iterations=iterations))
                   if deadline and fallback == 'tmpc' else None)
