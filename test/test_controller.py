@@ -132,6 +132,23 @@ def test_background_refit_is_adopted():
     assert not np.allclose(ctrl.gp.log_params, start)
 
 
+def test_steps_without_background_refits_leave_them_to_manage_refits():
+    cfg = ControllerConfig.table1('gpmpc', gp_refit='background', gp_refit_every=5)
+    ctrl = Controller(cfg)
+    plant = Plant(PlantConfig.table1(), O0_TABLE1)
+    o = plant.observe()
+    for _ in range(8):
+        o = plant.step(ctrl.step(o, background=False))
+    assert ctrl._refit is None and ctrl.gp.refit_due     # due, not started by a step
+    assert ctrl.manage_refits() == 'started'
+    ctrl._refit.result()                                # finished, not adopted
+    params = ctrl.gp.log_params
+    for _ in range(3):
+        o = plant.step(ctrl.step(o, background=False))
+        assert ctrl.stats['gp_refit'] == '' and np.array_equal(ctrl.gp.log_params, params)
+    assert ctrl.manage_refits() == 'adopted' and not np.allclose(ctrl.gp.log_params, params)
+
+
 def test_background_refit_runs_in_another_process_and_matches_the_inline_fit():
     from gpmpc_ros.core import controller as controller_module
 

@@ -367,16 +367,16 @@ def test_servo_solving_ahead_prepares_only_after_its_own_commands():
     servo = Servo(Controller(ControllerConfig.experiment('gpmpc', horizon=10)), solve_ahead=True)
     _servo_inputs(servo, 1.0)
     assert servo.on_feature(1.0, 0.5, 0.07).status == 'servoing'
-    servo.prepare_next()
+    servo.after_command()
     assert servo.controller.prepared is not None
     o = servo.controller.prepared.o
     servo.on_heading(1.0 + 1 / 30, o[2])
     servo.on_odom(1.0 + 1 / 30, o[3], o[4])
     assert servo.on_feature(1.0 + 1 / 30, o[0], o[1]).status == 'servoing'
     assert servo.counters.ahead == 1 and servo.controller.stats['step_ms'] < 5.0
-    servo.prepare_next()
+    servo.after_command()
     assert servo.watchdog(2.0).status.endswith('older than 0.250 s')   # stale: zero, and no preparation
-    servo.prepare_next()
+    servo.after_command()
     assert servo.controller.prepared is not None   # the earlier one; the next step resets the controller
     _servo_inputs(servo, 2.0)
     assert servo.on_feature(2.0, 0.5, 0.07).status == 'servoing'

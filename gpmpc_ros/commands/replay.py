@@ -136,7 +136,7 @@ def replay(bag: Path, out_bag: Path, *, params: Path, topics: dict[str, str]) ->
                                  angular=_msg(vec, x=0.0, y=0.0, z=float(command.u[1])))
                     writer.write(PREFIX + COMMAND, 'geometry_msgs/msg/TwistStamped', m.timestamp,
                                  _msg('geometry_msgs/msg/TwistStamped', header=m.msg.header, twist=twist))
-                    servo.prepare_next()  # as the node does once the command is out
+                    servo.after_command()  # as the node does once the command is out
             except (MessageError, ValueError):
                 counts['skipped'] += 1  # as the nodes do: a bad message is skipped
     return counts

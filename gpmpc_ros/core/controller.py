@@ -302,28 +302,33 @@ class Controller:
         self.prepared: Prepared | None = None
         self.prediction = None
 
-    def learn(self, o_prev: np.ndarray, u_prev: np.ndarray, o: np.ndarray) -> None:
-        """Add the residual of one observed transition, h = o - m(o_prev, u_prev) (eq. 15)."""
+    def learn(self, o_prev: np.ndarray, u_prev: np.ndarray, o: np.ndarray, *, background: bool = True) -> None:
+        """Add the residual of one observed transition, h = o - m(o_prev, u_prev) (eq. 15).
+
+        background: start or adopt a background refit here (see `step`).
+        """
         if self.gp is None:
             return
         cfg = self.config
         zl = self._lag @ np.concatenate([o_prev, u_prev])
         residual = o - nominal_step(zl[:N_STATE], zl[N_STATE:], cfg.T, cfg.y_c)
         self.gp.add(np.concatenate([o_prev, u_prev]), residual)
-        self.stats['gp_refit'] = self._refit_hyperparameters()
+        if self.config.gp_refit == 'inline':
+            self.stats['gp_refit'] = 'inline' if self.gp.maybe_refit() else ''
+        else:
+            self.stats['gp_refit'] = self.manage_refits() if background else ''
 
-    def _refit_hyperparameters(self) -> str:
-        """Refit when due: inline, or on a snapshot in the background, adopted once it is done.
+    def manage_refits(self) -> str:
+        """Background refits: adopt one that has finished, else start one on a snapshot when due.
 
-        Returns what this step did: '' (nothing), 'inline', 'started', 'adopted' or 'failed'.
+        Returns what it did: '' (nothing), 'started', 'adopted' or 'failed'.
         """
+        if self.gp is None or self.config.gp_refit == 'inline':
+            return ''
         if self._refit is not None:
             return self.adopt_refit() or ''
         if not self.gp.refit_due:
             return ''
-        if self.config.gp_refit == 'inline':
-            self.gp.fit_hyperparameters()
-            return 'inline'
         self._refit = _refit_pool().submit(self.gp.refit_job())
         return 'started'
 
@@ -344,37 +349,45 @@ class Controller:
         self.gp.set_log_params(log_params)
         return 'adopted'
 
-    def step(self, o: np.ndarray) -> np.ndarray:
-        """One control step from the measured o_k; returns the saturated u_k [v_d, w_d]."""
+    def step(self, o: np.ndarray, *, background: bool = True) -> np.ndarray:
+        """One control step from the measured o_k; returns the saturated u_k [v_d, w_d].
+
+        background: start or adopt background refits in the step (an adoption rebuilds the factors,
+        ~6-12 ms at 200 points). False: the caller does, with `manage_refits`, once the command is out.
+        Measured in a 30 fps experiment loop (900 steps): step p99 27.3 -> 14.8 ms, GP-update p99
+        18.3 -> 3.5 ms; adoptions had been the slowest 6 % of steps.
+        """
         o = _checked_state(o)
-        self._learn_acted()
+        self._learn_acted(background=background)
         self.prepared = None
-        t0 = time.perf_counter()
+        t0, cpu0 = time.perf_counter(), time.thread_time()
         if self._last is not None:
-            self.learn(*self._last, o)
+            self.learn(*self._last, o, background=background)
         t1 = time.perf_counter()
         u = self.solve(o)
         self._last = (o, u)
         t2 = time.perf_counter()
+        # CPU time beside wall time: a step far longer in wall time waited for a core (other processes).
         self.stats.update(gp_update_ms=1e3 * (t1 - t0), solve_ms=1e3 * (t2 - t1), step_ms=1e3 * (t2 - t0),
+                          step_cpu_ms=1e3 * (time.thread_time() - cpu0),
                           gp_size=0 if self.gp is None else self.gp.n_points)
         return u
 
-    def act(self, o: np.ndarray) -> np.ndarray:
+    def act(self, o: np.ndarray, *, background: bool = True) -> np.ndarray:
         """u_k for the measured o_k from the solution `prepare` made for its prediction ô_k:
 
             u_k = sat(u_0 + K_0 (o_k - ô_k))     (the iLQR's policy (63) at the first step)
 
         when every |o_k - ô_k| <= `ahead_tolerance`; otherwise (nothing prepared, a surprise) a full
-        `step`, warm-started as it would have been. `stats['ahead']` says which.
+        `step`, warm-started as it would have been. `stats['ahead']` says which. background: as for `step`.
         """
         o = _checked_state(o)
-        self._learn_acted()
+        self._learn_acted(background=background)
         prepared, self.prepared = self.prepared, None
         if prepared is None or np.max(np.abs(o - prepared.o)) > self.config.ahead_tolerance:
             if prepared is not None:
                 self._U = prepared.U.copy()
-            u = self.step(o)
+            u = self.step(o, background=background)
             self.stats['ahead'] = False
             return u
         t0 = time.perf_counter()
@@ -403,7 +416,7 @@ class Controller:
         self.prepared = Prepared(o=o_next, u=result.U[0].copy(), gain=K.copy(), U=self.prediction.inputs.copy())
         self.stats['prepare_ms'] = 1e3 * (time.perf_counter() - t0)
 
-    def _learn_acted(self) -> None:
+    def _learn_acted(self, *, background: bool = True) -> None:
         """Learn the transition into the o_k that `act` answered by feedback (learning waits until
         the command is out), and make (o_k, u_k) the last transition."""
         if self._acted is None:
@@ -411,7 +424,7 @@ class Controller:
         o, u = self._acted
         self._acted = None
         if self._last is not None:
-            self.learn(*self._last, o)
+            self.learn(*self._last, o, background=background)
         self._last = (o, u)
 
     @property

@@ -121,6 +121,7 @@ class ControllerNode(Node):
         self._servo.warm_up()
         self._latency = LatencyWindow()  # [ms] image stamp -> cmd_vel publish, on this node's clock
         self._step_times = LatencyWindow()  # [ms] controller steps (GP update + solve)
+        self._step_cpu = LatencyWindow()    # [ms] their CPU time: far below step_ms = waiting for a core
         self._reported_misses = 0        # deadline misses at the last diagnostics
         self._input_stamps = {'heading': -1, 'odometry': -1}  # [ns] newest header stamps, -1 = none yet
         self._held: PointStamped | None = None  # wait_for_stamps: the feature waiting for its inputs
@@ -199,11 +200,11 @@ class ControllerNode(Node):
         self._publish(command, msg.header)
         if self._servo.counters.steps > steps:
             self._step_times.add(self._servo.controller.stats['step_ms'])
-        self._servo.prepare_next()
+            self._step_cpu.add(self._servo.controller.stats.get('step_cpu_ms', float('nan')))
+        self._servo.after_command()
         prediction = self._servo.controller.prediction
         if command.status == 'servoing' and prediction is not None:
             self._publish_prediction(prediction_bands(prediction.mean, prediction.std))
-        self._servo.controller.adopt_refit()  # the command is out: rebuild the GP's factors now, not in the next step
 
     def _on_watchdog(self) -> None:
         command = self._servo.watchdog(self._now())
@@ -259,7 +260,8 @@ class ControllerNode(Node):
             'ahead': str(counters.ahead),
             'prepare_ms': f'{stats.get("prepare_ms", float("nan")):.3f}',
             'prepare_ms_max': f'{counters.prepare_ms_max:.3f}',
-            **{f'step_ms_{k}': f'{v:.3f}' for k, v in self._step_times.percentiles().items() if k in ('p50', 'p99')},
+            **{f'{name}_{k}': f'{v:.3f}' for name, window in (('step_ms', self._step_times), ('step_cpu_ms', self._step_cpu))
+               for k, v in window.percentiles().items() if k in ('p50', 'p99')},
             **{f'image_to_twist_ms_{k}': f'{v:.3f}' if k != 'n' else str(v) for k, v in latency.items()},
             'state': str(None if servo.last_state is None else np.round(servo.last_state, 5).tolist()),
         }

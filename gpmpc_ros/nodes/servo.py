@@ -59,7 +59,7 @@ class Servo:
     command it is one of C iterations, under the deadline.
 
     With `solve_ahead`, a command is the controller's `act` (feedback on the solution prepared for
-    this state) and `prepare_next`, called once the command is out, does the learning and solving.
+    this state) and `after_command`, called once the command is out, does the learning and solving.
     """
 
     def __init__(self, controller: Controller, *, fallback: Controller | None = None,
@@ -155,7 +155,8 @@ class Servo:
             # after a fallback the base is moving: no long cold solve (and no deadline exemption)
             self.controller.reset(keep_gp=True, cold=not self._fallback_chained)
         try:
-            u = np.asarray(self.controller.act(o) if self.solve_ahead else self.controller.step(o), dtype=float)
+            u = np.asarray(self.controller.act(o, background=False) if self.solve_ahead else
+                           self.controller.step(o, background=False), dtype=float)  # refits: after_command
         except ValueError as exc:  # a state the solver cannot take (e.g. huge values): stop, stay alive
             return self._command(ZERO, f'controller failed ({exc})')
         step_ms = self.controller.stats['step_ms']
@@ -175,18 +176,18 @@ class Servo:
         return self._command(np.asarray(self.fallback.step(o), dtype=float),
                              f'deadline fallback ({step_ms:.1f} ms)')
 
-    def prepare_next(self) -> None:
-        """solve_ahead: after a command of the controller's own is out, learn and solve for the next
-        state (`Controller.prepare`); nothing otherwise (the next step starts afresh anyway)."""
-        if not (self.solve_ahead and self._chained):
-            return
-        try:
-            self.controller.prepare()
-        except ValueError:  # as in on_feature: the next step then solves in full
-            self.controller.reset(keep_gp=True)
-            return
-        c = self.counters
-        c.prepare_ms_max = max(c.prepare_ms_max, self.controller.stats.get('prepare_ms', 0.0))
+    def after_command(self) -> None:
+        """Once a command is out: with solve_ahead, learn and solve for the next state
+        (`Controller.prepare`); then start or adopt a background GP refit (steps never do)."""
+        if self.solve_ahead and self._chained:
+            try:
+                self.controller.prepare()
+            except ValueError:  # as in on_feature: the next step then solves in full
+                self.controller.reset(keep_gp=True)
+            else:
+                c = self.counters
+                c.prepare_ms_max = max(c.prepare_ms_max, self.controller.stats.get('prepare_ms', 0.0))
+        self.controller.manage_refits()
 
     def watchdog(self, now: float) -> Command | None:
         """A zero command if the inputs went stale at `now` [s], else None (keep the last command)."""
