@@ -48,8 +48,9 @@ gyro_node:
 controller_node:
   ros__parameters:
     scenario: experiment          # ControllerConfig.experiment: Q, R, box, |v|, |w| <= 0.2, T = 1/30 s;
-                                  #     Q, R, o_star, box_min, box_max, b1, b2, quantile, u_min, u_max and
-                                  #     gp_budget take the scenario's values unless set here (see
+                                  #     Q, R, o_star, box_min, box_max, b1, b2, quantile, u_min, u_max, eta,
+                                  #     lam, alpha, propagation, gp_budget, gp_keep and goal_tolerance take
+                                  #     the scenario's values unless set here (see
                                   #     config/turtlebot2.yaml); `gpmpc loop --scenario table1` swaps the preset
     kind: gpmpc                   # gpmpc | tmpc | qgpmpc
     horizon: 20                   # M

@@ -47,6 +47,7 @@ controller_node:
     u_min: [-0.2, -0.2]           # [m/s, rad/s] commands are saturated to [u_min, u_max]
     u_max: [0.2, 0.2]
     gp_budget: 200                # GP training points kept
+    goal_tolerance: [0.01, 0.01, 0.035]  # |e_x|, |e_y|, |e_theta| [rad] counted as reached: zero Twist
     horizon: 20
     iterations: 2
     cold_start_iterations: 50     # from no warm start (first step, after any stop): to convergence (0 = the

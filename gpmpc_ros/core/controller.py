@@ -210,7 +210,13 @@ TUNABLE = {
     'quantile': 'standard deviations by which the barriers tighten the box (41), DESIGN.md erratum 6',
     'u_min': 'lower input bounds [v [m/s], w [rad/s]]; commands are saturated to them',
     'u_max': 'upper input bounds [v [m/s], w [rad/s]]',
-    'gp_budget': 'GP training points kept (the least informative is dropped beyond it)',
+    'eta': 'terminal cost (44): weight eta of d^2 = ||mu - o*||_Q (Q-GPMPC uses 1)',
+    'lam': 'terminal cost (44): weight lambda of the Lorentzian log(d^2 + alpha) (Q-GPMPC uses 0)',
+    'alpha': 'terminal cost (44): alpha of the Lorentzian, the squared distance where it flattens',
+    'propagation': 'covariance propagation of the ADM: paper (eq. 39) | complete (Jacobian form, erratum 5)',
+    'gp_budget': 'GP training points kept (beyond it, gp_keep says which point goes)',
+    'gp_keep': 'GP eviction rule: informative (drop the point the posterior needs least) | recent (oldest)',
+    'goal_tolerance': 'target reached (zero Twist) while |e_x|, |e_y|, |e_theta [rad]| are all below these',
 }
 
 
