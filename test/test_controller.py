@@ -2,6 +2,8 @@
 import contextlib
 import os
 import signal
+import subprocess
+import sys
 import time
 
 import numpy as np
@@ -288,3 +290,29 @@ def test_node_config_reads_the_nodes_parameters_over_the_scenario_preset():
     assert node_config({}) == ControllerConfig.experiment()
     with pytest.raises(ValueError, match='box_min'):
         node_config({'box_min': [0.1]})
+
+
+def test_the_refit_worker_exits_when_its_process_is_killed():
+    script = ('import os, time\n'
+              'from gpmpc_ros.core import controller\n'
+              'if __name__ == "__main__":\n'
+              '    print(controller._refit_pool().submit(os.getpid).result(), flush=True)\n'
+              '    time.sleep(60)\n')
+    owner = subprocess.Popen([sys.executable, '-c', script], stdout=subprocess.PIPE, text=True)
+    worker = int(owner.stdout.readline())
+    assert _alive(worker)
+    owner.kill()  # SIGKILL: no shutdown of the pool
+    owner.wait()
+    deadline = time.monotonic() + 10.0
+    while _alive(worker) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert not _alive(worker)
+
+
+def _alive(pid: int) -> bool:
+    """Running (not gone, not a zombie left for a parent that does not reap)."""
+    try:
+        with open(f'/proc/{pid}/stat') as f:
+            return f.read().rsplit(')', 1)[1].split()[0] != 'Z'
+    except FileNotFoundError:
+        return False

@@ -20,6 +20,7 @@ import math
 import multiprocessing
 import os
 import signal
+import threading
 import time
 from concurrent.futures import Future, ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
@@ -42,6 +43,7 @@ CURVATURES = {'gauss-newton': GAUSS_NEWTON, 'exact': EXACT}
 # with the control loops for the cores.
 _REFIT_POOL: ProcessPoolExecutor | None = None
 REFIT_NICENESS = 10  # added to the refit worker's nice value: below perception and the controller
+PARENT_POLL_S = 1.0  # [s] how often the refit worker checks that its parent is alive
 
 
 def _refit_pool() -> ProcessPoolExecutor:
@@ -59,9 +61,19 @@ def _refit_pool() -> ProcessPoolExecutor:
 
 
 def _init_refit_worker() -> None:
-    """Ctrl-C is the parent's to handle; and a refit takes only the CPU the control path leaves."""
+    """Ctrl-C is the parent's to handle; a refit takes only the CPU the control path leaves; and the
+    worker ends with its parent."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     os.nice(REFIT_NICENESS)
+    threading.Thread(target=_exit_with_parent, args=(os.getppid(),), name='refit-parent-watch', daemon=True).start()
+
+
+def _exit_with_parent(parent: int) -> None:
+    """A controller killed by SIGKILL (or the OOM killer) cannot shut its pool down: its worker and
+    ~300 MB stayed behind for good, one per kill. Re-parented, the worker exits by itself."""
+    while os.getppid() == parent:
+        time.sleep(PARENT_POLL_S)
+    os._exit(0)
 
 
 def _discard_refit_pool() -> None:
