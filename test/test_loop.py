@@ -39,3 +39,38 @@ def test_a_lock_step_recording_replays_to_the_same_commands(tmp_path):
     diff = compare_commands(tmp_path / 'replay')
     assert diff['matched'] == diff.get('recorded') >= 100, diff
     assert diff['max_abs_diff_v'] == diff['max_abs_diff_w'] == 0.0, diff
+
+
+def test_nodes_stop_when_the_loop_process_is_killed(tmp_path):
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    script = ('import sys\nfrom pathlib import Path\nfrom gpmpc_ros.commands.loop import run_loop\n'
+              'if __name__ == "__main__":\n'
+              '    run_loop(duration_s=1e5, real_time=True, out=Path(sys.argv[1]), progress=False)\n')
+    loop = subprocess.Popen([sys.executable, '-c', script, str(tmp_path)], env={**os.environ, 'PYTHONUNBUFFERED': '1'})
+    deadline = time.monotonic() + 60.0
+    nodes: list[int] = []
+    while len(nodes) < 4 and time.monotonic() < deadline:
+        time.sleep(0.5)
+        nodes = [int(c) for task in os.listdir(f'/proc/{loop.pid}/task')
+                 for c in open(f'/proc/{loop.pid}/task/{task}/children').read().split()]
+        nodes = [pid for pid in nodes if 'multiprocessing' not in open(f'/proc/{pid}/cmdline').read()]
+    assert len(nodes) == 4, nodes
+    loop.send_signal(signal.SIGKILL)  # no clean stop of its nodes
+    loop.wait()
+    deadline = time.monotonic() + 20.0
+    while any(map(_running, nodes)) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert not any(map(_running, nodes)), [open(f'/proc/{p}/cmdline').read() for p in nodes if _running(p)]
+
+
+def _running(pid: int) -> bool:
+    try:
+        with open(f'/proc/{pid}/stat') as f:
+            return f.read().rsplit(')', 1)[1].split()[0] != 'Z'
+    except FileNotFoundError:
+        return False

@@ -30,7 +30,13 @@ from gpmpc_ros.io.report import load_run, plot_run, summarise
 NODES = ('sim_robot_node', 'perception_node', 'gyro_node', 'controller_node')
 IMAGE_TOPICS = r'image_raw$'
 STOP_GRACE_S = 5.0  # [s] after SIGINT before terminate, and again before kill
+#: Each node starts under this prefix: SIGTERM when the process that started it dies, so a `gpmpc loop`
+#: killed by SIGKILL (a CI timeout, the OOM killer) leaves no node publishing on its domain for good.
+WITH_PARENT = ('setpriv', '--pdeathsig', 'TERM') if shutil.which('setpriv') else ()
 START_UP_LIMIT_S = 60.0  # [s] wall time the nodes may take to the first feature (real time)
+#: Topics of perception, gyro and controller that the recorder subscribes before the sim starts.
+NODE_OUTPUTS = {'/gpmpc/feature', '/gpmpc/corners', '/gpmpc/heading', '/cmd_vel', '/gpmpc/command', '/diagnostics'}
+MATCH_SETTLE_S = 0.5  # [s] after the recorder found them: for the nodes to match each other
 
 # Per scenario: node parameters on top of config/sim.yaml (the experiment).
 SCENARIOS: dict[str, dict[str, dict[str, object]]] = {
@@ -118,7 +124,7 @@ class NodeProcesses:
     def start(self, name: str, *, parameters: dict[str, object] | None = None) -> subprocess.Popen:
         """Start node `name` (log appended to out/NAME.log); `parameters` override the file's."""
         launch = self.launch.get(name, NodeLaunch())
-        args = [*launch.prefix, node_executable(name), '--ros-args', '--params-file', str(self.params)]
+        args = [*WITH_PARENT, *launch.prefix, node_executable(name), '--ros-args', '--params-file', str(self.params)]
         if parameters:  # a later file, as `-p` loses to the node's own section of the first
             extra = self.out / f'{name}.overrides.yaml'
             extra.write_text(yaml.safe_dump({name: {'ros__parameters': parameters}}))
@@ -215,8 +221,10 @@ def run_loop(*, scenario: str = 'experiment', kind: str = 'gpmpc', duration_s: f
             executor.add_node(recorder)
             spinner = threading.Thread(target=executor.spin, daemon=True)
             spinner.start()
-            for name in NODES:
+            for name in NODES[1:]:
                 nodes.start(name)
+            _wait_for_outputs(nodes, recorder)
+            nodes.start(NODES[0])
             died = _supervise(nodes, recorder, config, duration_s=duration_s, real_time=real_time,
                               stop_when_reached_s=stop_when_reached_s, progress=progress, hook=hook)
             for name in died:
@@ -240,6 +248,20 @@ def run_loop(*, scenario: str = 'experiment', kind: str = 'gpmpc', duration_s: f
              title=f'{kind} {scenario} loop')
     (out / 'summary.json').write_text(json.dumps(summary, indent=2) + '\n')
     return LoopResult(summary=summary, bag=bag, died=died)
+
+
+def _wait_for_outputs(nodes: NodeProcesses, recorder) -> None:
+    """Before the sim starts: until the recorder has subscribed to what the other nodes publish, and
+    a little longer, so that they have matched each other's and the recorder's subscriptions.
+
+    Messages sent before a subscription matched are lost to it (volatile QoS). Started together, the
+    recorder once missed the first 80 commands of a lock-step run, and the controller the heading of
+    a frame that replay then answered: 2 of 6 runs of a 4 s record-and-replay differed.
+    """
+    deadline = time.monotonic() + START_UP_LIMIT_S
+    while not NODE_OUTPUTS <= set(recorder.counts) and time.monotonic() < deadline and not nodes.died():
+        time.sleep(0.05)
+    time.sleep(MATCH_SETTLE_S)
 
 
 def _supervise(nodes: NodeProcesses, recorder, config, *, duration_s: float, real_time: bool,
