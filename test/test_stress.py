@@ -60,7 +60,7 @@ def test_sim_restart_keeps_heading_and_places_the_robot():
     assert sim.image().max() > 0  # the tag moved with the task
 
 
-def test_sim_mute_is_settable_at_run_time_and_checked():
+def test_sim_mute_and_task_period_are_settable_at_run_time_and_checked():
     import rclpy
     from rclpy.parameter import Parameter
 
@@ -80,6 +80,10 @@ def test_sim_mute_is_settable_at_run_time_and_checked():
         assert node.set_parameters([Parameter('mute', value='')])[0].successful
         node._publish_frame()
         assert len(images) == 2
+        assert node.set_parameters([Parameter('task_period', value=15.0)])[0].successful
+        assert node._task_period_ns == 15_000_000_000
+        assert not node.set_parameters([Parameter('task_period', value=-1.0)])[0].successful  # range
+        assert node._task_period_ns == 15_000_000_000
         node.destroy_node()
     finally:
         rclpy.try_shutdown(context=context)

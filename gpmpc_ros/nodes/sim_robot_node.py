@@ -85,8 +85,8 @@ class SimRobotNode(Node):
         seed = d('seed', 0, int_param('seed of plant and pixel noise', 0, 2**31 - 1, read_only=True)).value
         self._camera_frame = d('camera_frame', 'camera_color_optical_frame', described('camera frame id')).value
         self._task_period_ns = int(NS_PER_S * d('task_period', 0.0, float_param(
-            'move the robot to the next of task_starts this often [s]; 0 = never', 0.0, 1e6,
-            read_only=True)).value)
+            'move the robot to the next of task_starts this often [s]; 0 = never (settable at run time)',
+            0.0, 1e6)).value)
         starts = np.array(d('task_starts', [0.3, 0.08, 0.1, 0.11, -0.3, 0.09, 0.45, 0.12], described(
             'task starts [x0, y0, x1, y1, ...] (normalised image point; heading kept, robot at rest)')).value,
             dtype=float)
@@ -141,6 +141,9 @@ class SimRobotNode(Node):
                 except ValueError as exc:
                     return SetParametersResult(successful=False, reason=str(exc))
                 self.get_logger().info(f'muted: {sorted(self._muted) or "nothing"}')
+            elif param.name == 'task_period':
+                self._task_period_ns = int(NS_PER_S * param.value)
+                self.get_logger().info(f'task_period: {param.value:g} s')
         return SetParametersResult(successful=True)
 
     def _on_cmd(self, msg: Twist) -> None:

@@ -183,6 +183,7 @@ class KillSchedule:
     _plan: list[tuple] = field(default_factory=list)
     _next: float | None = None
     _pending: dict | None = None
+    _tasks_stopped: bool = False
 
     def __post_init__(self) -> None:
         self._plan = [('kill', name) for name in self.kills]
@@ -212,6 +213,10 @@ class KillSchedule:
         if now < self._next:
             return False
         if not self._plan:
+            if not self._tasks_stopped:  # judge the recovery, not the next task's start
+                set_parameter(recorder, 'sim_robot_node', 'task_period', 0.0)
+                self._tasks_stopped = True
+                progress('faults done: no more tasks; waiting for the tolerance')
             return self._converged(recorder) or now - self._next > self.converge_limit_s
         action, arg = self._plan.pop(0)
         if action == 'kill':

@@ -44,17 +44,16 @@ def diagnostics(recorder) -> dict[str, str]:
     return {} if array is None else {kv.key: kv.value for status in array.status for kv in status.values}
 
 
-def set_parameter(recorder, node: str, name: str, value: str) -> None:
-    """Set a string parameter of a running node through its parameter service; raises if refused."""
-    from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
+def set_parameter(recorder, node: str, name: str, value: str | float) -> None:
+    """Set a parameter of a running node through its parameter service; raises if refused."""
     from rcl_interfaces.srv import SetParameters
+    from rclpy.parameter import Parameter
 
     client = recorder.create_client(SetParameters, f'/{node}/set_parameters')
     try:
         if not client.wait_for_service(timeout_sec=SERVICE_WAIT_S):
             raise RuntimeError(f'{node}: parameter service not available')
-        request = SetParameters.Request(parameters=[Parameter(name=name, value=ParameterValue(
-            type=ParameterType.PARAMETER_STRING, string_value=value))])
+        request = SetParameters.Request(parameters=[Parameter(name, value=value).to_parameter_msg()])
         future = client.call_async(request)
         deadline = time.monotonic() + SERVICE_WAIT_S
         while not future.done() and time.monotonic() < deadline:
