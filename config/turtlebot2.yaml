@@ -40,7 +40,9 @@ controller_node:
     R: [0.003, 0.003]             # diag R of (43) on [v, w]
     o_star: [-0.15, 0.2, 0.0, 0.0, 0.0]  # target [x_i, y_i, theta [rad], v [m/s], w [rad/s]]
     box_min: [-0.38, 0.0]         # visibility box (47) [x_i, y_i]: keep the tag's corners in the image
-    box_max: [0.58, 0.26]
+    box_max: [0.58, 0.26]         # the paper's; but its x_i = 0.58 is outside the D435 image (x_i <= cx/fx
+                                  #     = 0.536): for a tag of side s choose x_max <= cx/fx - (s/2) y_max / y_c,
+                                  #     e.g. 0.43 for s = 0.16 m, y_max = 0.26, y_c = 0.2 (README, Departures)
     b1: 100.0                     # upper / lower barrier weights (48)
     b2: 100.0
     quantile: 2.0                 # the barriers tighten the box by this many predicted std (41)
