@@ -214,9 +214,12 @@ class KillSchedule:
             return False
         if not self._plan:
             if not self._tasks_stopped:  # judge the recovery, not the next task's start
-                set_parameter(recorder, 'sim_robot_node', 'task_period', 0.0)
                 self._tasks_stopped = True
-                progress('faults done: no more tasks; waiting for the tolerance')
+                try:
+                    set_parameter(recorder, 'sim_robot_node', 'task_period', 0.0)
+                    progress('faults done: no more tasks; waiting for the tolerance')
+                except RuntimeError as exc:  # only the convergence verdict depends on it
+                    progress(f'faults done; tasks go on ({exc}); waiting for the tolerance')
             return self._converged(recorder) or now - self._next > self.converge_limit_s
         action, arg = self._plan.pop(0)
         if action == 'kill':
