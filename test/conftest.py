@@ -1,8 +1,25 @@
 """Shared test fixtures: every test run gets its own DDS domain, localhost-only discovery."""
 import os
 
+import pytest
+
 os.environ.setdefault('ROS_DOMAIN_ID', str(100 + os.getpid() % 100))
 os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
 os.environ.setdefault('RMW_IMPLEMENTATION', 'rmw_fastrtps_cpp')
 for _var in ('OPENBLAS_NUM_THREADS', 'OMP_NUM_THREADS', 'MKL_NUM_THREADS'):
     os.environ.setdefault(_var, '1')
+
+
+def _process_running(pid: int) -> bool:
+    """Running: neither gone nor a zombie left for a parent that does not reap."""
+    try:
+        with open(f'/proc/{pid}/stat') as f:
+            return f.read().rsplit(')', 1)[1].split()[0] != 'Z'
+    except FileNotFoundError:
+        return False
+
+
+@pytest.fixture
+def process_running():
+    """pid -> whether that process still runs (for tests that kill a process and check what it left)."""
+    return _process_running

@@ -292,7 +292,7 @@ def test_node_config_reads_the_nodes_parameters_over_the_scenario_preset():
         node_config({'box_min': [0.1]})
 
 
-def test_the_refit_worker_exits_when_its_process_is_killed():
+def test_the_refit_worker_exits_when_its_process_is_killed(process_running):
     script = ('import os, time\n'
               'from gpmpc_ros.core import controller\n'
               'if __name__ == "__main__":\n'
@@ -300,19 +300,10 @@ def test_the_refit_worker_exits_when_its_process_is_killed():
               '    time.sleep(60)\n')
     owner = subprocess.Popen([sys.executable, '-c', script], stdout=subprocess.PIPE, text=True)
     worker = int(owner.stdout.readline())
-    assert _alive(worker)
+    assert process_running(worker)
     owner.kill()  # SIGKILL: no shutdown of the pool
     owner.wait()
     deadline = time.monotonic() + 10.0
-    while _alive(worker) and time.monotonic() < deadline:
+    while process_running(worker) and time.monotonic() < deadline:
         time.sleep(0.2)
-    assert not _alive(worker)
-
-
-def _alive(pid: int) -> bool:
-    """Running (not gone, not a zombie left for a parent that does not reap)."""
-    try:
-        with open(f'/proc/{pid}/stat') as f:
-            return f.read().rsplit(')', 1)[1].split()[0] != 'Z'
-    except FileNotFoundError:
-        return False
+    assert not process_running(worker)

@@ -41,7 +41,7 @@ def test_a_lock_step_recording_replays_to_the_same_commands(tmp_path):
     assert diff['max_abs_diff_v'] == diff['max_abs_diff_w'] == 0.0, diff
 
 
-def test_nodes_stop_when_the_loop_process_is_killed(tmp_path):
+def test_nodes_stop_when_the_loop_process_is_killed(tmp_path, process_running):
     import os
     import signal
     import subprocess
@@ -63,14 +63,6 @@ def test_nodes_stop_when_the_loop_process_is_killed(tmp_path):
     loop.send_signal(signal.SIGKILL)  # no clean stop of its nodes
     loop.wait()
     deadline = time.monotonic() + 20.0
-    while any(map(_running, nodes)) and time.monotonic() < deadline:
+    while any(map(process_running, nodes)) and time.monotonic() < deadline:
         time.sleep(0.2)
-    assert not any(map(_running, nodes)), [open(f'/proc/{p}/cmdline').read() for p in nodes if _running(p)]
-
-
-def _running(pid: int) -> bool:
-    try:
-        with open(f'/proc/{pid}/stat') as f:
-            return f.read().rsplit(')', 1)[1].split()[0] != 'Z'
-    except FileNotFoundError:
-        return False
+    assert not any(map(process_running, nodes)), [open(f'/proc/{p}/cmdline').read() for p in nodes if process_running(p)]

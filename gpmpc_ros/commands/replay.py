@@ -31,6 +31,8 @@ PREFIX = '/replay'
 RECORDED = (FEATURE, HEADING, COMMAND)
 #: Look-ahead of the stamp ordering [messages]: a lock-step frame is about ten (inputs and /gpmpc topics).
 REORDER_WINDOW = 64
+
+
 def add_parser(parser: argparse.ArgumentParser) -> None:
     """Arguments of `gpmpc replay`."""
     parser.add_argument('bag', type=Path, help='ROS 2 bag (MCAP or sqlite3) or ROS 1 .bag')

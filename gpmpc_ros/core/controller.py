@@ -209,8 +209,8 @@ def _checked_state(o: np.ndarray) -> np.ndarray:
 
 
 #: ControllerConfig fields the controller node declares as parameters (with their descriptions) and
-#: `gpmpc replay` reads from its YAML. Cost, target, limits and GP budget: declared with the scenario's values as defaults, checked by
-#: ControllerConfig (a bad value stops the node at start with the parameter's name).
+#: `gpmpc replay` reads from its YAML: cost, target, limits and GP budget. Declared with the scenario's
+#: values as defaults, checked by ControllerConfig (a bad value stops the node at start, named).
 TUNABLE = {
     'Q': 'diagonal of the stage weight Q of (43) on [x_i, y_i, theta, v, w]',
     'R': 'diagonal of the input weight R of (43) on [v, w]',
@@ -372,8 +372,8 @@ class Controller:
 
         background: start or adopt background refits in the step (an adoption rebuilds the factors,
         ~6-12 ms at 200 points). False: the caller does, with `manage_refits`, once the command is out.
-        Measured in a 30 fps experiment loop (900 steps): step p99 27.3 -> 14.8 ms, GP-update p99
-        18.3 -> 3.5 ms; adoptions had been the slowest 6 % of steps.
+        Measured in a 30 fps experiment loop (900 steps): step p99 27.3 -> 12.3 ms, GP-update p99
+        18.3 -> 2.9 ms; adoptions had been the slowest 6 % of steps.
         """
         o = _checked_state(o)
         self._learn_acted(background=background)

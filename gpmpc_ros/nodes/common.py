@@ -78,11 +78,12 @@ def run(make_node: Callable[[], Node], args: list[str] | None = None) -> int:
     rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     try:
         node = make_node()
-        name, declared = node.get_name(), sorted(node.get_parameters_by_prefix(''))
-        unknown = unknown_parameters(argv, name, node.has_parameter)
+        unknown = unknown_parameters(argv, node.get_name(), node.has_parameter)
         if unknown:  # a misspelt or unsupported key would otherwise be ignored without a word
+            message = (f'unknown parameter(s) {", ".join(unknown)}; {node.get_name()} declares: '
+                       f'{", ".join(sorted(node.get_parameters_by_prefix("")))}')
             node.destroy_node()
-            raise ValueError(f'unknown parameter(s) {", ".join(unknown)}; {name} declares: {", ".join(declared)}')
+            raise ValueError(message)
     except (ParameterException, ValueError, OSError) as exc:
         print(f'{getattr(make_node, "__name__", "node")}: cannot start: {exc}', file=sys.stderr)
         rclpy.try_shutdown()
