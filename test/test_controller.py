@@ -167,6 +167,14 @@ def test_background_refit_runs_in_another_process_and_matches_the_inline_fit():
     assert pool.submit(os.getpid).result() != os.getpid()
 
 
+def test_refits_run_at_idle_priority():
+    from gpmpc_ros.core import controller as controller_module
+
+    worker = controller_module._refit_pool().submit(os.getpid).result()
+    assert os.sched_getscheduler(worker) == os.SCHED_IDLE
+    assert os.sched_getscheduler(0) != os.SCHED_IDLE  # the controller's own process keeps its policy
+
+
 def test_a_dead_refit_worker_is_reported_and_replaced():
     from gpmpc_ros.core import controller as controller_module
 

@@ -122,3 +122,10 @@ def test_render_rejects_bad_corners(corners, message):
 def test_renderer_rejects_bad_options(kwargs, message):
     with pytest.raises(ValueError, match=message):
         TagRenderer(**{**PAPER_INTRINSICS, **kwargs})
+
+
+def test_perception_runs_opencv_on_one_thread():
+    import cv2
+
+    import gpmpc_ros.perception  # noqa: F401  (sets it on import)
+    assert cv2.getNumThreads() == 1

@@ -42,7 +42,6 @@ CURVATURES = {'gauss-newton': GAUSS_NEWTON, 'exact': EXACT}
 # One worker for every controller in the process: hyperparameter fits queue rather than compete
 # with the control loops for the cores.
 _REFIT_POOL: ProcessPoolExecutor | None = None
-REFIT_NICENESS = 10  # added to the refit worker's nice value: below perception and the controller
 PARENT_POLL_S = 1.0  # [s] how often the refit worker checks that its parent is alive
 
 
@@ -62,9 +61,15 @@ def _refit_pool() -> ProcessPoolExecutor:
 
 def _init_refit_worker() -> None:
     """Ctrl-C is the parent's to handle; a refit takes only the CPU the control path leaves; and the
-    worker ends with its parent."""
+    worker ends with its parent.
+
+    SCHED_IDLE, not a nice value: nodes started in their own sessions are scheduled per session
+    (autogroup), where nice ranks a process only against its own session, so a niced worker still
+    took a session's full share of the cores from perception and the sim. An idle-policy task gives
+    way to any other at once.
+    """
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    os.nice(REFIT_NICENESS)
+    os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
     threading.Thread(target=_exit_with_parent, args=(os.getppid(),), name='refit-parent-watch', daemon=True).start()
 
 

@@ -245,13 +245,14 @@ class SimRobotNode(Node):
         v, w = plant.odom_velocity()
         if 'odom' not in self._muted:
             self._odom_pub.publish(_odometry(header, 'odom', plant.pose, v, w))
+        self._publish_camera(header)  # after the IMU and odometry of frame k, so they come before its feature
+        # Ground truth is for analysis only: after the camera, out of the image-to-command path.
         truth = plant.true_observation()
         self._truth_pub.publish(_odometry(header, 'world', plant.pose, truth[3], truth[4]))
         feature = PointStamped()
         feature.header = header
         feature.point.x, feature.point.y = float(truth[0]), float(truth[1])
         self._true_feature_pub.publish(feature)
-        self._publish_camera(header)  # last: the IMU and odometry of frame k are there before its feature
         if self._lockstep:
             self._waiting_since = time.monotonic()
             self._answered = False
