@@ -1,7 +1,7 @@
 """The four-process loop over real DDS, lock-step: from the paper's experiment start to its tolerance."""
 import pytest
 
-from gpmpc_ros.commands.loop import NodeLaunch, run_loop
+from gpmpc_ros.commands.loop import JUDGED_TOPICS, NodeLaunch, run_loop
 from gpmpc_ros.commands.replay import compare_commands, replay
 
 
@@ -26,6 +26,16 @@ def test_real_time_servoing_is_timed_from_the_first_feature(tmp_path):
     assert result.died == []
     assert s['duration_s'] >= 2.5, s
     assert s['commands'] >= 30, s
+
+
+def test_a_loop_can_record_only_what_it_judges(tmp_path):
+    from gpmpc_ros.io.bags import read_messages
+
+    result = run_loop(scenario='experiment', duration_s=2.0, out=tmp_path, progress=False, record_only=JUDGED_TOPICS)
+    assert result.died == []
+    assert {m.topic for m in read_messages(result.bag)} == {'/gpmpc/feature', '/gpmpc/heading', '/gpmpc/command',
+                                                           '/diagnostics'}
+    assert result.summary['commands'] >= 30, result.summary
 
 
 def test_a_lock_step_recording_replays_to_the_same_commands(tmp_path):

@@ -35,6 +35,8 @@ STOP_GRACE_S = 5.0  # [s] after SIGINT before terminate, and again before kill
 WITH_PARENT = ('setpriv', '--pdeathsig', 'TERM') if shutil.which('setpriv') else ()
 START_UP_LIMIT_S = 60.0  # [s] wall time the nodes may take to the first feature (real time)
 #: Topics of perception, gyro and controller that the recorder subscribes before the sim starts.
+#: What the loop's judge (`load_run`) and the latency figures read.
+JUDGED_TOPICS = r'^/(gpmpc/(feature|heading|command)|diagnostics)$'
 NODE_OUTPUTS = {'/gpmpc/feature', '/gpmpc/corners', '/gpmpc/heading', '/cmd_vel', '/gpmpc/command', '/diagnostics'}
 MATCH_SETTLE_S = 0.5  # [s] after the recorder found them: for the nodes to match each other
 
@@ -102,6 +104,9 @@ def add_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--stop-when-reached', type=float, metavar='S',
                         help='stop S simulated seconds after the tolerance is first met')
     parser.add_argument('--domain-id', type=int, help='ROS_DOMAIN_ID (default: derived from the pid)')
+    parser.add_argument('--record-only', default='', metavar='REGEX',
+                        help='record only the topics this regular expression matches (default: all; '
+                             f'{JUDGED_TOPICS!r} is what the judge reads)')
 
 
 @dataclass(frozen=True)
@@ -178,7 +183,7 @@ def run_loop(*, scenario: str = 'experiment', kind: str = 'gpmpc', duration_s: f
              stop_when_reached_s: float | None = None, domain_id: int | None = None,
              progress: bool = True, overrides: dict[str, dict[str, object]] | None = None,
              env: dict[str, str] | None = None, launch: dict[str, NodeLaunch] | None = None,
-             hook: LoopHook | None = None) -> LoopResult:
+             hook: LoopHook | None = None, record_only: str = '') -> LoopResult:
     """Start the four nodes, record, stop them, and judge the run (see module docstring).
 
     Args:
@@ -189,6 +194,7 @@ def run_loop(*, scenario: str = 'experiment', kind: str = 'gpmpc', duration_s: f
         env: DDS environment on top of the defaults (e.g. ROS_AUTOMATIC_DISCOVERY_RANGE), nodes and recorder.
         launch: node -> how its process starts (command prefix, environment).
         hook: see `LoopHook`.
+        record_only: regular expression: record only the topics it matches ('' = all), e.g. JUDGED_TOPICS.
     """
     import rclpy
     from rclpy.executors import SingleThreadedExecutor
@@ -205,6 +211,9 @@ def run_loop(*, scenario: str = 'experiment', kind: str = 'gpmpc', duration_s: f
     dds = {'ROS_DOMAIN_ID': str(domain), 'ROS_AUTOMATIC_DISCOVERY_RANGE': 'LOCALHOST',
            'FASTRTPS_DEFAULT_PROFILES_FILE': str(config_file('fastdds_loop.xml')), **(env or {})}
     os.environ.update(dds)  # the in-process recorder too
+    if record_only:  # the sim's wait for a recorder counts its readers of topics this one may leave out
+        sim = {'wait_for_recorder': False, **(overrides or {}).get('sim_robot_node', {})}
+        overrides = {**(overrides or {}), 'sim_robot_node': sim}
     params = write_params(out / 'params.yaml', scenario=scenario, kind=kind, real_time=real_time,
                           overrides=overrides)
     for name in NODES:
@@ -216,7 +225,8 @@ def run_loop(*, scenario: str = 'experiment', kind: str = 'gpmpc', duration_s: f
     died: list[str] = []
     try:
         with BagWriter(bag) as writer:
-            recorder = Recorder(writer, exclude='' if record is not None else IMAGE_TOPICS, context=context)
+            recorder = Recorder(writer, include=record_only, exclude='' if record is not None else IMAGE_TOPICS,
+                                context=context)
             executor = SingleThreadedExecutor(context=context)
             executor.add_node(recorder)
             spinner = threading.Thread(target=executor.spin, daemon=True)
@@ -259,7 +269,8 @@ def _wait_for_outputs(nodes: NodeProcesses, recorder) -> None:
     a frame that replay then answered: 2 of 6 runs of a 4 s record-and-replay differed.
     """
     deadline = time.monotonic() + START_UP_LIMIT_S
-    while not NODE_OUTPUTS <= set(recorder.counts) and time.monotonic() < deadline and not nodes.died():
+    expected = {topic for topic in NODE_OUTPUTS if recorder.records(topic)}
+    while not expected <= set(recorder.counts) and time.monotonic() < deadline and not nodes.died():
         time.sleep(0.05)
     time.sleep(MATCH_SETTLE_S)
 
@@ -349,7 +360,10 @@ def measure_image_to_twist(*, duration_s: float = 20.0, kind: str = 'gpmpc') -> 
     `at_recorder`: the recorder's receipt of `gpmpc/command`, i.e. one DDS hop more.
     """
     with tempfile.TemporaryDirectory(prefix='gpmpc_latency_') as tmp:
-        result = run_loop(kind=kind, duration_s=duration_s, out=Path(tmp), real_time=True, progress=False)
+        # Only what is judged and measured: recording every topic, in this Python process, took ~30 % of
+        # a core beside the nodes (more than any node but the controller) and moved the p99.
+        result = run_loop(kind=kind, duration_s=duration_s, out=Path(tmp), real_time=True, progress=False,
+                          record_only=JUDGED_TOPICS)
         if result.died:
             raise RuntimeError(f'image_to_twist: node(s) died: {", ".join(result.died)}')
         diagnostics = last_diagnostics(result.bag)
@@ -398,7 +412,7 @@ def run(args: argparse.Namespace) -> int:
     """`gpmpc loop`: 0 when the run converged inside the box, 1 if not, 3 if a node died."""
     result = run_loop(scenario=args.scenario, kind=args.kind, duration_s=args.duration, record=args.record,
                       out=args.out, real_time=args.real_time, stop_when_reached_s=args.stop_when_reached,
-                      domain_id=args.domain_id)
+                      domain_id=args.domain_id, record_only=args.record_only)
     s = result.summary
     print(json.dumps(s, indent=2))
     if result.died:

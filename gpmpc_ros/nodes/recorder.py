@@ -20,16 +20,18 @@ def message_class(msgtype: str) -> Any:
 
 
 class Recorder(Node):
-    """Records all topics (except `exclude`) to `writer`, stamped with the receive time.
+    """Records all topics (or those matching `include`, except `exclude`) to `writer`, stamped with the receive time.
 
     Like `ros2 bag record`, a topic is subscribed reliable when all its publishers are, else best
     effort. Callbacks hand out the raw CDR, so nothing is deserialised on the way to disk.
     """
 
-    def __init__(self, writer: BagWriter, *, exclude: str = '', context: Any = None) -> None:
-        """Args: writer: open bag; exclude: regular expression of topic names not to record."""
+    def __init__(self, writer: BagWriter, *, include: str = '', exclude: str = '', context: Any = None) -> None:
+        """Args: writer: open bag; include: regular expression of the topic names to record ('' = all);
+        exclude: of topic names not to record."""
         super().__init__('gpmpc_recorder', context=context)
         self._writer = writer
+        self._include = re.compile(include) if include else None
         self._exclude = re.compile(exclude) if exclude else None
         self._topics: dict[str, str] = {}
         self.counts: dict[str, int] = {}
@@ -38,7 +40,7 @@ class Recorder(Node):
 
     def _discover(self) -> None:
         for topic, types in self.get_topic_names_and_types():
-            if topic in self._topics or len(types) != 1 or (self._exclude and self._exclude.search(topic)):
+            if topic in self._topics or len(types) != 1 or not self.records(topic):
                 continue
             publishers = self.get_publishers_info_by_topic(topic)
             if not publishers or topic.startswith('/rosout') or topic == '/parameter_events':
@@ -51,6 +53,11 @@ class Recorder(Node):
             self.counts[topic] = 0
             self.create_subscription(message_class(msgtype), topic,
                                      lambda raw, t=topic, m=msgtype: self._on_message(t, m, raw), qos, raw=True)
+
+    def records(self, topic: str) -> bool:
+        """Whether `topic` is recorded once something publishes it."""
+        return ((self._include is None or bool(self._include.search(topic)))
+                and not (self._exclude and self._exclude.search(topic)))
 
     def _on_message(self, topic: str, msgtype: str, raw: bytes) -> None:
         stamp = self.get_clock().now().nanoseconds
