@@ -38,6 +38,12 @@ def test_a_loop_can_record_only_what_it_judges(tmp_path):
     assert result.summary['commands'] >= 30, result.summary
 
 
+def test_a_bad_record_only_pattern_is_refused_before_anything_starts(tmp_path):
+    with pytest.raises(ValueError, match=r"record_only: '\(' is not a regular expression"):
+        run_loop(duration_s=1.0, out=tmp_path / 'run', progress=False, record_only='(')
+    assert not (tmp_path / 'run').exists()
+
+
 def test_a_lock_step_recording_replays_to_the_same_commands(tmp_path):
     """The recorder sees the run from frame 0 and the gyro the same IMU samples: replay = run."""
     bag = tmp_path / 'bag'

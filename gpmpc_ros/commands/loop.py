@@ -10,6 +10,7 @@ import argparse
 import json
 import math
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -34,9 +35,9 @@ STOP_GRACE_S = 5.0  # [s] after SIGINT before terminate, and again before kill
 #: killed by SIGKILL (a CI timeout, the OOM killer) leaves no node publishing on its domain for good.
 WITH_PARENT = ('setpriv', '--pdeathsig', 'TERM') if shutil.which('setpriv') else ()
 START_UP_LIMIT_S = 60.0  # [s] wall time the nodes may take to the first feature (real time)
-#: Topics of perception, gyro and controller that the recorder subscribes before the sim starts.
 #: What the loop's judge (`load_run`) and the latency figures read.
 JUDGED_TOPICS = r'^/(gpmpc/(feature|heading|command)|diagnostics)$'
+#: Topics of perception, gyro and controller that the recorder subscribes before the sim starts.
 NODE_OUTPUTS = {'/gpmpc/feature', '/gpmpc/corners', '/gpmpc/heading', '/cmd_vel', '/gpmpc/command', '/diagnostics'}
 MATCH_SETTLE_S = 0.5  # [s] after the recorder found them: for the nodes to match each other
 
@@ -203,6 +204,10 @@ def run_loop(*, scenario: str = 'experiment', kind: str = 'gpmpc', duration_s: f
     from gpmpc_ros.io.config import node_parameters
     from gpmpc_ros.nodes.recorder import Recorder
 
+    try:
+        re.compile(record_only)
+    except re.error as exc:
+        raise ValueError(f'record_only: {record_only!r} is not a regular expression ({exc})') from None
     out.mkdir(parents=True, exist_ok=True)
     bag = record if record is not None else out / 'loop_bag'
     if record is None and bag.exists():
@@ -361,7 +366,7 @@ def measure_image_to_twist(*, duration_s: float = 20.0, kind: str = 'gpmpc') -> 
     """
     with tempfile.TemporaryDirectory(prefix='gpmpc_latency_') as tmp:
         # Only what is judged and measured: recording every topic, in this Python process, took ~30 % of
-        # a core beside the nodes (more than any node but the controller) and moved the p99.
+        # a core beside the nodes (more than any of them) and moved the p99 (46-64 ms against 32-47).
         result = run_loop(kind=kind, duration_s=duration_s, out=Path(tmp), real_time=True, progress=False,
                           record_only=JUDGED_TOPICS)
         if result.died:
