@@ -26,7 +26,7 @@ import numpy as np
 import yaml
 
 from gpmpc_ros.io.bags import BagWriter, read_messages
-from gpmpc_ros.io.report import load_run, plot_run, summarise
+from gpmpc_ros.io.report import COMMAND, FEATURE, HEADING, load_run, plot_run, summarise
 
 NODES = ('sim_robot_node', 'perception_node', 'gyro_node', 'controller_node')
 IMAGE_TOPICS = r'image_raw$'
@@ -35,8 +35,9 @@ STOP_GRACE_S = 5.0  # [s] after SIGINT before terminate, and again before kill
 #: killed by SIGKILL (a CI timeout, the OOM killer) leaves no node publishing on its domain for good.
 WITH_PARENT = ('setpriv', '--pdeathsig', 'TERM') if shutil.which('setpriv') else ()
 START_UP_LIMIT_S = 60.0  # [s] wall time the nodes may take to the first feature (real time)
-#: What the loop's judge (`load_run`) and the latency figures read.
-JUDGED_TOPICS = r'^/(gpmpc/(feature|heading|command)|diagnostics)$'
+DIAGNOSTICS = '/diagnostics'
+#: What the loop's judge (`load_run`) and the latency figures (`last_diagnostics`) read.
+JUDGED_TOPICS = '^(' + '|'.join(re.escape(topic) for topic in (FEATURE, HEADING, COMMAND, DIAGNOSTICS)) + ')$'
 #: Topics of perception, gyro and controller that the recorder subscribes before the sim starts.
 NODE_OUTPUTS = {'/gpmpc/feature', '/gpmpc/corners', '/gpmpc/heading', '/cmd_vel', '/gpmpc/command', '/diagnostics'}
 MATCH_SETTLE_S = 0.5  # [s] after the recorder found them: for the nodes to match each other
@@ -350,7 +351,7 @@ def last_diagnostics(bag: Path) -> dict[str, str]:
     from gpmpc_ros.nodes.controller_node import DIAGNOSTICS_NAME
 
     values: dict[str, str] = {}
-    for m in read_messages(bag, topics=['/diagnostics']):
+    for m in read_messages(bag, topics=[DIAGNOSTICS]):
         for status in m.msg.status:
             if status.name == DIAGNOSTICS_NAME:
                 values = {kv.key: kv.value for kv in status.values}
