@@ -224,7 +224,10 @@ class SimRobotNode(Node):
         noise included, so a lock-step run does not depend on which copy perception answered)."""
         if header is not None:
             self._info.header = header
-            self._image = Image(header=header, **array_to_image(self._sim.image()))
+            fields = array_to_image(self._sim.image())
+            data = fields.pop('data')
+            self._image = Image(header=header, **fields)
+            self._image.data = data  # after construction: Image(data=...) converts element by element
         if 'camera' in self._muted:
             return
         self._info_pub.publish(self._info)
