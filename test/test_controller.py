@@ -195,6 +195,28 @@ def test_a_dead_refit_worker_is_reported_and_replaced():
     assert controller_module._refit_pool().submit(os.getpid).result() != worker
 
 
+def test_stopping_refits_does_not_wait_for_the_refit_in_flight():
+    from gpmpc_ros.core import controller as controller_module
+
+    cfg = ControllerConfig.table1('gpmpc', gp_refit='background', gp_refit_every=5)
+    ctrl = Controller(cfg)
+    plant = Plant(PlantConfig.table1(), O0_TABLE1)
+    worker = controller_module._refit_pool().submit(os.getpid).result()
+    # a refit that would outlast the test: exit used to wait for it (at SCHED_IDLE, as long as the cores were busy)
+    ctrl._refit = controller_module._refit_pool().submit(time.sleep, 600.0)
+    t0 = time.monotonic()
+    controller_module.stop_background_refits()
+    assert time.monotonic() - t0 < 60.0
+    with pytest.raises(ProcessLookupError):
+        os.kill(worker, 0)
+    assert ctrl.adopt_refit() == 'failed'
+    o = plant.observe()
+    for _ in range(20):  # the controller goes on; refits start in a new worker
+        o = plant.step(ctrl.step(o))
+    assert controller_module._refit_pool().submit(os.getpid).result() != worker
+    controller_module.stop_background_refits()
+
+
 def test_study_seeds_start_a_little_apart_and_aggregate(tmp_path):
     from gpmpc_ros.analysis.paper_study import START_SPREAD, run_study, start
 

@@ -22,7 +22,7 @@ import os
 import signal
 import threading
 import time
-from concurrent.futures import Future, ProcessPoolExecutor
+from concurrent.futures import CancelledError, Future, ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import asdict, dataclass, field, fields
 
@@ -81,11 +81,22 @@ def _exit_with_parent(parent: int) -> None:
     os._exit(0)
 
 
-def _discard_refit_pool() -> None:
+def stop_background_refits() -> None:
+    """End the refit worker now (a dead one is cleared); a refit in flight is dropped, the GP keeps its
+    hyperparameters, and the next refit starts a new worker.
+
+    Call it before the process exits: at exit, Python joins the worker, which finishes its refit
+    first, and at SCHED_IDLE on busy cores that took as long as the cores stayed busy (38 s in a test
+    with three busy loops; a node that did not stop on Ctrl-C).
+    """
     global _REFIT_POOL
-    if _REFIT_POOL is not None:
-        _REFIT_POOL.shutdown(wait=False, cancel_futures=True)
-    _REFIT_POOL = None
+    pool, _REFIT_POOL = _REFIT_POOL, None
+    if pool is None:
+        return
+    # The pool's only handle on its workers before Python 3.14's terminate_workers().
+    for process in list(getattr(pool, '_processes', {}).values()):
+        process.terminate()
+    pool.shutdown(wait=True, cancel_futures=True)
 
 
 @dataclass(frozen=True)
@@ -366,8 +377,8 @@ class Controller:
         future, self._refit = self._refit, None
         try:
             log_params = future.result()
-        except BrokenProcessPool:
-            _discard_refit_pool()
+        except (BrokenProcessPool, CancelledError):   # the worker died or was stopped
+            stop_background_refits()
             return 'failed'
         self.gp.set_log_params(log_params)
         return 'adopted'

@@ -13,7 +13,7 @@ from rclpy.node import Node
 from std_msgs.msg import Float64MultiArray, Header, MultiArrayDimension
 
 from gpmpc_ros.core.controller import (CURVATURES, KINDS, REFIT_MODES, TUNABLE, Controller, ControllerConfig,
-                                       scenario_config)
+                                       scenario_config, stop_background_refits)
 from gpmpc_ros.io.messages import MessageError, odom_velocity, point_xy, stamp_to_ns
 from gpmpc_ros.nodes.common import (COMMAND_QOS, LATEST_QOS, STATE_QOS, WARN_PERIOD_S, check_choice, float_param,
                                     int_param, run, described)
@@ -272,11 +272,13 @@ class ControllerNode(Node):
         self._diag_pub.publish(array)
 
     def destroy_node(self) -> None:
-        """Send a last zero command (unless Ctrl-C already shut the context down) and save the GP if asked to."""
+        """Send a last zero command (unless Ctrl-C already shut the context down), save the GP if asked
+        to, and end the refit worker (exit would wait for its refit)."""
         if self.context.ok():
             self._publish(Command(u=np.zeros(2), status='shutdown'))
         if self._gp_file and self._servo.controller.gp is not None and self._save_gp():
             self.get_logger().info(f'saved the learned GP to {self._gp_file}')
+        stop_background_refits()
         super().destroy_node()
 
     def _save_gp(self) -> bool:
