@@ -244,6 +244,12 @@ def test_controller_node_reports_deadline_fallbacks_and_skips_repeated_frames(ro
     assert v['deadline_misses'] == '1' and v['steps'] == '3'
     assert status.level == DiagnosticStatus.WARN
     assert v['image_to_twist_ms_n'] == '3'
+    assert v['image_to_twist_servoing_ms_n'] == '3'  # each made by a step (the third by its fallback)
+    feature.header.stamp.sec, feature.header.stamp.nanosec = stamp(1.0 + 3 / 30).values()
+    feature.point.x = math.nan  # answered by a zero command, with no step
+    feature_pub.publish(feature)
+    assert spin_until(executor, lambda: values()[1]['image_to_twist_ms_n'] == '4')
+    assert values()[1]['image_to_twist_servoing_ms_n'] == '3'
 
 
 def test_controller_waits_for_the_heading_and_odometry_of_the_feature_stamp(ros):

@@ -363,6 +363,8 @@ def measure_image_to_twist(*, duration_s: float = 20.0, kind: str = 'gpmpc') -> 
 
     `at_publish`: measured by controller_node right after it publishes `cmd_vel` (its clock minus
     the image stamp, the last 10 000 commands): rendering, DDS, perception, the controller step.
+    `at_publish_servoing`: the same for the commands a solve made, i.e. while servoing (the rest are
+    zero commands at the target, with no solve between image and command).
     `at_recorder`: the recorder's receipt of `gpmpc/command`, i.e. one DDS hop more.
     """
     with tempfile.TemporaryDirectory(prefix='gpmpc_latency_') as tmp:
@@ -376,10 +378,11 @@ def measure_image_to_twist(*, duration_s: float = 20.0, kind: str = 'gpmpc') -> 
     if 'image_to_twist_ms' not in result.summary:
         raise RuntimeError(f'image_to_twist: the real-time loop published no command in {duration_s:.0f} s '
                            f'(+{START_UP_LIMIT_S:.0f} s allowed for start-up)')
-    prefix = 'image_to_twist_ms_'
-    at_publish = {k[len(prefix):]: float(v) for k, v in diagnostics.items() if k.startswith(prefix)}
-    return {'at_publish': at_publish, 'at_recorder': result.summary['image_to_twist_ms'],
-            'step_ms_max': float(diagnostics.get('step_ms_max', 'nan'))}
+    def window(prefix: str) -> dict[str, float]:
+        return {k[len(prefix):]: float(v) for k, v in diagnostics.items() if k.startswith(prefix)}
+
+    return {'at_publish': window('image_to_twist_ms_'), 'at_publish_servoing': window('image_to_twist_servoing_ms_'),
+            'at_recorder': result.summary['image_to_twist_ms'], 'step_ms_max': float(diagnostics.get('step_ms_max', 'nan'))}
 
 
 def measure_deadlines(*, duration_s: float = 40.0, deadline_s: float = 0.025, fallback: str = 'tmpc',

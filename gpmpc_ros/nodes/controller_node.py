@@ -120,6 +120,7 @@ class ControllerNode(Node):
                             deadline_s=deadline, solve_ahead=solve_ahead)
         self._servo.warm_up()
         self._latency = LatencyWindow()  # [ms] image stamp -> cmd_vel publish, on this node's clock
+        self._servoing_latency = LatencyWindow()  # [ms] the same for the commands a controller step made
         self._step_times = LatencyWindow()  # [ms] controller steps (GP update + solve)
         self._step_cpu = LatencyWindow()    # [ms] their CPU time: far below step_ms = waiting for a core
         self._reported_misses = 0        # deadline misses at the last diagnostics
@@ -197,8 +198,9 @@ class ControllerNode(Node):
             return
         steps = self._servo.counters.steps
         command = self._servo.on_feature(self._now(), x, y)
-        self._publish(command, msg.header)
+        age_ms = self._publish(command, msg.header)
         if self._servo.counters.steps > steps:
+            self._servoing_latency.add(age_ms)
             self._step_times.add(self._servo.controller.stats['step_ms'])
             self._step_cpu.add(self._servo.controller.stats.get('step_cpu_ms', float('nan')))
         self._servo.after_command()
@@ -212,15 +214,20 @@ class ControllerNode(Node):
             self.get_logger().warning(f'stopping the base: {command.status}', throttle_duration_sec=WARN_PERIOD_S)
             self._publish(command)
 
-    def _publish(self, command: Command, header: Header | None = None) -> None:
-        """`cmd_vel`, and `gpmpc/command` stamped with the image it answers (when it answers one)."""
+    def _publish(self, command: Command, header: Header | None = None) -> float | None:
+        """`cmd_vel`, and `gpmpc/command` stamped with the image it answers (when it answers one).
+
+        Returns the image's age at the `cmd_vel` publish [ms] (None without an image).
+        """
         twist = Twist()
         twist.linear.x, twist.angular.z = float(command.u[0]), float(command.u[1])
         self._cmd_pub.publish(twist)
-        if header is not None:
-            age_ns = self.get_clock().now().nanoseconds - stamp_to_ns(header.stamp)
-            self._latency.add(1e-6 * age_ns)
-            self._stamped_pub.publish(TwistStamped(header=header, twist=twist))
+        if header is None:
+            return None
+        age_ms = 1e-6 * (self.get_clock().now().nanoseconds - stamp_to_ns(header.stamp))
+        self._latency.add(age_ms)
+        self._stamped_pub.publish(TwistStamped(header=header, twist=twist))
+        return age_ms
 
     def _publish_prediction(self, bands: np.ndarray) -> None:
         msg = Float64MultiArray()
@@ -244,7 +251,6 @@ class ControllerNode(Node):
             message = f'{new_misses} step(s) missed the {1e3 * servo.deadline_s:.0f} ms deadline'
         elif counters.last_status not in ('servoing', 'reached'):
             level = DiagnosticStatus.WARN
-        latency = self._latency.percentiles()
         values = {
             'status': counters.last_status,
             'solve_ms': f'{stats.get("solve_ms", float("nan")):.3f}',
@@ -262,7 +268,9 @@ class ControllerNode(Node):
             'prepare_ms_max': f'{counters.prepare_ms_max:.3f}',
             **{f'{name}_{k}': f'{v:.3f}' for name, window in (('step_ms', self._step_times), ('step_cpu_ms', self._step_cpu))
                for k, v in window.percentiles().items() if k in ('p50', 'p99')},
-            **{f'image_to_twist_ms_{k}': f'{v:.3f}' if k != 'n' else str(v) for k, v in latency.items()},
+            **{f'{name}_{k}': f'{v:.3f}' if k != 'n' else str(v)
+               for name, window in (('image_to_twist_ms', self._latency), ('image_to_twist_servoing_ms', self._servoing_latency))
+               for k, v in window.percentiles().items()},
             'state': str(None if servo.last_state is None else np.round(servo.last_state, 5).tolist()),
         }
         status = DiagnosticStatus(level=level, name=DIAGNOSTICS_NAME, hardware_id='gpmpc_ros',
