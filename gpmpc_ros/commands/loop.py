@@ -26,7 +26,7 @@ import numpy as np
 import yaml
 
 from gpmpc_ros.io.bags import BagWriter, read_messages
-from gpmpc_ros.io.report import COMMAND, FEATURE, HEADING, load_run, plot_run, summarise
+from gpmpc_ros.io.report import CMD_VEL, COMMAND, FEATURE, HEADING, load_run, plot_run, summarise
 
 NODES = ('sim_robot_node', 'perception_node', 'gyro_node', 'controller_node')
 IMAGE_TOPICS = r'image_raw$'
@@ -39,7 +39,7 @@ DIAGNOSTICS = '/diagnostics'
 #: What the loop's judge (`load_run`) and the latency figures (`last_diagnostics`) read.
 JUDGED_TOPICS = '^(' + '|'.join(re.escape(topic) for topic in (FEATURE, HEADING, COMMAND, DIAGNOSTICS)) + ')$'
 #: Topics of perception, gyro and controller that the recorder subscribes before the sim starts.
-NODE_OUTPUTS = {'/gpmpc/feature', '/gpmpc/corners', '/gpmpc/heading', '/cmd_vel', '/gpmpc/command', '/diagnostics'}
+NODE_OUTPUTS = {FEATURE, '/gpmpc/corners', HEADING, CMD_VEL, COMMAND, DIAGNOSTICS}
 MATCH_SETTLE_S = 0.5  # [s] after the recorder found them: for the nodes to match each other
 
 # Per scenario: node parameters on top of config/sim.yaml (the experiment).

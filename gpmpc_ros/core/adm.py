@@ -17,10 +17,10 @@ derivative is dL = L Phi(L^-1 dSigma L^-T), Phi taking the lower triangle with a
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
 
 from .costs import N_ADM
 from .gp import posterior
+from .kernels import njit
 from .nominal import N_FEATURE, N_INPUT, N_STATE, nominal_hessian, nominal_jacobian, nominal_step
 
 PAPER = 0      # eq. (39): J = dm/do

@@ -13,8 +13,8 @@ The visibility barriers (48) act on the image coordinates, tightened by `quantil
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
 
+from .kernels import njit
 from .nominal import N_INPUT, N_STATE
 
 N_ADM = N_STATE + N_STATE * N_STATE   # 30 = dim of s (eq. 42)

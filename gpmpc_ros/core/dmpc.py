@@ -10,11 +10,11 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from numba import njit
 
 from .adm import propagate
 from .costs import (GAUSS_NEWTON, N_ADM, stage_cost, stage_cost_derivatives, terminal_cost, terminal_cost_derivatives,
                     visibility_barrier, visibility_barrier_derivatives)
+from .kernels import njit
 from .nominal import N_FEATURE, N_INPUT
 
 

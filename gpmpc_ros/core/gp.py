@@ -33,9 +33,10 @@ from functools import partial
 from pathlib import Path
 
 import numpy as np
-from numba import njit
 from scipy.linalg import lapack, solve_triangular
 from scipy.optimize import minimize
+
+from .kernels import njit
 
 KEEP_RULES = ('informative', 'recent')
 _LOG_2PI = math.log(2.0 * math.pi)

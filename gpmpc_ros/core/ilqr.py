@@ -17,7 +17,8 @@ from dataclasses import dataclass, field
 from typing import Protocol
 
 import numpy as np
-from numba import njit
+
+from .kernels import njit
 
 
 class Problem(Protocol):

@@ -11,7 +11,8 @@ Hessian D^T (d2m) D.
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
+
+from .kernels import njit
 
 N_STATE = 5   # o = [x, y, theta, v_prev, w_prev]
 N_INPUT = 2   # u = [v_d, w_d]

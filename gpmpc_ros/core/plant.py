@@ -31,9 +31,9 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-from numba import njit
 
 from gpmpc_ros.core.camera import project
+from gpmpc_ros.core.kernels import njit
 
 # Commands issued at t and looked up at t (no delay) must be found despite float round-off.
 _STAMP_TOLERANCE = 1e-9  # [s]

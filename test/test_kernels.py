@@ -1,7 +1,7 @@
 from pathlib import Path
 
-import gpmpc_ros.core as core
-from gpmpc_ros.core import SOURCES_STAMP, drop_stale_kernel_caches, kernel_cache_dir, sources_digest
+import gpmpc_ros.core.kernels as kernels
+from gpmpc_ros.core.kernels import SOURCES_STAMP, drop_stale_kernel_caches, kernel_cache_dir, sources_digest
 
 
 def _cached(cache: Path, *names: str) -> None:
@@ -32,8 +32,8 @@ def test_no_cache_directory_is_nothing_to_do(tmp_path):
     assert not drop_stale_kernel_caches(tmp_path, tmp_path / 'missing')
 
 
-def test_the_package_stamps_its_kernel_cache_on_import():
-    source_dir = Path(core.__file__).parent
+def test_the_kernel_cache_is_stamped_when_kernels_load():
+    source_dir = Path(kernels.__file__).parent
     cache = kernel_cache_dir(source_dir)
     assert cache is not None and cache.is_dir()
     assert (cache / SOURCES_STAMP).read_text().strip() == sources_digest(source_dir)

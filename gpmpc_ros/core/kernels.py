@@ -1,0 +1,63 @@
+"""numba's `njit` for the core's kernels, once their caches are checked against all the core's sources.
+
+Imported by every module with kernels, so a process that uses none (perception, the gyro) loads no numba.
+"""
+from __future__ import annotations
+
+import hashlib
+from pathlib import Path
+
+from numba import njit
+from numba.core.caching import CacheImpl
+
+SOURCES_STAMP = 'gpmpc_core_sources.sha256'  # in numba's cache directory: the sources its kernels were built from
+
+
+def sources_digest(source_dir: Path) -> str:
+    """SHA-256 over the names and contents of the `*.py` files in `source_dir`."""
+    digest = hashlib.sha256()
+    for path in sorted(source_dir.glob('*.py')):
+        digest.update(path.name.encode())
+        digest.update(path.read_bytes())
+    return digest.hexdigest()
+
+
+def kernel_cache_dir(source_dir: Path) -> Path | None:
+    """Where numba caches the kernels of `source_dir` (NUMBA_CACHE_DIR, the in-tree __pycache__ or the
+    user-wide cache, as numba chooses); None when it caches nowhere."""
+    for locator in CacheImpl._locator_classes:  # numba's own order of choice
+        found = locator.from_function(kernel_cache_dir, str(source_dir / '__init__.py'))
+        if found is not None:
+            return Path(found.get_cache_path())
+    return None
+
+
+def drop_stale_kernel_caches(source_dir: Path, cache_dir: Path | None) -> bool:
+    """Delete the cached kernels in `cache_dir` unless they were built from `source_dir` as it is now.
+
+    numba checks a cached kernel against its own file only, so a kernel that compiled in another
+    file's function kept that function's old code after an edit: with gp.py's floating-point flags
+    changed, stale callers in adm.py and dmpc.py gave another Table 1 result (e_theta 0.0074 against
+    0.0089 from fresh caches) for the same code. Returns whether it deleted anything.
+    """
+    if cache_dir is None or not cache_dir.is_dir():
+        return False
+    digest = sources_digest(source_dir)
+    stamp = cache_dir / SOURCES_STAMP
+    if stamp.is_file() and stamp.read_text().strip() == digest:
+        return False
+    modules = {path.stem for path in source_dir.glob('*.py')}
+    stale = [path for path in cache_dir.glob('*.nb[ic]') if path.name.split('.', 1)[0] in modules]
+    for path in stale:
+        path.unlink(missing_ok=True)
+    try:
+        stamp.write_text(digest + '\n')
+    except OSError:  # a read-only cache: numba will not write there either
+        pass
+    return bool(stale)
+
+
+# Before any kernel of the package is compiled or loaded: they all take `njit` from here.
+drop_stale_kernel_caches(Path(__file__).parent, kernel_cache_dir(Path(__file__).parent))
+
+__all__ = ['njit']
