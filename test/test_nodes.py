@@ -175,6 +175,24 @@ def _servo_inputs(servo, now):
     servo.on_odom(now, 0.0, 0.0)
 
 
+@pytest.mark.parametrize('heading_first', [True, False])
+def test_servo_uses_a_stream_from_the_frame_after_its_first_message(heading_first):
+    """The gyro's first heading and its frame's feature race between processes: either order, one command."""
+    servo = Servo(Controller(ControllerConfig.experiment('gpmpc', horizon=10)))
+    frames = [(k, 10**9 + k * 33_333_333) for k in range(3)]
+    statuses = []
+    for k, stamp in frames:
+        now = stamp * 1e-9
+        servo.on_odom(now, 0.0, 0.0, stamp_ns=stamp)
+        assert servo.new_frame(stamp)
+        if k and heading_first:  # the heading stream starts at frame 1
+            servo.on_heading(now, -math.pi / 6, stamp_ns=stamp)
+        statuses.append(servo.on_feature(now, 0.5, 0.07).status)
+        if k and not heading_first:
+            servo.on_heading(now, -math.pi / 6, stamp_ns=stamp)
+    assert statuses == ['no heading yet', 'no heading yet', 'servoing']
+
+
 def test_servo_deadline_falls_back_to_tmpc_and_counts():
     """A deadline no step can meet: after the first (cold, exempt) step every command is the T-MPC's,
     as if T-MPC had taken over alone; the controller's own solves then stay C iterations long."""

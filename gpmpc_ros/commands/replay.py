@@ -111,12 +111,12 @@ def replay(bag: Path, out_bag: Path, *, params: Path, topics: dict[str, str]) ->
                 if m.topic == topics['imu']:
                     heading = gyro.update(now, imu_yaw_rate(m.msg))
                     if heading is not None:
-                        servo.on_heading(now, heading)
+                        servo.on_heading(now, heading, stamp_ns=stamp_to_ns(m.msg.header.stamp))
                         writer.write(PREFIX + HEADING, 'geometry_msgs/msg/Vector3Stamped', m.timestamp,
                                      _msg('geometry_msgs/msg/Vector3Stamped', header=m.msg.header,
                                           vector=_msg('geometry_msgs/msg/Vector3', x=0.0, y=0.0, z=heading)))
                 elif m.topic == topics['odom']:
-                    servo.on_odom(now, *odom_velocity(m.msg))
+                    servo.on_odom(now, *odom_velocity(m.msg), stamp_ns=stamp_to_ns(m.msg.header.stamp))
                 elif m.topic == topics['image'] and camera is not None:
                     counts['images'] += 1
                     found = perceive(message_fields(m.msg), detector=detector, camera=camera,

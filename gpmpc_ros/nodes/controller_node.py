@@ -152,12 +152,12 @@ class ControllerNode(Node):
         return self.get_clock().now().nanoseconds * 1e-9
 
     def _on_heading(self, msg: Vector3Stamped) -> None:
-        self._servo.on_heading(self._now(), float(msg.vector.z))
+        self._servo.on_heading(self._now(), float(msg.vector.z), stamp_ns=stamp_to_ns(msg.header.stamp))
         self._input_arrived('heading', msg.header)
 
     def _on_odom(self, msg: Odometry) -> None:
         try:
-            self._servo.on_odom(self._now(), *odom_velocity(msg))
+            self._servo.on_odom(self._now(), *odom_velocity(msg), stamp_ns=stamp_to_ns(msg.header.stamp))
         except MessageError as exc:
             self.get_logger().warning(f'odom skipped: {exc}', throttle_duration_sec=WARN_PERIOD_S)
             return

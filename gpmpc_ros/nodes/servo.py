@@ -82,6 +82,7 @@ class Servo:
         self.last_state: np.ndarray | None = None
         self._heading: tuple[float, float] | None = None   # (receive time [s], θ [rad])
         self._odom: tuple[float, float, float] | None = None  # (receive time [s], v, w)
+        self._first_stamps: dict[str, int | None] = {}  # [ns] stamp of each input stream's first message
         self._feature_time: float | None = None
         self._feature_stamp = -1  # [ns] of the last frame acted on
         self._chained = False           # the last command was the controller's own
@@ -120,13 +121,27 @@ class Servo:
         self._feature_stamp = stamp_ns
         return True
 
-    def on_heading(self, now: float, theta: float) -> None:
-        """Latest heading θ [rad] received at `now` [s]."""
+    def on_heading(self, now: float, theta: float, *, stamp_ns: int | None = None) -> None:
+        """Latest heading θ [rad] received at `now` [s], stamped `stamp_ns` (None: not known)."""
+        self._first_stamps.setdefault('heading', stamp_ns)
         self._heading = (now, theta)
 
-    def on_odom(self, now: float, v: float, w: float) -> None:
-        """Latest actual velocities [m/s, rad/s] received at `now` [s]."""
+    def on_odom(self, now: float, v: float, w: float, *, stamp_ns: int | None = None) -> None:
+        """Latest actual velocities [m/s, rad/s] received at `now` [s], stamped `stamp_ns`."""
+        self._first_stamps.setdefault('odometry', stamp_ns)
         self._odom = (now, v, w)
+
+    def _starting(self) -> str | None:
+        """Why the frame being acted on cannot use a stream yet: its first message is of this very frame.
+
+        The gyro's first heading (the end of its still period) and the frame's feature come from two
+        processes, in either order; used from the next frame on, it gives the same command either
+        way, so a lock-step recording replays to what the run published.
+        """
+        for name, first in self._first_stamps.items():
+            if first == self._feature_stamp:
+                return f'no {name} yet'
+        return None
 
     def stale(self, now: float) -> str | None:
         """Why the inputs cannot be trusted at `now` [s], or None if all are fresh."""
@@ -142,7 +157,7 @@ class Servo:
     def on_feature(self, now: float, x: float, y: float) -> Command:
         """One control step for the feature (x, y) received at `now` [s]."""
         self._feature_time = now
-        reason = self.stale(now)
+        reason = self.stale(now) or self._starting()
         if reason is not None:
             return self._command(ZERO, reason)
         o = np.array([x, y, self._heading[1], self._odom[1], self._odom[2]])
