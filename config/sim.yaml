@@ -44,6 +44,7 @@ gyro_node:
   ros__parameters:
     initial_heading: -0.5235987755982988   # [rad] theta at the start (-pi/6); target theta* = 0
     bias_duration: 0.5            # [s] still period for the gyro bias (the sim starts at rest)
+    report_calibration: false     # gpmpc loop sets it in lock-step: z = NaN during the still period
 
 controller_node:
   ros__parameters:

@@ -99,6 +99,23 @@ def test_gyro_integrates_and_skips_bad_samples(ros):
     assert headings[-1].header.stamp.sec == 1 and headings[-1].header.stamp.nanosec == 300_000_000
 
 
+@pytest.mark.parametrize('report', [False, True])
+def test_gyro_reports_its_calibration_only_when_asked(ros, report):
+    context, executor, probe = ros
+    executor.add_node(GyroNode(context=context, parameter_overrides=[
+        Parameter('bias_duration', value=0.1), Parameter('report_calibration', value=report)]))
+    headings = collect(probe, Vector3Stamped, 'gpmpc/heading')
+    pub = probe.create_publisher(Imu, 'imu', SENSOR_QOS)
+    connected(executor, pub)
+    for k in range(4):  # still period 1.0-1.1 s (its last sample ends it), then 0.05 s at bias + 0.2
+        pub.publish(imu(1.0 + 0.05 * k, 0.01 + 0.2 * (k == 3)))
+        spin_until(executor, lambda: False, 0.05)
+    assert spin_until(executor, lambda: len(headings) >= (4 if report else 1))
+    z = [h.vector.z for h in headings]
+    assert all(math.isnan(v) for v in z[:-1]) and len(z) == (4 if report else 1)
+    assert z[-1] == pytest.approx(0.2 * 0.05)
+
+
 def _image(o, *, encoding='rgb8', t=1.0):
     sim = SimRobot(PlantConfig.ideal(), np.array(o, float), tag_size=0.16, tag_id=0, intrinsics=INTRINSICS)
     fields = array_to_image(sim.image())

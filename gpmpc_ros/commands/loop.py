@@ -80,6 +80,7 @@ def write_params(path: Path, *, scenario: str, kind: str, real_time: bool,
     # A lock-step run's first frame waits for the recorder: one started 2 s of sim time late was seen
     # (its replay then began elsewhere and parted from the run at once).
     run_specific = {'sim_robot_node': {'lockstep': not real_time, 'wait_for_recorder': not real_time},
+                    'gyro_node': {'report_calibration': not real_time},
                     'controller_node': {'kind': kind, 'gp_refit': 'background' if real_time else 'inline',
                                         'wait_for_stamps': not real_time}}
     for overrides in (SCENARIOS[scenario], run_specific, overrides or {}):

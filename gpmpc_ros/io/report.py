@@ -3,6 +3,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+import math
 from typing import Any
 
 import numpy as np
@@ -42,7 +43,8 @@ def load_run(bag: str | Path, *, prefix: str = '') -> Run:
         if topic == FEATURE:
             series[topic].append((t, m.msg.point.x, m.msg.point.y))
         elif topic == HEADING:
-            series[topic].append((t, m.msg.vector.z))
+            if math.isfinite(m.msg.vector.z):  # NaN: a gyro reporting its calibration (report_calibration)
+                series[topic].append((t, m.msg.vector.z))
         else:
             series[topic].append((t, m.msg.twist.linear.x, m.msg.twist.angular.z, m.timestamp - t))
 

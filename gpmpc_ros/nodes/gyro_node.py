@@ -11,7 +11,7 @@ from sensor_msgs.msg import Imu
 from std_srvs.srv import Trigger
 
 from gpmpc_ros.io.messages import MessageError, header_time, imu_yaw_rate
-from gpmpc_ros.nodes.common import SENSOR_QOS, STATE_QOS, WARN_PERIOD_S, float_param, run
+from gpmpc_ros.nodes.common import SENSOR_QOS, STATE_QOS, WARN_PERIOD_S, described, float_param, run
 from gpmpc_ros.nodes.heading import HeadingIntegrator
 
 
@@ -29,6 +29,10 @@ class GyroNode(Node):
             'bias_duration', 1.0,
             float_param('initial still period over which the gyro bias is averaged [s]; no heading '
                         'is published before it ends', 0.0, 60.0, read_only=True)).value
+        self._report_calibration = self.declare_parameter(
+            'report_calibration', False,
+            described('publish z = NaN for each IMU sample of the still period instead of nothing, so that a '
+                      'lock-step controller (wait_for_stamps) waits for every frame\'s heading', read_only=True)).value
         self._integrator = HeadingIntegrator(initial_heading=initial, bias_duration_s=still)
         self._pub = self.create_publisher(Vector3Stamped, 'gpmpc/heading', STATE_QOS)
         self.create_subscription(Imu, 'imu', self._on_imu, SENSOR_QOS)
@@ -40,11 +44,11 @@ class GyroNode(Node):
         except MessageError as exc:
             self.get_logger().warning(f'imu skipped: {exc}', throttle_duration_sec=WARN_PERIOD_S)
             return
-        if heading is None:
+        if heading is None and not self._report_calibration:
             return
         out = Vector3Stamped()
         out.header = msg.header
-        out.vector.z = heading
+        out.vector.z = math.nan if heading is None else heading
         self._pub.publish(out)
 
     def _on_reset(self, _request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:

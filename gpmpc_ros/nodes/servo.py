@@ -122,8 +122,10 @@ class Servo:
         return True
 
     def on_heading(self, now: float, theta: float, *, stamp_ns: int | None = None) -> None:
-        """Latest heading θ [rad] received at `now` [s], stamped `stamp_ns` (None: not known)."""
-        self._first_stamps.setdefault('heading', stamp_ns)
+        """Latest heading θ [rad] (NaN: unknown, e.g. the gyro calibrating) received at `now` [s], stamped
+        `stamp_ns` (None: not known)."""
+        if math.isfinite(theta):
+            self._first_stamps.setdefault('heading', stamp_ns)
         self._heading = (now, theta)
 
     def on_odom(self, now: float, v: float, w: float, *, stamp_ns: int | None = None) -> None:
