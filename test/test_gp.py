@@ -187,6 +187,27 @@ def test_posterior_zero_fills_derivatives_beyond_order(order):
     assert np.any(d2mean != 0) == (order >= 2)
 
 
+def _at_offset(array: np.ndarray, offset: int) -> np.ndarray:
+    """A copy of `array` starting `offset` doubles into a fresh buffer."""
+    buffer = np.empty(array.size + 8)
+    view = buffer[offset:offset + array.size].reshape(array.shape)
+    view[...] = array
+    return view
+
+
+def test_posterior_bits_do_not_depend_on_array_alignment():
+    """The kernels reassociate sums into vector lanes (fastmath): by loop index, never by address,
+    or a live run and its replay, holding the same numbers at other addresses, would part."""
+    rng = np.random.default_rng(0)
+    n, d, p = 203, 7, 5   # n not a multiple of any vector width
+    args = (rng.normal(size=d), rng.normal(size=(n, d)), np.tril(rng.normal(size=(p, n, n))) * 0.1,
+            rng.normal(size=(p, n)), rng.uniform(0.5, 2.0, size=(p, d)), rng.uniform(0.5, 1.0, size=p))
+    results = {np.concatenate([np.ravel(o) for o in posterior(*(_at_offset(a, (3 * i + offset) % 8)
+                                                                for i, a in enumerate(args)), 2)]).tobytes()
+               for offset in range(8)}
+    assert len(results) == 1
+
+
 def test_empty_gp_returns_the_prior():
     gp = varied_gp()
     z = random_inputs(np.random.default_rng(8), 1)[0]
