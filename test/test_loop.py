@@ -82,3 +82,32 @@ def test_nodes_stop_when_the_loop_process_is_killed(tmp_path, process_running):
     while any(map(process_running, nodes)) and time.monotonic() < deadline:
         time.sleep(0.2)
     assert not any(map(process_running, nodes)), [open(f'/proc/{p}/cmdline').read() for p in nodes if process_running(p)]
+
+
+@pytest.mark.parametrize('heading_stamp, stops_at_once', [(1.0, True), (1.1, False)])
+def test_the_loop_judges_the_tolerance_on_one_frame_s_feature_and_heading(heading_stamp, stops_at_once):
+    """The recorder's latest heading can be another frame's; a mixed pair is no evidence of the target."""
+    from types import SimpleNamespace
+
+    from geometry_msgs.msg import PointStamped, Vector3Stamped
+    from rclpy.serialization import serialize_message
+
+    from gpmpc_ros.commands.loop import _supervise
+    from gpmpc_ros.core.controller import ControllerConfig
+
+    config = ControllerConfig.experiment()
+    feature, heading = PointStamped(), Vector3Stamped()
+    feature.header.stamp.sec = 1
+    feature.point.x, feature.point.y = config.o_star[:2]
+    heading.header.stamp.sec, heading.header.stamp.nanosec = int(heading_stamp), round(heading_stamp % 1 * 1e9)
+    recorder = SimpleNamespace(latest={'/gpmpc/feature': (0, serialize_message(feature)),
+                                       '/gpmpc/heading': (0, serialize_message(heading))})
+    polls = []
+
+    def hook(nodes, recorder):  # ends the run after five polls
+        polls.append(1)
+        return len(polls) > 5
+
+    died = _supervise(SimpleNamespace(died=lambda: []), recorder, config, duration_s=10.0, real_time=False,
+                      stop_when_reached_s=0.0, progress=False, hook=hook)
+    assert died == [] and (len(polls) == 1) == stops_at_once, len(polls)

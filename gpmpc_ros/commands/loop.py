@@ -309,10 +309,14 @@ def _supervise(nodes: NodeProcesses, recorder, config, *, duration_s: float, rea
             f = deserialize_message(feature[1], PointStamped)
             t = f.header.stamp.sec + 1e-9 * f.header.stamp.nanosec
             first_stamp = t if first_stamp is None else first_stamp
-            theta = deserialize_message(heading[1], Vector3Stamped).vector.z if heading else math.nan
-            o = np.array([f.point.x, f.point.y, theta])
+            h = deserialize_message(heading[1], Vector3Stamped) if heading else None
+            o = np.array([f.point.x, f.point.y, h.vector.z if h else math.nan])
             e = o - np.asarray(config.o_star[:3])
-            if reached_at is None and config.goal_reached(np.concatenate([o, [0.0, 0.0]])):
+            # The recorder takes each topic on its own reader: the latest heading can be another frame's,
+            # and near the target x_i and θ trade off, so a mixed pair looked in tolerance (a lock-step run
+            # stopped at 34 s, out of tolerance, with the two of one frame never inside).
+            same_frame = h is not None and h.header.stamp == f.header.stamp
+            if reached_at is None and same_frame and config.goal_reached(np.concatenate([o, [0.0, 0.0]])):
                 reached_at = t
             if progress and elapsed - last_print >= 2.0:
                 last_print = elapsed
