@@ -238,18 +238,24 @@ def run_loop(*, scenario: str = 'experiment', kind: str = 'gpmpc', duration_s: f
             executor.add_node(recorder)
             spinner = threading.Thread(target=executor.spin, daemon=True)
             spinner.start()
-            for name in NODES[1:]:
-                nodes.start(name)
-            _wait_for_outputs(nodes, recorder)
-            nodes.start(NODES[0])
-            died = _supervise(nodes, recorder, config, duration_s=duration_s, real_time=real_time,
-                              stop_when_reached_s=stop_when_reached_s, progress=progress, hook=hook)
-            for name in died:
-                print(f'[loop] {nodes.death_report(name)}', file=sys.stderr, flush=True)
-            nodes.stop()
-            executor.shutdown(timeout_sec=1.0)
-            spinner.join(timeout=2.0)
-            recorder.destroy_node()
+            try:
+                for name in NODES[1:]:
+                    nodes.start(name)
+                _wait_for_outputs(nodes, recorder)
+                nodes.start(NODES[0])
+                died = _supervise(nodes, recorder, config, duration_s=duration_s, real_time=real_time,
+                                  stop_when_reached_s=stop_when_reached_s, progress=progress, hook=hook)
+            except KeyboardInterrupt:  # Ctrl-C: end the run here, keep its bag and summary
+                print('[loop] interrupted: stopping the nodes', file=sys.stderr, flush=True)
+            else:
+                for name in died:
+                    print(f'[loop] {nodes.death_report(name)}', file=sys.stderr, flush=True)
+            finally:
+                # Nodes first, so their last messages are recorded; the recorder before the bag closes.
+                nodes.stop()
+                executor.shutdown(timeout_sec=1.0)
+                spinner.join(timeout=2.0)
+                recorder.destroy_node()
     finally:
         nodes.stop()
         rclpy.try_shutdown(context=context)
@@ -422,8 +428,16 @@ def measure_deadlines(*, duration_s: float = 40.0, deadline_s: float = 0.025, fa
             'step_ms_max': float(d.get('step_ms_max', 'nan')), 'load_average_1min': os.getloadavg()[0]}
 
 
+def _interrupt(signum: int, frame: object) -> None:
+    raise KeyboardInterrupt
+
+
 def run(args: argparse.Namespace) -> int:
-    """`gpmpc loop`: 0 when the run converged inside the box, 1 if not, 3 if a node died."""
+    """`gpmpc loop`: 0 when the run converged inside the box, 1 if not, 3 if a node died.
+
+    SIGTERM (a CI job's timeout, `kill`) ends the run as Ctrl-C does: nodes stopped, bag and summary kept.
+    """
+    signal.signal(signal.SIGTERM, _interrupt)
     result = run_loop(scenario=args.scenario, kind=args.kind, duration_s=args.duration, record=args.record,
                       out=args.out, real_time=args.real_time, stop_when_reached_s=args.stop_when_reached,
                       domain_id=args.domain_id, record_only=args.record_only)
