@@ -195,17 +195,29 @@ def _at_offset(array: np.ndarray, offset: int) -> np.ndarray:
     return view
 
 
-def test_posterior_bits_do_not_depend_on_array_alignment():
-    """The kernels reassociate sums into vector lanes (fastmath): by loop index, never by address,
-    or a live run and its replay, holding the same numbers at other addresses, would part."""
+@pytest.mark.parametrize('layout', ['offset', 'strided'])
+def test_posterior_bits_do_not_depend_on_array_layout(layout):
+    """The same numbers at another address or in strided rows give the same bits: a live run and its
+    replay hold them differently (a GP below its budget passes slices of its factor)."""
     rng = np.random.default_rng(0)
     n, d, p = 203, 7, 5   # n not a multiple of any vector width
     args = (rng.normal(size=d), rng.normal(size=(n, d)), np.tril(rng.normal(size=(p, n, n))) * 0.1,
             rng.normal(size=(p, n)), rng.uniform(0.5, 2.0, size=(p, d)), rng.uniform(0.5, 1.0, size=p))
-    results = {np.concatenate([np.ravel(o) for o in posterior(*(_at_offset(a, (3 * i + offset) % 8)
-                                                                for i, a in enumerate(args)), 2)]).tobytes()
-               for offset in range(8)}
-    assert len(results) == 1
+
+    def strided(array: np.ndarray) -> np.ndarray:
+        view = np.zeros(array.shape[:-1] + (array.shape[-1] + 3,))[..., :array.shape[-1]]
+        view[...] = array
+        return view
+
+    def bits(*arrays) -> bytes:
+        return np.concatenate([np.ravel(o) for o in posterior(*arrays, 2)]).tobytes()
+
+    reference = bits(*args)
+    if layout == 'offset':
+        variants = [[_at_offset(a, (3 * i + offset) % 8) for i, a in enumerate(args)] for offset in range(8)]
+    else:
+        variants = [[strided(a) if a.ndim > 1 else a for a in args]]
+    assert all(bits(*v) == reference for v in variants)
 
 
 def test_empty_gp_returns_the_prior():

@@ -133,3 +133,14 @@ def test_an_interrupted_loop_stops_its_nodes_and_keeps_its_bag(tmp_path):
     assert 'interrupted' in err
     assert (tmp_path / 'summary.json').is_file()
     assert any(m.topic == '/gpmpc/command' for m in read_messages(tmp_path / 'loop_bag'))
+
+
+def test_a_loop_without_a_feature_gives_up_and_says_why(tmp_path, monkeypatch, capsys):
+    import gpmpc_ros.commands.loop as loop
+
+    monkeypatch.setattr(loop, 'START_UP_LIMIT_S', 8.0)
+    result = run_loop(scenario='experiment', duration_s=5.0, out=tmp_path, progress=False,
+                      overrides={'sim_robot_node': {'initial_state': [0.57, 0.07, -0.5235987755982988, 0.0, 0.0]}})
+    assert result.died == []
+    assert not result.summary['converged']
+    assert 'is the tag in view' in capsys.readouterr().err

@@ -34,7 +34,7 @@ STOP_GRACE_S = 5.0  # [s] after SIGINT before terminate, and again before kill
 #: Each node starts under this prefix: SIGTERM when the process that started it dies, so a `gpmpc loop`
 #: killed by SIGKILL (a CI timeout, the OOM killer) leaves no node publishing on its domain for good.
 WITH_PARENT = ('setpriv', '--pdeathsig', 'TERM') if shutil.which('setpriv') else ()
-START_UP_LIMIT_S = 60.0  # [s] wall time the nodes may take to the first feature (real time)
+START_UP_LIMIT_S = 60.0  # [s] wall time the nodes may take to the first feature
 DIAGNOSTICS = '/diagnostics'
 #: What the loop's judge (`load_run`) and the latency figures (`last_diagnostics`) read.
 JUDGED_TOPICS = '^(' + '|'.join(re.escape(topic) for topic in (FEATURE, HEADING, COMMAND, DIAGNOSTICS)) + ')$'
@@ -333,6 +333,10 @@ def _supervise(nodes: NodeProcesses, recorder, config, *, duration_s: float, rea
                 return []
             if stop_when_reached_s is not None and reached_at is not None and t - reached_at >= stop_when_reached_s:
                 return []
+        elif elapsed > START_UP_LIMIT_S:
+            print(f'[loop] no feature after {elapsed:.0f} s of wall time: is the tag in view of the start pose? '
+                  '(see perception_node.log)', file=sys.stderr, flush=True)
+            return []
         elif progress and elapsed - last_print >= 2.0:
             last_print = elapsed
             print(f'[loop] waiting for the first feature ({elapsed:.0f} s)', flush=True)

@@ -40,11 +40,12 @@ from .kernels import njit
 
 KEEP_RULES = ('informative', 'recent')
 _LOG_2PI = math.log(2.0 * math.pi)
-# Full fastmath, reassociation included, which lets LLVM vectorise the kernels' sums (the posterior
-# ran 2x slower without it). The lanes follow the loop index, not the address: the same inputs at
-# any alignment of the arrays give the same bits (measured). A session once blamed a live lock-step
-# run parting from its replay on this; the cause was a start-up race in Servo, since fixed.
-FASTMATH = True
+# fastmath without 'reassoc'. With it LLVM vectorises the sums (posterior 2x faster), but in an order
+# that depends on the compiled specialisation: C-contiguous rows and strided ones (the GP's inverse
+# factor is a slice W[:, :n, :n] until the budget is full) gave different bits, and numba reuses
+# whichever specialisation a process compiled first. So a lock-step run and its replay in another
+# process parted (measured twice, once in a fresh clone's CI at max |dw| 0.4).
+FASTMATH = {'nnan', 'ninf', 'nsz', 'arcp', 'contract', 'afn'}
 
 
 @njit(cache=True, fastmath=FASTMATH)
