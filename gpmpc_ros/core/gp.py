@@ -42,9 +42,8 @@ KEEP_RULES = ('informative', 'recent')
 _LOG_2PI = math.log(2.0 * math.pi)
 # fastmath without 'reassoc'. With it LLVM vectorises the sums (posterior 2x faster), but in an order
 # that depends on the compiled specialisation: C-contiguous rows and strided ones (the GP's inverse
-# factor is a slice W[:, :n, :n] until the budget is full) gave different bits, and numba reuses
-# whichever specialisation a process compiled first. So a lock-step run and its replay in another
-# process parted (measured twice, once in a fresh clone's CI at max |dw| 0.4).
+# factor is a slice W[:, :n, :n] until the budget is full) gave different bits, and a lock-step run
+# and its replay in another process parted (measured twice, once in a fresh clone's CI at max |dw| 0.4).
 FASTMATH = {'nnan', 'ninf', 'nsz', 'arcp', 'contract', 'afn'}
 
 

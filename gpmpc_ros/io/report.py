@@ -1,9 +1,9 @@
 """A servo run read back from its bag: image-plane trajectory, errors, commands, summary and figures."""
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from pathlib import Path
-import math
 from typing import Any
 
 import numpy as np
