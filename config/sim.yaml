@@ -55,7 +55,9 @@ controller_node:
                                   #     config/turtlebot2.yaml); `gpmpc loop --scenario table1` swaps the preset
     kind: gpmpc                   # gpmpc | tmpc | qgpmpc
     horizon: 20                   # M
-    iterations: 2                 # C
+    iterations: 0                 # C, fewer once converged; 0 = the scenario's: 10 experiment (C = 2 never
+                                  #     converged there: turn rate alternating between its bounds, 1 of 6
+                                  #     lock-step starts off at 40 s), 2 table1 (the paper's)
     cold_start_iterations: 50     # from no warm start (first step, after any stop): to convergence (0 = the
                                   #     scenario's: 50 experiment, C table1);
                                   #     C = 2 from zeros planned out of the box at o0 and reversed the tag

@@ -51,7 +51,8 @@ controller_node:
     gp_budget: 200                # GP training points kept
     goal_tolerance: [0.01, 0.01, 0.035]  # |e_x|, |e_y|, |e_theta| [rad] counted as reached: zero Twist
     horizon: 20
-    iterations: 2
+    iterations: 10                # C, fewer once converged (~8 on average, ~14 ms a solve in the sim); the
+                                  #     paper's C = 2 left the turn rate alternating between its bounds
     cold_start_iterations: 50     # from no warm start (first step, after any stop): to convergence (0 = the
                                   #     scenario's: 50 experiment, C table1);
                                   #     C = 2 from zeros planned out of the box at o0 and reversed the tag

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from gpmpc_ros.analysis.paper_study import O0_TABLE1, metrics, simulate, start
-from gpmpc_ros.core.controller import Controller, ControllerConfig
+from gpmpc_ros.core.controller import Controller, ControllerConfig, scenario_config
 from gpmpc_ros.core.gp import posterior
 from gpmpc_ros.core.nominal import nominal_step
 from gpmpc_ros.core.plant import Plant, PlantConfig
@@ -234,7 +234,7 @@ def test_a_cold_solve_converges_and_keeps_the_experiment_start_inside_the_box():
     o0 = np.array([0.5, 0.07, -np.pi / 6, 0.0, 0.0])
     plans = {}
     for cold in (2, 50):
-        controller = Controller(ControllerConfig.experiment('gpmpc', cold_start_iterations=cold))
+        controller = Controller(ControllerConfig.experiment('gpmpc', iterations=2, cold_start_iterations=cold))
         controller.step(o0)
         assert controller.stats['cold']
         plans[cold] = (controller.prediction.mean[1:, 0].max(), controller.stats['cost'],
@@ -247,6 +247,13 @@ def test_a_cold_solve_converges_and_keeps_the_experiment_start_inside_the_box():
     box_max = ControllerConfig.experiment().box_max[0]
     assert plans[2][0] > box_max and plans[50][0] <= box_max, plans
     assert plans[50][1] < plans[2][1] and plans[50][2] > 2, plans
+
+
+@pytest.mark.parametrize('scenario, iterations', [('experiment', 10), ('table1', 2)])
+def test_zero_iterations_keep_the_scenario_presets(scenario, iterations):
+    config = scenario_config(scenario, iterations=0, cold_start_iterations=0)
+    assert config.iterations == iterations
+    assert scenario_config(scenario, iterations=3).iterations == 3
 
 
 def test_cold_start_iterations_default_to_c_outside_the_experiment_preset():

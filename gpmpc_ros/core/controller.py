@@ -181,7 +181,13 @@ class ControllerConfig:
         # 0.75, cost 2706 against 737 converged) and its first command, reversing, pushed the tag out of
         # the image (corner at 0.532 of 0.536) in 1 of 3 real-time starts. On Table 1 the converged first
         # plan is the worse one (GPMPC then stalled at e_theta 0.23-0.34 in 4 of 9 starts): C there.
-        params = dict(T=1.0 / 30.0, Q=(0.1, 0.4, 0.05, 0.0, 0.0), R=(0.003, 0.003), cold_start_iterations=50,
+        # Section 5 does not give C. With Table 1's C = 2 the plans never converged (from 30-70 % of the way
+        # to the cost a converged solve finds) and the turn rate alternated between its bounds (133
+        # reversals of >= 0.2 rad/s in 20 s); in the lock-step loop 1 of 6 starts was still 0.02-0.04 off at
+        # 40 s. C = 10 (~8 used on average, ~14 ms a solve) reached the tolerance at 11.5-11.6 s in 6 of 6
+        # starts, smoothly; C = 5 in 11 of 12 (11.6-34.2 s).
+        params = dict(T=1.0 / 30.0, Q=(0.1, 0.4, 0.05, 0.0, 0.0), R=(0.003, 0.003), iterations=10,
+                      cold_start_iterations=50,
                       o_star=(-0.15, 0.2, 0.0, 0.0, 0.0), box_min=(-0.38, 0.0), box_max=(0.58, 0.26),
                       u_min=(-0.2, -0.2), u_max=(0.2, 0.2))
         params.update(overrides)
@@ -250,10 +256,12 @@ TUNABLE = {
 
 def scenario_config(scenario: str, kind: str = 'gpmpc', **values) -> ControllerConfig:
     """The `scenario` preset (experiment | table1) of `kind` with parameter values on top, as the
-    controller node and `gpmpc replay` take them; a `cold_start_iterations` of 0 keeps the preset's."""
+    controller node and `gpmpc replay` take them; an `iterations` or `cold_start_iterations` of 0 keeps
+    the preset's."""
     make = ControllerConfig.experiment if scenario == 'experiment' else ControllerConfig.table1
-    if values.get('cold_start_iterations') == 0:
-        del values['cold_start_iterations']
+    for name in ('iterations', 'cold_start_iterations'):
+        if values.get(name) == 0:
+            del values[name]
     # ROS array parameters arrive as lists or array.array, YAML ones as lists: the config holds tuples.
     return make(kind, **{k: v if isinstance(v, (str, bool, int, float)) else tuple(v) for k, v in values.items()})
 

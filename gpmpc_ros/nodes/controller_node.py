@@ -51,7 +51,8 @@ class ControllerNode(Node):
         horizon = self.declare_parameter(
             'horizon', 20, int_param('prediction horizon M [steps]', 1, 200, read_only=True)).value
         iterations = self.declare_parameter(
-            'iterations', 2, int_param('iLQR iterations C per step', 1, 50, read_only=True)).value
+            'iterations', 0, int_param('iLQR iterations C per step (fewer once converged); 0 = the scenario\'s '
+                                       '(experiment 10, table1 the paper\'s 2)', 0, 50, read_only=True)).value
         cold_iterations = self.declare_parameter(
             'cold_start_iterations', 0, int_param(
                 'iLQR iterations of a solve without a warm start: the first, and the first after any stop '
@@ -114,7 +115,7 @@ class ControllerNode(Node):
                                  gp_refit_every=refit_every, terminal_hessian=terminal_hessian,
                                  ahead_tolerance=ahead_tolerance, cold_start_iterations=cold_iterations, **tuning)
         # The fallback answers within the deadline even from cold: C iterations only.
-        backup = (Controller(dataclasses.replace(config, kind='tmpc', cold_start_iterations=iterations))
+        backup = (Controller(dataclasses.replace(config, kind='tmpc', cold_start_iterations=config.iterations))
                   if deadline and fallback == 'tmpc' else None)
         self._servo = Servo(self._make_controller(config), fallback=backup, timeout_s=timeout,
                             deadline_s=deadline, solve_ahead=solve_ahead)
