@@ -28,6 +28,7 @@ from gpmpc_ros.core.plant import Plant, PlantConfig
     ({'propagation': 'exactish'}, 'propagation'),
     ({'T': 0.0}, 'T'),
     ({'cold_start_iterations': -1}, 'cold_start_iterations'),
+    ({'solve_budget': -0.01}, 'solve_budget'),
 ])
 def test_bad_configuration_names_the_parameter(overrides, name):
     with pytest.raises(ValueError, match=name):
@@ -254,6 +255,16 @@ def test_zero_iterations_keep_the_scenario_presets(scenario, iterations):
     config = scenario_config(scenario, iterations=0, cold_start_iterations=0)
     assert config.iterations == iterations
     assert scenario_config(scenario, iterations=3).iterations == 3
+
+
+def test_a_solve_budget_cuts_warm_solves_but_not_the_cold_one():
+    o0 = np.array([0.5, 0.07, -np.pi / 6, 0.0, 0.0])
+    controller = Controller(ControllerConfig.experiment('gpmpc', solve_budget=1e-9))
+    controller.step(o0)
+    assert controller.stats['cold'] and controller.stats['iterations'] > 1
+    for _ in range(3):
+        controller.step(o0)
+        assert controller.stats['iterations'] == 1
 
 
 def test_cold_start_iterations_default_to_c_outside_the_experiment_preset():

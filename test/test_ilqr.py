@@ -51,6 +51,13 @@ def test_ilqr_matches_riccati_gain(seed, regularisation):
     assert result.cost == pytest.approx(x0 @ P @ x0, rel=1e-6)   # the infinite-horizon cost-to-go
 
 
+def test_no_iteration_after_the_first_starts_past_the_deadline():
+    problem, x0 = lq_problem()
+    settings = ILQRSettings(max_iterations=5, tolerance=0.0, alphas=(0.5,))     # half steps: never converged
+    assert solve(problem, x0, np.zeros((10, 2)), settings=settings).iterations == 5
+    assert solve(problem, x0, np.zeros((10, 2)), settings=settings, deadline=0.0).iterations == 1
+
+
 def test_ilqr_rejects_bad_settings():
     with pytest.raises(ValueError, match='max_iterations'):
         ILQRSettings(max_iterations=0)

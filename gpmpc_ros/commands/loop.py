@@ -41,6 +41,8 @@ JUDGED_TOPICS = '^(' + '|'.join(re.escape(topic) for topic in (FEATURE, HEADING,
 #: Topics of perception, gyro and controller that the recorder subscribes before the sim starts.
 NODE_OUTPUTS = {FEATURE, '/gpmpc/corners', HEADING, CMD_VEL, COMMAND, DIAGNOSTICS}
 MATCH_SETTLE_S = 0.5  # [s] after the recorder found them: for the nodes to match each other
+# [s] real time: a 33 ms frame less perception (~5 ms), the sim and DDS on the same two cores
+REAL_TIME_SOLVE_BUDGET_S = 0.010
 
 # Per scenario: node parameters on top of config/sim.yaml (the experiment).
 SCENARIOS: dict[str, dict[str, dict[str, object]]] = {
@@ -75,14 +77,16 @@ def write_params(path: Path, *, scenario: str, kind: str, real_time: bool,
                  overrides: dict[str, dict[str, object]] | None = None) -> Path:
     """config/sim.yaml with the scenario, controller kind, clock and `overrides` (node -> parameters) of this run."""
     params = yaml.safe_load(config_file('sim.yaml').read_text())
-    # Lock-step runs refit inline (deterministic, replayable); real-time ones keep refits off the control path.
+    # Lock-step runs refit inline (deterministic, replayable); real-time ones keep refits off the control path
+    # and cut the iLQR iterations at a wall-time budget.
     # Real-time ones act on each feature at once, as on the robot, whose sensors do not share stamps.
     # A lock-step run's first frame waits for the recorder: one started 2 s of sim time late was seen
     # (its replay then began elsewhere and parted from the run at once).
     run_specific = {'sim_robot_node': {'lockstep': not real_time, 'wait_for_recorder': not real_time},
                     'gyro_node': {'report_calibration': not real_time},
                     'controller_node': {'kind': kind, 'gp_refit': 'background' if real_time else 'inline',
-                                        'wait_for_stamps': not real_time}}
+                                        'wait_for_stamps': not real_time,
+                                        'solve_budget': REAL_TIME_SOLVE_BUDGET_S if real_time else 0.0}}
     for overrides in (SCENARIOS[scenario], run_specific, overrides or {}):
         for node, values in overrides.items():
             params[node]['ros__parameters'].update(values)

@@ -89,7 +89,7 @@ def replay(bag: Path, out_bag: Path, *, params: Path, topics: dict[str, str]) ->
     gyro = HeadingIntegrator(initial_heading=g.get('initial_heading', 0.0), bias_duration_s=g.get('bias_duration', 1.0))
     # The controller parameters the node passes on (absent ones: the preset's, as the node's defaults);
     # inline refits whatever the node used: background refits land at a wall-clock-dependent step.
-    config = node_config(c, gp_refit='inline')
+    config = node_config(c, gp_refit='inline', solve_budget=0.0)   # reproducible: no wall-time cut
     servo = Servo(Controller(config), timeout_s=c.get('timeout', 0.25), deadline_s=0.0,  # deadlines: wall time
                   solve_ahead=c.get('solve_ahead', False))
     servo.warm_up()  # as the node does

@@ -135,6 +135,8 @@ class ControllerConfig:
     gp_refit: str = 'inline'                              # inline (reproducible) | background (off the control path)
     gp_learn_noise: bool = True                           # fit the likelihood noise, starting from noise_var
     ahead_tolerance: float = 0.05                         # act: largest |o_k - predicted o_k| answered by feedback
+    solve_budget: float = 0.0                             # [s wall] no iLQR iteration after the first starts
+                                                          #     later into a warm solve; 0 = none (reproducible)
     goal_tolerance: tuple[float, float, float] = (0.01, 0.01, 0.035)   # |e_x|, |e_y|, |e_theta|
 
     def __post_init__(self):
@@ -148,7 +150,8 @@ class ControllerConfig:
         for name in ('T', 'y_c', 'alpha'):
             value = getattr(self, name)
             _check(math.isfinite(value) and value > 0, name, '> 0', value)
-        for name in ('eta', 'lam', 'b1', 'b2', 'quantile', 'tolerance', 'ahead_tolerance', 'barrier_model_width'):
+        for name in ('eta', 'lam', 'b1', 'b2', 'quantile', 'tolerance', 'ahead_tolerance', 'barrier_model_width',
+                     'solve_budget'):
             value = getattr(self, name)
             _check(math.isfinite(value) and value >= 0, name, '>= 0', value)
         for name, low in (('horizon', 1), ('iterations', 1), ('cold_start_iterations', 0), ('gp_budget', 1),
@@ -268,7 +271,7 @@ def scenario_config(scenario: str, kind: str = 'gpmpc', **values) -> ControllerC
 
 #: controller_node parameters that go into its ControllerConfig, besides scenario and kind.
 NODE_PARAMETERS = ('y_c', 'horizon', 'iterations', 'cold_start_iterations', 'terminal_hessian', 'gp_refit_every',
-                   'ahead_tolerance', *TUNABLE)
+                   'ahead_tolerance', 'solve_budget', *TUNABLE)
 
 
 def node_config(parameters: dict, **values) -> ControllerConfig:
@@ -490,8 +493,10 @@ class Controller:
     def _solve(self, problem: DMPCProblem, o: np.ndarray) -> ILQRResult:
         cold, self._cold = self._cold, False
         settings = self._cold_settings if cold else self._settings
+        budget = self.config.solve_budget
+        deadline = time.perf_counter() + budget if budget and not cold else None   # a cold solve is exempt
         result = solve(problem, initial_state(o), self._U, settings=settings, reg=self._reg,
-                       first_alpha=self._first_alpha)
+                       first_alpha=self._first_alpha, deadline=deadline)
         self._reg, self._first_alpha = result.reg, result.first_alpha
         U = np.clip(result.U, self._u_min, self._u_max)
         self._U = np.vstack([U[1:], U[-1:]])           # warm start of the next step: shifted

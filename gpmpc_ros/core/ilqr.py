@@ -13,6 +13,7 @@ iteration's never does.
 """
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass, field
 from typing import Protocol
 
@@ -119,7 +120,7 @@ class ILQRResult:
 
 
 def solve(problem: Problem, s0: np.ndarray, U0: np.ndarray, *, settings: ILQRSettings = ILQRSettings(),
-          reg: float | None = None, first_alpha: int = 0) -> ILQRResult:
+          reg: float | None = None, first_alpha: int = 0, deadline: float | None = None) -> ILQRResult:
     """Optimise the input sequence from the warm start `U0` (M, m).
 
     `reg` and `first_alpha` carry the previous solve's mu and step size over (its result's `reg`,
@@ -127,6 +128,9 @@ def solve(problem: Problem, s0: np.ndarray, U0: np.ndarray, *, settings: ILQRSet
     recent steps showed too long; a step accepted at its first trial lets the next search start one
     size longer. Measured on Table 1 transients: accepted steps are mostly 0.003-0.1, so starting
     at 1 wasted two or three rollouts per iteration.
+
+    `deadline` (a `time.perf_counter()` value): no iteration after the first starts past it, for a
+    real-time loop; None (the default) runs the iterations the settings allow, reproducibly.
     """
     M, m = U0.shape
     n = s0.shape[0]
@@ -137,6 +141,8 @@ def solve(problem: Problem, s0: np.ndarray, U0: np.ndarray, *, settings: ILQRSet
     result = ILQRResult(S=S, U=U, cost=cost, iterations=0, reg=reg)
     first = int(np.clip(first_alpha, 0, len(settings.alphas) - 1))
     for iteration in range(settings.max_iterations):
+        if iteration and deadline is not None and time.perf_counter() >= deadline:
+            break
         if derivs is None:      # the accepted trial was not the linearised one
             derivs = problem.rollout(s0, result.U, result.S, zero_k, zero_K, 0.0, linearize=True)[3]
         while True:

@@ -86,6 +86,11 @@ class ControllerNode(Node):
                                             'solve for the next one after the command is out; false = learn '
                                             'and solve between feature and command, as Algorithm 1',
                                             read_only=True)).value
+        solve_budget = self.declare_parameter(
+            'solve_budget', ControllerConfig.solve_budget, float_param(
+                'wall time into a warm solve after which no further iLQR iteration starts (real time: the '
+                'iterations the frame leaves room for) [s]; 0 = always C, reproducibly (lock-step, replay)',
+                0.0, 1.0, read_only=True)).value
         ahead_tolerance = self.declare_parameter(
             'ahead_tolerance', ControllerConfig.ahead_tolerance, float_param(
                 'solve_ahead: largest difference between a measured state and its prediction (any of x_i, '
@@ -113,7 +118,8 @@ class ControllerNode(Node):
                                                described(text)).value for name, text in TUNABLE.items()}
         config = scenario_config(scenario, kind, y_c=y_c, horizon=horizon, iterations=iterations, gp_refit=gp_refit,
                                  gp_refit_every=refit_every, terminal_hessian=terminal_hessian,
-                                 ahead_tolerance=ahead_tolerance, cold_start_iterations=cold_iterations, **tuning)
+                                 ahead_tolerance=ahead_tolerance, cold_start_iterations=cold_iterations,
+                                 solve_budget=solve_budget, **tuning)
         # The fallback answers within the deadline even from cold: C iterations only.
         backup = (Controller(dataclasses.replace(config, kind='tmpc', cold_start_iterations=config.iterations))
                   if deadline and fallback == 'tmpc' else None)
