@@ -267,6 +267,12 @@ def test_a_solve_budget_cuts_warm_solves_but_not_the_cold_one():
         assert controller.stats['iterations'] == 1
 
 
+def test_node_config_values_override_the_yaml_section():
+    from gpmpc_ros.core.controller import node_config
+    config = node_config({'scenario': 'experiment', 'solve_budget': 0.01, 'horizon': 15}, solve_budget=0.0)
+    assert config.solve_budget == 0.0 and config.horizon == 15
+
+
 def test_cold_start_iterations_default_to_c_outside_the_experiment_preset():
     assert ControllerConfig.experiment().cold_start_iterations == 50
     controller = Controller(ControllerConfig.table1('gpmpc'))

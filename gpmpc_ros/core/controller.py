@@ -278,7 +278,7 @@ def node_config(parameters: dict, **values) -> ControllerConfig:
     """The ControllerConfig controller_node builds from `parameters` (its YAML section; absent ones
     take the preset's values, as the node's defaults do), with `values` on top."""
     return scenario_config(parameters.get('scenario', 'experiment'), parameters.get('kind', 'gpmpc'),
-                           **{k: parameters[k] for k in NODE_PARAMETERS if k in parameters}, **values)
+                           **{**{k: parameters[k] for k in NODE_PARAMETERS if k in parameters}, **values})
 
 
 def _check(ok: bool, name: str, allowed: str, value) -> None:
