@@ -187,8 +187,8 @@ class ControllerConfig:
         # Section 5 does not give C. With Table 1's C = 2 the plans never converged (from 30-70 % of the way
         # to the cost a converged solve finds) and the turn rate alternated between its bounds (133
         # reversals of >= 0.2 rad/s in 20 s); in the lock-step loop 1 of 6 starts was still 0.02-0.04 off at
-        # 40 s. C = 10 (~8 used on average, ~14 ms a solve) reached the tolerance at 11.5-11.6 s in 6 of 6
-        # starts, smoothly; C = 5 in 11 of 12 (11.6-34.2 s).
+        # 40 s. C = 10 (~8 used on average, ~14 ms a solve) reached the tolerance at 11.5-12.0 s in 12 of 12
+        # sim seeds, smoothly; C = 5 in 11 of 12 (11.6-34.2 s).
         params = dict(T=1.0 / 30.0, Q=(0.1, 0.4, 0.05, 0.0, 0.0), R=(0.003, 0.003), iterations=10,
                       cold_start_iterations=50,
                       o_star=(-0.15, 0.2, 0.0, 0.0, 0.0), box_min=(-0.38, 0.0), box_max=(0.58, 0.26),
