@@ -21,8 +21,12 @@ from gpmpc_ros.io.config import check_params_files, unknown_parameters
 SENSOR_QOS = qos_profile_sensor_data
 #: Velocity commands: reliable, depth 10, as kobuki_ros subscribes `commands/velocity`.
 COMMAND_QOS = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
-#: Derived low-rate streams (feature, heading, odometry, predictions, diagnostics).
+#: Derived low-rate streams (feature, heading, odometry, predictions, diagnostics), as subscribed.
 STATE_QOS = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+#: The same streams as published: a reliable writer drops a sample a reader has not yet acknowledged once
+#: `depth` newer ones are out, so a reader that falls behind (a recorder under load: 21 commands of a
+#: 60 s lock-step run lost at depth 10) gets ~3 s at 30 Hz before it loses any.
+STATE_PUB_QOS = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
 #: Inputs where only the newest matters (the controller's feature): a late frame is dropped, not queued.
 LATEST_QOS = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE)
 #: Bad-message warnings repeat at most this often [s].

@@ -15,8 +15,8 @@ from std_msgs.msg import Float64MultiArray, Header, MultiArrayDimension
 from gpmpc_ros.core.controller import (CURVATURES, KINDS, REFIT_MODES, TUNABLE, Controller, ControllerConfig,
                                        scenario_config, stop_background_refits)
 from gpmpc_ros.io.messages import MessageError, odom_velocity, point_xy, stamp_to_ns
-from gpmpc_ros.nodes.common import (COMMAND_QOS, LATEST_QOS, STATE_QOS, WARN_PERIOD_S, check_choice, float_param,
-                                    int_param, run, described)
+from gpmpc_ros.nodes.common import (COMMAND_QOS, LATEST_QOS, STATE_PUB_QOS, STATE_QOS, WARN_PERIOD_S, check_choice,
+                                    float_param, int_param, run, described)
 from gpmpc_ros.nodes.servo import Command, LatencyWindow, Servo, prediction_bands
 
 SCENARIOS = ('experiment', 'table1')
@@ -134,9 +134,9 @@ class ControllerNode(Node):
         self._input_stamps = {'heading': -1, 'odometry': -1}  # [ns] newest header stamps, -1 = none yet
         self._held: PointStamped | None = None  # wait_for_stamps: the feature waiting for its inputs
         self._cmd_pub = self.create_publisher(Twist, 'cmd_vel', COMMAND_QOS)
-        self._stamped_pub = self.create_publisher(TwistStamped, 'gpmpc/command', STATE_QOS)
-        self._prediction_pub = self.create_publisher(Float64MultiArray, 'gpmpc/prediction', STATE_QOS)
-        self._diag_pub = self.create_publisher(DiagnosticArray, 'diagnostics', STATE_QOS)
+        self._stamped_pub = self.create_publisher(TwistStamped, 'gpmpc/command', STATE_PUB_QOS)
+        self._prediction_pub = self.create_publisher(Float64MultiArray, 'gpmpc/prediction', STATE_PUB_QOS)
+        self._diag_pub = self.create_publisher(DiagnosticArray, 'diagnostics', STATE_PUB_QOS)
         self.create_subscription(Vector3Stamped, 'gpmpc/heading', self._on_heading, STATE_QOS)
         self.create_subscription(Odometry, 'odom', self._on_odom, STATE_QOS)
         # Last: the executor serves ready subscriptions in creation order, so a frame's heading and

@@ -11,7 +11,7 @@ from sensor_msgs.msg import Imu
 from std_srvs.srv import Trigger
 
 from gpmpc_ros.io.messages import MessageError, header_time, imu_yaw_rate
-from gpmpc_ros.nodes.common import SENSOR_QOS, STATE_QOS, WARN_PERIOD_S, described, float_param, run
+from gpmpc_ros.nodes.common import SENSOR_QOS, STATE_PUB_QOS, WARN_PERIOD_S, described, float_param, run
 from gpmpc_ros.nodes.heading import HeadingIntegrator
 
 
@@ -34,7 +34,7 @@ class GyroNode(Node):
             described('publish z = NaN for each IMU sample of the still period instead of nothing, so that a '
                       'lock-step controller (wait_for_stamps) waits for every frame\'s heading', read_only=True)).value
         self._integrator = HeadingIntegrator(initial_heading=initial, bias_duration_s=still)
-        self._pub = self.create_publisher(Vector3Stamped, 'gpmpc/heading', STATE_QOS)
+        self._pub = self.create_publisher(Vector3Stamped, 'gpmpc/heading', STATE_PUB_QOS)
         self.create_subscription(Imu, 'imu', self._on_imu, SENSOR_QOS)
         self.create_service(Trigger, 'gpmpc/reset_heading', self._on_reset)
 

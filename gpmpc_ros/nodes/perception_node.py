@@ -8,7 +8,7 @@ from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import CameraInfo, Image
 
-from gpmpc_ros.nodes.common import SENSOR_QOS, STATE_QOS, WARN_PERIOD_S, described, float_param, int_param, run
+from gpmpc_ros.nodes.common import SENSOR_QOS, STATE_PUB_QOS, WARN_PERIOD_S, described, float_param, int_param, run
 from gpmpc_ros.perception.camera_model import CameraModel
 from gpmpc_ros.perception.image import message_fields
 from gpmpc_ros.perception.pipeline import perceive
@@ -44,8 +44,8 @@ class PerceptionNode(Node):
                                 tag_id=self._tag_id, roi_margin=margin)
         self._camera: CameraModel | None = None
         self._info_key: tuple | None = None
-        self._feature_pub = self.create_publisher(PointStamped, 'gpmpc/feature', STATE_QOS)
-        self._corners_pub = self.create_publisher(PolygonStamped, 'gpmpc/corners', STATE_QOS)
+        self._feature_pub = self.create_publisher(PointStamped, 'gpmpc/feature', STATE_PUB_QOS)
+        self._corners_pub = self.create_publisher(PolygonStamped, 'gpmpc/corners', STATE_PUB_QOS)
         self.create_subscription(CameraInfo, 'camera/color/camera_info', self._on_info, SENSOR_QOS)
         self.create_subscription(Image, 'camera/color/image_raw', self._on_image, IMAGE_QOS)
 

@@ -30,7 +30,7 @@ from std_msgs.msg import Header
 
 from gpmpc_ros.core.plant import PlantConfig
 from gpmpc_ros.io.messages import NS_PER_S, ns_to_stamp, stamp_to_ns
-from gpmpc_ros.nodes.common import (COMMAND_QOS, SENSOR_QOS, STATE_QOS, WARN_PERIOD_S, check_choice,
+from gpmpc_ros.nodes.common import (COMMAND_QOS, SENSOR_QOS, STATE_PUB_QOS, STATE_QOS, WARN_PERIOD_S, check_choice,
                                     float_param, int_param, run, described)
 from gpmpc_ros.nodes.sim import SimRobot
 from gpmpc_ros.perception.image import array_to_image
@@ -108,9 +108,9 @@ class SimRobotNode(Node):
         self._image_pub = self.create_publisher(Image, 'camera/color/image_raw', SENSOR_QOS)
         self._info_pub = self.create_publisher(CameraInfo, 'camera/color/camera_info', SENSOR_QOS)
         self._imu_pub = self.create_publisher(Imu, 'imu', SENSOR_QOS)
-        self._odom_pub = self.create_publisher(Odometry, 'odom', STATE_QOS)
-        self._truth_pub = self.create_publisher(Odometry, 'sim/ground_truth', STATE_QOS)
-        self._true_feature_pub = self.create_publisher(PointStamped, 'sim/true_feature', STATE_QOS)
+        self._odom_pub = self.create_publisher(Odometry, 'odom', STATE_PUB_QOS)
+        self._truth_pub = self.create_publisher(Odometry, 'sim/ground_truth', STATE_PUB_QOS)
+        self._true_feature_pub = self.create_publisher(PointStamped, 'sim/true_feature', STATE_PUB_QOS)
         self.create_subscription(Twist, 'cmd_vel', self._on_cmd, COMMAND_QOS)
         self._cmd = np.zeros(2)
         self._cmd_ns = 0          # sim time of the latest command
@@ -123,7 +123,7 @@ class SimRobotNode(Node):
         self._connected_at: float | None = None   # lock-step: wall time the other nodes were all connected
         self._image: Image | None = None          # the last frame rendered, for resends
         if self._lockstep:
-            self._clock_pub = self.create_publisher(Clock, '/clock', STATE_QOS)
+            self._clock_pub = self.create_publisher(Clock, '/clock', STATE_PUB_QOS)
             self.create_subscription(TwistStamped, 'gpmpc/command', self._on_stamped_cmd, COMMAND_QOS)
             self.create_subscription(PointStamped, 'gpmpc/feature', self._on_feature, STATE_QOS)
             self.create_timer(0.005, self._on_lockstep_timer)
