@@ -5,9 +5,10 @@ from gpmpc_ros.commands.loop import JUDGED_TOPICS, NodeLaunch, run_loop
 from gpmpc_ros.commands.replay import compare_commands, replay
 
 
-def test_experiment_loop_reaches_tolerance_inside_the_box(tmp_path):
+@pytest.mark.parametrize('sim_seed', [0, 4])   # 4: with C = 2 still 0.02-0.06 off at 40 s
+def test_experiment_loop_reaches_tolerance_inside_the_box(tmp_path, sim_seed):
     result = run_loop(scenario='experiment', kind='gpmpc', duration_s=40.0, out=tmp_path,
-                      stop_when_reached_s=1.0, progress=False)
+                      stop_when_reached_s=1.0, progress=False, overrides={'sim_robot_node': {'seed': sim_seed}})
     s = result.summary
     assert result.died == []
     assert s['final_in_tolerance'], s
