@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from gpmpc_ros.analysis.paper_study import O0_TABLE1, metrics, simulate, start
-from gpmpc_ros.core.controller import Controller, ControllerConfig, scenario_config
+from gpmpc_ros.core.controller import Controller, ControllerConfig, node_config, scenario_config
 from gpmpc_ros.core.gp import posterior
 from gpmpc_ros.core.nominal import nominal_step
 from gpmpc_ros.core.plant import Plant, PlantConfig
@@ -268,7 +268,6 @@ def test_a_solve_budget_cuts_warm_solves_but_not_the_cold_one():
 
 
 def test_node_config_values_override_the_yaml_section():
-    from gpmpc_ros.core.controller import node_config
     config = node_config({'scenario': 'experiment', 'solve_budget': 0.01, 'horizon': 15}, solve_budget=0.0)
     assert config.solve_budget == 0.0 and config.horizon == 15
 
@@ -336,8 +335,6 @@ def test_solving_ahead_learns_the_same_transitions_and_servos_towards_the_target
 
 
 def test_node_config_reads_the_nodes_parameters_over_the_scenario_preset():
-    from gpmpc_ros.core.controller import node_config
-
     config = node_config({'scenario': 'table1', 'kind': 'qgpmpc', 'horizon': 5, 'Q': [1.0, 2.0, 0.0, 0.0, 0.0],
                           'timeout': 0.1}, gp_refit='inline')  # timeout: a node parameter outside the config
     assert config == ControllerConfig.table1('qgpmpc', horizon=5, Q=(1.0, 2.0, 0.0, 0.0, 0.0), gp_refit='inline')

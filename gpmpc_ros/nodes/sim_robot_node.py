@@ -123,7 +123,7 @@ class SimRobotNode(Node):
         self._connected_at: float | None = None   # lock-step: wall time the other nodes were all connected
         self._image: Image | None = None          # the last frame rendered, for resends
         if self._lockstep:
-            self._clock_pub = self.create_publisher(Clock, '/clock', STATE_PUB_QOS)
+            self._clock_pub = self.create_publisher(Clock, '/clock', STATE_QOS)
             self.create_subscription(TwistStamped, 'gpmpc/command', self._on_stamped_cmd, COMMAND_QOS)
             self.create_subscription(PointStamped, 'gpmpc/feature', self._on_feature, STATE_QOS)
             self.create_timer(0.005, self._on_lockstep_timer)
