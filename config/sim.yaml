@@ -68,8 +68,10 @@ controller_node:
                                   #     without), but 3 of 5 reached the tolerance (at 12.6-18.0 s; without: 4 of
                                   #     4, at 12.8-16.9 s), so Algorithm 1's order stays the default
     ahead_tolerance: 0.05         # solve_ahead: a state further than this from its prediction is solved in full
-    solve_budget: 0.0             # [s] no iLQR iteration after the first starts later into a warm solve; 0 =
+    solve_budget: 0.0             # [s] no iLQR iteration after the first ends later into a warm solve; 0 =
                                   #     none (lock-step: reproducible); `gpmpc loop --real-time` sets 0.010
+    latency_budget: 0.0           # [s] the same counted from the image's stamp (real time only: 0 with
+                                  #     use_sim_time); `gpmpc loop --real-time` sets 0.020
     gp_refit_every: 10            # refit the GP hyperparameters every 10 new points (~3 per second at 30 fps)
     terminal_hessian: exact       # exact | gauss-newton; with gauss-newton the lock-step experiment stalled at
                                   #     e_y = 0.016 (tolerance 0.01) for 60 s; exact reaches tolerance at ~12 s

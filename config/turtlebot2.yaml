@@ -63,8 +63,11 @@ controller_node:
                                   #     without), but 3 of 5 reached the tolerance (at 12.6-18.0 s; without: 4 of
                                   #     4, at 12.8-16.9 s), so Algorithm 1's order stays the default
     ahead_tolerance: 0.05         # solve_ahead: a state further than this from its prediction is solved in full
-    solve_budget: 0.010           # [s] no iLQR iteration after the first starts later into a warm solve:
+    solve_budget: 0.010           # [s] no iLQR iteration after the first ends later into a warm solve:
                                   #     C = 10 is ~14 ms uncontended, and the frame is 33 ms with perception in it
+    latency_budget: 0.0           # [s] the same counted from the image's stamp; off: a D435's stamps lag its
+                                  #     frames' arrival by the USB transfer. Measure that age first (diagnostics'
+                                  #     image_to_twist_ms less step_ms) and set it to that plus ~0.015
     gp_refit_every: 10            # refit the GP hyperparameters every 10 new points (~3 per second at 30 fps)
     terminal_hessian: exact       # exact | gauss-newton; with gauss-newton the lock-step experiment stalled at
                                   #     e_y = 0.016 (tolerance 0.01) for 60 s; exact reaches tolerance at ~12 s

@@ -257,13 +257,15 @@ def test_zero_iterations_keep_the_scenario_presets(scenario, iterations):
     assert scenario_config(scenario, iterations=3).iterations == 3
 
 
-def test_a_solve_budget_cuts_warm_solves_but_not_the_cold_one():
+@pytest.mark.parametrize('budget, deadline', [(1e-9, None), (0.0, 0.0), (10.0, 0.0), (1e-9, 1e12)])
+def test_a_solve_budget_or_a_step_deadline_cuts_warm_solves_but_not_the_cold_one(budget, deadline):
+    """The earlier of the config's budget and the step's deadline (a perf_counter value) counts."""
     o0 = np.array([0.5, 0.07, -np.pi / 6, 0.0, 0.0])
-    controller = Controller(ControllerConfig.experiment('gpmpc', solve_budget=1e-9))
-    controller.step(o0)
+    controller = Controller(ControllerConfig.experiment('gpmpc', solve_budget=budget))
+    controller.step(o0, deadline=deadline)
     assert controller.stats['cold'] and controller.stats['iterations'] > 1
     for _ in range(3):
-        controller.step(o0)
+        controller.step(o0, deadline=deadline)
         assert controller.stats['iterations'] == 1
 
 

@@ -3,6 +3,7 @@ import numpy as np
 import pytest
 from scipy.linalg import solve_discrete_are
 
+from gpmpc_ros.core import ilqr
 from gpmpc_ros.core.ilqr import ILQRSettings, solve
 
 
@@ -56,6 +57,15 @@ def test_no_iteration_after_the_first_starts_past_the_deadline():
     settings = ILQRSettings(max_iterations=5, tolerance=0.0, alphas=(0.5,))     # half steps: never converged
     assert solve(problem, x0, np.zeros((10, 2)), settings=settings).iterations == 5
     assert solve(problem, x0, np.zeros((10, 2)), settings=settings, deadline=0.0).iterations == 1
+
+
+@pytest.mark.parametrize('deadline, iterations', [(1.5, 1), (2.0, 2), (2.5, 2), (3.0, 3), (100.0, 5)])
+def test_an_iteration_starts_only_if_it_ends_before_the_deadline_at_the_last_pace(monkeypatch, deadline, iterations):
+    ticks = iter(range(100))   # a clock read once per iteration, each taking 1 s
+    monkeypatch.setattr(ilqr.time, 'perf_counter', lambda: float(next(ticks)))
+    problem, x0 = lq_problem()
+    settings = ILQRSettings(max_iterations=5, tolerance=0.0, alphas=(0.5,))
+    assert solve(problem, x0, np.zeros((10, 2)), settings=settings, deadline=deadline).iterations == iterations
 
 
 def test_ilqr_rejects_bad_settings():

@@ -287,6 +287,39 @@ def test_controller_node_reports_deadline_fallbacks_and_skips_repeated_frames(ro
     assert values()[1]['image_to_twist_servoing_ms_n'] == '3'
 
 
+def test_controller_latency_budget_counts_from_the_image_stamp(ros):
+    """Features stamped 1 s after the epoch are ~56 years old on the node's wall clock: past any
+    budget, so each warm solve runs one iteration (the cold first one is exempt)."""
+    context, executor, probe = ros
+    executor.add_node(ControllerNode(context=context, parameter_overrides=[
+        Parameter('horizon', value=10), Parameter('latency_budget', value=0.02),
+        Parameter('diagnostics_period', value=0.05)]))
+    diagnostics = collect(probe, DiagnosticArray, 'diagnostics')
+    feature_pub, heading_pub, odom_pub = controller_inputs(executor, probe)
+    iterations = []
+    for k in range(3):
+        heading = Vector3Stamped()
+        heading.vector.z = -math.pi / 6
+        heading_pub.publish(heading)
+        odom_pub.publish(Odometry())
+        spin_until(executor, lambda: False, 0.05)
+        feature = PointStamped()
+        feature.header.stamp.sec, feature.header.stamp.nanosec = stamp(1.0 + k / 30).values()
+        feature.point.x, feature.point.y = 0.5, 0.07
+        feature_pub.publish(feature)
+        count = len(diagnostics)
+        assert spin_until(executor, lambda: len(diagnostics) > count + 1)
+        iterations.append(int({kv.key: kv.value for kv in diagnostics[-1].status[0].values}['iterations']))
+    assert iterations[0] > 1 and iterations[1:] == [1, 1], iterations
+
+
+def test_controller_refuses_a_latency_budget_on_sim_time(ros):
+    context, _, _ = ros
+    with pytest.raises(ValueError, match='latency_budget must be 0 with use_sim_time'):
+        ControllerNode(context=context, parameter_overrides=[Parameter('latency_budget', value=0.02),
+                                                             Parameter('use_sim_time', value=True)])
+
+
 def test_controller_waits_for_the_heading_and_odometry_of_the_feature_stamp(ros):
     context, executor, probe = ros
     executor.add_node(ControllerNode(context=context, parameter_overrides=[

@@ -43,6 +43,8 @@ NODE_OUTPUTS = {FEATURE, '/gpmpc/corners', HEADING, CMD_VEL, COMMAND, DIAGNOSTIC
 MATCH_SETTLE_S = 0.5  # [s] after the recorder found them: for the nodes to match each other
 # [s] real time: a 33 ms frame less perception (~5 ms), the sim and DDS on the same two cores
 REAL_TIME_SOLVE_BUDGET_S = 0.010
+# [s] real time, from the image's stamp: a frame that reaches the controller late gets fewer iterations
+REAL_TIME_LATENCY_BUDGET_S = 0.020
 
 # Per scenario: node parameters on top of config/sim.yaml (the experiment).
 SCENARIOS: dict[str, dict[str, dict[str, object]]] = {
@@ -86,7 +88,8 @@ def write_params(path: Path, *, scenario: str, kind: str, real_time: bool,
                     'gyro_node': {'report_calibration': not real_time},
                     'controller_node': {'kind': kind, 'gp_refit': 'background' if real_time else 'inline',
                                         'wait_for_stamps': not real_time,
-                                        'solve_budget': REAL_TIME_SOLVE_BUDGET_S if real_time else 0.0}}
+                                        'solve_budget': REAL_TIME_SOLVE_BUDGET_S if real_time else 0.0,
+                                        'latency_budget': REAL_TIME_LATENCY_BUDGET_S if real_time else 0.0}}
     for overrides in (SCENARIOS[scenario], run_specific, overrides or {}):
         for node, values in overrides.items():
             params[node]['ros__parameters'].update(values)
@@ -385,6 +388,8 @@ def measure_image_to_twist(*, duration_s: float = 20.0, kind: str = 'gpmpc') -> 
     `at_publish_servoing`: the same for the commands a solve made, i.e. while servoing (the rest are
     zero commands at the target, with no solve between image and command).
     `at_recorder`: the recorder's receipt of `gpmpc/command`, i.e. one DDS hop more.
+    `run`: whether that loop converged, when it reached the tolerance, and its box violations, so
+    that a latency is never read apart from the control it bought.
     """
     with tempfile.TemporaryDirectory(prefix='gpmpc_latency_') as tmp:
         # Only what is judged and measured: recording every topic, in this Python process, took ~30 % of
@@ -401,7 +406,8 @@ def measure_image_to_twist(*, duration_s: float = 20.0, kind: str = 'gpmpc') -> 
         return {k[len(prefix):]: float(v) for k, v in diagnostics.items() if k.startswith(prefix)}
 
     return {'at_publish': window('image_to_twist_ms_'), 'at_publish_servoing': window('image_to_twist_servoing_ms_'),
-            'at_recorder': result.summary['image_to_twist_ms'], 'step_ms_max': float(diagnostics.get('step_ms_max', 'nan'))}
+            'at_recorder': result.summary['image_to_twist_ms'], 'step_ms_max': float(diagnostics.get('step_ms_max', 'nan')),
+            'run': {key: result.summary.get(key) for key in ('converged', 'time_to_tolerance_s', 'box_violations')}}
 
 
 def measure_deadlines(*, duration_s: float = 40.0, deadline_s: float = 0.025, fallback: str = 'tmpc',

@@ -135,8 +135,8 @@ class ControllerConfig:
     gp_refit: str = 'inline'                              # inline (reproducible) | background (off the control path)
     gp_learn_noise: bool = True                           # fit the likelihood noise, starting from noise_var
     ahead_tolerance: float = 0.05                         # act: largest |o_k - predicted o_k| answered by feedback
-    solve_budget: float = 0.0                             # [s wall] no iLQR iteration after the first starts
-                                                          #     later into a warm solve; 0 = none (reproducible)
+    solve_budget: float = 0.0                             # [s wall] no iLQR iteration after the first that would
+                                                          #     end later into a warm solve; 0 = none (reproducible)
     goal_tolerance: tuple[float, float, float] = (0.01, 0.01, 0.035)   # |e_x|, |e_y|, |e_theta|
 
     def __post_init__(self):
@@ -394,8 +394,12 @@ class Controller:
         self.gp.set_log_params(log_params)
         return 'adopted'
 
-    def step(self, o: np.ndarray, *, background: bool = True) -> np.ndarray:
+    def step(self, o: np.ndarray, *, background: bool = True, deadline: float | None = None) -> np.ndarray:
         """One control step from the measured o_k; returns the saturated u_k [v_d, w_d].
+
+        deadline: a `time.perf_counter()` value after which no iLQR iteration but the first starts (with
+        `solve_budget`, the earlier of the two counts; a cold solve is exempt from both), e.g. a latency
+        budget counted from the image's stamp; None = only `solve_budget`.
 
         background: start or adopt background refits in the step (an adoption rebuilds the factors,
         ~6-12 ms at 200 points). False: the caller does, with `manage_refits`, once the command is out.
@@ -409,7 +413,7 @@ class Controller:
         if self._last is not None:
             self.learn(*self._last, o, background=background)
         t1 = time.perf_counter()
-        u = self.solve(o)
+        u = self.solve(o, deadline=deadline)
         self._last = (o, u)
         t2 = time.perf_counter()
         # CPU time beside wall time: a step far longer in wall time waited for a core (other processes).
@@ -418,13 +422,14 @@ class Controller:
                           gp_size=0 if self.gp is None else self.gp.n_points)
         return u
 
-    def act(self, o: np.ndarray, *, background: bool = True) -> np.ndarray:
+    def act(self, o: np.ndarray, *, background: bool = True, deadline: float | None = None) -> np.ndarray:
         """u_k for the measured o_k from the solution `prepare` made for its prediction ô_k:
 
             u_k = sat(u_0 + K_0 (o_k - ô_k))     (the iLQR's policy (63) at the first step)
 
         when every |o_k - ô_k| <= `ahead_tolerance`; otherwise (nothing prepared, a surprise) a full
-        `step`, warm-started as it would have been. `stats['ahead']` says which. background: as for `step`.
+        `step`, warm-started as it would have been. `stats['ahead']` says which. background, deadline:
+        as for `step`.
         """
         o = _checked_state(o)
         self._learn_acted(background=background)
@@ -432,7 +437,7 @@ class Controller:
         if prepared is None or np.max(np.abs(o - prepared.o)) > self.config.ahead_tolerance:
             if prepared is not None:
                 self._U = prepared.U.copy()
-            u = self.step(o, background=background)
+            u = self.step(o, background=background, deadline=deadline)
             self.stats['ahead'] = False
             return u
         t0 = time.perf_counter()
@@ -485,16 +490,20 @@ class Controller:
                            weights=self._weights, gp_arrays=self.gp.kernel_arrays() if use_gp else self._no_gp,
                            use_gp=use_gp, form=PROPAGATIONS[cfg.propagation], lag=self._lag)
 
-    def solve(self, o: np.ndarray) -> np.ndarray:
-        """Solve problem (54) from o without learning; updates the warm start and the prediction."""
-        self._solve(self.problem(), o)
+    def solve(self, o: np.ndarray, *, deadline: float | None = None) -> np.ndarray:
+        """Solve problem (54) from o without learning; updates the warm start and the prediction.
+        deadline: as for `step`."""
+        self._solve(self.problem(), o, deadline=deadline)
         return self.prediction.inputs[0].copy()
 
-    def _solve(self, problem: DMPCProblem, o: np.ndarray) -> ILQRResult:
+    def _solve(self, problem: DMPCProblem, o: np.ndarray, *, deadline: float | None = None) -> ILQRResult:
         cold, self._cold = self._cold, False
         settings = self._cold_settings if cold else self._settings
         budget = self.config.solve_budget
-        deadline = time.perf_counter() + budget if budget and not cold else None   # a cold solve is exempt
+        if budget:
+            deadline = min(time.perf_counter() + budget, math.inf if deadline is None else deadline)
+        if cold:   # exempt: the base is at rest or stopping
+            deadline = None
         result = solve(problem, initial_state(o), self._U, settings=settings, reg=self._reg,
                        first_alpha=self._first_alpha, deadline=deadline)
         self._reg, self._first_alpha = result.reg, result.first_alpha

@@ -129,8 +129,10 @@ def solve(problem: Problem, s0: np.ndarray, U0: np.ndarray, *, settings: ILQRSet
     size longer. Measured on Table 1 transients: accepted steps are mostly 0.003-0.1, so starting
     at 1 wasted two or three rollouts per iteration.
 
-    `deadline` (a `time.perf_counter()` value): no iteration after the first starts past it, for a
-    real-time loop; None (the default) runs the iterations the settings allow, reproducibly.
+    `deadline` (a `time.perf_counter()` value), for a real-time loop: no iteration after the first
+    starts unless it would end before the deadline at the pace of the iteration before it (so the
+    solve ends near the deadline rather than up to an iteration past it); None (the default) runs
+    the iterations the settings allow, reproducibly.
     """
     M, m = U0.shape
     n = s0.shape[0]
@@ -140,9 +142,13 @@ def solve(problem: Problem, s0: np.ndarray, U0: np.ndarray, *, settings: ILQRSet
     reg = settings.reg_init if reg is None else float(np.clip(reg, settings.reg_min, settings.reg_max))
     result = ILQRResult(S=S, U=U, cost=cost, iterations=0, reg=reg)
     first = int(np.clip(first_alpha, 0, len(settings.alphas) - 1))
+    started = None   # [s] perf_counter at the start of the last iteration, with a deadline
     for iteration in range(settings.max_iterations):
-        if iteration and deadline is not None and time.perf_counter() >= deadline:
-            break
+        if deadline is not None:
+            now = time.perf_counter()
+            if started is not None and now + (now - started) > deadline:
+                break
+            started = now
         if derivs is None:      # the accepted trial was not the linearised one
             derivs = problem.rollout(s0, result.U, result.S, zero_k, zero_K, 0.0, linearize=True)[3]
         while True:

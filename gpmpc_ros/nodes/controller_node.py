@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import dataclasses
+import time
 from pathlib import Path
 from typing import Any
 
@@ -14,7 +15,7 @@ from std_msgs.msg import Float64MultiArray, Header, MultiArrayDimension
 
 from gpmpc_ros.core.controller import (CURVATURES, KINDS, REFIT_MODES, TUNABLE, Controller, ControllerConfig,
                                        scenario_config, stop_background_refits)
-from gpmpc_ros.io.messages import MessageError, odom_velocity, point_xy, stamp_to_ns
+from gpmpc_ros.io.messages import NS_PER_S, MessageError, odom_velocity, point_xy, stamp_to_ns
 from gpmpc_ros.nodes.common import (COMMAND_QOS, LATEST_QOS, STATE_PUB_QOS, STATE_QOS, WARN_PERIOD_S, check_choice,
                                     float_param, int_param, run, described)
 from gpmpc_ros.nodes.servo import Command, LatencyWindow, Servo, prediction_bands
@@ -88,9 +89,19 @@ class ControllerNode(Node):
                                             read_only=True)).value
         solve_budget = self.declare_parameter(
             'solve_budget', ControllerConfig.solve_budget, float_param(
-                'wall time into a warm solve after which no further iLQR iteration starts (real time: the '
-                'iterations the frame leaves room for) [s]; 0 = always C, reproducibly (lock-step, replay)',
+                'wall time into a warm solve by which its iLQR iterations end: one after the first starts only '
+                'if, at the pace of the one before, it ends in time (real time: the iterations the frame '
+                'leaves room for) [s]; 0 = always C, reproducibly (lock-step, replay)',
                 0.0, 1.0, read_only=True)).value
+        self._latency_budget_ns = int(NS_PER_S * self.declare_parameter(
+            'latency_budget', 0.0, float_param(
+                'the same as solve_budget, counted from the image\'s stamp (on this node\'s clock), so that a '
+                'frame that arrives late is answered sooner [s]; 0 = none. Both this '
+                'and solve_budget apply. For camera stamps on this host\'s clock only: a D435\'s stamps '
+                'already lag by its transfer', 0.0, 1.0, read_only=True)).value)
+        if self._latency_budget_ns and self.get_parameter('use_sim_time').value:
+            raise ValueError('parameter latency_budget must be 0 with use_sim_time: an image\'s age in sim time '
+                             'says nothing about the wall time its solve may take')
         ahead_tolerance = self.declare_parameter(
             'ahead_tolerance', ControllerConfig.ahead_tolerance, float_param(
                 'solve_ahead: largest difference between a measured state and its prediction (any of x_i, '
@@ -204,7 +215,11 @@ class ControllerNode(Node):
             self._publish(self._servo.on_feature(self._now(), np.nan, np.nan), msg.header)
             return
         steps = self._servo.counters.steps
-        command = self._servo.on_feature(self._now(), x, y)
+        deadline = None
+        if self._latency_budget_ns:
+            age_ns = self.get_clock().now().nanoseconds - stamp
+            deadline = time.perf_counter() + (self._latency_budget_ns - age_ns) / NS_PER_S
+        command = self._servo.on_feature(self._now(), x, y, deadline=deadline)
         age_ms = self._publish(command, msg.header)
         if self._servo.counters.steps > steps:
             self._servoing_latency.add(age_ms)

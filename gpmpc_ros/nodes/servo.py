@@ -156,8 +156,8 @@ class Servo:
                 return f'{name} older than {self.timeout_s:.3f} s'
         return None
 
-    def on_feature(self, now: float, x: float, y: float) -> Command:
-        """One control step for the feature (x, y) received at `now` [s]."""
+    def on_feature(self, now: float, x: float, y: float, *, deadline: float | None = None) -> Command:
+        """One control step for the feature (x, y) received at `now` [s]; `deadline` as for `Controller.step`."""
         self._feature_time = now
         reason = self.stale(now) or self._starting()
         if reason is not None:
@@ -172,8 +172,8 @@ class Servo:
             # after a fallback the base is moving: no long cold solve (and no deadline exemption)
             self.controller.reset(keep_gp=True, cold=not self._fallback_chained)
         try:
-            u = np.asarray(self.controller.act(o, background=False) if self.solve_ahead else
-                           self.controller.step(o, background=False), dtype=float)  # refits: after_command
+            act = self.controller.act if self.solve_ahead else self.controller.step
+            u = np.asarray(act(o, background=False, deadline=deadline), dtype=float)  # refits: after_command
         except ValueError as exc:  # a state the solver cannot take (e.g. huge values): stop, stay alive
             return self._command(ZERO, f'controller failed ({exc})')
         step_ms = self.controller.stats['step_ms']
