@@ -321,3 +321,19 @@ def test_sim_robot_node_survives_fuzz_then_follows_commands(make_node):
         assert len(odoms) == n + 1
     assert (odoms[-1].twist.twist.linear.x, odoms[-1].twist.twist.angular.z) == pytest.approx((0.1, 0.05), abs=1e-9)
     print(f'\nfuzz sim_robot_node: {TALLY["sim_robot_node"][0]} / {TALLY["sim_robot_node"][1]} survived')
+
+
+def test_lockstep_sim_waiting_for_a_recorder_steps_on_once_the_command_is_recorded(make_node):
+    node = make_node(SimRobotNode, lockstep=True, wait_for_recorder=True, width=64, height=48, fx=60.75, fy=60.62,
+                     cx=32.5, cy=24.4, plant='ideal')
+    odoms = _sinks(node, '_image_pub', '_info_pub', '_imu_pub', '_odom_pub', '_truth_pub', '_true_feature_pub',
+                   '_clock_pub')[3]
+    node._publish_frame()
+    frame = Time(sec=ns_to_stamp(node._sim_ns)[0], nanosec=ns_to_stamp(node._sim_ns)[1])
+    node._on_recorded(Header(stamp=Time(sec=0, nanosec=1)))   # an older frame's acknowledgement
+    node._on_stamped_cmd(TwistStamped(header=Header(stamp=frame), twist=_twist(0.1, 0.0)))
+    assert len(odoms) == 1   # the command is in, the recording of it not yet
+    node._on_recorded(Header(stamp=frame))
+    assert len(odoms) == 2
+    node._on_recorded(Header(stamp=frame))   # a repeated acknowledgement does not step again
+    assert len(odoms) == 2

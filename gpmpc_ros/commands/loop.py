@@ -239,8 +239,11 @@ def run_loop(*, scenario: str = 'experiment', kind: str = 'gpmpc', duration_s: f
     died: list[str] = []
     try:
         with BagWriter(bag) as writer:
+            # Lock-step: the sim waits for each frame's command to be written (wait_for_recorder), so a
+            # recorder that falls behind slows the run; beside two busy loops it had lost ~10 % of every
+            # topic once the loop, at rest, ran at ~130 frames/s.
             recorder = Recorder(writer, include=record_only, exclude='' if record is not None else IMAGE_TOPICS,
-                                context=context)
+                                acknowledge='' if real_time else COMMAND, context=context)
             executor = SingleThreadedExecutor(context=context)
             executor.add_node(recorder)
             spinner = threading.Thread(target=executor.spin, daemon=True)
@@ -272,8 +275,11 @@ def run_loop(*, scenario: str = 'experiment', kind: str = 'gpmpc', duration_s: f
     run = load_run(bag)
     summary = summarise(run, target=target, tolerance=tolerance, box_min=box_min, box_max=box_max,
                         latency=real_time)
+    lost = {topic: n for topic, n in recorder.lost.items() if n}
+    if lost:
+        print(f'[loop] the recording lost messages: {lost}', file=sys.stderr, flush=True)
     summary.update(scenario=scenario, kind=kind, clock='real time' if real_time else 'lock-step',
-                   bag=str(bag), nodes_died=died)
+                   bag=str(bag), nodes_died=died, recorder_lost=lost)
     plot_run(run, out, target=target, tolerance=tolerance, box_min=box_min, box_max=box_max,
              title=f'{kind} {scenario} loop')
     (out / 'summary.json').write_text(json.dumps(summary, indent=2) + '\n')

@@ -29,6 +29,9 @@ STATE_QOS = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
 STATE_PUB_QOS = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
 #: Inputs where only the newest matters (the controller's feature): a late frame is dropped, not queued.
 LATEST_QOS = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE)
+#: Where a recorder acknowledges each message it wrote of the topic it was asked to (std_msgs/Header,
+#: that message's stamp): a lock-step sim with `wait_for_recorder` steps on only once frame k is on disk.
+RECORDED_TOPIC = '/recorder/recorded'
 #: Bad-message warnings repeat at most this often [s].
 WARN_PERIOD_S = 2.0
 #: A stop signal is acted on within this [s] (the spin loop's wait).

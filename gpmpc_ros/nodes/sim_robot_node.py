@@ -2,7 +2,8 @@
 
 Two clocks (DESIGN.md §5a). Real time: a frame every 1/frame_rate s of wall time, stamped with it.
 Lock-step: the node publishes `/clock` and renders frame k+1 only once the command answering frame k
-has arrived (`gpmpc/command`, stamped with frame k's stamp), or `lockstep_timeout` of wall time has
+has arrived (`gpmpc/command`, stamped with frame k's stamp) and, with `wait_for_recorder`, the
+recorder has acknowledged writing it (`RECORDED_TOPIC`), or `lockstep_timeout` of wall time has
 passed (at once when the tag is out of view: no feature, so no command, can answer that frame); so
 the closed loop does not depend on the machine's speed, and the other nodes run with `use_sim_time`.
 A frame that perception did not answer with a feature (`gpmpc/feature`) within `resend_period` is
@@ -30,8 +31,8 @@ from std_msgs.msg import Header
 
 from gpmpc_ros.core.plant import PlantConfig
 from gpmpc_ros.io.messages import NS_PER_S, ns_to_stamp, stamp_to_ns
-from gpmpc_ros.nodes.common import (COMMAND_QOS, SENSOR_QOS, STATE_PUB_QOS, STATE_QOS, WARN_PERIOD_S, check_choice,
-                                    float_param, int_param, run, described)
+from gpmpc_ros.nodes.common import (COMMAND_QOS, RECORDED_TOPIC, SENSOR_QOS, STATE_PUB_QOS, STATE_QOS, WARN_PERIOD_S,
+                                    check_choice, float_param, int_param, run, described)
 from gpmpc_ros.nodes.sim import SimRobot
 from gpmpc_ros.perception.image import array_to_image
 
@@ -66,7 +67,9 @@ class SimRobotNode(Node):
             read_only=True)).value
         self._wait_for_recorder = d('wait_for_recorder', False, described(
             'lock-step: frame 0 also waits for a subscriber of sim/ground_truth (the recorder of gpmpc loop), '
-            'so that the recording starts where the run does')).value
+            'so that the recording starts where the run does, and frame k+1 for the recorder\'s acknowledgement '
+            'of the command of frame k, so that a recorder that falls behind slows the run instead of losing '
+            'messages')).value
         self._resend_period = d('resend_period', 0.1, float_param(
             'lock-step: wall time after which a frame without a feature is sent again [s]', 0.01, 10.0,
             read_only=True)).value
@@ -122,10 +125,14 @@ class SimRobotNode(Node):
         self._wait_limit_s = 0.0                  # lock-step: wall time to wait for the command of frame k
         self._connected_at: float | None = None   # lock-step: wall time the other nodes were all connected
         self._image: Image | None = None          # the last frame rendered, for resends
+        self._commanded = False                   # lock-step: the command answering frame k arrived
+        self._recorded_ns = -1                    # lock-step: stamp of the newest command the recorder wrote
         if self._lockstep:
             self._clock_pub = self.create_publisher(Clock, '/clock', STATE_QOS)
             self.create_subscription(TwistStamped, 'gpmpc/command', self._on_stamped_cmd, COMMAND_QOS)
             self.create_subscription(PointStamped, 'gpmpc/feature', self._on_feature, STATE_QOS)
+            if self._wait_for_recorder:
+                self.create_subscription(Header, RECORDED_TOPIC, self._on_recorded, STATE_QOS)
             self.create_timer(0.005, self._on_lockstep_timer)
         else:
             self._sim_ns = self._task_ns = self.get_clock().now().nanoseconds
@@ -156,10 +163,21 @@ class SimRobotNode(Node):
 
     def _on_stamped_cmd(self, msg: TwistStamped) -> None:
         """Lock-step: the command answering the current frame advances the simulation."""
-        if self._waiting_since is None or stamp_to_ns(msg.header.stamp) != self._sim_ns:
+        if self._waiting_since is None or stamp_to_ns(msg.header.stamp) != self._sim_ns or self._commanded:
             return
         self._on_cmd(msg.twist)
-        self._advance()
+        self._commanded = True
+        self._advance_if_recorded()
+
+    def _on_recorded(self, msg: Header) -> None:
+        self._recorded_ns = max(self._recorded_ns, stamp_to_ns(msg.stamp))
+        self._advance_if_recorded()
+
+    def _advance_if_recorded(self) -> None:
+        """Lock-step: frame k's command is in and, with wait_for_recorder, on the recorder's disk."""
+        if self._waiting_since is not None and self._commanded and (
+                not self._wait_for_recorder or self._recorded_ns >= self._sim_ns):
+            self._advance()
 
     def _on_feature(self, msg: PointStamped) -> None:
         if stamp_to_ns(msg.header.stamp) == self._sim_ns:
@@ -178,7 +196,8 @@ class SimRobotNode(Node):
                 self._publish_frame()
         elif now - self._waiting_since > self._wait_limit_s:
             if self._wait_limit_s:
-                self.get_logger().warning('no command for the last frame, stepping on',
+                self.get_logger().warning('no command for the last frame' if not self._commanded else
+                                          'the recorder has not acknowledged the last frame, stepping on',
                                           throttle_duration_sec=WARN_PERIOD_S)
             self._advance()
         elif not self._answered and now - self._sent_at > self._resend_period:
@@ -258,7 +277,7 @@ class SimRobotNode(Node):
         self._true_feature_pub.publish(feature)
         if self._lockstep:
             self._waiting_since = time.monotonic()
-            self._answered = False
+            self._answered = self._commanded = False
             # Nothing can answer a frame without the tag: step on at once rather than after
             # lockstep_timeout of wall time, so sim time (and the controller's watchdog, and the next
             # task) go on while the tag is lost.
