@@ -35,3 +35,24 @@ def test_warm_up_leaves_the_controllers_gp_and_warm_start_alone():
     for a, b in zip(before, after):
         np.testing.assert_array_equal(a, b)
     np.testing.assert_array_equal(controller.warm_start, 0.0)
+
+
+def _inputs(servo: Servo, now: float, theta: float) -> None:
+    servo.on_heading(now, theta)
+    servo.on_odom(now, 0.0, 0.0)
+
+
+def test_a_solve_after_a_rest_at_the_target_is_warm_and_after_a_stop_cold():
+    """Zero inputs are nearly the plan just outside the tolerance; after a stale input they are not."""
+    config = ControllerConfig.experiment()
+    x, y, theta = config.o_star[:3]
+    servo = Servo(Controller(config))
+    _inputs(servo, 1.0, theta)
+    assert servo.on_feature(1.0, x, y).status == 'reached'
+    _inputs(servo, 1.1, theta + 0.05)   # out of the heading tolerance (0.035 rad)
+    assert servo.on_feature(1.1, x, y).status == 'servoing'
+    assert not servo.controller.stats['cold']
+    assert servo.on_feature(2.0, x, y).status.startswith('heading older than')
+    _inputs(servo, 2.1, theta + 0.05)
+    assert servo.on_feature(2.1, x, y).status == 'servoing'
+    assert servo.controller.stats['cold']

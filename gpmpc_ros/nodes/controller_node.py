@@ -56,8 +56,8 @@ class ControllerNode(Node):
                                        '(experiment 10, table1 the paper\'s 2)', 0, 50, read_only=True)).value
         cold_iterations = self.declare_parameter(
             'cold_start_iterations', 0, int_param(
-                'iLQR iterations of a solve without a warm start: the first, and the first after any stop '
-                '(exempt from the deadline); 0 = the scenario\'s (experiment 50, table1 C)', 0, 500,
+                'iLQR iterations of a solve without a warm start: the first, and the first after a stop other than '
+                'at the target (exempt from the deadline); 0 = the scenario\'s (experiment 50, table1 C)', 0, 500,
                 read_only=True)).value
         timeout = self.declare_parameter(
             'timeout', 0.25, float_param('maximum age of feature, heading and odometry before the '

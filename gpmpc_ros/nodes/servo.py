@@ -87,6 +87,7 @@ class Servo:
         self._feature_stamp = -1  # [ns] of the last frame acted on
         self._chained = False           # the last command was the controller's own
         self._fallback_chained = False  # ... the fallback's own
+        self._resting = False           # the last command was zero because the target was reached
 
     def warm_up(self) -> None:
         """One step of each controller at o*, then forgotten: the compiled kernels load now, not in the
@@ -169,8 +170,10 @@ class Servo:
         if self.controller.config.goal_reached(o):
             return self._command(ZERO, 'reached')
         if not self._chained:
-            # after a fallback the base is moving: no long cold solve (and no deadline exemption)
-            self.controller.reset(keep_gp=True, cold=not self._fallback_chained)
+            # After a fallback the base is moving, and after a rest at the target zero inputs are nearly
+            # the plan: no long cold solve (and no deadline exemption). Cold ones after a rest had held
+            # real-time commands up to ~300 ms while the error hovered at the tolerance's edge.
+            self.controller.reset(keep_gp=True, cold=not (self._fallback_chained or self._resting))
         try:
             act = self.controller.act if self.solve_ahead else self.controller.step
             u = np.asarray(act(o, background=False, deadline=deadline), dtype=float)  # refits: after_command
@@ -220,6 +223,7 @@ class Servo:
         c.by_status[key] = c.by_status.get(key, 0) + 1
         self._chained = status == 'servoing'
         self._fallback_chained = key == 'deadline fallback'
+        self._resting = key == 'reached'
         if not (self._chained or self._fallback_chained):
             c.zero_commands += 1
         return Command(u=u.copy(), status=status)
