@@ -397,9 +397,9 @@ class Controller:
     def step(self, o: np.ndarray, *, background: bool = True, deadline: float | None = None) -> np.ndarray:
         """One control step from the measured o_k; returns the saturated u_k [v_d, w_d].
 
-        deadline: a `time.perf_counter()` value after which no iLQR iteration but the first starts (with
-        `solve_budget`, the earlier of the two counts; a cold solve is exempt from both), e.g. a latency
-        budget counted from the image's stamp; None = only `solve_budget`.
+        deadline: a `time.perf_counter()` value by which the iLQR iterations after the first end (as
+        `ilqr.solve` takes it; with `solve_budget`, the earlier of the two counts; a cold solve is exempt
+        from both), e.g. a latency budget counted from the image's stamp; None = only `solve_budget`.
 
         background: start or adopt background refits in the step (an adoption rebuilds the factors,
         ~6-12 ms at 200 points). False: the caller does, with `manage_refits`, once the command is out.
