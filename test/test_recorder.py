@@ -62,6 +62,12 @@ def test_each_recorded_command_is_acknowledged_with_its_stamp(recording):
     assert spin_until(executor, lambda: acks or publisher.publish(command))
     assert (acks[0].stamp.sec, acks[0].stamp.nanosec) == (5, 7)
     assert recorder.counts['/gpmpc/command'] >= 1 and RECORDED_TOPIC not in recorder.counts
+    spin_until(executor, lambda: False, 0.3)   # the acknowledgements of every command sent so far
+    count = len(acks)
+    recorder._on_message('/gpmpc/command', 'geometry_msgs/msg/TwistStamped', b'\x00\x01\x00\x00',
+                         {'publication_sequence_number': None})   # too short for a stamp: written, not acknowledged
+    spin_until(executor, lambda: False, 0.2)
+    assert len(acks) == count
 
 
 @pytest.mark.parametrize('little_endian', [True, False])

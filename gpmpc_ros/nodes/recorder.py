@@ -11,7 +11,7 @@ from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from std_msgs.msg import Header
 
 from gpmpc_ros.io.bags import BagWriter
-from gpmpc_ros.nodes.common import RECORDED_TOPIC, STATE_PUB_QOS
+from gpmpc_ros.nodes.common import RECORDED_TOPIC, STATE_PUB_QOS, WARN_PERIOD_S
 
 DISCOVERY_PERIOD_S = 0.2  # [s] how often new topics are looked for
 
@@ -91,8 +91,13 @@ class Recorder(Node):
                 self.lost[topic] += sequence - last - 1
             self._sequence[topic] = sequence   # a lower one: the publisher restarted
         if topic == self._acknowledge:
+            try:
+                sec, nanosec = header_stamp(raw)
+            except ValueError as exc:   # written, but not acknowledged: the sim steps on at its timeout
+                self.get_logger().warning(f'{topic}: {exc}', throttle_duration_sec=WARN_PERIOD_S)
+                return
             ack = Header()
-            ack.stamp.sec, ack.stamp.nanosec = header_stamp(raw)
+            ack.stamp.sec, ack.stamp.nanosec = sec, nanosec
             self._ack_pub.publish(ack)
 
 
