@@ -2,6 +2,9 @@
 import os
 
 import pytest
+import rclpy
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.node import Node
 
 os.environ.setdefault('ROS_DOMAIN_ID', str(100 + os.getpid() % 100))
 os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
@@ -23,3 +26,18 @@ def _process_running(pid: int) -> bool:
 def process_running():
     """pid -> whether that process still runs (for tests that kill a process and check what it left)."""
     return _process_running
+
+
+@pytest.fixture
+def ros():
+    """A fresh context, executor and probe node; yields (context, executor, probe)."""
+    context = rclpy.Context()
+    rclpy.init(context=context)
+    executor = SingleThreadedExecutor(context=context)
+    probe = Node('probe', context=context)
+    executor.add_node(probe)
+    yield context, executor, probe
+    executor.shutdown()
+    for node in executor.get_nodes():
+        node.destroy_node()
+    rclpy.try_shutdown(context=context)

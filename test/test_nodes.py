@@ -25,30 +25,9 @@ from gpmpc_ros.nodes.perception_node import PerceptionNode
 from gpmpc_ros.nodes.servo import Servo
 from gpmpc_ros.nodes.sim import SimRobot
 from gpmpc_ros.perception.image import array_to_image
+from rclpy_helpers import spin_until
 
 INTRINSICS = (607.5, 606.2, 325.5, 243.8)
-
-
-@pytest.fixture
-def ros():
-    """A fresh context, executor and probe node; yields (context, executor, probe)."""
-    context = rclpy.Context()
-    rclpy.init(context=context)
-    executor = SingleThreadedExecutor(context=context)
-    probe = Node('probe', context=context)
-    executor.add_node(probe)
-    yield context, executor, probe
-    executor.shutdown()
-    for node in executor.get_nodes():
-        node.destroy_node()
-    rclpy.try_shutdown(context=context)
-
-
-def spin_until(executor, condition, timeout_s=10.0):
-    end = time.monotonic() + timeout_s
-    while not condition() and time.monotonic() < end:
-        executor.spin_once(timeout_sec=0.02)
-    return condition()
 
 
 def collect(probe, msg_type, topic, qos=STATE_QOS):
@@ -73,6 +52,22 @@ def controller_inputs(executor, probe):
 def stamp(t):
     sec = int(t)
     return {'sec': sec, 'nanosec': int(round((t - sec) * 1e9))}
+
+
+def send_frame(executor, inputs, t, *, x=0.5, y=0.07, settle_s=0.05):
+    """Heading and odometry, then, `settle_s` [s] of spinning later, the feature (x, y) stamped t, on
+    `controller_inputs`' publishers; returns the feature message."""
+    feature_pub, heading_pub, odom_pub = inputs
+    heading = Vector3Stamped()
+    heading.vector.z = -math.pi / 6
+    heading_pub.publish(heading)
+    odom_pub.publish(Odometry())
+    spin_until(executor, lambda: False, settle_s)   # so that they are in before the feature
+    feature = PointStamped()
+    feature.header.stamp.sec, feature.header.stamp.nanosec = stamp(t).values()
+    feature.point.x, feature.point.y = x, y
+    feature_pub.publish(feature)
+    return feature
 
 
 def imu(t, rate):
@@ -162,27 +157,15 @@ def test_controller_stops_on_stale_input_and_nan(ros):
     executor.add_node(ControllerNode(context=context, parameter_overrides=[
         Parameter('kind', value='tmpc'), Parameter('timeout', value=0.25)]))
     commands = collect(probe, Twist, 'cmd_vel', COMMAND_QOS)
-    feature_pub, heading_pub, odom_pub = controller_inputs(executor, probe)
-
-    def send(k, x=0.5, y=0.07):
-        t = 1.0 + k / 30
-        heading = Vector3Stamped()
-        heading.vector.z = -math.pi / 6
-        heading_pub.publish(heading)
-        odom_pub.publish(Odometry())
-        feature = PointStamped()
-        feature.header.stamp.sec, feature.header.stamp.nanosec = stamp(t).values()
-        feature.point.x, feature.point.y = x, y
-        feature_pub.publish(feature)
-
+    inputs = controller_inputs(executor, probe)
     for k in range(5):
-        send(k)
+        send_frame(executor, inputs, 1.0 + k / 30, settle_s=0.0)
         assert spin_until(executor, lambda: len(commands) > k)
     assert any(abs(c.linear.x) + abs(c.angular.z) > 0 for c in commands), 'never servoed'
     # No more input: the watchdog stops the base (its latency is a `gpmpc stress` figure, not asserted here).
     assert spin_until(executor, lambda: commands[-1].linear.x == 0.0 and commands[-1].angular.z == 0.0, 5.0)
     n = len(commands)
-    send(10, x=math.nan)
+    send_frame(executor, inputs, 1.0 + 10 / 30, x=math.nan, settle_s=0.0)
     assert spin_until(executor, lambda: len(commands) > n)
     assert (commands[-1].linear.x, commands[-1].angular.z) == (0.0, 0.0)
 
@@ -252,17 +235,10 @@ def test_controller_node_reports_deadline_fallbacks_and_skips_repeated_frames(ro
         Parameter('diagnostics_period', value=0.1)]))
     commands = collect(probe, TwistStamped, 'gpmpc/command')
     diagnostics = collect(probe, DiagnosticArray, 'diagnostics')
-    feature_pub, heading_pub, odom_pub = controller_inputs(executor, probe)
-    heading = Vector3Stamped()
-    heading.vector.z = -math.pi / 6
+    inputs = controller_inputs(executor, probe)
+    feature_pub = inputs[0]
     for k in (0, 1, 1, 2):  # frame 1 twice, as a lock-step resend delivers it
-        heading_pub.publish(heading)
-        odom_pub.publish(Odometry())
-        spin_until(executor, lambda: False, 0.05)
-        feature = PointStamped()
-        feature.header.stamp.sec, feature.header.stamp.nanosec = stamp(1.0 + k / 30).values()
-        feature.point.x, feature.point.y = 0.5, 0.07
-        feature_pub.publish(feature)
+        feature = send_frame(executor, inputs, 1.0 + k / 30)
         spin_until(executor, lambda: False, 0.1)
     assert spin_until(executor, lambda: len(commands) >= 3)
     spin_until(executor, lambda: False, 0.3)
@@ -295,18 +271,10 @@ def test_controller_latency_budget_counts_from_the_image_stamp(ros):
         Parameter('horizon', value=10), Parameter('latency_budget', value=0.02),
         Parameter('diagnostics_period', value=0.05)]))
     diagnostics = collect(probe, DiagnosticArray, 'diagnostics')
-    feature_pub, heading_pub, odom_pub = controller_inputs(executor, probe)
+    inputs = controller_inputs(executor, probe)
     iterations = []
     for k in range(3):
-        heading = Vector3Stamped()
-        heading.vector.z = -math.pi / 6
-        heading_pub.publish(heading)
-        odom_pub.publish(Odometry())
-        spin_until(executor, lambda: False, 0.05)
-        feature = PointStamped()
-        feature.header.stamp.sec, feature.header.stamp.nanosec = stamp(1.0 + k / 30).values()
-        feature.point.x, feature.point.y = 0.5, 0.07
-        feature_pub.publish(feature)
+        send_frame(executor, inputs, 1.0 + k / 30)
         count = len(diagnostics)
         assert spin_until(executor, lambda: len(diagnostics) > count + 1)
         iterations.append(int({kv.key: kv.value for kv in diagnostics[-1].status[0].values}['iterations']))

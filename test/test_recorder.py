@@ -1,42 +1,25 @@
 """The in-process recorder: what it writes, what it counts as lost, what it acknowledges."""
-import time
-
 import pytest
-import rclpy
 from geometry_msgs.msg import TwistStamped
-from rclpy.executors import SingleThreadedExecutor
-from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from std_msgs.msg import Header
 
 from gpmpc_ros.io.bags import TYPESTORE, BagWriter
 from gpmpc_ros.nodes.common import RECORDED_TOPIC, STATE_QOS
 from gpmpc_ros.nodes.recorder import Recorder, header_stamp
+from rclpy_helpers import spin_until
 
 
 @pytest.fixture
-def recording(tmp_path):
+def recording(ros, tmp_path):
     """(executor, probe node, recorder acknowledging /gpmpc/command)."""
-    context = rclpy.Context()
-    rclpy.init(context=context)
-    executor = SingleThreadedExecutor(context=context)
-    probe = Node('probe', context=context)
+    context, executor, probe = ros
     with BagWriter(tmp_path / 'bag') as writer:
         recorder = Recorder(writer, acknowledge='/gpmpc/command', context=context)
-        executor.add_node(probe)
         executor.add_node(recorder)
         yield executor, probe, recorder
-        executor.shutdown()
-        for node in (probe, recorder):
-            node.destroy_node()
-    rclpy.try_shutdown(context=context)
-
-
-def spin_until(executor, condition, timeout_s=10.0):
-    end = time.monotonic() + timeout_s
-    while not condition() and time.monotonic() < end:
-        executor.spin_once(timeout_sec=0.02)
-    return condition()
+        executor.remove_node(recorder)   # before the bag closes
+        recorder.destroy_node()
 
 
 def test_a_reader_that_falls_behind_counts_what_it_lost(recording):
