@@ -87,6 +87,17 @@ def test_ipopt_improves_on_the_warm_start(states):
         assert ref.cost <= state.cost(state.warm_start) + 1e-12
 
 
+def test_input_bounds_keep_ipopts_plan_executable(states):
+    for state in states:
+        cfg = state.config
+        free, bounded = solve_reference(state), solve_reference(state, input_bounds=True)
+        assert bounded.status == 'Solve_Succeeded'
+        assert np.all(bounded.U >= np.asarray(cfg.u_min) - 1e-8) and np.all(bounded.U <= np.asarray(cfg.u_max) + 1e-8)
+        # a feasible set that holds the (saturated) warm start but is smaller than (54)'s; an interior
+        # point stops ~1e-7 inside a bound, so a warm start on the bounds can come out 1e-9 dearer
+        assert free.cost - 1e-9 <= bounded.cost <= state.cost(state.warm_start) + 1e-6
+
+
 def test_converged_ilqr_reaches_ipopt_cost(states):
     # The first state starts at the box edge, where the iLQR stalls on the barrier's kink (see
     # docs/reference_solver.md); from the later ones 100 iterations end within 3 % (states of the
@@ -115,5 +126,12 @@ def test_compare_reports_both_solvers(states):
     converged = report['converged_cost_ratio']
     assert set(converged) == {'ramp', f'softplus_model_{KINK_MODEL_WIDTH:g}'}
     assert converged[f'softplus_model_{KINK_MODEL_WIDTH:g}'] <= converged['ramp'] <= report['cost_ratio'] + 1e-9
+    assert report['warm_start_cost_ratio'] >= report['cost_ratio'] - 1e-9   # the iterations only descend
+    assert 0.0 <= report['ipopt_inputs_beyond_bounds'] <= 1.0
+    bounded = report['input_bounded']
+    assert bounded['ipopt_failures'] == 0
+    assert bounded['cost_ratio'] >= 0.99          # nor does their saturated plan beat the bounded optimum
+    assert bounded['cost_ratio_max'] >= bounded['cost_ratio']
     for key in ('step_ms', 'ilqr_step_ms'):
         assert 0.0 < report[key]['median'] <= report[key]['p95']
+    assert 0.0 < bounded['step_ms']['median'] <= bounded['step_ms']['p95']

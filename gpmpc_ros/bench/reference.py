@@ -256,13 +256,17 @@ def _parameters(state: RecordedState) -> np.ndarray:
                           + [np.ravel(a, order='F') for a in arrays])
 
 
-def solve_reference(state: RecordedState, *, max_iter: int = 200, tol: float = 1e-8) -> ReferenceSolution:
+def solve_reference(state: RecordedState, *, max_iter: int = 200, tol: float = 1e-8,
+                    input_bounds: bool = False) -> ReferenceSolution:
     """Solve the recorded step's problem (54) with IPOPT from its warm start.
 
     Args:
         state: a recorded control step.
         max_iter: IPOPT iteration limit.
         tol: IPOPT convergence tolerance.
+        input_bounds: also impose u_min <= u_t <= u_max, the hard form of (46c)-(46d), which (54)
+            drops (b_3 = b_4 = 0) because the controller saturates afterwards: the best plan the
+            robot can actually execute. The warm start is saturated, so it is feasible.
     """
     cfg = state.config
     M = cfg.horizon
@@ -272,11 +276,15 @@ def solve_reference(state: RecordedState, *, max_iter: int = 200, tol: float = 1
     x0 = np.concatenate([state.warm_start.ravel(), S0[1:].ravel(), slack0.ravel(order='F')])
     n_x = x0.size
     lbx = np.concatenate([np.full(N_INPUT * M + N_ADM * M, -np.inf), np.zeros(N_SLACK * M)])
+    ubx = np.full(n_x, np.inf)
+    if input_bounds:
+        lbx[:N_INPUT * M] = np.tile(cfg.u_min, M)
+        ubx[:N_INPUT * M] = np.tile(cfg.u_max, M)
     n_defects = N_ADM * M
     lbg = np.zeros(n_defects + N_SLACK * M)
     ubg = np.concatenate([np.zeros(n_defects), np.full(N_SLACK * M, np.inf)])
     t0 = time.perf_counter()
-    sol = nlp.solver(x0=x0, p=_parameters(state), lbx=lbx, ubx=np.full(n_x, np.inf), lbg=lbg, ubg=ubg)
+    sol = nlp.solver(x0=x0, p=_parameters(state), lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg)
     solve_ms = 1e3 * (time.perf_counter() - t0)
     stats = nlp.solver.stats()
     U = np.asarray(sol['x'][:N_INPUT * M]).reshape(M, N_INPUT)
@@ -310,6 +318,9 @@ def cost_ratio(cost: float, reference_cost: float, config: ControllerConfig) -> 
     return (cost - floor) / (reference_cost - floor)
 
 
+_SOLVED = ('Solve_Succeeded', 'Solved_To_Acceptable_Level')   # IPOPT statuses counted as solved
+
+
 def _summary(ms: list[float]) -> dict:
     return {'median': float(np.median(ms)), 'p95': float(np.percentile(ms, 95))}
 
@@ -329,7 +340,12 @@ def compare(states: list[RecordedState], *, ilqr_iterations: int | None = None, 
         'ipopt_iterations' (median), 'ipopt_failures' (neither solved nor at IPOPT's acceptable level),
         'states', 'gp_points', 'converged_cost_ratio' (mean ratio after CONVERGED_ITERATIONS iLQR
         iterations, with the ramp's own derivatives and with a softplus model of KINK_MODEL_WIDTH at
-        the barrier's kink, where IPOPT's solutions sit)}.
+        the barrier's kink, where IPOPT's solutions sit), 'warm_start_cost_ratio' (mean: where the C
+        iterations start), 'ipopt_inputs_beyond_bounds' (mean fraction of IPOPT's optimal inputs
+        outside [u_min, u_max]: (54) leaves them unbounded), 'input_bounded' (the same against IPOPT
+        with the input bounds imposed: {'cost_ratio' (mean, of the saturated iLQR plan, which the
+        controller executes and shifts into its next warm start), 'cost_ratio_max',
+        'warm_start_cost_ratio', 'step_ms', 'ipopt_failures'})}.
     """
     if not states:
         raise ValueError('compare: need at least one recorded state')
@@ -337,20 +353,37 @@ def compare(states: list[RecordedState], *, ilqr_iterations: int | None = None, 
     ilqr_ms, ref_ms, ratios, iters = [], [], [], []
     converged: dict[str, list[float]] = {'ramp': [], f'softplus_model_{KINK_MODEL_WIDTH:g}': []}
     build_ms, failures = 0.0, 0
+    warm, beyond = [], []
+    bounded: dict[str, list] = {'ratios': [], 'warm': [], 'ms': [], 'failures': []}
     for state in states:
-        _, cost, ms = ilqr_solve(state, iterations=ilqr_iterations or state.config.iterations)
+        cfg = state.config
+        U, cost, ms = ilqr_solve(state, iterations=ilqr_iterations or cfg.iterations)
         ref = solve_reference(state, max_iter=max_iter, tol=tol)
         ilqr_ms.append(ms)
         ref_ms.append(ref.solve_ms)
-        ratios.append(cost_ratio(cost, ref.cost, state.config))
+        ratios.append(cost_ratio(cost, ref.cost, cfg))
+        warm_cost = state.cost(state.warm_start)
+        warm.append(cost_ratio(warm_cost, ref.cost, cfg))
+        beyond.append(np.mean((ref.U < np.asarray(cfg.u_min) - 1e-9) | (ref.U > np.asarray(cfg.u_max) + 1e-9)))
+        ref_b = solve_reference(state, max_iter=max_iter, tol=tol, input_bounds=True)
+        saturated_cost = state.cost(np.clip(U, cfg.u_min, cfg.u_max))
+        bounded['ratios'].append(cost_ratio(saturated_cost, ref_b.cost, cfg))
+        bounded['warm'].append(cost_ratio(warm_cost, ref_b.cost, cfg))
+        bounded['ms'].append(ref_b.solve_ms)
+        bounded['failures'].append(ref_b.status not in _SOLVED)
         for key, width in zip(converged, (0.0, KINK_MODEL_WIDTH)):
             long_cost = ilqr_solve(state, iterations=CONVERGED_ITERATIONS, barrier_model_width=width)[1]
-            converged[key].append(cost_ratio(long_cost, ref.cost, state.config))
+            converged[key].append(cost_ratio(long_cost, ref.cost, cfg))
         iters.append(ref.iterations)
         build_ms += ref.build_ms
-        failures += ref.status not in ('Solve_Succeeded', 'Solved_To_Acceptable_Level')
+        failures += ref.status not in _SOLVED
     return {'name': 'casadi-ipopt', 'step_ms': _summary(ref_ms), 'ilqr_step_ms': _summary(ilqr_ms),
             'build_ms': build_ms, 'cost_ratio': float(np.mean(ratios)), 'cost_ratio_max': float(np.max(ratios)),
             'ipopt_iterations': float(np.median(iters)), 'ipopt_failures': failures, 'states': len(states),
             'gp_points': sorted({s.n_points for s in states}),
-            'converged_cost_ratio': {key: float(np.mean(v)) for key, v in converged.items()}}
+            'converged_cost_ratio': {key: float(np.mean(v)) for key, v in converged.items()},
+            'warm_start_cost_ratio': float(np.mean(warm)), 'ipopt_inputs_beyond_bounds': float(np.mean(beyond)),
+            'input_bounded': {'cost_ratio': float(np.mean(bounded['ratios'])),
+                              'cost_ratio_max': float(np.max(bounded['ratios'])),
+                              'warm_start_cost_ratio': float(np.mean(bounded['warm'])),
+                              'step_ms': _summary(bounded['ms']), 'ipopt_failures': int(sum(bounded['failures']))}}

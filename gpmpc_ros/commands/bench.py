@@ -83,6 +83,7 @@ def _plot(result: dict, path: Path) -> None:
     if 'reference_solver' in result:
         bars['iLQR (ref. states)'] = result['reference_solver']['ilqr_step_ms']
         bars['IPOPT (ref. states)'] = result['reference_solver']['step_ms']
+        bars['IPOPT, inputs bounded'] = result['reference_solver']['input_bounded']['step_ms']
     if 'perception_ms' in result:
         bars['perception'] = {'median': result['perception_ms']['median_ms'], 'p95': result['perception_ms']['p95_ms']}
     if not bars:
