@@ -127,7 +127,8 @@ def test_compare_reports_both_solvers(states):
     assert set(converged) == {'ramp', f'softplus_model_{KINK_MODEL_WIDTH:g}'}
     assert converged[f'softplus_model_{KINK_MODEL_WIDTH:g}'] <= converged['ramp'] <= report['cost_ratio'] + 1e-9
     assert report['warm_start_cost_ratio'] >= report['cost_ratio'] - 1e-9   # the iterations only descend
-    assert 0.0 <= report['ipopt_inputs_beyond_bounds'] <= 1.0
+    # these are states of the first approach, whose optimum of (54) drives the inputs past their bounds
+    assert 0.3 <= report['ipopt_inputs_beyond_bounds'] <= 1.0     # measured 0.64 in both propagations
     bounded = report['input_bounded']
     assert bounded['ipopt_failures'] == 0
     assert bounded['cost_ratio'] >= 0.99          # nor does their saturated plan beat the bounded optimum
