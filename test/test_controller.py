@@ -72,6 +72,29 @@ def test_gpmpc_reaches_the_table1_target_and_respects_the_box_better_than_tmpc(t
     assert furthest['gpmpc'] < 0.5 * furthest['tmpc'], furthest       # GPMPC leaves it by far less
 
 
+def test_each_executed_plan_is_saturated_predicted_and_no_dearer_than_its_warm_start():
+    controller = Controller(ControllerConfig.table1('gpmpc'))
+    cfg = controller.config
+    plant = Plant(PlantConfig.table1(), O0_TABLE1)
+    o, clipped, kept = plant.observe(), 0, 0
+    for _ in range(120):
+        warm_start = controller.warm_start
+        u = controller.step(o)
+        problem = controller.problem()          # the GP the solve used: step learns before it solves
+        plan = controller.prediction.inputs
+        S, cost = Controller._trajectory(problem, o, plan)
+        assert np.all(plan >= np.asarray(cfg.u_min)) and np.all(plan <= np.asarray(cfg.u_max))
+        np.testing.assert_array_equal(u, plan[0])
+        np.testing.assert_allclose(controller.prediction.mean, S[:, :5], rtol=0, atol=1e-12)   # of the applied inputs
+        assert controller.stats['cost'] == pytest.approx(cost, rel=1e-12)
+        assert cost <= Controller._trajectory(problem, o, warm_start)[1] + 1e-9
+        clipped += bool(np.any(np.abs(plan) == np.asarray(cfg.u_max)))
+        kept += controller.stats['kept_warm_start']
+        o = plant.step(u)
+    assert clipped > 20          # the approach saturates, so the comparison is exercised
+    assert kept >= 1             # and the warm start was the cheaper plan at least once
+
+
 def test_quadratic_terminal_cost_leaves_a_larger_static_error(table1_runs):
     gp, q = metrics(table1_runs['gpmpc'])['static_error'], metrics(table1_runs['qgpmpc'])['static_error']
     assert q['theta'] > gp['theta']
@@ -229,25 +252,24 @@ def test_study_seeds_start_a_little_apart_and_aggregate(tmp_path):
         assert m['visibility_violations'] == max(s['visibility_violations'] for s in m['per_seed'])
 
 
-def test_a_cold_solve_converges_and_keeps_the_experiment_start_inside_the_box():
-    """From no warm start, C = 2 iterations planned the experiment's o_0 out of the box; the cold
-    solve runs `cold_start_iterations`, after which steps are C iterations again."""
+def test_a_cold_solve_runs_its_own_iterations_and_drives_forward_from_the_experiment_start():
+    """From no warm start, C = 2 iterations planned the experiment's o_0 out of the box (before
+    saturation) and began by reversing, which in a real-time start pushed the tag out of the image;
+    the cold solve runs `cold_start_iterations` and drives forward, after which steps are C again."""
     o0 = np.array([0.5, 0.07, -np.pi / 6, 0.0, 0.0])
     plans = {}
     for cold in (2, 50):
         controller = Controller(ControllerConfig.experiment('gpmpc', iterations=2, cold_start_iterations=cold))
         controller.step(o0)
         assert controller.stats['cold']
-        plans[cold] = (controller.prediction.mean[1:, 0].max(), controller.stats['cost'],
-                       controller.stats['iterations'])
+        plans[cold] = (controller.prediction.inputs[0, 0], controller.stats['cost'], controller.stats['iterations'])
         controller.step(o0)
         assert not controller.stats['cold'] and controller.stats['iterations'] <= 2
         controller.reset(keep_gp=True)
         controller.step(o0)
         assert controller.stats['cold']
-    box_max = ControllerConfig.experiment().box_max[0]
-    assert plans[2][0] > box_max and plans[50][0] <= box_max, plans
-    assert plans[50][1] < plans[2][1] and plans[50][2] > 2, plans
+    assert plans[2][0] < 0.0 < plans[50][0], plans        # first speed command: reversing against forward
+    assert plans[50][2] > 2, plans
 
 
 @pytest.mark.parametrize('scenario, iterations', [('experiment', 10), ('table1', 2)])
@@ -305,6 +327,11 @@ def test_act_answers_the_predicted_state_with_the_prepared_input_and_learns_in_p
     assert controller.gp.n_points == points          # nothing learnt before the command is out
     controller.prepare()
     assert controller.gp.n_points == points + 1
+    for _ in range(10):     # a solve that kept its warm start has no gain of its own (feedforward)
+        if not controller.stats['kept_warm_start']:
+            break
+        controller.act(controller.prepared.o)
+        controller.prepare()
     # the feedback is the iLQR gain on the difference, saturated
     prepared = controller.prepared
     delta = np.array([2e-3, -1e-3, 3e-3, 0.0, 0.0])

@@ -114,6 +114,7 @@ class ILQRResult:
     cost: float
     iterations: int
     reg: float
+    start_cost: float = np.nan   # cost of the warm start U0, before any iteration
     accepted: list[float] = field(default_factory=list)   # accepted step size per iteration (0: rejected)
     first_alpha: int = 0      # index into `alphas` where the next solve's line search starts
     K: np.ndarray | None = None
@@ -140,7 +141,7 @@ def solve(problem: Problem, s0: np.ndarray, U0: np.ndarray, *, settings: ILQRSet
     zero_K = np.zeros((M, m, n))
     S, U, cost, derivs = problem.rollout(s0, U0, np.zeros((M + 1, n)), zero_k, zero_K, 0.0, linearize=True)
     reg = settings.reg_init if reg is None else float(np.clip(reg, settings.reg_min, settings.reg_max))
-    result = ILQRResult(S=S, U=U, cost=cost, iterations=0, reg=reg)
+    result = ILQRResult(S=S, U=U, cost=cost, iterations=0, reg=reg, start_cost=cost)
     first = int(np.clip(first_alpha, 0, len(settings.alphas) - 1))
     started = None   # [s] perf_counter at the start of the last iteration, with a deadline
     for iteration in range(settings.max_iterations):
