@@ -195,29 +195,33 @@ def _at_offset(array: np.ndarray, offset: int) -> np.ndarray:
     return view
 
 
-@pytest.mark.parametrize('layout', ['offset', 'strided'])
-def test_posterior_bits_do_not_depend_on_array_layout(layout):
-    """The same numbers at another address or in strided rows give the same bits: a live run and its
-    replay hold them differently (a GP below its budget passes slices of its factor)."""
+def test_posterior_bits_do_not_depend_on_where_the_arrays_lie():
+    """The same numbers at other addresses give the same bits: a live run and its replay in another
+    process allocate the GP's arrays elsewhere."""
     rng = np.random.default_rng(0)
     n, d, p = 203, 7, 5   # n not a multiple of any vector width
     args = (rng.normal(size=d), rng.normal(size=(n, d)), np.tril(rng.normal(size=(p, n, n))) * 0.1,
             rng.normal(size=(p, n)), rng.uniform(0.5, 2.0, size=(p, d)), rng.uniform(0.5, 1.0, size=p))
 
-    def strided(array: np.ndarray) -> np.ndarray:
-        view = np.zeros(array.shape[:-1] + (array.shape[-1] + 3,))[..., :array.shape[-1]]
-        view[...] = array
-        return view
-
     def bits(*arrays) -> bytes:
         return np.concatenate([np.ravel(o) for o in posterior(*arrays, 2)]).tobytes()
 
     reference = bits(*args)
-    if layout == 'offset':
-        variants = [[_at_offset(a, (3 * i + offset) % 8) for i, a in enumerate(args)] for offset in range(8)]
-    else:
-        variants = [[strided(a) if a.ndim > 1 else a for a in args]]
+    variants = [[_at_offset(a, (3 * i + offset) % 8) for i, a in enumerate(args)] for offset in range(8)]
     assert all(bits(*v) == reference for v in variants)
+
+
+@pytest.mark.parametrize('stage', ['empty', 'filling', 'full', 'refitted', 'loaded'])
+def test_kernel_arrays_are_contiguous_in_every_state(stage, tmp_path):
+    """`posterior`'s sums run in an order fixed by the array layout; the GP hands it one layout only
+    (C-contiguous), below its budget as at it, after a refit and after a load."""
+    gp = filled_gp({'empty': 0, 'filling': 5}.get(stage, 20), budget=12)
+    if stage == 'refitted':
+        gp.fit_hyperparameters(max_iter=3)
+    if stage == 'loaded':
+        gp.save(tmp_path / 'gp.npz')
+        gp = ResidualGP.load(tmp_path / 'gp.npz')
+    assert all(a.flags['C_CONTIGUOUS'] and a.dtype == np.float64 for a in gp.kernel_arrays())
 
 
 def test_empty_gp_returns_the_prior():

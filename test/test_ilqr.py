@@ -49,8 +49,9 @@ def test_ilqr_matches_riccati_gain(seed, regularisation):
                                                                          reg_min=1e-8, regularisation=regularisation))
     np.testing.assert_allclose(result.K[0], K_dare, rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(result.U[0], K_dare @ x0, rtol=1e-5, atol=1e-6)
-    assert result.start_cost == pytest.approx(problem.rollout(x0, np.zeros((M, m)), np.zeros((M + 1, n)),
-                                                              np.zeros((M, m)), np.zeros((M, m, n)), 0.0)[2])
+    start = problem.rollout(x0, np.zeros((M, m)), np.zeros((M + 1, n)), np.zeros((M, m)), np.zeros((M, m, n)), 0.0)
+    assert result.start_cost == pytest.approx(start[2])    # the warm start's cost and trajectory
+    np.testing.assert_array_equal(result.start_S, start[0])
     assert result.cost == pytest.approx(x0 @ P @ x0, rel=1e-6)   # the infinite-horizon cost-to-go
 
 

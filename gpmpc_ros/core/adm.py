@@ -25,6 +25,10 @@ from .nominal import N_FEATURE, N_INPUT, N_STATE, nominal_hessian, nominal_jacob
 
 PAPER = 0      # eq. (39): J = dm/do
 COMPLETE = 1   # erratum 5: J = d(m + mu_h)/do
+# The states F moves: the mean and the lower triangle of L (column-major, eq. 42). The other 10 entries
+# of vec(L) are structural zeros of every ADM state (20 of 30 states are free).
+FREE_STATES = np.array(list(range(N_STATE)) + [N_STATE + N_STATE * j + i for j in range(N_STATE)
+                                                for i in range(j, N_STATE)])
 # Added to every propagated variance: near its data a GP with learned, vanishing noise has a
 # latent variance that rounds to 0, and Sigma' = diag(0) has no Cholesky factor (42).
 VARIANCE_FLOOR = 1e-12

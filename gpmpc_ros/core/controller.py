@@ -533,8 +533,7 @@ class Controller:
         S, cost = self._trajectory(problem, o, U)
         if cost <= result.start_cost:
             return replace(result, U=U, S=S, cost=cost), False
-        S, cost = self._trajectory(problem, o, self._U)
-        return replace(result, U=self._U.copy(), S=S, cost=cost, K=None), True
+        return replace(result, U=self._U.copy(), S=result.start_S, cost=result.start_cost, K=None), True
 
     @staticmethod
     def _trajectory(problem: DMPCProblem, o: np.ndarray, U: np.ndarray) -> tuple[np.ndarray, float]:

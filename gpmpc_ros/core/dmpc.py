@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .adm import propagate
+from .adm import FREE_STATES, propagate
 from .costs import (GAUSS_NEWTON, N_ADM, stage_cost, stage_cost_derivatives, terminal_cost, terminal_cost_derivatives,
                     visibility_barrier, visibility_barrier_derivatives)
 from .kernels import njit
@@ -84,6 +84,8 @@ def _rollout(s0, U, S_ref, k, K, alpha, linearize, T, y_c, lag, noise_var, gp_ar
 
 class DMPCProblem:
     """Problem (54) for one control step: the ADM with the current GP, and the cost weights."""
+
+    free_states = FREE_STATES   # the backward pass leaves out vec(L)'s structural zeros
 
     def __init__(self, *, T: float, y_c: float, noise_var: np.ndarray, weights: CostWeights,
                  gp_arrays: tuple, use_gp: bool, form: int, lag: np.ndarray | None = None):

@@ -40,11 +40,36 @@ from .kernels import njit
 
 KEEP_RULES = ('informative', 'recent')
 _LOG_2PI = math.log(2.0 * math.pi)
-# fastmath without 'reassoc'. With it LLVM vectorises the sums (posterior 2x faster), but in an order
-# that depends on the compiled specialisation: C-contiguous rows and strided ones (the GP's inverse
-# factor is a slice W[:, :n, :n] until the budget is full) gave different bits, and a lock-step run
-# and its replay in another process parted (measured twice, once in a fresh clone's CI at max |dw| 0.4).
+# fastmath without 'reassoc' for every kernel that stores. With it LLVM vectorises loops that write
+# behind runtime alias checks, and which version runs depends on where the arrays lie: a lock-step
+# run and its replay in another process parted (measured twice, once in a fresh clone's CI at max
+# |dw| 0.4). Pure reductions (`_dot`, `_block_dot`: they read and return, never store) carry
+# 'reassoc' so that their sums vectorise; their order then depends only on the trip count.
 FASTMATH = {'nnan', 'ninf', 'nsz', 'arcp', 'contract', 'afn'}
+_REDUCTION = FASTMATH | {'reassoc'}
+
+
+@njit(cache=True, fastmath=_REDUCTION)
+def _dot(x: np.ndarray, y: np.ndarray, length: int) -> float:
+    """sum_c x[c] y[c] over the first `length` entries."""
+    s = 0.0
+    for c in range(length):
+        s += x[c] * y[c]
+    return s
+
+
+@njit(cache=True, fastmath=_REDUCTION)
+def _block_dot(w0: np.ndarray, w1: np.ndarray, w2: np.ndarray, w3: np.ndarray, k: np.ndarray,
+               length: int) -> tuple[float, float, float, float]:
+    """Four rows' dot products with k over the first `length` entries, k read once."""
+    s0 = s1 = s2 = s3 = 0.0
+    for c in range(length):
+        kc = k[c]
+        s0 += w0[c] * kc
+        s1 += w1[c] * kc
+        s2 += w2[c] * kc
+        s3 += w3[c] * kc
+    return s0, s1, s2, s3
 
 
 @njit(cache=True, fastmath=FASTMATH)
@@ -52,8 +77,7 @@ def _inverse_factor_pass(W: np.ndarray, k: np.ndarray, n: int, beta: np.ndarray,
                          with_beta: bool) -> float:
     """|W k|^2 and, if ``with_beta``, beta = W^T W k = K^-1 k, in one pass over W's rows.
 
-    Rows go in blocks of four, so each k[c] and beta[c] is loaded once per block: the pass is
-    bound by reading W, and the block's four rows are still in L1 for the beta update.
+    Rows go in blocks of four, so the block's rows are still in L1 for the beta update.
     Relies on W being exactly zero above its diagonal.
     """
     norm_sq = 0.0
@@ -61,21 +85,7 @@ def _inverse_factor_pass(W: np.ndarray, k: np.ndarray, n: int, beta: np.ndarray,
     r = 0
     while r + 4 <= n:
         w0, w1, w2, w3 = W[r], W[r + 1], W[r + 2], W[r + 3]
-        # Two partial sums per row, even and odd c: eight independent chains keep the FMA units busy
-        # in a fixed order (19 % faster than one sum per row; no reassociation, see FASTMATH).
-        e0 = e1 = e2 = e3 = o0 = o1 = o2 = o3 = 0.0
-        length = r + 4   # even: the block ends on a pair
-        for c in range(0, length, 2):
-            kc, kd = k[c], k[c + 1]
-            e0 += w0[c] * kc
-            o0 += w0[c + 1] * kd
-            e1 += w1[c] * kc
-            o1 += w1[c + 1] * kd
-            e2 += w2[c] * kc
-            o2 += w2[c + 1] * kd
-            e3 += w3[c] * kc
-            o3 += w3[c + 1] * kd
-        s0, s1, s2, s3 = e0 + o0, e1 + o1, e2 + o2, e3 + o3
+        s0, s1, s2, s3 = _block_dot(w0, w1, w2, w3, k, r + 4)
         norm_sq += s0 * s0 + s1 * s1 + s2 * s2 + s3 * s3
         if with_beta:
             for c in range(r + 4):
@@ -83,9 +93,7 @@ def _inverse_factor_pass(W: np.ndarray, k: np.ndarray, n: int, beta: np.ndarray,
         r += 4
     for r in range(r, n):
         w = W[r]
-        s = 0.0
-        for c in range(r + 1):
-            s += w[c] * k[c]
+        s = _dot(w, k, r + 1)
         norm_sq += s * s
         if with_beta:
             for c in range(r + 1):
@@ -119,7 +127,8 @@ def posterior(z: np.ndarray, Z: np.ndarray, W: np.ndarray, alpha: np.ndarray,
         for a in range(d):
             diff[a, j] = z[a] - Z[j, a]
     k = np.empty(n)
-    beta = np.empty(n)
+    beta = np.empty(n)      # K^-1 k, then k_j [K^-1 k]_j
+    alpha_k = np.empty(n)   # alpha_j k_j
     weighted = np.empty((d, n) if order >= 2 else (0, 0))   # alpha_j k_j diff_aj
     for i in range(p):
         lam = inv_sq_lengthscales[i]
@@ -127,40 +136,33 @@ def posterior(z: np.ndarray, Z: np.ndarray, W: np.ndarray, alpha: np.ndarray,
         for a in range(d):
             for j in range(n):
                 k[j] += lam[a] * diff[a, j] * diff[a, j]
-        m = 0.0
         for j in range(n):
             k[j] = signal_var[i] * math.exp(-0.5 * k[j])   # eq. (17)
-            m += k[j] * alpha[i, j]
-        mean[i] = m   # eq. (21)
+        mean[i] = _dot(k, alpha[i], n)   # eq. (21)
         # eq. (22): phi(z, z) - k^T K^-1 k with k^T K^-1 k = |W k|^2
         var[i] = signal_var[i] - _inverse_factor_pass(W[i], k, n, beta, order >= 1)
         if order >= 1:
             # dk_j/dz_a = -k_j lam_a (z - z_j)_a; dvar = -2 (dk/dz)^T K^-1 k
+            for j in range(n):
+                alpha_k[j] = alpha[i, j] * k[j]
+                beta[j] *= k[j]
             for a in range(d):
-                dm = 0.0
-                dv = 0.0
-                for j in range(n):
-                    dm += alpha[i, j] * k[j] * diff[a, j]
-                    dv += beta[j] * k[j] * diff[a, j]
-                dmean[i, a] = -lam[a] * dm
-                dvar[i, a] = 2.0 * lam[a] * dv
+                dmean[i, a] = -lam[a] * _dot(alpha_k, diff[a], n)
+                dvar[i, a] = 2.0 * lam[a] * _dot(beta, diff[a], n)
         if var[i] < 0.0:   # rounding only; the clipped function is flat there
             var[i] = 0.0
             dvar[i, :] = 0.0
         if order >= 2:
             # d2k_j/dz_a dz_b = k_j (lam_a diff_a lam_b diff_b - lam_a delta_ab)
+            for a in range(d):
+                for j in range(n):
+                    weighted[a, j] = alpha_k[j] * diff[a, j]
             ak_sum = 0.0
             for j in range(n):
-                ak = alpha[i, j] * k[j]
-                ak_sum += ak
-                for a in range(d):
-                    weighted[a, j] = ak * diff[a, j]
+                ak_sum += alpha_k[j]
             for a in range(d):
                 for b in range(a + 1):
-                    h = 0.0
-                    for j in range(n):
-                        h += weighted[a, j] * diff[b, j]
-                    d2mean[i, a, b] = d2mean[i, b, a] = lam[a] * lam[b] * h
+                    d2mean[i, a, b] = d2mean[i, b, a] = lam[a] * lam[b] * _dot(weighted[a], diff[b], n)
                 d2mean[i, a, a] -= lam[a] * ak_sum
     return mean, dmean, d2mean, var, dvar
 

@@ -23,7 +23,12 @@ from .kernels import njit
 
 
 class Problem(Protocol):
-    """What `solve` needs from a trajectory-optimisation problem."""
+    """What `solve` needs from a trajectory-optimisation problem.
+
+    A problem may also name `free_states` (int array): the states its dynamics can move. A state
+    that every F_s and F_u row leaves at zero (the ADM's upper entries of vec(L)) is then left out
+    of the backward pass; without it, all states are free.
+    """
 
     def rollout(self, s0: np.ndarray, U: np.ndarray, S_ref: np.ndarray, k: np.ndarray, K: np.ndarray,
                 alpha: float, linearize: bool = False) -> tuple[np.ndarray, np.ndarray, float, tuple | None]:
@@ -35,9 +40,23 @@ class Problem(Protocol):
         """
 
 
+@njit(cache=True)
+def _restrict(X: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
+    """X[rows][:, cols] (numba takes one index array at a time)."""
+    Y = np.empty((rows.shape[0], cols.shape[0]))
+    for i in range(rows.shape[0]):
+        for j in range(cols.shape[0]):
+            Y[i, j] = X[rows[i], cols[j]]
+    return Y
+
+
 @njit(cache=True, nogil=True)
-def backward_pass(F_s, F_u, l_s, l_u, l_ss, l_uu, l_us, lf_s, lf_ss, reg, state_reg):
+def backward_pass(F_s, F_u, l_s, l_u, l_ss, l_uu, l_us, lf_s, lf_ss, reg, state_reg, free):
     """Riccati-like recursion (59)-(62), regularised by `reg` I on V_ss (`state_reg`) or on Q_uu.
+
+    `free` indexes the states the dynamics move: the recursion runs on those alone, since a state
+    whose rows of F_s and F_u are zero never deviates from the nominal trajectory, and so neither its
+    value function nor its gains matter (their columns of K are zero).
 
     Returns (k (M,m), K (M,m,n), dV (2,), ok): dV holds the expected cost change's linear and
     quadratic coefficients in alpha; ok is False when some regularised Q_uu is not positive definite.
@@ -46,23 +65,25 @@ def backward_pass(F_s, F_u, l_s, l_u, l_ss, l_uu, l_us, lf_s, lf_ss, reg, state_
     k = np.zeros((M, m))
     K = np.zeros((M, m, n))
     dV = np.zeros(2)
-    V_s = lf_s.copy()
-    V_ss = lf_ss.copy()
-    eye = np.eye(n)
+    inputs = np.arange(m)
+    V_s = lf_s[free]
+    V_ss = _restrict(lf_ss, free, free)
+    eye = np.eye(free.shape[0])
     for t in range(M - 1, -1, -1):
-        A = F_s[t]
-        B = F_u[t]
-        Q_s = l_s[t] + A.T @ V_s                     # (59a)
+        A = _restrict(F_s[t], free, free)
+        B = _restrict(F_u[t], free, inputs)
+        l_us_t = _restrict(l_us[t], inputs, free)
+        Q_s = l_s[t][free] + A.T @ V_s               # (59a)
         Q_u = l_u[t] + B.T @ V_s                     # (59b)
         VA = V_ss @ A
         VB = V_ss @ B
-        Q_ss = l_ss[t] + A.T @ VA                    # (59c) without the F_ss term
+        Q_ss = _restrict(l_ss[t], free, free) + A.T @ VA   # (59c) without the F_ss term
         Q_uu = l_uu[t] + B.T @ VB                    # (59d)
-        Q_us = l_us[t] + B.T @ VA                    # (59e)
+        Q_us = l_us_t + B.T @ VA                     # (59e)
         if state_reg:       # Tassa et al.: V_ss + mu I, a shift seen through F_u
             V_reg = V_ss + reg * eye
             Q_uu_reg = l_uu[t] + B.T @ V_reg @ B
-            Q_us_reg = l_us[t] + B.T @ V_reg @ A
+            Q_us_reg = l_us_t + B.T @ V_reg @ A
         else:               # Levenberg-Marquardt on Q_uu itself
             Q_uu_reg = Q_uu + reg * np.eye(m)
             Q_us_reg = Q_us
@@ -73,7 +94,8 @@ def backward_pass(F_s, F_u, l_s, l_u, l_ss, l_uu, l_us, lf_s, lf_ss, reg, state_
         kt = -Q_uu_inv @ Q_u                         # (60)
         Kt = -Q_uu_inv @ Q_us_reg
         k[t] = kt
-        K[t] = Kt
+        for j in range(free.shape[0]):
+            K[t, :, free[j]] = Kt[:, j]
         dV[0] += kt @ Q_u
         dV[1] += 0.5 * (kt @ Q_uu @ kt)
         V_s = Q_s + Kt.T @ Q_uu @ kt + Kt.T @ Q_u + Q_us.T @ kt        # (61), Tassa's form
@@ -115,6 +137,7 @@ class ILQRResult:
     iterations: int
     reg: float
     start_cost: float = np.nan   # cost of the warm start U0, before any iteration
+    start_S: np.ndarray | None = None   # trajectory of the warm start U0
     accepted: list[float] = field(default_factory=list)   # accepted step size per iteration (0: rejected)
     first_alpha: int = 0      # index into `alphas` where the next solve's line search starts
     K: np.ndarray | None = None
@@ -139,9 +162,10 @@ def solve(problem: Problem, s0: np.ndarray, U0: np.ndarray, *, settings: ILQRSet
     n = s0.shape[0]
     zero_k = np.zeros((M, m))
     zero_K = np.zeros((M, m, n))
+    free = np.asarray(getattr(problem, 'free_states', np.arange(n)), dtype=np.int64)
     S, U, cost, derivs = problem.rollout(s0, U0, np.zeros((M + 1, n)), zero_k, zero_K, 0.0, linearize=True)
     reg = settings.reg_init if reg is None else float(np.clip(reg, settings.reg_min, settings.reg_max))
-    result = ILQRResult(S=S, U=U, cost=cost, iterations=0, reg=reg, start_cost=cost)
+    result = ILQRResult(S=S, U=U, cost=cost, iterations=0, reg=reg, start_cost=cost, start_S=S)
     first = int(np.clip(first_alpha, 0, len(settings.alphas) - 1))
     started = None   # [s] perf_counter at the start of the last iteration, with a deadline
     for iteration in range(settings.max_iterations):
@@ -153,7 +177,7 @@ def solve(problem: Problem, s0: np.ndarray, U0: np.ndarray, *, settings: ILQRSet
         if derivs is None:      # the accepted trial was not the linearised one
             derivs = problem.rollout(s0, result.U, result.S, zero_k, zero_K, 0.0, linearize=True)[3]
         while True:
-            k, K, dV, ok = backward_pass(*derivs, reg, settings.regularisation == 'state')
+            k, K, dV, ok = backward_pass(*derivs, reg, settings.regularisation == 'state', free)
             if ok or reg >= settings.reg_max:
                 break
             reg = min(reg * settings.reg_factor, settings.reg_max)
