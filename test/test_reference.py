@@ -4,8 +4,8 @@ import pytest
 
 from gpmpc_ros.bench.reference import (
     KINK_MODEL_WIDTH, _nlp, _parameters, _step_function, compare, cost_ratio, ilqr_solve, record_states,
-    solve_reference)
-from gpmpc_ros.analysis.paper_study import O0_TABLE1
+    record_transients, solve_reference)
+from gpmpc_ros.analysis.paper_study import O0_TABLE1, start
 from gpmpc_ros.core.adm import propagate
 from gpmpc_ros.core.controller import PROPAGATIONS, ControllerConfig
 
@@ -41,6 +41,22 @@ def test_a_restart_records_a_transient_with_the_gp_kept():
     np.testing.assert_array_equal(restarted.warm_start, 0.0)       # ... with the warm start forgotten
     assert restarted.n_points == later.n_points == N_GP            # and the GP kept
     assert np.linalg.norm(later.o[:2] - O0_TABLE1[:2]) > 1e-3      # moving again
+
+
+def test_transients_are_spread_over_starts_in_turn():
+    cfg = ControllerConfig.table1('gpmpc', gp_budget=N_GP, horizon=HORIZON)
+    states = record_transients(count=5, starts=2, restart_at=N_GP + 1, skip=N_GP + 1, config=cfg)
+    assert len(states) == 5                          # starts 0 and 1 give 3 and 2
+    np.testing.assert_array_equal(states[0].o, start(0))
+    np.testing.assert_array_equal(states[3].o, start(1))
+    assert start(1)[0] != start(0)[0]
+    assert all(s.n_points == N_GP for s in states)
+
+
+@pytest.mark.parametrize('count, starts', [(0, 1), (3, 0), (3, 4)])
+def test_transients_need_at_least_one_state_per_start(count, starts):
+    with pytest.raises(ValueError, match='starts'):
+        record_transients(count=count, starts=starts, restart_at=10, skip=10)
 
 
 def test_step_matches_propagate(states):
@@ -119,7 +135,9 @@ def test_a_softplus_model_of_the_barrier_kink_lets_the_ilqr_reach_ipopt_cost(sta
 
 
 def test_compare_reports_both_solvers(states):
-    report = compare(states)
+    lines = []
+    report = compare(states, progress=lines.append)
+    assert [line.split(':')[0] for line in lines] == [f'state {i + 1}/{len(states)}' for i in range(len(states))]
     assert report['states'] == len(states) and report['ipopt_failures'] == 0
     assert report['gp_points'] == [N_GP]
     assert report['cost_ratio'] >= 0.99          # two iLQR iterations do not beat IPOPT's optimum
@@ -131,8 +149,11 @@ def test_compare_reports_both_solvers(states):
     assert 0.3 <= report['ipopt_inputs_beyond_bounds'] <= 1.0     # measured 0.64 in both propagations
     bounded = report['input_bounded']
     assert bounded['ipopt_failures'] == 0
-    assert bounded['cost_ratio'] >= 0.99          # nor does their saturated plan beat the bounded optimum
+    assert bounded['cost_ratio'] >= 0.99          # nor does the executed plan beat the bounded optimum,
+    assert bounded['cost_ratio'] <= bounded['warm_start_cost_ratio'] + 1e-9   # nor cost more than its start
     assert bounded['cost_ratio_max'] >= bounded['cost_ratio']
+    assert 0.99 <= report['cost_ratio_median'] <= report['cost_ratio_max'] == max(report['cost_ratios'])
+    assert len(report['cost_ratios']) == len(states)
     for key in ('step_ms', 'ilqr_step_ms'):
         assert 0.0 < report[key]['median'] <= report[key]['p95']
     assert 0.0 < bounded['step_ms']['median'] <= bounded['step_ms']['p95']

@@ -20,12 +20,13 @@ and 3.6 GB).
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 
 import casadi as ca
 import numpy as np
 
-from ..analysis.paper_study import O0_TABLE1
+from ..analysis.paper_study import O0_TABLE1, start
 from ..core.adm import COMPLETE, VARIANCE_FLOOR, initial_state
 from ..core.controller import PROPAGATIONS, Controller, ControllerConfig
 from ..core.costs import N_ADM, N_BOX
@@ -88,7 +89,7 @@ class ReferenceSolution:
 
 
 def record_states(*, steps: int, every: int, config: ControllerConfig | None = None, seed: int = 0,
-                  skip: int = 0, restart_at: int | None = None) -> list[RecordedState]:
+                  o0: np.ndarray = O0_TABLE1, skip: int = 0, restart_at: int | None = None) -> list[RecordedState]:
     """Run GPMPC on the Table 1 plant and snapshot the problem of every `every`-th step from `skip` on.
 
     Args:
@@ -96,6 +97,7 @@ def record_states(*, steps: int, every: int, config: ControllerConfig | None = N
         every: snapshot period in steps (>= 1).
         config: controller configuration (default: Table 1 GPMPC with GP noise 1e-6).
         seed: plant noise stream.
+        o0: initial state, at the start and at the restart (default Table 1's).
         skip: first step that may be snapshot (e.g. once the GP holds its full budget).
         restart_at: step at which the plant starts again from o_0 and the controller forgets its warm
             start, keeping its GP: snapshots after it are of a transient with the GP learned, where
@@ -110,7 +112,7 @@ def record_states(*, steps: int, every: int, config: ControllerConfig | None = N
     states = []
     for k in range(steps):
         if k in (0, restart_at):     # the start, and the restart with the GP kept
-            plant = Plant(PlantConfig.table1(), O0_TABLE1, seed=seed)
+            plant = Plant(PlantConfig.table1(), o0, seed=seed)
             ctrl.reset(keep_gp=True)
             o = plant.observe()
         warm_start = ctrl.warm_start
@@ -121,6 +123,26 @@ def record_states(*, steps: int, every: int, config: ControllerConfig | None = N
                                         process_noise_var=np.asarray(config.process_noise_var, float),
                                         config=config))
         o = plant.step(u)
+    return states
+
+
+def record_transients(*, count: int, starts: int, restart_at: int, skip: int, every: int = 5,
+                      config: ControllerConfig | None = None) -> list[RecordedState]:
+    """`count` states of second approaches (`record_states` with `restart_at`) spread over `starts`
+    Table 1 starts 1e-6 apart (`paper_study.start`): start i gives states i, i + starts, ...; config as
+    for `record_states`.
+
+    One chaotic approach decides where all its states lie (near the box's corner or not), and the
+    mean cost ratio over one approach moved from 1.41 to 8.65 between stops whose solver gave the same
+    costs on the same states; several approaches sample more of them.
+    """
+    if count < 1 or not 1 <= starts <= count:
+        raise ValueError(f'record_transients: need 1 <= starts <= count, got starts {starts}, count {count}')
+    states = []
+    for i in range(starts):
+        n = len(range(i, count, starts))
+        states += record_states(steps=skip + every * n, every=every, config=config, seed=i, o0=start(i),
+                                skip=skip, restart_at=restart_at)
     return states
 
 
@@ -326,25 +348,29 @@ def _summary(ms: list[float]) -> dict:
 
 
 def compare(states: list[RecordedState], *, ilqr_iterations: int | None = None, max_iter: int = 200,
-            tol: float = 1e-8) -> dict:
+            tol: float = 1e-8, progress: Callable[[str], None] | None = None) -> dict:
     """iLQR against IPOPT on the same recorded problems, both costs by the same rollout.
 
     Args:
         states: recorded control steps (see `record_states`).
         ilqr_iterations: iLQR iterations per solve; default the configured C.
         max_iter, tol: passed to `solve_reference`.
+        progress: called with a line after each state (IPOPT takes ~10-30 s per state, twice).
 
     Returns:
         {'name', 'step_ms' (IPOPT solve {median, p95}), 'ilqr_step_ms' ({median, p95}), 'build_ms'
         (NLP builds, total), 'cost_ratio' (mean of `cost_ratio`, iLQR over IPOPT), 'cost_ratio_max',
+        'cost_ratio_median' (near o* IPOPT's shifted cost is small and single ratios reach 35),
+        'cost_ratios' (per state, in the order given),
         'ipopt_iterations' (median), 'ipopt_failures' (neither solved nor at IPOPT's acceptable level),
         'states', 'gp_points', 'converged_cost_ratio' (mean ratio after CONVERGED_ITERATIONS iLQR
         iterations, with the ramp's own derivatives and with a softplus model of KINK_MODEL_WIDTH at
         the barrier's kink, where IPOPT's solutions sit), 'warm_start_cost_ratio' (mean: where the C
         iterations start), 'ipopt_inputs_beyond_bounds' (mean fraction of IPOPT's optimal inputs
         outside [u_min, u_max]: (54) leaves them unbounded), 'input_bounded' (the same against IPOPT
-        with the input bounds imposed: {'cost_ratio' (mean, of the saturated iLQR plan, which the
-        controller executes and shifts into its next warm start), 'cost_ratio_max',
+        with the input bounds imposed: {'cost_ratio' (mean, of the plan the controller executes and
+        shifts into its next warm start: the saturated iLQR plan, or the warm start when that is
+        cheaper), 'cost_ratio_max',
         'warm_start_cost_ratio', 'step_ms', 'ipopt_failures'})}.
     """
     if not states:
@@ -366,8 +392,9 @@ def compare(states: list[RecordedState], *, ilqr_iterations: int | None = None, 
         warm.append(cost_ratio(warm_cost, ref.cost, cfg))
         beyond.append(np.mean((ref.U < np.asarray(cfg.u_min) - 1e-9) | (ref.U > np.asarray(cfg.u_max) + 1e-9)))
         ref_b = solve_reference(state, max_iter=max_iter, tol=tol, input_bounds=True)
-        saturated_cost = state.cost(np.clip(U, cfg.u_min, cfg.u_max))
-        bounded['ratios'].append(cost_ratio(saturated_cost, ref_b.cost, cfg))
+        # the controller executes the saturated plan, or the (saturated) warm start when that is cheaper
+        executed_cost = min(state.cost(np.clip(U, cfg.u_min, cfg.u_max)), warm_cost)
+        bounded['ratios'].append(cost_ratio(executed_cost, ref_b.cost, cfg))
         bounded['warm'].append(cost_ratio(warm_cost, ref_b.cost, cfg))
         bounded['ms'].append(ref_b.solve_ms)
         bounded['failures'].append(ref_b.status not in _SOLVED)
@@ -377,8 +404,12 @@ def compare(states: list[RecordedState], *, ilqr_iterations: int | None = None, 
         iters.append(ref.iterations)
         build_ms += ref.build_ms
         failures += ref.status not in _SOLVED
+        if progress is not None:
+            progress(f'state {len(ratios)}/{len(states)}: IPOPT {ref.solve_ms / 1e3:.1f} s, iLQR {ms:.1f} ms, '
+                     f'cost ratio {ratios[-1]:.3f}')
     return {'name': 'casadi-ipopt', 'step_ms': _summary(ref_ms), 'ilqr_step_ms': _summary(ilqr_ms),
             'build_ms': build_ms, 'cost_ratio': float(np.mean(ratios)), 'cost_ratio_max': float(np.max(ratios)),
+            'cost_ratio_median': float(np.median(ratios)), 'cost_ratios': [float(r) for r in ratios],
             'ipopt_iterations': float(np.median(iters)), 'ipopt_failures': failures, 'states': len(states),
             'gp_points': sorted({s.n_points for s in states}),
             'converged_cost_ratio': {key: float(np.mean(v)) for key, v in converged.items()},

@@ -9,6 +9,7 @@ from pathlib import Path
 SECTIONS = ('controller', 'reference', 'perception', 'loop')
 REFERENCE_RESTART = 210   # [step] the Table 1 loop starts again from o_0 here, its GP full (200 points)
 REFERENCE_SKIP = 215      # [step] first state solved by IPOPT: 0.25 s into that second approach
+REFERENCE_PERIOD = 5      # [step] between recorded states, over all starts together
 
 
 def add_parser(parser: argparse.ArgumentParser) -> None:
@@ -17,6 +18,8 @@ def add_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--only', choices=SECTIONS, action='append', help='run only these sections (repeatable)')
     parser.add_argument('--steps', type=int, default=300, help='timed controller steps per controller')
     parser.add_argument('--reference-states', type=int, default=20, help='recorded states solved by IPOPT')
+    parser.add_argument('--reference-starts', type=int, default=4,
+                        help='Table 1 starts (1e-6 apart) the recorded states are spread over')
     parser.add_argument('--loop-seconds', type=float, default=20.0, help='real-time sim loop for image_to_twist')
 
 
@@ -29,6 +32,9 @@ def run(args: argparse.Namespace) -> int:
     from gpmpc_ros.analysis.benchmarks import controller_timing, gp_refit_timing
 
     sections = args.only or list(SECTIONS)
+    if 'reference' in sections and not 1 <= args.reference_starts <= args.reference_states:
+        raise ValueError(f'--reference-starts: need 1 <= starts <= --reference-states ({args.reference_states}), '
+                         f'got {args.reference_starts}')
     result: dict = {}
     if 'controller' in sections:
         step_ms, gp_ms = {}, {}
@@ -43,15 +49,17 @@ def run(args: argparse.Namespace) -> int:
         result['controller_step_ms'] = step_ms
         result['gp_update_ms'] = gp_ms
     if 'reference' in sections:
-        from gpmpc_ros.bench.reference import compare, record_states
+        from gpmpc_ros.bench.reference import compare, record_transients
 
-        _progress(f'recording {args.reference_states} closed-loop states for IPOPT')
+        _progress(f'recording {args.reference_states} closed-loop states from {args.reference_starts} starts for IPOPT')
         # The Table 1 loop is at rest by the time the GP is full (step ~200): start it again from o_0
-        # at step 210, GP kept, and take states of that second approach, where the solver has work.
-        states = record_states(steps=REFERENCE_SKIP + 5 * args.reference_states, every=5, skip=REFERENCE_SKIP,
-                               restart_at=REFERENCE_RESTART)
+        # at step 210, GP kept, and take states of that second approach, where the solver has work:
+        # whatever the number of starts, each start's states span the same 5 * count steps of it.
+        states = record_transients(count=args.reference_states, starts=args.reference_starts,
+                                   restart_at=REFERENCE_RESTART, skip=REFERENCE_SKIP,
+                                   every=REFERENCE_PERIOD * args.reference_starts)
         _progress('solving them with iLQR and with CasADi/IPOPT')
-        result['reference_solver'] = compare(states)
+        result['reference_solver'] = compare(states, progress=_progress)
         ref = result['reference_solver']
         ref['speedup_median'] = ref['step_ms']['median'] / ref['ilqr_step_ms']['median']
     if 'perception' in sections:
