@@ -96,7 +96,9 @@ def _plot(result: dict, path: Path) -> None:
         bars['perception'] = {'median': result['perception_ms']['median_ms'], 'p95': result['perception_ms']['p95_ms']}
     if not bars:
         return
-    fig, ax = plt.subplots(figsize=(8, 4))
+    ratios = result.get('reference_solver', {}).get('cost_ratios')
+    fig, axes = plt.subplots(1, 2 if ratios else 1, figsize=(14 if ratios else 8, 4), squeeze=False)
+    ax = axes[0, 0]
     names = list(bars)
     x = range(len(names))
     ax.bar([i - 0.2 for i in x], [bars[n]['median'] for n in names], width=0.4, label='median')
@@ -106,6 +108,26 @@ def _plot(result: dict, path: Path) -> None:
     ax.set_ylabel('ms (log)')
     ax.legend()
     ax.grid(alpha=0.3, axis='y')
+    if ratios:
+        _plot_cost_ratios(axes[0, 1], result['reference_solver'])
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)
+
+
+def _plot_cost_ratios(ax, reference: dict) -> None:
+    """Per recorded state, the C = 2 iLQR's cost over IPOPT's, with the issue's 1.05 and the median."""
+    from matplotlib.ticker import MaxNLocator
+
+    ratios = reference['cost_ratios']
+    ax.bar(range(len(ratios)), ratios, color='tab:gray')
+    ax.axhline(1.05, color='tab:green', label='target 1.05')
+    ax.axhline(reference['cost_ratio_median'], color='tab:blue', ls='--',
+               label=f"median {reference['cost_ratio_median']:.2f}")
+    ax.axhline(reference['cost_ratio'], color='tab:red', ls=':', label=f"mean {reference['cost_ratio']:.2f}")
+    ax.set_yscale('log')
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+    ax.set_xlabel('recorded state')
+    ax.set_ylabel('iLQR / IPOPT cost (shifted by λ log α)')
+    ax.legend()
+    ax.grid(alpha=0.3, axis='y')
