@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from gpmpc_ros.analysis.paper_study import O0_TABLE1, metrics, simulate, start
+from gpmpc_ros.core.adm import initial_state
 from gpmpc_ros.core.controller import Controller, ControllerConfig, node_config, scenario_config
 from gpmpc_ros.core.gp import posterior
 from gpmpc_ros.core.nominal import nominal_step
@@ -82,12 +83,12 @@ def test_each_executed_plan_is_saturated_predicted_and_no_dearer_than_its_warm_s
         u = controller.step(o)
         problem = controller.problem()          # the GP the solve used: step learns before it solves
         plan = controller.prediction.inputs
-        S, cost = Controller._trajectory(problem, o, plan)
+        S, cost = problem.trajectory(initial_state(o), plan)
         assert np.all(plan >= np.asarray(cfg.u_min)) and np.all(plan <= np.asarray(cfg.u_max))
         np.testing.assert_array_equal(u, plan[0])
         np.testing.assert_allclose(controller.prediction.mean, S[:, :5], rtol=0, atol=1e-12)   # of the applied inputs
         assert controller.stats['cost'] == pytest.approx(cost, rel=1e-12)
-        assert cost <= Controller._trajectory(problem, o, warm_start)[1] + 1e-9
+        assert cost <= problem.trajectory(initial_state(o), warm_start)[1] + 1e-9
         clipped += bool(np.any(np.abs(plan) == np.asarray(cfg.u_max)))
         kept += controller.stats['kept_warm_start']
         o = plant.step(u)

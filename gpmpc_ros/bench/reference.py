@@ -65,11 +65,7 @@ class RecordedState:
 
     def rollout(self, U: np.ndarray) -> tuple[np.ndarray, float]:
         """ADM trajectory (M+1, 30) and cost (54a) of U, by the iLQR's own rollout (no feedback, alpha 0)."""
-        M = U.shape[0]
-        S, _, cost, _ = self.problem().rollout(initial_state(self.o), np.ascontiguousarray(U, dtype=float),
-                                            np.zeros((M + 1, N_ADM)), np.zeros((M, N_INPUT)),
-                                            np.zeros((M, N_INPUT, N_ADM)), 0.0)
-        return S, cost
+        return self.problem().trajectory(initial_state(self.o), U)
 
     def cost(self, U: np.ndarray) -> float:
         """Cost (54a) of the input sequence U (see `rollout`)."""

@@ -29,7 +29,7 @@ from dataclasses import asdict, dataclass, field, fields, replace
 import numpy as np
 
 from .adm import COMPLETE, PAPER, covariance, initial_state
-from .costs import EXACT, GAUSS_NEWTON, N_ADM, check_cost_inputs
+from .costs import EXACT, GAUSS_NEWTON, check_cost_inputs
 from .dmpc import CostWeights, DMPCProblem
 from .gp import ResidualGP
 from .ilqr import ILQRResult, ILQRSettings, solve
@@ -530,18 +530,10 @@ class Controller:
         U = np.clip(result.U, self._u_min, self._u_max)
         if np.array_equal(U, result.U):
             return result, False
-        S, cost = self._trajectory(problem, o, U)
+        S, cost = problem.trajectory(initial_state(o), U)
         if cost <= result.start_cost:
             return replace(result, U=U, S=S, cost=cost), False
         return replace(result, U=self._U.copy(), S=result.start_S, cost=result.start_cost, K=None), True
-
-    @staticmethod
-    def _trajectory(problem: DMPCProblem, o: np.ndarray, U: np.ndarray) -> tuple[np.ndarray, float]:
-        """ADM trajectory (M+1, 30) and cost (54a) of the input sequence U from o, without feedback."""
-        M = U.shape[0]
-        S, _, cost, _ = problem.rollout(initial_state(o), np.ascontiguousarray(U), np.zeros((M + 1, N_ADM)),
-                                        np.zeros((M, N_INPUT)), np.zeros((M, N_INPUT, N_ADM)), 0.0)
-        return S, cost
 
     def save(self, path) -> None:
         """Save the learned GP (npz); T-MPC has nothing to save."""

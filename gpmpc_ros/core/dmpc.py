@@ -101,6 +101,13 @@ class DMPCProblem:
         return propagate(np.ascontiguousarray(s, dtype=float), np.ascontiguousarray(u, dtype=float),
                          *self._model, False)[0]
 
+    def trajectory(self, s0: np.ndarray, U: np.ndarray) -> tuple[np.ndarray, float]:
+        """ADM trajectory (M+1, 30) and cost (54a) of the input sequence U from s0, without feedback."""
+        M = U.shape[0]
+        S, _, cost, _ = self.rollout(s0, np.ascontiguousarray(U, dtype=float), np.zeros((M + 1, N_ADM)),
+                                     np.zeros((M, N_INPUT)), np.zeros((M, N_INPUT, N_ADM)), 0.0)
+        return S, cost
+
     def rollout(self, s0, U, S_ref, k, K, alpha, linearize=False):
         """Forward pass (63), the cost (54a) of the new trajectory and, with `linearize`, F_s, F_u and
         the cost derivatives along it for the backward pass (else None)."""
