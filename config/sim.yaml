@@ -50,7 +50,8 @@ controller_node:
   ros__parameters:
     scenario: experiment          # ControllerConfig.experiment: Q, R, box, |v|, |w| <= 0.2, T = 1/30 s;
                                   #     Q, R, o_star, box_min, box_max, b1, b2, quantile, u_min, u_max, eta,
-                                  #     lam, alpha, propagation, gp_budget, gp_keep and goal_tolerance take
+                                  #     lam, alpha, visibility_filter, filter_error_window, propagation, gp_budget,
+                                  #     gp_keep and goal_tolerance take
                                   #     the scenario's values unless set here (see
                                   #     config/turtlebot2.yaml); `gpmpc loop --scenario table1` swaps the preset
     kind: gpmpc                   # gpmpc | tmpc | qgpmpc

@@ -22,6 +22,7 @@ import os
 import signal
 import threading
 import time
+from collections import deque
 from concurrent.futures import CancelledError, Future, ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import asdict, dataclass, field, fields, replace
@@ -29,11 +30,12 @@ from dataclasses import asdict, dataclass, field, fields, replace
 import numpy as np
 
 from .adm import COMPLETE, PAPER, covariance, initial_state
-from .costs import EXACT, GAUSS_NEWTON, check_cost_inputs
+from .costs import EXACT, GAUSS_NEWTON, N_BOX, check_cost_inputs
 from .dmpc import CostWeights, DMPCProblem
 from .gp import ResidualGP
 from .ilqr import ILQRResult, ILQRSettings, solve
 from .nominal import N_INPUT, N_STATE, lag_map, nominal_step
+from .visibility import filter_first_input
 
 KINDS = ('gpmpc', 'tmpc', 'qgpmpc')
 PROPAGATIONS = {'paper': PAPER, 'complete': COMPLETE}
@@ -122,6 +124,9 @@ class ControllerConfig:
     b2: float = 100.0                                     # lower barrier weight (48)
     quantile: float = 2.0                                 # std multiplier of the tightening (41)
     barrier_model_width: float = 0.0                      # solver: softplus curvature at the barrier kink
+    visibility_filter: bool = True                        # first input nearest the plan's with s_1 in the box
+    filter_error_window: int = 30                         # the filter's box shrinks by the largest one-step error
+                                                          #     of x_i, y_i over this many transitions; 0 = none
     u_min: tuple[float, float] = (-1.0, -0.5)             # [m/s, rad/s]
     u_max: tuple[float, float] = (1.0, 0.5)               # [m/s, rad/s]
     noise_var: tuple[float, ...] = (1e-3,) * 5            # GP likelihood noise variance (Table 1's Sigma_eps)
@@ -146,6 +151,8 @@ class ControllerConfig:
         _check(self.gp_keep in ('informative', 'recent'), 'gp_keep', "'informative' or 'recent'", self.gp_keep)
         _check(self.terminal_hessian in CURVATURES, 'terminal_hessian', f'one of {tuple(CURVATURES)}',
                self.terminal_hessian)
+        _check(isinstance(self.visibility_filter, bool), 'visibility_filter', 'true or false',
+               self.visibility_filter)
         _check(self.gp_refit in REFIT_MODES, 'gp_refit', f'one of {REFIT_MODES}', self.gp_refit)
         for name in ('T', 'y_c', 'alpha'):
             value = getattr(self, name)
@@ -155,7 +162,7 @@ class ControllerConfig:
             value = getattr(self, name)
             _check(math.isfinite(value) and value >= 0, name, '>= 0', value)
         for name, low in (('horizon', 1), ('iterations', 1), ('cold_start_iterations', 0), ('gp_budget', 1),
-                          ('gp_refit_every', 1)):
+                          ('gp_refit_every', 1), ('filter_error_window', 0)):
             value = getattr(self, name)
             _check(isinstance(value, int) and value >= low, name, f'an integer >= {low}', value)
         for name, n in (('Q', N_STATE), ('R', N_INPUT), ('o_star', N_STATE), ('noise_var', N_STATE), ('process_noise_var', N_STATE),
@@ -245,6 +252,10 @@ TUNABLE = {
     'b1': 'weight of the upper visibility barrier (48)',
     'b2': 'weight of the lower visibility barrier (48)',
     'quantile': 'standard deviations by which the barriers tighten the box (41), DESIGN.md erratum 6',
+    'visibility_filter': 'apply the input nearest the plan\'s first one whose predicted next image point, '
+                         'tightened by quantile std, is inside the box (a one-step safety filter)',
+    'filter_error_window': 'the visibility filter\'s box shrinks by the largest one-step prediction error of '
+                           'x_i, y_i over this many transitions (0 = no margin)',
     'u_min': 'lower input bounds [v [m/s], w [rad/s]]; commands are saturated to them',
     'u_max': 'upper input bounds [v [m/s], w [rad/s]]',
     'eta': 'terminal cost (44): weight eta of d^2 = ||mu - o*||_Q (Q-GPMPC uses 1)',
@@ -330,6 +341,8 @@ class Controller:
         self._u_max = np.asarray(cfg.u_max, float)
         # T-MPC never evaluates a GP, but the numba kernels are typed on a GP's arrays.
         self._no_gp = ResidualGP(budget=1).kernel_arrays()
+        # |x_i, y_i - model mean| of the latest transitions: the visibility filter's margin
+        self._model_errors: deque[np.ndarray] = deque(maxlen=cfg.filter_error_window)
         self.reset(keep_gp=True)
 
     def reset(self, *, keep_gp: bool = False, cold: bool = True) -> None:
@@ -338,6 +351,7 @@ class Controller:
         if self.gp is not None and not keep_gp:
             self.gp.reset()
             self._refit = None          # a fit of the forgotten data must not be adopted
+        self._model_errors.clear()      # the margin of a new run is its own
         self._U = np.zeros((self.config.horizon, N_INPUT))
         self._cold = cold
         self._last: tuple[np.ndarray, np.ndarray] | None = None
@@ -348,16 +362,20 @@ class Controller:
         self.prediction = None
 
     def learn(self, o_prev: np.ndarray, u_prev: np.ndarray, o: np.ndarray, *, background: bool = True) -> None:
-        """Add the residual of one observed transition, h = o - m(o_prev, u_prev) (eq. 15).
+        """Add the residual of one observed transition, h = o - m(o_prev, u_prev) (eq. 15), after
+        keeping the model's error on it for the visibility filter's margin (T-MPC: the nominal model's).
 
         background: start or adopt a background refit here (see `step`).
         """
+        cfg = self.config
+        z = np.concatenate([o_prev, u_prev])
+        zl = self._lag @ z
+        residual = o - nominal_step(zl[:N_STATE], zl[N_STATE:], cfg.T, cfg.y_c)
+        learnt = np.zeros(N_STATE) if self.gp is None else self.gp.predict(z)[0]
+        self._model_errors.append(np.abs(residual - learnt)[:N_BOX])   # before the GP learns this point
         if self.gp is None:
             return
-        cfg = self.config
-        zl = self._lag @ np.concatenate([o_prev, u_prev])
-        residual = o - nominal_step(zl[:N_STATE], zl[N_STATE:], cfg.T, cfg.y_c)
-        self.gp.add(np.concatenate([o_prev, u_prev]), residual)
+        self.gp.add(z, residual)
         if self.config.gp_refit == 'inline':
             self.stats['gp_refit'] = 'inline' if self.gp.maybe_refit() else ''
         else:
@@ -442,6 +460,7 @@ class Controller:
             return u
         t0 = time.perf_counter()
         u = np.clip(prepared.u + prepared.gain @ (o - prepared.o), self._u_min, self._u_max)
+        u = self._visible_input(self.problem(), o, u)
         self._acted = (o, u)
         self.stats.update(ahead=True, gp_update_ms=0.0, solve_ms=0.0, step_ms=1e3 * (time.perf_counter() - t0))
         return u
@@ -508,6 +527,7 @@ class Controller:
                        first_alpha=self._first_alpha, deadline=deadline)
         self._reg, self._first_alpha = result.reg, result.first_alpha
         result, kept = self._executable(problem, o, result)
+        result = self._visible(problem, o, result)
         U = result.U
         self._U = np.vstack([U[1:], U[-1:]])           # warm start of the next step: shifted
         self.prediction = Prediction(mean=result.S[:, :N_STATE].copy(),
@@ -534,6 +554,32 @@ class Controller:
         if cost <= result.start_cost:
             return replace(result, U=U, S=S, cost=cost), False
         return replace(result, U=self._U.copy(), S=result.start_S, cost=result.start_cost, K=None), True
+
+    def _visible(self, problem: DMPCProblem, o: np.ndarray, result: ILQRResult) -> ILQRResult:
+        """The plan with its first input through the visibility filter, and the trajectory (54a) of that."""
+        u = self._visible_input(problem, o, result.U[0])
+        if np.array_equal(u, result.U[0]):
+            return result
+        U = result.U.copy()
+        U[0] = u
+        S, cost = problem.trajectory(initial_state(o), U)
+        return replace(result, U=U, S=S, cost=cost, K=None)
+
+    def _visible_input(self, problem: DMPCProblem, o: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """u, or the input nearest to it whose predicted next state is in the box (`core.visibility`),
+        shrunk by the model's largest recent error: the tightening (41) trusts the GP's std, which at
+        the edge of its data is too small (on Table 1 the misses were 1e-4 to 3e-3, up to 3.5 std).
+        `stats['visibility']` says what it did: off, inside, moved, mean-inside or outside."""
+        cfg = self.config
+        if not cfg.visibility_filter:
+            self.stats['visibility'] = 'off'
+            return u
+        margin = np.max(self._model_errors, axis=0) if self._model_errors else np.zeros(N_BOX)
+        u, self.stats['visibility'] = filter_first_input(
+            problem, initial_state(o), u, box_lo=self._weights.box_lo + margin, box_hi=self._weights.box_hi - margin,
+            quantile=cfg.quantile, u_min=self._u_min, u_max=self._u_max)
+        self.stats['visibility_margin'] = margin.tolist()
+        return u
 
     def save(self, path) -> None:
         """Save the learned GP (npz); T-MPC has nothing to save."""

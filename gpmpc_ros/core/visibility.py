@@ -1,0 +1,103 @@
+"""The visibility filter: the first input re-chosen so that the model's next state stays in the box.
+
+The barriers (48) are penalties, and C = 2 iterations do not converge: on Table 1 the plan's first
+state left the tightened box in 5 of 18 starts, predicted by the model to within 1e-4 and with an
+input inside the bounds that would have kept it in. The filter applies the input nearest to the
+plan's first one whose predicted next state, tightened as the barriers tighten it (41), is inside:
+
+    min_u ||u - u_0||^2   s.t.   lo <= mu_1(u) -/+ q sigma_1 <= hi,   u_min <= u <= u_max
+
+with mu_1 linearised in u (F_u of the ADM), re-linearised at the answer until the prediction itself
+is inside; with none, the nearest whose mean is inside; with none of those either, the plan's. It is a safety filter on one
+step (as in Wabersich and Zeilinger 2021), not part of the paper's method, and only as good as the
+model: T-MPC's nominal model, blind to the actuator lag, still leaves the box with it.
+"""
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+
+from .adm import covariance
+from .costs import N_BOX
+from .nominal import N_INPUT
+
+PASSES = 5          # most linearisations of mu_1 in u (sequential: each at the last answer)
+CONVERGED = 1e-6    # [m/s, rad/s] an answer that moved less than this from the last is the nearest
+_FEASIBLE = 1e-12   # constraint slack counted as met (rounding of the vertex solves)
+
+
+def box_slack(s: np.ndarray, *, box_lo: np.ndarray, box_hi: np.ndarray, quantile: float) -> np.ndarray:
+    """(4,) distances inside the tightened box of ADM state s, negative outside:
+    [hi - (mu + q sigma), (mu - q sigma) - lo] for x_i, y_i."""
+    mu = s[:N_BOX]
+    spread = quantile * np.sqrt(np.diagonal(covariance(s))[:N_BOX])
+    return np.concatenate([box_hi - (mu + spread), (mu - spread) - box_lo])
+
+
+def nearest_input(u: np.ndarray, A: np.ndarray, b: np.ndarray) -> np.ndarray | None:
+    """argmin ||v - u||^2 over the 2-D v with A v <= b, exactly; None if no v meets them all.
+
+    The minimiser is u itself, u projected onto one constraint's line, or a point where two lines
+    meet: the nearest of these that meets every constraint.
+    """
+    candidates = [u]
+    for a, c in zip(A, b):
+        if a @ a > 0.0:     # a zero row (an input that does not move that side) is met everywhere or nowhere
+            candidates.append(u - a * (a @ u - c) / (a @ a))
+    for i, j in itertools.combinations(range(len(b)), 2):
+        pair = A[[i, j]]
+        if abs(np.linalg.det(pair)) > 1e-12:
+            candidates.append(np.linalg.solve(pair, b[[i, j]]))
+    feasible = [v for v in candidates if np.all(A @ v <= b + _FEASIBLE)]
+    if not feasible:
+        return None
+    return min(feasible, key=lambda v: float(np.sum((v - u) ** 2)))
+
+
+def nearest_inside(problem, s0: np.ndarray, u: np.ndarray, *, box_lo: np.ndarray, box_hi: np.ndarray,
+                   quantile: float, u_min: np.ndarray, u_max: np.ndarray) -> np.ndarray | None:
+    """The input within the bounds nearest to u whose s_1 is inside the box tightened by `quantile`
+    std, by at most `PASSES` linearisations of mu_1 in u; None if none of them was inside."""
+    bounds = np.vstack([np.eye(N_INPUT), -np.eye(N_INPUT)])
+    bound_rhs = np.concatenate([u_max, -u_min])
+    v, found = u, None
+    for _ in range(PASSES):
+        s1, F_u = problem.predict_linearized(s0, v)
+        slack = box_slack(s1, box_lo=box_lo, box_hi=box_hi, quantile=quantile)
+        if slack.min() >= 0.0:
+            if v is u or (found is not None and np.max(np.abs(v - found)) < CONVERGED):
+                return v
+            found = v
+        # slack(v') ~ slack(v) -/+ J (v' - v) on the upper / lower sides: the spread moves far less than mu.
+        J = np.vstack([F_u[:N_BOX], -F_u[:N_BOX]])
+        step = nearest_input(u, np.vstack([J, bounds]), np.concatenate([slack + J @ v, bound_rhs]))
+        if step is None:
+            return found
+        v = np.clip(step, u_min, u_max)
+    s1 = problem.predict(s0, v)
+    return v if box_slack(s1, box_lo=box_lo, box_hi=box_hi, quantile=quantile).min() >= 0.0 else found
+
+
+def filter_first_input(problem, s0: np.ndarray, u: np.ndarray, *, box_lo: np.ndarray, box_hi: np.ndarray,
+                       quantile: float, u_min: np.ndarray, u_max: np.ndarray) -> tuple[np.ndarray, str]:
+    """The input to apply instead of u (within the bounds) and what the filter did.
+
+    Args:
+        problem: the step's `DMPCProblem` (its ADM predicts s_1). s0: ADM state of the measurement.
+        u: the plan's first input, within [u_min, u_max].
+
+    Returns:
+        (input, status), the first of: 'inside' (u, its s_1 inside the tightened box); 'moved' (the
+        nearest input whose s_1 is); 'mean-inside' (no input keeps the tightened s_1 inside, as at the
+        start, when the GP knows nothing: the nearest one whose mean is inside); 'outside' (none was
+        found that keeps even the mean inside: u, the barriers' choice, as without the filter).
+    """
+    box = dict(box_lo=box_lo, box_hi=box_hi, u_min=u_min, u_max=u_max)
+    v = nearest_inside(problem, s0, u, quantile=quantile, **box)
+    if v is not None:
+        return v, 'inside' if v is u else 'moved'
+    v = nearest_inside(problem, s0, u, quantile=0.0, **box)
+    if v is not None:
+        return v, 'mean-inside'
+    return u, 'outside'
