@@ -144,3 +144,23 @@ def test_the_filtered_prediction_is_that_of_the_applied_input(learned):
 def test_visibility_filter_must_be_a_bool():
     with pytest.raises(ValueError, match='visibility_filter'):
         ControllerConfig.table1('gpmpc', visibility_filter='yes')
+
+
+@pytest.mark.parametrize('window', [0, 5, 30])
+def test_the_margin_is_the_largest_recent_prediction_error_of_the_applied_inputs(window):
+    """The margin is the model's error on each transition before the GP learns it: the measured x_i, y_i
+    against the mean the controller predicted for the input it applied."""
+    ctrl = Controller(ControllerConfig.table1('gpmpc', filter_error_window=window))
+    plant = Plant(PlantConfig.table1(), O0_TABLE1)
+    o = plant.observe()
+    errors = []
+    for _ in range(40):
+        u = ctrl.step(o)
+        expected = np.max(errors[-window:], axis=0) if window and errors else np.zeros(2)
+        np.testing.assert_allclose(ctrl.stats['visibility_margin'], expected, atol=1e-12)
+        predicted = ctrl.prediction.mean[1, :2].copy()
+        o = plant.step(u)
+        errors.append(np.abs(o[:2] - predicted))
+    ctrl.reset(keep_gp=True)
+    ctrl.step(o)
+    assert ctrl.stats['visibility_margin'] == [0.0, 0.0]      # a new run starts its own margin

@@ -64,6 +64,8 @@ def nearest_inside(problem, s0: np.ndarray, u: np.ndarray, *, box_lo: np.ndarray
     v, found = u, None
     for _ in range(PASSES):
         s1, F_u = problem.predict_linearized(s0, v)
+        if not (np.all(np.isfinite(s1)) and np.all(np.isfinite(F_u[:N_BOX]))):
+            return found            # far outside the model's range: nothing to linearise
         slack = box_slack(s1, box_lo=box_lo, box_hi=box_hi, quantile=quantile)
         if slack.min() >= 0.0:
             if v is u or (found is not None and np.max(np.abs(v - found)) < CONVERGED):
