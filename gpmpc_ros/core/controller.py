@@ -371,8 +371,9 @@ class Controller:
         z = np.concatenate([o_prev, u_prev])
         zl = self._lag @ z
         residual = o - nominal_step(zl[:N_STATE], zl[N_STATE:], cfg.T, cfg.y_c)
-        learnt = np.zeros(N_STATE) if self.gp is None else self.gp.predict(z)[0]
-        self._model_errors.append(np.abs(residual - learnt)[:N_BOX])   # before the GP learns this point
+        if cfg.visibility_filter and cfg.filter_error_window:
+            learnt = np.zeros(N_STATE) if self.gp is None else self.gp.predict(z)[0]
+            self._model_errors.append(np.abs(residual - learnt)[:N_BOX])   # before the GP learns this point
         if self.gp is None:
             return
         self.gp.add(z, residual)
@@ -557,7 +558,7 @@ class Controller:
 
     def _visible(self, problem: DMPCProblem, o: np.ndarray, result: ILQRResult) -> ILQRResult:
         """The plan with its first input through the visibility filter, and the trajectory (54a) of that."""
-        u = self._visible_input(problem, o, result.U[0])
+        u = self._visible_input(problem, o, result.U[0], s1=result.S[1])
         if np.array_equal(u, result.U[0]):
             return result
         U = result.U.copy()
@@ -565,7 +566,8 @@ class Controller:
         S, cost = problem.trajectory(initial_state(o), U)
         return replace(result, U=U, S=S, cost=cost, K=None)
 
-    def _visible_input(self, problem: DMPCProblem, o: np.ndarray, u: np.ndarray) -> np.ndarray:
+    def _visible_input(self, problem: DMPCProblem, o: np.ndarray, u: np.ndarray, *,
+                       s1: np.ndarray | None = None) -> np.ndarray:
         """u, or the input nearest to it whose predicted next state is in the box (`core.visibility`),
         shrunk by the model's largest recent error: the tightening (41) trusts the GP's std, which at
         the edge of its data is too small (on Table 1 the misses were 1e-4 to 3e-3, up to 3.5 std).
@@ -577,7 +579,7 @@ class Controller:
         margin = np.max(self._model_errors, axis=0) if self._model_errors else np.zeros(N_BOX)
         u, self.stats['visibility'] = filter_first_input(
             problem, initial_state(o), u, box_lo=self._weights.box_lo + margin, box_hi=self._weights.box_hi - margin,
-            quantile=cfg.quantile, u_min=self._u_min, u_max=self._u_max)
+            quantile=cfg.quantile, u_min=self._u_min, u_max=self._u_max, s1=s1)
         self.stats['visibility_margin'] = margin.tolist()
         return u
 
