@@ -570,7 +570,7 @@ class Controller:
                        s1: np.ndarray | None = None) -> np.ndarray:
         """u, or the input nearest to it whose predicted next state is in the box (`core.visibility`),
         shrunk by the model's largest recent error: the tightening (41) trusts the GP's std, which at
-        the edge of its data is too small (on Table 1 the misses were 1e-4 to 3e-3, up to 3.5 std).
+        the edge of its data is too small (on Table 1 the misses were 1e-4 to 3e-3, up to 7 std).
         `stats['visibility']` says what it did: off, inside, moved, mean-inside or outside."""
         cfg = self.config
         if not cfg.visibility_filter:

@@ -1,15 +1,16 @@
 """The visibility filter: the first input re-chosen so that the model's next state stays in the box.
 
 The barriers (48) are penalties, and C = 2 iterations do not converge: on Table 1 the plan's first
-state left the tightened box in 5 of 18 starts, predicted by the model to within 1e-4 and with an
-input inside the bounds that would have kept it in. The filter applies the input nearest to the
-plan's first one whose predicted next state, tightened as the barriers tighten it (41), is inside:
+state left the box in 11 of 36 starts, predicted by the model to within 1e-4, and some input within
+the bounds would have kept it in. The filter applies the input nearest to the plan's first one whose
+predicted next state, tightened as the barriers tighten it (41), is inside the box it is given (the
+controller shrinks the box by the model's recent errors):
 
     min_u ||u - u_0||^2   s.t.   lo <= mu_1(u) -/+ q sigma_1 <= hi,   u_min <= u <= u_max
 
-with mu_1 linearised in u (F_u of the ADM), re-linearised at the answer until the prediction itself
-is inside; with none, the nearest whose mean is inside; with none of those either, the plan's. It is a safety filter on one
-step (as in Wabersich and Zeilinger 2021), not part of the paper's method, and only as good as the
+with mu_1 linearised in u (F_u of the ADM), re-linearised at each answer; with no such input, the
+nearest whose mean is inside; with none of those either, the plan's own. It is a one-step safety
+filter (as in Wabersich and Zeilinger 2021), not part of the paper's method, and only as good as the
 model: T-MPC's nominal model, blind to the actuator lag, still leaves the box with it.
 """
 from __future__ import annotations
