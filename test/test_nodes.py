@@ -1,5 +1,6 @@
 """The nodes in-process with rclpy: known input → expected output; bad input → skipped, node alive."""
 import dataclasses
+import json
 import math
 import signal
 import subprocess
@@ -449,3 +450,6 @@ def test_controller_node_solving_ahead_answers_a_predicted_state_by_feedback(ros
     values = lambda: {kv.key: kv.value for kv in diagnostics[-1].status[0].values}
     assert spin_until(executor, lambda: diagnostics and values()['steps'] == '2')
     assert values()['ahead'] == '1' and float(values()['prepare_ms']) > 0.0
+    # the visibility filter's last action on the command, and its margin (x_i, y_i)
+    assert values()['visibility'] in ('inside', 'moved', 'mean-inside', 'outside')
+    assert len(json.loads(values()['visibility_margin'])) == 2

@@ -164,3 +164,14 @@ def test_the_margin_is_the_largest_recent_prediction_error_of_the_applied_inputs
     ctrl.reset(keep_gp=True)
     ctrl.step(o)
     assert ctrl.stats['visibility_margin'] == [0.0, 0.0]      # a new run starts its own margin
+
+
+def test_errors_wider_than_the_box_leave_the_plans_input():
+    """A glitch (here a transition 0.7 off the model) makes the margin wider than the box: the
+    filter then keeps the plan's input rather than steer for an empty box."""
+    ctrl = Controller(CFG)
+    o = np.array(O0_TABLE1, float)
+    ctrl.step(o)
+    ctrl.step(o + np.array([0.7, 0.0, 0.0, 0.0, 0.0]))
+    assert ctrl.stats['visibility_margin'][0] > 0.58
+    assert ctrl.stats['visibility'] == 'outside'

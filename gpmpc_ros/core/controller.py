@@ -577,10 +577,14 @@ class Controller:
             self.stats['visibility'] = 'off'
             return u
         margin = np.max(self._model_errors, axis=0) if self._model_errors else np.zeros(N_BOX)
-        u, self.stats['visibility'] = filter_first_input(
-            problem, initial_state(o), u, box_lo=self._weights.box_lo + margin, box_hi=self._weights.box_hi - margin,
-            quantile=cfg.quantile, u_min=self._u_min, u_max=self._u_max, s1=s1)
         self.stats['visibility_margin'] = margin.tolist()
+        box_lo, box_hi = self._weights.box_lo + margin, self._weights.box_hi - margin
+        if not np.all(box_lo < box_hi):     # recent errors wider than the box: nothing to keep inside
+            self.stats['visibility'] = 'outside'
+            return u
+        u, self.stats['visibility'] = filter_first_input(
+            problem, initial_state(o), u, box_lo=box_lo, box_hi=box_hi, quantile=cfg.quantile,
+            u_min=self._u_min, u_max=self._u_max, s1=s1)
         return u
 
     def save(self, path) -> None:

@@ -288,6 +288,8 @@ class ControllerNode(Node):
             'ahead': str(counters.ahead),
             'prepare_ms': f'{stats.get("prepare_ms", float("nan")):.3f}',
             'prepare_ms_max': f'{counters.prepare_ms_max:.3f}',
+            'visibility': str(stats.get('visibility', '')),
+            'visibility_margin': str(np.round(stats.get('visibility_margin', []), 5).tolist()),
             **{f'{name}_{k}': f'{v:.3f}' for name, window in (('step_ms', self._step_times), ('step_cpu_ms', self._step_cpu))
                for k, v in window.percentiles().items() if k in ('p50', 'p99')},
             **{f'{name}_{k}': f'{v:.3f}' if k != 'n' else str(v)
