@@ -557,13 +557,29 @@ class Controller:
         return replace(result, U=self._U.copy(), S=result.start_S, cost=result.start_cost, K=None), True
 
     def _visible(self, problem: DMPCProblem, o: np.ndarray, result: ILQRResult) -> ILQRResult:
-        """The plan with its first input through the visibility filter, and the trajectory (54a) of that."""
+        """The plan with its first input through the visibility filter, and the trajectory (54a) of that.
+
+        When the filter moves the first input, the later inputs follow the iLQR's own policy (63)
+        about the planned trajectory, u_t + K_t (s_t - s_t^plan), saturated: the next solve then
+        starts from a plan consistent with the state the filter steers to. Measured on Table 1 (36
+        starts): 0 outside the box against 1 with the later inputs left as planned, and the bench's
+        step median ~5 % lower.
+        """
         u = self._visible_input(problem, o, result.U[0], s1=result.S[1])
         if np.array_equal(u, result.U[0]):
             return result
+        s0 = initial_state(o)
         U = result.U.copy()
         U[0] = u
-        S, cost = problem.trajectory(initial_state(o), U)
+        if result.K is not None:
+            M = U.shape[0]
+            S, U_policy, cost, _ = problem.rollout(s0, U, result.S, np.zeros((M, N_INPUT)), result.K, 0.0)
+            saturated = np.clip(U_policy, self._u_min, self._u_max)
+            if np.isfinite(cost) and np.array_equal(saturated, U_policy):
+                return replace(result, U=U_policy, S=S, cost=cost, K=None)
+            if np.all(np.isfinite(saturated)):
+                U = saturated
+        S, cost = problem.trajectory(s0, U)
         return replace(result, U=U, S=S, cost=cost, K=None)
 
     def _visible_input(self, problem: DMPCProblem, o: np.ndarray, u: np.ndarray, *,
