@@ -45,15 +45,18 @@ def nearest_input(u: np.ndarray, A: np.ndarray, b: np.ndarray) -> np.ndarray | N
         return u
     norm2 = np.einsum('ij,ij->i', A, A)
     line = norm2 > 0.0      # a zero row (an input that does not move that side) is met everywhere or nowhere
-    projections = u - A[line] * ((A[line] @ u - b[line]) / norm2[line])[:, None]
-    i, j = np.triu_indices(len(b), 1)
-    det = A[i, 0] * A[j, 1] - A[i, 1] * A[j, 0]
-    meet = np.abs(det) > 1e-12
-    i, j, det = i[meet], j[meet], det[meet]
-    vertices = np.column_stack([(b[i] * A[j, 1] - A[i, 1] * b[j]) / det,
-                                (A[i, 0] * b[j] - b[i] * A[j, 0]) / det])   # Cramer's rule
-    candidates = np.vstack([projections, vertices])
-    candidates = candidates[np.all(candidates @ A.T <= b + _FEASIBLE, axis=1)]
+    # Far outside the model's range the sides overflow: such candidates are not finite, and the
+    # feasibility test below drops them.
+    with np.errstate(over='ignore', invalid='ignore'):
+        projections = u - A[line] * ((A[line] @ u - b[line]) / norm2[line])[:, None]
+        i, j = np.triu_indices(len(b), 1)
+        det = A[i, 0] * A[j, 1] - A[i, 1] * A[j, 0]
+        meet = np.abs(det) > 1e-12
+        i, j, det = i[meet], j[meet], det[meet]
+        vertices = np.column_stack([(b[i] * A[j, 1] - A[i, 1] * b[j]) / det,
+                                    (A[i, 0] * b[j] - b[i] * A[j, 0]) / det])   # Cramer's rule
+        candidates = np.vstack([projections, vertices])
+        candidates = candidates[np.all(candidates @ A.T <= b + _FEASIBLE, axis=1)]
     if not len(candidates):
         return None
     return candidates[np.argmin(np.sum((candidates - u) ** 2, axis=1))]
