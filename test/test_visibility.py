@@ -175,3 +175,21 @@ def test_errors_wider_than_the_box_leave_the_plans_input():
     ctrl.step(o + np.array([0.7, 0.0, 0.0, 0.0, 0.0]))
     assert ctrl.stats['visibility_margin'][0] > 0.58
     assert ctrl.stats['visibility'] == 'outside'
+
+
+def test_an_input_answered_by_feedback_goes_through_the_filter_too():
+    """`act` (solve_ahead) answers from a prepared solution; its input is filtered like a step's."""
+    ctrl = Controller(CFG)
+    plant = Plant(PlantConfig.table1(), O0_TABLE1)
+    o = plant.observe()
+    for _ in range(20):
+        o = plant.step(ctrl.step(o))
+    ctrl.prepare()
+    ctrl.stats.pop('visibility')
+    o = ctrl.prepared.o                      # exactly where the model predicted: answered by feedback
+    u = ctrl.act(o)
+    assert ctrl.stats['ahead'] and ctrl.stats['visibility'] in ('inside', 'moved', 'mean-inside', 'outside')
+    if ctrl.stats['visibility'] in ('inside', 'moved'):
+        margin = np.array(ctrl.stats['visibility_margin'])
+        assert box_slack(ctrl.problem().predict(initial_state(o), u), box_lo=BOX['box_lo'] + margin,
+                         box_hi=BOX['box_hi'] - margin, quantile=CFG.quantile).min() >= 0.0
