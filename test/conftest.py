@@ -22,6 +22,32 @@ def _process_running(pid: int) -> bool:
         return False
 
 
+def _table1_controller(steps: int):
+    """A Table 1 GPMPC controller run `steps` closed-loop steps (its GP holding data), and the state it is at."""
+    from gpmpc_ros.analysis.paper_study import O0_TABLE1
+    from gpmpc_ros.core.controller import Controller, ControllerConfig
+    from gpmpc_ros.core.plant import Plant, PlantConfig
+
+    ctrl = Controller(ControllerConfig.table1('gpmpc'))
+    plant = Plant(PlantConfig.table1(), O0_TABLE1)
+    o = plant.observe()
+    for _ in range(steps):
+        o = plant.step(ctrl.step(o))
+    return ctrl, o
+
+
+@pytest.fixture
+def table1_controller():
+    """steps -> (a fresh Table 1 GPMPC controller that many steps in, the state it is at)."""
+    return _table1_controller
+
+
+@pytest.fixture(scope='module')
+def learned():
+    """A GPMPC controller 15 steps into Table 1, its GP holding data, and the state it is at (one per module)."""
+    return _table1_controller(15)
+
+
 @pytest.fixture
 def process_running():
     """pid -> whether that process still runs (for tests that kill a process and check what it left)."""

@@ -2,25 +2,11 @@
 import numpy as np
 import pytest
 
-from gpmpc_ros.analysis.paper_study import O0_TABLE1
 from gpmpc_ros.core.adm import initial_state
-from gpmpc_ros.core.controller import Controller, ControllerConfig
 from gpmpc_ros.core.costs import N_ADM
 from gpmpc_ros.core.ilqr import backward_pass
-from gpmpc_ros.core.plant import Plant, PlantConfig
 
 M = 20
-
-
-@pytest.fixture(scope='module')
-def learned():
-    """A GPMPC controller 15 steps into Table 1, its GP holding data, and the state it is at."""
-    ctrl = Controller(ControllerConfig.table1('gpmpc'))
-    plant = Plant(PlantConfig.table1(), O0_TABLE1)
-    o = plant.observe()
-    for _ in range(15):
-        o = plant.step(ctrl.step(o))
-    return ctrl, o
 
 
 def test_a_trial_linearises_where_a_rollout_of_its_inputs_would(learned):

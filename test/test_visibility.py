@@ -19,14 +19,9 @@ GRID = np.stack(np.meshgrid(np.linspace(-1.0, 1.0, 81), np.linspace(-0.5, 0.5, 8
 
 
 @pytest.fixture(scope='module')
-def learned():
-    """A GPMPC controller 15 steps into Table 1 (its GP holding data) and its problem (54)."""
-    ctrl = Controller(CFG)
-    plant = Plant(PlantConfig.table1(), O0_TABLE1)
-    o = plant.observe()
-    for _ in range(15):
-        o = plant.step(ctrl.step(o))
-    return ctrl.problem()
+def problem(learned):
+    """Problem (54) of a GPMPC controller 15 steps into Table 1 (its GP holding data)."""
+    return learned[0].problem()
 
 
 def _slack(problem, s0, u, quantile=CFG.quantile):
@@ -67,22 +62,22 @@ def test_box_slack_tightens_by_the_quantile_of_the_std():
     np.testing.assert_allclose(slack, [0.58 - 0.52, 0.38 - 0.14, 0.48 + 0.58, 0.06], atol=1e-12)
 
 
-def test_predict_linearized_gives_the_prediction_and_its_input_jacobian(learned):
+def test_predict_linearized_gives_the_prediction_and_its_input_jacobian(problem):
     s0 = initial_state(np.array([0.3, 0.2, 0.1, 0.2, -0.1]))
     u = np.array([0.4, -0.2])
-    s1, F_u = learned.predict_linearized(s0, u)
-    np.testing.assert_array_equal(s1, learned.predict(s0, u))
+    s1, F_u = problem.predict_linearized(s0, u)
+    np.testing.assert_array_equal(s1, problem.predict(s0, u))
     eps = 1e-4   # smaller steps are lost in the rounding of the GP's posterior
-    fd = np.stack([(learned.predict(s0, u + eps * e) - learned.predict(s0, u - eps * e)) / (2 * eps)
+    fd = np.stack([(problem.predict(s0, u + eps * e) - problem.predict(s0, u - eps * e)) / (2 * eps)
                    for e in np.eye(2)], axis=1)
     # The filter uses the mean's rows; all of F_u is checked in test_adm.
     np.testing.assert_allclose(F_u[:N_STATE], fd[:N_STATE], rtol=1e-6, atol=1e-7)
 
 
-def test_an_input_whose_next_state_is_inside_is_kept(learned):
+def test_an_input_whose_next_state_is_inside_is_kept(problem):
     s0 = initial_state(np.array([0.0, 0.2, 0.0, 0.0, 0.0]))
     u = np.array([0.3, 0.1])
-    v, status = filter_first_input(learned, s0, u, quantile=CFG.quantile, **BOX)
+    v, status = filter_first_input(problem, s0, u, quantile=CFG.quantile, **BOX)
     assert status == 'inside' and v is u
 
 
@@ -91,30 +86,30 @@ def test_an_input_whose_next_state_is_inside_is_kept(learned):
     ((-0.575, 0.3, 0.0, 0.0, 0.5), (0.5, 0.5)),      # out through the left edge
     ((0.2, 0.375, 0.0, 0.8, 0.0), (1.0, 0.0)),       # driving it up through the top
 ])
-def test_an_input_that_leaves_the_box_moves_to_the_nearest_one_that_does_not(learned, o, u):
+def test_an_input_that_leaves_the_box_moves_to_the_nearest_one_that_does_not(problem, o, u):
     s0, u = initial_state(np.array(o)), np.array(u)
-    assert _slack(learned, s0, u) < 0.0
-    v, status = filter_first_input(learned, s0, u, quantile=CFG.quantile, **BOX)
+    assert _slack(problem, s0, u) < 0.0
+    v, status = filter_first_input(problem, s0, u, quantile=CFG.quantile, **BOX)
     assert status == 'moved'
-    assert _slack(learned, s0, v) >= 0.0
+    assert _slack(problem, s0, v) >= 0.0
     assert np.all(v >= BOX['u_min']) and np.all(v <= BOX['u_max'])
-    inside = [g for g in GRID if _slack(learned, s0, g) >= 0.0]
+    inside = [g for g in GRID if _slack(problem, s0, g) >= 0.0]
     nearest = min(np.linalg.norm(g - u) for g in inside)
     assert np.linalg.norm(v - u) <= nearest + 1e-9     # no grid input inside is nearer
 
 
-def test_with_no_input_inside_the_filter_keeps_the_plans_input(learned):
+def test_with_no_input_inside_the_filter_keeps_the_plans_input(problem):
     s0 = initial_state(np.array([0.70, 0.2, 0.0, 0.0, -0.5]))   # already outside, swinging further out
     u = np.array([0.0, -0.5])
-    assert max(_slack(learned, s0, g, 0.0) for g in GRID) < 0.0
-    v, status = filter_first_input(learned, s0, u, quantile=CFG.quantile, **BOX)
+    assert max(_slack(problem, s0, g, 0.0) for g in GRID) < 0.0
+    v, status = filter_first_input(problem, s0, u, quantile=CFG.quantile, **BOX)
     assert status == 'outside' and v is u
 
 
-def test_a_box_too_tight_for_the_uncertainty_falls_back_to_the_mean(learned):
+def test_a_box_too_tight_for_the_uncertainty_falls_back_to_the_mean(problem):
     s0 = initial_state(np.array([0.0, 0.2, 0.0, 0.0, 0.0]))
     u = np.array([0.3, 0.1])
-    v, status = filter_first_input(learned, s0, u, quantile=1e6, **BOX)
+    v, status = filter_first_input(problem, s0, u, quantile=1e6, **BOX)
     assert status == 'mean-inside' and v is u
 
 
@@ -127,7 +122,7 @@ def test_the_controller_reports_the_filter_and_can_turn_it_off():
     assert off.stats['visibility'] == 'off'
 
 
-def test_the_filtered_prediction_is_that_of_the_applied_input(learned):
+def test_the_filtered_prediction_is_that_of_the_applied_input():
     """The controller's prediction is the trajectory of the inputs it applies, the filtered first one
     included."""
     ctrl = Controller(CFG)
@@ -177,13 +172,9 @@ def test_errors_wider_than_the_box_leave_the_plans_input():
     assert ctrl.stats['visibility'] == 'outside'
 
 
-def test_an_input_answered_by_feedback_goes_through_the_filter_too():
+def test_an_input_answered_by_feedback_goes_through_the_filter_too(table1_controller):
     """`act` (solve_ahead) answers from a prepared solution; its input is filtered like a step's."""
-    ctrl = Controller(CFG)
-    plant = Plant(PlantConfig.table1(), O0_TABLE1)
-    o = plant.observe()
-    for _ in range(20):
-        o = plant.step(ctrl.step(o))
+    ctrl, _ = table1_controller(20)
     ctrl.prepare()
     ctrl.stats.pop('visibility')
     o = ctrl.prepared.o                      # exactly where the model predicted: answered by feedback
