@@ -328,8 +328,9 @@ def test_act_answers_the_predicted_state_with_the_prepared_input_and_learns_in_p
     assert controller.gp.n_points == points          # nothing learnt before the command is out
     controller.prepare()
     assert controller.gp.n_points == points + 1
-    for _ in range(10):     # a solve that kept its warm start has no gain of its own (feedforward)
-        if not controller.stats['kept_warm_start']:
+    for _ in range(30):     # a solve that kept its warm start, or whose first input the visibility
+        # filter moved, has no gain of its own (feedforward)
+        if not controller.stats['kept_warm_start'] and controller.stats['visibility'] == 'inside':
             break
         controller.act(controller.prepared.o)
         controller.prepare()

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from scipy.stats import multivariate_normal
 
-from gpmpc_ros.core.gp import ResidualGP, posterior
+from gpmpc_ros.core.gp import ResidualGP, _scaled_exp, posterior
 
 D, P = 7, 5
 # typical ranges of z = [x, y, theta, v_prev, w_prev, v_d, w_d]
@@ -209,6 +209,33 @@ def test_posterior_bits_do_not_depend_on_where_the_arrays_lie():
     reference = bits(*args)
     variants = [[_at_offset(a, (3 * i + offset) % 8) for i, a in enumerate(args)] for offset in range(8)]
     assert all(bits(*v) == reference for v in variants)
+
+
+def scaled_exp(x, scale=1.0):
+    out, scratch = np.empty_like(x), np.empty_like(x)
+    _scaled_exp(x, len(x), scale, scratch, out)
+    return out
+
+
+def test_scaled_exp_is_within_two_ulp_of_exp():
+    x = np.concatenate([-np.logspace(-18, np.log10(707.0), 20001), np.linspace(-707.0, 0.0, 20001), [0.0]])
+    eps = np.finfo(float).eps
+    assert np.max(np.abs(scaled_exp(x) - np.exp(x)) / np.exp(x)) <= 2.0 * eps
+    # the scale adds one rounding, and so does the reference's product
+    assert np.max(np.abs(scaled_exp(x, 0.3) - 0.3 * np.exp(x)) / (0.3 * np.exp(x))) <= 3.0 * eps
+
+
+def test_scaled_exp_floors_underflow_and_keeps_nan():
+    out = scaled_exp(np.array([-708.0, -750.0, -np.inf, np.nan]))
+    assert np.all((out[:3] > 0.0) & (out[:3] <= np.exp(-708.0) * (1 + 1e-15)))
+    assert np.isnan(out[3])
+
+
+@pytest.mark.parametrize('length', [1, 3, 4, 7, 200, 203])
+def test_scaled_exp_bits_do_not_depend_on_the_length(length):
+    """A value's bits are the same in the loops' vector body and in their remainder."""
+    x = -np.random.default_rng(length).uniform(0.0, 30.0, 203)
+    assert scaled_exp(x[:length]).tobytes() == scaled_exp(x)[:length].tobytes()
 
 
 @pytest.mark.parametrize('stage', ['empty', 'filling', 'full', 'refitted', 'loaded'])

@@ -76,6 +76,8 @@ def test_ilqr_rejects_bad_settings():
         ILQRSettings(max_iterations=0)
     with pytest.raises(ValueError, match='regularisation'):
         ILQRSettings(regularisation='diagonal')
+    with pytest.raises(ValueError, match='longer_ratio'):
+        ILQRSettings(longer_ratio=-1.0)
 
 
 class Recording(LinearQuadratic):
@@ -108,6 +110,25 @@ def test_line_search_starts_at_the_carried_step_size(first_alpha):
     # the initial pass linearises; each search's first trial does too, except in the last iteration
     assert problem.trials[:3] == [(0.0, True), (alpha, True), (longer, False)]
     assert result.accepted[0] == alpha
+
+
+class Damped(Recording):
+    """The LQ problem whose trial steps decrease the cost by only 0.3 of what was expected."""
+
+    def rollout(self, s0, U, S_ref, k, K, alpha, linearize=False):
+        S, U_new, cost, derivs = super().rollout(s0, U, S_ref, k, K, alpha, linearize)
+        if alpha == 0.0:
+            self.start = cost
+            return S, U_new, cost, derivs
+        return S, U_new, self.start + 0.3 * (cost - self.start), derivs
+
+
+@pytest.mark.parametrize('longer_ratio, longer', [(0.5, False), (0.2, True)])
+def test_a_step_that_fell_short_of_the_model_does_not_lengthen_the_next_search(longer_ratio, longer):
+    problem, x0 = lq_problem(Damped)
+    settings = ILQRSettings(max_iterations=2, longer_ratio=longer_ratio)
+    solve(problem, x0, np.zeros((10, 2)), settings=settings, first_alpha=3)
+    assert problem.trials[2][0] == settings.alphas[2 if longer else 3]
 
 
 def test_an_accepted_later_trial_is_linearised_before_the_next_iteration():

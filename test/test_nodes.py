@@ -451,5 +451,5 @@ def test_controller_node_solving_ahead_answers_a_predicted_state_by_feedback(ros
     assert spin_until(executor, lambda: diagnostics and values()['steps'] == '2')
     assert values()['ahead'] == '1' and float(values()['prepare_ms']) > 0.0
     # the visibility filter's last action on the command, and its margin (x_i, y_i)
-    assert values()['visibility'] in ('inside', 'moved', 'mean-inside', 'outside')
+    assert values()['visibility'] in ('inside', 'moved', 'one-step', 'mean-inside', 'outside')
     assert len(json.loads(values()['visibility_margin'])) == 2

@@ -9,13 +9,15 @@ from gpmpc_ros.core.controller import Controller, ControllerConfig
 from gpmpc_ros.core.costs import N_ADM
 from gpmpc_ros.core.nominal import N_STATE
 from gpmpc_ros.core.plant import Plant, PlantConfig
-from gpmpc_ros.core.visibility import box_slack, filter_first_input, nearest_input
+from gpmpc_ros.core.visibility import (CONVERGED, box_slack, filter_first_input, nearest_input, spread,
+                                        viable_halfplanes)
 
 CFG = ControllerConfig.table1('gpmpc')
 BOX = dict(box_lo=np.array(CFG.box_min), box_hi=np.array(CFG.box_max), u_min=np.array(CFG.u_min),
            u_max=np.array(CFG.u_max))
 # Inputs over the bounds, to search for a nearer admissible input than the filter's.
 GRID = np.stack(np.meshgrid(np.linspace(-1.0, 1.0, 81), np.linspace(-0.5, 0.5, 81)), -1).reshape(-1, 2)
+STATUSES = ('inside', 'moved', 'one-step', 'mean-inside', 'outside')
 
 
 @pytest.fixture(scope='module')
@@ -65,7 +67,7 @@ def test_box_slack_tightens_by_the_quantile_of_the_std():
 def test_predict_linearized_gives_the_prediction_and_its_input_jacobian(problem):
     s0 = initial_state(np.array([0.3, 0.2, 0.1, 0.2, -0.1]))
     u = np.array([0.4, -0.2])
-    s1, F_u = problem.predict_linearized(s0, u)
+    s1, _, F_u = problem.predict_linearized(s0, u)
     np.testing.assert_array_equal(s1, problem.predict(s0, u))
     eps = 1e-4   # smaller steps are lost in the rounding of the GP's posterior
     fd = np.stack([(problem.predict(s0, u + eps * e) - problem.predict(s0, u - eps * e)) / (2 * eps)
@@ -74,10 +76,11 @@ def test_predict_linearized_gives_the_prediction_and_its_input_jacobian(problem)
     np.testing.assert_allclose(F_u[:N_STATE], fd[:N_STATE], rtol=1e-6, atol=1e-7)
 
 
-def test_an_input_whose_next_state_is_inside_is_kept(problem):
+@pytest.mark.parametrize('ahead', [False, True])
+def test_an_input_whose_next_state_is_inside_is_kept(problem, ahead):
     s0 = initial_state(np.array([0.0, 0.2, 0.0, 0.0, 0.0]))
     u = np.array([0.3, 0.1])
-    v, status = filter_first_input(problem, s0, u, quantile=CFG.quantile, **BOX)
+    v, status = filter_first_input(problem, s0, u, quantile=CFG.quantile, **BOX, **({'u_next': u} if ahead else {}))
     assert status == 'inside' and v is u
 
 
@@ -95,7 +98,62 @@ def test_an_input_that_leaves_the_box_moves_to_the_nearest_one_that_does_not(pro
     assert np.all(v >= BOX['u_min']) and np.all(v <= BOX['u_max'])
     inside = [g for g in GRID if _slack(problem, s0, g) >= 0.0]
     nearest = min(np.linalg.norm(g - u) for g in inside)
-    assert np.linalg.norm(v - u) <= nearest + 1e-9     # no grid input inside is nearer
+    # no grid input inside is nearer, up to the answer's tolerance: it is taken once it moves less
+    # than CONVERGED, and a move of ~1 converges slowly (the left-edge case lands 0.004 beyond the optimum)
+    assert np.linalg.norm(v - u) <= nearest + 5 * CONVERGED
+
+
+@pytest.mark.parametrize('seed', range(6))
+def test_viable_halfplanes_hold_the_first_inputs_from_which_a_second_keeps_s2_inside(seed):
+    """Against a feasibility LP in u_1 for each of 300 first inputs."""
+    rng = np.random.default_rng(seed)
+    G0, G1 = rng.normal(size=(2, 2)) * 0.05, rng.normal(size=(2, 2)) * 0.05
+    v, u_next = rng.uniform(-0.5, 0.5, 2), rng.uniform(-0.5, 0.5, 2)
+    lo, hi = np.array([-0.2, -0.1]), np.array([0.2, 0.15])
+    mu2 = hi + rng.uniform(-0.03, 0.03, 2)            # near a corner, so that some u_0 fail
+    A, b = viable_halfplanes(mu2, G0, G1, v, u_next, lo=lo, hi=hi, u_min=BOX['u_min'], u_max=BOX['u_max'])
+    outcomes = set()
+    for u0 in rng.uniform(BOX['u_min'], BOX['u_max'], (300, 2)):
+        r = mu2 + G0 @ (u0 - v) - G1 @ u_next        # s_2 = r + G1 u_1
+        lp = linprog(np.zeros(2), A_ub=np.vstack([G1, -G1]), b_ub=np.concatenate([hi - r, r - lo]),
+                     bounds=list(zip(BOX['u_min'], BOX['u_max'])))
+        margin = np.max(A @ u0 - b)
+        if abs(margin) > 1e-9:                       # not on the set's edge, where the LP's tolerance decides
+            assert (lp.status == 0) == (margin < 0.0)
+            outcomes.add(margin < 0.0)
+    assert outcomes == {True, False}
+
+
+def test_the_filter_brakes_a_step_early_when_the_lag_would_carry_the_feature_out():
+    """With a slow actuator (lag gain 0.2) driving up at the top edge, the plan's first input keeps s_1
+    inside but from there no second input keeps s_2 inside: the filter then moves the first one."""
+    problem = Controller(ControllerConfig.table1('tmpc', nominal_lag_gain=(0.2, 0.2))).problem()
+    s0, u = initial_state(np.array([0.2, 0.349, 0.0, 0.6, 0.0])), np.array([1.0, 0.0])
+
+    def best_second_step(u0):
+        s1 = problem.predict(s0, u0)
+        return max(box_slack(problem.predict(s1, g), box_lo=BOX['box_lo'], box_hi=BOX['box_hi'],
+                             quantile=CFG.quantile).min() for g in GRID)
+
+    assert _slack(problem, s0, u) >= 0.0 and best_second_step(u) < 0.0
+    assert filter_first_input(problem, s0, u, quantile=CFG.quantile, **BOX)[1] == 'inside'   # one step only
+    v, status = filter_first_input(problem, s0, u, quantile=CFG.quantile, u_next=u, **BOX)
+    assert status == 'moved' and _slack(problem, s0, v) >= 0.0 and best_second_step(v) >= 0.0
+    assert v[0] < u[0]                               # slower
+
+
+def test_a_box_that_only_s2s_uncertainty_fills_keeps_the_first_step_inside(problem):
+    """With the quantile set between the two, s_1's band fits the box and s_2's (wider) does not:
+    no second input can keep s_2 inside, so the filter keeps to the one-step answer."""
+    s0, u = initial_state(np.array([0.0, 0.19, 0.0, 0.0, 0.0])), np.array([0.1, 0.0])
+    s1 = problem.predict(s0, u)
+    sigma1, sigma2 = spread(s1, 1.0), spread(problem.predict(s1, u), 1.0)
+    assert np.all(sigma2 > 1.1 * sigma1)
+    quantile = 0.58 / np.sqrt(sigma1[0] * sigma2[0])        # half the box's width, over x_i's middle std
+    one_step = filter_first_input(problem, s0, u, quantile=quantile, **BOX)
+    v, status = filter_first_input(problem, s0, u, quantile=quantile, u_next=u, **BOX)
+    assert one_step[1] in ('inside', 'moved') and status == 'one-step'
+    np.testing.assert_array_equal(v, one_step[0])
 
 
 def test_with_no_input_inside_the_filter_keeps_the_plans_input(problem):
@@ -118,7 +176,7 @@ def test_the_controller_reports_the_filter_and_can_turn_it_off():
     on, off = Controller(CFG), Controller(ControllerConfig.table1('gpmpc', visibility_filter=False))
     on.step(o)
     off.step(o)
-    assert on.stats['visibility'] in ('inside', 'moved', 'mean-inside', 'outside')
+    assert on.stats['visibility'] in STATUSES
     assert off.stats['visibility'] == 'off'
 
 
@@ -179,7 +237,7 @@ def test_an_input_answered_by_feedback_goes_through_the_filter_too(table1_contro
     ctrl.stats.pop('visibility')
     o = ctrl.prepared.o                      # exactly where the model predicted: answered by feedback
     u = ctrl.act(o)
-    assert ctrl.stats['ahead'] and ctrl.stats['visibility'] in ('inside', 'moved', 'mean-inside', 'outside')
+    assert ctrl.stats['ahead'] and ctrl.stats['visibility'] in STATUSES
     if ctrl.stats['visibility'] in ('inside', 'moved'):
         margin = np.array(ctrl.stats['visibility_margin'])
         assert box_slack(ctrl.problem().predict(initial_state(o), u), box_lo=BOX['box_lo'] + margin,

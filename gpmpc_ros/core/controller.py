@@ -461,7 +461,7 @@ class Controller:
             return u
         t0 = time.perf_counter()
         u = np.clip(prepared.u + prepared.gain @ (o - prepared.o), self._u_min, self._u_max)
-        u = self._visible_input(self.problem(), o, u)
+        u = self._visible_input(self.problem(), o, u, u_next=prepared.U[1] if len(prepared.U) > 1 else None)
         self._acted = (o, u)
         self.stats.update(ahead=True, gp_update_ms=0.0, solve_ms=0.0, step_ms=1e3 * (time.perf_counter() - t0))
         return u
@@ -565,7 +565,8 @@ class Controller:
         starts): 0 outside the box against 1 with the later inputs left as planned, and the bench's
         step median ~5 % lower.
         """
-        u = self._visible_input(problem, o, result.U[0], s1=result.S[1])
+        ahead = dict(u_next=result.U[1], s2=result.S[2]) if len(result.U) > 1 else {}
+        u = self._visible_input(problem, o, result.U[0], s1=result.S[1], **ahead)
         if np.array_equal(u, result.U[0]):
             return result
         s0 = initial_state(o)
@@ -583,11 +584,13 @@ class Controller:
         return replace(result, U=U, S=S, cost=cost, K=None)
 
     def _visible_input(self, problem: DMPCProblem, o: np.ndarray, u: np.ndarray, *,
-                       s1: np.ndarray | None = None) -> np.ndarray:
-        """u, or the input nearest to it whose predicted next state is in the box (`core.visibility`),
+                       s1: np.ndarray | None = None, u_next: np.ndarray | None = None,
+                       s2: np.ndarray | None = None) -> np.ndarray:
+        """u, or the input nearest to it whose predicted next state is in the box, and from which the
+        plan's next input or another keeps the state after in it too (`core.visibility`); the box
         shrunk by the model's largest recent error: the tightening (41) trusts the GP's std, which at
         the edge of its data is too small (on Table 1 the misses were 1e-4 to 3e-3, up to 7 std).
-        `stats['visibility']` says what it did: off, inside, moved, mean-inside or outside."""
+        `stats['visibility']` says what it did: off, inside, moved, one-step, mean-inside or outside."""
         cfg = self.config
         if not cfg.visibility_filter:
             self.stats['visibility'] = 'off'
@@ -600,7 +603,7 @@ class Controller:
             return u
         u, self.stats['visibility'] = filter_first_input(
             problem, initial_state(o), u, box_lo=box_lo, box_hi=box_hi, quantile=cfg.quantile,
-            u_min=self._u_min, u_max=self._u_max, s1=s1)
+            u_min=self._u_min, u_max=self._u_max, s1=s1, u_next=u_next, s2=s2)
         return u
 
     def save(self, path) -> None:

@@ -101,11 +101,10 @@ class DMPCProblem:
         return propagate(np.ascontiguousarray(s, dtype=float), np.ascontiguousarray(u, dtype=float),
                          *self._model, False)[0]
 
-    def predict_linearized(self, s: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """F(s, u) and its input Jacobian F_u (30, 2)."""
-        s_next, _, F_u = propagate(np.ascontiguousarray(s, dtype=float), np.ascontiguousarray(u, dtype=float),
-                                   *self._model, True)
-        return s_next, F_u
+    def predict_linearized(self, s: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """F(s, u) and its Jacobians F_s (30, 30) and F_u (30, 2)."""
+        return propagate(np.ascontiguousarray(s, dtype=float), np.ascontiguousarray(u, dtype=float),
+                         *self._model, True)
 
     def trajectory(self, s0: np.ndarray, U: np.ndarray) -> tuple[np.ndarray, float]:
         """ADM trajectory (M+1, 30) and cost (54a) of the input sequence U from s0, without feedback."""

@@ -72,6 +72,47 @@ def _block_dot(w0: np.ndarray, w1: np.ndarray, w2: np.ndarray, w3: np.ndarray, k
     return s0, s1, s2, s3
 
 
+# exp(x) = 2^n exp(r), x = n ln2 + r, |r| <= ln2/2 (Cody and Waite's reduction; ln2 split as in fdlibm,
+# so that n ln2_hi is exact). exp(r) by its Taylor series to r^13: the remainder is below 5e-18.
+_LOG2E = 1.4426950408889634
+_LN2_HI = 6.93147180369123816490e-01
+_LN2_LO = 1.90821492927058770002e-10
+_ROUND = 6755399441055744.0   # 1.5 * 2^52: x + _ROUND rounds x to an integer n, held in the low mantissa bits
+_EXP_FLOOR = -708.0           # below it 2^n leaves the normal range; exp(-708) = 3e-308, zero for a kernel value
+_TAYLOR = tuple(1.0 / math.factorial(j) for j in range(14))   # 1/j!, j = 0..13
+
+
+@njit(cache=True)
+def _scaled_exp(x: np.ndarray, n: int, scale: float, shifted: np.ndarray, out: np.ndarray) -> None:
+    """out[:n] = scale exp(x[:n]) for x <= 0, within 2 ulp of math.exp (NaN stays NaN).
+
+    math.exp is a libm call per element (numba has no SVML here); these loops vectorise: 1.6
+    against 5 ns per value, ~3.4 us of each posterior's 5 x 200 kernel values. No fastmath: contraction into FMAs may
+    differ between a loop's vector body and its remainder, and these bits feed a chaotic loop.
+    `shifted` (n,) is scratch.
+    """
+    c = _TAYLOR
+    for j in range(n):
+        xj = x[j] if not x[j] < _EXP_FLOOR else _EXP_FLOOR
+        t = xj * _LOG2E + _ROUND
+        shifted[j] = t
+        nf = t - _ROUND
+        r = (xj - nf * _LN2_HI) - nf * _LN2_LO
+        r2 = r * r
+        r4 = r2 * r2
+        # Estrin's scheme: four levels deep instead of Horner's thirteen (1.6 against 2.5 ns per value)
+        s0 = (c[0] + c[1] * r) + (c[2] + c[3] * r) * r2
+        s1 = (c[4] + c[5] * r) + (c[6] + c[7] * r) * r2
+        s2 = (c[8] + c[9] * r) + (c[10] + c[11] * r) * r2
+        s3 = c[12] + c[13] * r
+        out[j] = scale * ((s0 + s1 * r4) + (s2 + s3 * r4) * (r4 * r4))
+    bits = shifted.view(np.int64)
+    for j in range(n):
+        bits[j] = (bits[j] + 1023) << 52    # 2^n: the low bits of t hold n, exponent bias 1023
+    for j in range(n):
+        out[j] *= shifted[j]
+
+
 @njit(cache=True, fastmath=FASTMATH)
 def _inverse_factor_pass(W: np.ndarray, k: np.ndarray, n: int, beta: np.ndarray,
                          with_beta: bool) -> float:
@@ -137,7 +178,8 @@ def posterior(z: np.ndarray, Z: np.ndarray, W: np.ndarray, alpha: np.ndarray,
             for j in range(n):
                 k[j] += lam[a] * diff[a, j] * diff[a, j]
         for j in range(n):
-            k[j] = signal_var[i] * math.exp(-0.5 * k[j])   # eq. (17)
+            k[j] *= -0.5
+        _scaled_exp(k, n, signal_var[i], beta, k)   # eq. (17); beta is free until the variance
         mean[i] = _dot(k, alpha[i], n)   # eq. (21)
         # eq. (22): phi(z, z) - k^T K^-1 k with k^T K^-1 k = |W k|^2
         var[i] = signal_var[i] - _inverse_factor_pass(W[i], k, n, beta, order >= 1)

@@ -116,6 +116,7 @@ class ILQRSettings:
     reg_factor: float = 10.0
     alphas: tuple[float, ...] = (1.0, 0.5, 0.25, 0.1, 0.03, 0.01, 0.003, 0.001)
     armijo: float = 1e-4             # accept when actual decrease >= armijo * expected decrease
+    longer_ratio: float = 0.5        # the next search starts one size longer after a first-trial step this good
     regularisation: str = 'state'    # state: V_ss + mu I | control: Q_uu + mu I
 
     def __post_init__(self):
@@ -123,6 +124,8 @@ class ILQRSettings:
             raise ValueError(f'max_iterations: must be >= 1, got {self.max_iterations}')
         if self.regularisation not in ('state', 'control'):
             raise ValueError(f"regularisation: must be 'state' or 'control', got {self.regularisation!r}")
+        if not self.longer_ratio >= 0.0:
+            raise ValueError(f'longer_ratio: must be >= 0, got {self.longer_ratio}')
         if not 0.0 < self.reg_min <= self.reg_init <= self.reg_max:
             raise ValueError('reg_init: need 0 < reg_min <= reg_init <= reg_max')
 
@@ -149,9 +152,12 @@ def solve(problem: Problem, s0: np.ndarray, U0: np.ndarray, *, settings: ILQRSet
 
     `reg` and `first_alpha` carry the previous solve's mu and step size over (its result's `reg`,
     `first_alpha`): each line search starts at the step size last accepted, skipping the trials that
-    recent steps showed too long; a step accepted at its first trial lets the next search start one
-    size longer. Measured on Table 1 transients: accepted steps are mostly 0.003-0.1, so starting
-    at 1 wasted two or three rollouts per iteration.
+    recent steps showed too long. A step accepted at its first trial lets the next search start one
+    size longer if it decreased the cost by at least `longer_ratio` of the expected decrease, as a
+    trust region grows only where its model held. Measured on Table 1 transients: accepted steps
+    are mostly 0.003-0.1, so starting at 1 wasted two or three rollouts per iteration; growing after
+    every first-trial step wasted one in about half the iterations (3 trials in the median step
+    against 2).
 
     `deadline` (a `time.perf_counter()` value), for a real-time loop: no iteration after the first
     starts unless it would end before the deadline at the pace of the iteration before it (so the
@@ -191,10 +197,12 @@ def solve(problem: Problem, s0: np.ndarray, U0: np.ndarray, *, settings: ILQRSet
                 S_new, U_new, cost_new, derivs_new = problem.rollout(s0, result.U, result.S, k, K, alpha,
                                                                      linearize=another and i == start)
                 expected = -(alpha * dV[0] + alpha * alpha * dV[1])
-                if np.isfinite(cost_new) and result.cost - cost_new >= settings.armijo * max(expected, 0.0) \
-                        and cost_new < result.cost:
+                actual = result.cost - cost_new
+                if np.isfinite(cost_new) and actual >= settings.armijo * max(expected, 0.0) and actual > 0.0:
                     accepted = alpha
-                    first = max(i - 1, 0) if i == start else i
+                    # a first trial that did what the model expected lets the next search try longer
+                    longer = i == start and actual >= settings.longer_ratio * expected
+                    first = max(i - 1, 0) if longer else i
                     break
         result.accepted.append(accepted)
         if accepted:
