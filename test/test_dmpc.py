@@ -4,7 +4,7 @@ import pytest
 
 from gpmpc_ros.core.adm import initial_state
 from gpmpc_ros.core.costs import N_ADM
-from gpmpc_ros.core.ilqr import backward_pass
+from gpmpc_ros.core.ilqr import ILQRSettings, backward_pass, linear_direction, solve
 
 M = 20
 
@@ -55,3 +55,57 @@ def test_the_backward_pass_on_the_free_states_gives_the_full_recursions_gains(le
     np.testing.assert_allclose(free[1], full[1], rtol=1e-9, atol=1e-9 * np.abs(full[1]).max())   # K
     np.testing.assert_allclose(free[2], full[2], rtol=1e-9)                               # dV
     assert np.abs(free[1][:, :, fixed]).max() == 0.0
+
+
+def _step(ctrl, o):
+    """A backward pass at the warm start's trajectory: (problem, s0, S, k, K)."""
+    problem, s0 = ctrl.problem(), initial_state(o)
+    S, _, _, derivs = problem.rollout(s0, ctrl.warm_start, np.zeros((M + 1, N_ADM)), np.zeros((M, 2)),
+                                      np.zeros((M, 2, N_ADM)), 0.0, linearize=True)
+    k, K, _, ok = backward_pass(*derivs, 1e-6, True, problem.free_states)
+    assert ok
+    return problem, s0, S, derivs, k, K
+
+
+def test_the_linear_direction_is_the_trials_derivative_in_the_step_size(learned):
+    ctrl, o = learned
+    problem, s0, S, derivs, k, K = _step(ctrl, o)
+    D = linear_direction(derivs[0], derivs[1], k, K)
+    eps = 1e-4   # smaller steps are lost in the rounding of the GP's posterior
+    trial = lambda alpha: problem.rollout(s0, ctrl.warm_start, S, k, K, alpha)[0]
+    # what the barriers read: the mean, and the rows of L giving x_i's and y_i's std (v's and w's
+    # variances sit at the GP's clipping of a rounding-level variance, where the trial is not smooth)
+    read = np.r_[0:5, [5 + 5 * j + i for j in range(5) for i in range(2)]]
+    np.testing.assert_allclose(((trial(eps) - trial(-eps)) / (2 * eps))[:, read], D[:, read], rtol=1e-4, atol=1e-9)
+
+
+def test_a_step_crosses_a_kink_where_its_linear_trajectory_starts_a_barrier(learned):
+    ctrl, o = learned
+    problem, s0, S, derivs, k, K = _step(ctrl, o)
+    D = np.zeros_like(S)
+    alphas = np.array([1.0, 0.1, 0.01])
+    assert not problem.crosses_kink(S, D, alphas).any()             # staying put crosses nothing
+    gap = 0.38 - (S[5, 1] + 2.0 * np.linalg.norm(S[5, 5:].reshape(5, 5)[:, 1]))   # stage 5, top side
+    assert gap > 0.0
+    D[5, 1] = 2.0 * gap / 0.1                   # y_i reaches the top edge's ramp at alpha = 0.05
+    assert problem.crosses_kink(S, D, alphas).tolist() == [True, True, False]
+    D[5, 1] = -0.5 * S[5, 1]                    # away from it, halfway to the bottom at alpha = 1
+    assert not problem.crosses_kink(S, D, alphas).any()
+    D[0, 1] = 10.0                              # s_0 has no barrier (54)
+    assert not problem.crosses_kink(S, D, alphas)[0]
+
+
+def test_linearising_the_first_trial_clear_of_a_kink_changes_no_trial(learned, monkeypatch):
+    """Where the derivatives are computed is not what is tried: the same trials, steps and plan."""
+    ctrl, o = learned
+    problem, s0 = ctrl.problem(), initial_state(o)
+    settings = ILQRSettings(max_iterations=4, tolerance=0.0)
+    results = []
+    for predicted in (True, False):
+        if not predicted:
+            monkeypatch.setattr(type(problem), 'crosses_kink', None)
+        results.append(solve(problem, s0, ctrl.warm_start, settings=settings, first_alpha=0))
+    with_kinks, without = results
+    assert with_kinks.accepted == without.accepted
+    np.testing.assert_array_equal(with_kinks.U, without.U)
+    assert with_kinks.cost == without.cost

@@ -131,6 +131,24 @@ def test_a_step_that_fell_short_of_the_model_does_not_lengthen_the_next_search(l
     assert problem.trials[2][0] == settings.alphas[2 if longer else 3]
 
 
+class FirstSizeCrosses(Recording):
+    """The LQ problem claiming that its search's first step size would cross a kink."""
+
+    def crosses_kink(self, S, D, alphas):
+        assert D.shape == S.shape
+        return np.arange(len(alphas)) == 0
+
+
+def test_the_first_trial_clear_of_a_kink_is_the_linearised_one():
+    problem, x0 = lq_problem(FirstSizeCrosses)
+    settings = ILQRSettings(max_iterations=2, alphas=(1.0, 0.5))
+    result = solve(problem, x0, np.zeros((10, 2)), settings=settings)
+    # tried all the same (1 is accepted: the LQ model is exact), but not linearised there, so the
+    # derivatives are computed again at the accepted trajectory
+    assert problem.trials[:4] == [(0.0, True), (1.0, False), (0.0, True), (1.0, False)]
+    assert result.accepted == [1.0, 1.0]
+
+
 def test_an_accepted_later_trial_is_linearised_before_the_next_iteration():
     problem, x0 = lq_problem(Recording)
     settings = ILQRSettings(max_iterations=2, alphas=(10.0, 1.0))   # 10 overshoots an LQ problem

@@ -164,6 +164,18 @@ def _ramp_model(g: float, width: float):
 
 
 @njit(cache=True)
+def barrier_arguments(s: np.ndarray, box_lo: np.ndarray, box_hi: np.ndarray, quantile: float) -> np.ndarray:
+    """(4,) the ramps' arguments g of (48): [mu_i + q sigma_i - hi_i for x_i, y_i; lo_i - mu_i + q sigma_i
+    for x_i, y_i]; a side's barrier is active where its g > 0."""
+    g = np.empty(2 * N_BOX)
+    for i in range(N_BOX):
+        sd = quantile * _row_std(s, i)
+        g[i] = s[i] + sd - box_hi[i]
+        g[N_BOX + i] = box_lo[i] - s[i] + sd
+    return g
+
+
+@njit(cache=True)
 def visibility_barrier(s: np.ndarray, box_lo: np.ndarray, box_hi: np.ndarray, b_hi: float, b_lo: float,
                        quantile: float) -> float:
     """l_bs of eq. (48) with r of eq. (50), on x_i and y_i tightened by `quantile` std (erratum 6)."""

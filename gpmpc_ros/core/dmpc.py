@@ -12,8 +12,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from .adm import FREE_STATES, propagate
-from .costs import (GAUSS_NEWTON, N_ADM, stage_cost, stage_cost_derivatives, terminal_cost, terminal_cost_derivatives,
-                    visibility_barrier, visibility_barrier_derivatives)
+from .costs import (GAUSS_NEWTON, N_ADM, N_BOX, barrier_arguments, stage_cost, stage_cost_derivatives, terminal_cost,
+                    terminal_cost_derivatives, visibility_barrier, visibility_barrier_derivatives)
 from .kernels import njit
 from .nominal import N_FEATURE, N_INPUT
 
@@ -82,6 +82,21 @@ def _rollout(s0, U, S_ref, k, K, alpha, linearize, T, y_c, lag, noise_var, gp_ar
     return S, U_new, cost, (F_s, F_u, l_s, l_u, l_ss, l_uu, l_us, lf_s, lf_ss)
 
 
+@njit(cache=True)
+def _crosses_kink(S, D, alphas, box_lo, box_hi, quantile, upper, lower):
+    crossing = np.zeros(len(alphas), dtype=np.bool_)
+    for t in range(1, S.shape[0]):          # the barriers act from s_1 (54)
+        clear = barrier_arguments(S[t], box_lo, box_hi, quantile) <= 0.0
+        clear[:N_BOX] &= upper               # a side without a barrier has no kink
+        clear[N_BOX:] &= lower
+        if not np.any(clear):
+            continue
+        for a in range(len(alphas)):
+            g = barrier_arguments(S[t] + alphas[a] * D[t], box_lo, box_hi, quantile)
+            crossing[a] |= np.any(clear & (g > 0.0))
+    return crossing
+
+
 class DMPCProblem:
     """Problem (54) for one control step: the ADM with the current GP, and the cost weights."""
 
@@ -95,6 +110,7 @@ class DMPCProblem:
         self._cost = (w.Q, w.R, w.o_star, w.eta, w.lam, w.alpha, w.box_lo, w.box_hi, w.b_hi, w.b_lo,
                       w.quantile, w.barrier_model_width)
         self._curvature = w.curvature
+        self._kinks = (w.box_lo, w.box_hi, w.quantile, w.b_hi > 0.0, w.b_lo > 0.0)
 
     def predict(self, s: np.ndarray, u: np.ndarray) -> np.ndarray:
         """One ADM step F(s, u) (33)-(42): the model's distribution of the next state."""
@@ -112,6 +128,13 @@ class DMPCProblem:
         S, _, cost, _ = self.rollout(s0, np.ascontiguousarray(U, dtype=float), np.zeros((M + 1, N_ADM)),
                                      np.zeros((M, N_INPUT)), np.zeros((M, N_INPUT, N_ADM)), 0.0)
         return S, cost
+
+    def crosses_kink(self, S: np.ndarray, D: np.ndarray, alphas: np.ndarray) -> np.ndarray:
+        """Per step size alpha: whether S + alpha D (the forward pass linearised) takes some stage's
+        tightened x_i or y_i across a side of the box that S keeps it inside, where the ramp of (48)
+        starts: the backward pass sees the barrier's derivatives only where it is active, so such a
+        step is a surprise (on Table 1 transients, 229 of 235 rejected first trials were)."""
+        return _crosses_kink(np.ascontiguousarray(S), D, np.ascontiguousarray(alphas, dtype=float), *self._kinks)
 
     def rollout(self, s0, U, S_ref, k, K, alpha, linearize=False):
         """Forward pass (63), the cost (54a) of the new trajectory and, with `linearize`, F_s, F_u and

@@ -28,6 +28,12 @@ class Problem(Protocol):
     A problem may also name `free_states` (int array): the states its dynamics can move. A state
     that every F_s and F_u row leaves at zero (the ADM's upper entries of vec(L)) is then left out
     of the backward pass; without it, all states are free.
+
+    And it may have `crosses_kink(S, D, alphas)` -> bool per step size: whether the linearised
+    trajectory S + alpha D meets a kink of the cost that S is clear of (a ramp barrier's, which the
+    quadratic model of the backward pass cannot see, so that such a step is mostly rejected). The
+    line search then linearises its first trial that does not, instead of its first trial: the
+    trials and their outcome are the same, only the derivatives are computed where they are used.
     """
 
     def rollout(self, s0: np.ndarray, U: np.ndarray, S_ref: np.ndarray, k: np.ndarray, K: np.ndarray,
@@ -104,6 +110,17 @@ def backward_pass(F_s, F_u, l_s, l_u, l_ss, l_uu, l_us, lf_s, lf_ss, reg, state_
     return k, K, dV, True
 
 
+@njit(cache=True)
+def linear_direction(F_s: np.ndarray, F_u: np.ndarray, k: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """D (M+1, n): the forward pass (63) linearised, d_{t+1} = F_s d_t + F_u (k_t + K_t d_t), d_0 = 0;
+    a step of size alpha moves the trajectory by alpha D to first order."""
+    M, n = F_s.shape[0], F_s.shape[1]
+    D = np.zeros((M + 1, n))
+    for t in range(M):
+        D[t + 1] = F_s[t] @ D[t] + F_u[t] @ (k[t] + K[t] @ D[t])
+    return D
+
+
 @dataclass(frozen=True)
 class ILQRSettings:
     """Iteration limits and the regularisation / line-search schedule."""
@@ -169,6 +186,7 @@ def solve(problem: Problem, s0: np.ndarray, U0: np.ndarray, *, settings: ILQRSet
     zero_k = np.zeros((M, m))
     zero_K = np.zeros((M, m, n))
     free = np.asarray(getattr(problem, 'free_states', np.arange(n)), dtype=np.int64)
+    crosses_kink = getattr(problem, 'crosses_kink', None)
     S, U, cost, derivs = problem.rollout(s0, U0, np.zeros((M + 1, n)), zero_k, zero_K, 0.0, linearize=True)
     reg = settings.reg_init if reg is None else float(np.clip(reg, settings.reg_min, settings.reg_max))
     result = ILQRResult(S=S, U=U, cost=cost, iterations=0, reg=reg, start_cost=cost, start_S=S)
@@ -191,11 +209,15 @@ def solve(problem: Problem, s0: np.ndarray, U0: np.ndarray, *, settings: ILQRSet
         another = iteration + 1 < settings.max_iterations
         accepted = 0.0
         if ok:
-            start = first
+            start = linearised = first
+            if another and crosses_kink is not None:
+                clear = np.flatnonzero(~crosses_kink(result.S, linear_direction(derivs[0], derivs[1], k, K),
+                                                     np.array(settings.alphas[first:])))
+                linearised += int(clear[0]) if len(clear) else 0
             for i in range(start, len(settings.alphas)):
                 alpha = settings.alphas[i]
                 S_new, U_new, cost_new, derivs_new = problem.rollout(s0, result.U, result.S, k, K, alpha,
-                                                                     linearize=another and i == start)
+                                                                     linearize=another and i == linearised)
                 expected = -(alpha * dV[0] + alpha * alpha * dV[1])
                 actual = result.cost - cost_new
                 if np.isfinite(cost_new) and actual >= settings.armijo * max(expected, 0.0) and actual > 0.0:
