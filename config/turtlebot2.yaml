@@ -49,7 +49,8 @@ controller_node:
     u_min: [-0.2, -0.2]           # [m/s, rad/s] commands are saturated to [u_min, u_max]
     u_max: [0.2, 0.2]
     visibility_filter: true       # apply the input nearest the plan's first one whose predicted next (x_i, y_i)
-                                  #     stays in the box (tightened, less the margin below); not in the paper
+                                  #     stays in the box (tightened, less the margin below), and from which some
+                                  #     next input keeps the one after in it too; not in the paper
     filter_error_window: 30       # [transitions] margin = the largest recent one-step prediction error (1 s)
     gp_budget: 200                # GP training points kept
     goal_tolerance: [0.01, 0.01, 0.035]  # |e_x|, |e_y|, |e_theta| [rad] counted as reached: zero Twist

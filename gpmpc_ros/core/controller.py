@@ -124,7 +124,7 @@ class ControllerConfig:
     b2: float = 100.0                                     # lower barrier weight (48)
     quantile: float = 2.0                                 # std multiplier of the tightening (41)
     barrier_model_width: float = 0.0                      # solver: softplus curvature at the barrier kink
-    visibility_filter: bool = True                        # first input nearest the plan's with s_1 in the box
+    visibility_filter: bool = True                        # first input nearest the plan's with s_1, s_2 in the box
     filter_error_window: int = 30                         # the filter's box shrinks by the largest one-step error
                                                           #     of x_i, y_i over this many transitions; 0 = none
     u_min: tuple[float, float] = (-1.0, -0.5)             # [m/s, rad/s]
@@ -253,7 +253,8 @@ TUNABLE = {
     'b2': 'weight of the lower visibility barrier (48)',
     'quantile': 'standard deviations by which the barriers tighten the box (41), DESIGN.md erratum 6',
     'visibility_filter': 'apply the input nearest the plan\'s first one whose predicted next image point, '
-                         'tightened by quantile std, is inside the box (a one-step safety filter)',
+                         'tightened by quantile std, is inside the box, and from which some next input '
+                         'keeps the one after inside too (a safety filter with one step of look-ahead)',
     'filter_error_window': 'the visibility filter\'s box shrinks by the largest one-step prediction error of '
                            'x_i, y_i over this many transitions (0 = no margin)',
     'u_min': 'lower input bounds [v [m/s], w [rad/s]]; commands are saturated to them',

@@ -8,8 +8,9 @@ plain Levenberg-Marquardt), and the forward pass backtracks on the step size alp
 
 The solver is problem-agnostic: a problem supplies `rollout` (the forward pass, eq. 63, and on request
 the derivatives along the new trajectory); `backward_pass` works on the stacked arrays. The first
-trial step of each line search also linearises, since it is usually the one accepted; the last
-iteration's never does.
+trial step of each line search also linearises, since it is usually the one accepted (or, if the
+problem can tell, the first trial not predicted to cross a kink of its cost); the last iteration's
+never does.
 """
 from __future__ import annotations
 
