@@ -179,10 +179,10 @@ def barrier_arguments(s: np.ndarray, box_lo: np.ndarray, box_hi: np.ndarray, qua
 def visibility_barrier(s: np.ndarray, box_lo: np.ndarray, box_hi: np.ndarray, b_hi: float, b_lo: float,
                        quantile: float) -> float:
     """l_bs of eq. (48) with r of eq. (50), on x_i and y_i tightened by `quantile` std (erratum 6)."""
+    g = barrier_arguments(s, box_lo, box_hi, quantile)
     total = 0.0
     for i in range(N_BOX):
-        sd = quantile * _row_std(s, i)
-        total += b_hi * max(0.0, s[i] + sd - box_hi[i]) + b_lo * max(0.0, box_lo[i] - s[i] + sd)
+        total += b_hi * max(0.0, g[i]) + b_lo * max(0.0, g[N_BOX + i])
     return total
 
 

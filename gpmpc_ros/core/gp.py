@@ -87,9 +87,9 @@ def _scaled_exp(x: np.ndarray, n: int, scale: float, shifted: np.ndarray, out: n
     """out[:n] = scale exp(x[:n]) for x <= 0, within 2 ulp of math.exp (NaN stays NaN).
 
     math.exp is a libm call per element (numba has no SVML here); these loops vectorise: 1.6
-    against 5 ns per value, ~3.4 us of each posterior's 5 x 200 kernel values. No fastmath: contraction into FMAs may
-    differ between a loop's vector body and its remainder, and these bits feed a chaotic loop.
-    `shifted` (n,) is scratch.
+    against 5 ns per value, ~3.4 us of each posterior's 5 x 200 kernel values. No fastmath:
+    contraction into FMAs may differ between a loop's vector body and its remainder, and these
+    bits feed a chaotic loop. `shifted` (n,) is scratch.
     """
     c = _TAYLOR
     for j in range(n):

@@ -210,12 +210,12 @@ def solve(problem: Problem, s0: np.ndarray, U0: np.ndarray, *, settings: ILQRSet
         another = iteration + 1 < settings.max_iterations
         accepted = 0.0
         if ok:
-            start = linearised = first
+            linearised = first
             if another and crosses_kink is not None:
                 clear = np.flatnonzero(~crosses_kink(result.S, linear_direction(derivs[0], derivs[1], k, K),
                                                      np.array(settings.alphas[first:])))
                 linearised += int(clear[0]) if len(clear) else 0
-            for i in range(start, len(settings.alphas)):
+            for i in range(first, len(settings.alphas)):
                 alpha = settings.alphas[i]
                 S_new, U_new, cost_new, derivs_new = problem.rollout(s0, result.U, result.S, k, K, alpha,
                                                                      linearize=another and i == linearised)
@@ -224,7 +224,7 @@ def solve(problem: Problem, s0: np.ndarray, U0: np.ndarray, *, settings: ILQRSet
                 if np.isfinite(cost_new) and actual >= settings.armijo * max(expected, 0.0) and actual > 0.0:
                     accepted = alpha
                     # a first trial that did what the model expected lets the next search try longer
-                    longer = i == start and actual >= settings.longer_ratio * expected
+                    longer = i == first and actual >= settings.longer_ratio * expected
                     first = max(i - 1, 0) if longer else i
                     break
         result.accepted.append(accepted)

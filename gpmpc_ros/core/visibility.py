@@ -115,7 +115,8 @@ def _linearised_constraints(problem, s0: np.ndarray, v: np.ndarray, u_next: np.n
     met = slack.min() >= 0.0
     if u_next is not None:
         s2, F_s, F_u1 = problem.predict_linearized(s1, u_next)
-        lo, hi = box_lo + spread(s2, quantile), box_hi - spread(s2, quantile)
+        q_sigma = spread(s2, quantile)
+        lo, hi = box_lo + q_sigma, box_hi - q_sigma
         if not (np.all(np.isfinite(s2)) and np.all(np.isfinite(F_s[:N_BOX])) and np.all(lo < hi)):
             return None
         G0 = F_s[:N_BOX, :N_STATE] @ F_u[:N_STATE]       # d mu_2 / d u_0 through mu_1
