@@ -1,10 +1,17 @@
 """Problem (54) as the iLQR sees it: one forward pass gives states, cost and derivatives."""
+import time
+
 import numpy as np
 import pytest
 
+from gpmpc_ros.analysis.benchmarks import O0_TABLE1
+from gpmpc_ros.core import dmpc
 from gpmpc_ros.core.adm import initial_state
+from gpmpc_ros.core.controller import Controller, ControllerConfig
 from gpmpc_ros.core.costs import N_ADM
+from gpmpc_ros.core.dmpc import DMPCProblem
 from gpmpc_ros.core.ilqr import ILQRSettings, backward_pass, linear_direction, solve
+from gpmpc_ros.core.plant import Plant, PlantConfig
 
 M = 20
 
@@ -109,3 +116,68 @@ def test_linearising_the_first_trial_clear_of_a_kink_changes_no_trial(learned, m
     assert with_kinks.accepted == without.accepted
     np.testing.assert_array_equal(with_kinks.U, without.U)
     assert with_kinks.cost == without.cost
+
+
+def _followed_and_inline(problem):
+    followed = DMPCProblem.__new__(DMPCProblem)
+    followed.__dict__.update(problem.__dict__, follow_on_thread=True)
+    inline = DMPCProblem.__new__(DMPCProblem)
+    inline.__dict__.update(problem.__dict__, follow_on_thread=False)
+    return followed, inline
+
+
+@pytest.mark.parametrize('scale, alpha', [(0.0, 0.0), (0.1, 0.5), (0.3, 1.0), (1e60, 1.0)])
+def test_derivatives_that_follow_on_a_thread_are_the_inline_ones(learned, scale, alpha):
+    """The numbers do not depend on which thread computes them (1e60: a trial that diverges)."""
+    ctrl, o = learned
+    followed, inline = _followed_and_inline(ctrl.problem())
+    s0, U, rng = initial_state(o), ctrl.warm_start, np.random.default_rng(1)
+    S_ref = inline.rollout(s0, U, np.zeros((M + 1, N_ADM)), np.zeros((M, 2)), np.zeros((M, 2, N_ADM)), 0.0)[0]
+    k, K = scale * rng.normal(size=(M, 2)), 0.1 * scale * rng.normal(size=(M, 2, N_ADM))
+    for _ in range(3):   # the same again: no state is left behind by a followed pass
+        S, U_new, cost, derivs = followed.rollout(s0, U, S_ref, k, K, alpha, linearize=True)
+        S2, U_new2, cost2, derivs2 = inline.rollout(s0, U, S_ref, k, K, alpha, linearize=True)
+        np.testing.assert_array_equal(S, S2)
+        np.testing.assert_array_equal(U_new, U_new2)
+        assert cost == cost2 or np.isnan(cost) and np.isnan(cost2)
+        for a, b in zip(derivs, derivs2):
+            np.testing.assert_array_equal(a, b)
+    assert np.isnan(cost) == (scale > 1.0)
+
+
+def test_a_forward_pass_that_raises_releases_its_follower(learned, monkeypatch):
+    ctrl, o = learned
+    followed, _ = _followed_and_inline(ctrl.problem())
+    submitted = []
+    pool = dmpc._follower()
+
+    class Recording:
+        def submit(self, *args):
+            submitted.append(pool.submit(*args))
+            return submitted[-1]
+
+    def fail(*args):
+        time.sleep(0.01)     # the follower is waiting for the first stage by now
+        raise RuntimeError('forward pass failed')
+
+    monkeypatch.setattr(dmpc, '_follower', Recording)
+    monkeypatch.setattr(dmpc, '_forward', fail)
+    with pytest.raises(RuntimeError, match='forward pass failed'):
+        followed.rollout(initial_state(o), ctrl.warm_start, np.zeros((M + 1, N_ADM)), np.zeros((M, 2)),
+                         np.zeros((M, 2, N_ADM)), 0.0, linearize=True)
+    assert len(submitted) == 1 and submitted[0].done()
+    assert submitted[0].result() == -1          # it saw that no stage would come, and computed none
+
+
+def test_solver_threads_change_no_number_of_a_closed_loop():
+    plant_config = PlantConfig.table1()
+    runs = []
+    for threads in (1, 2):
+        controller = Controller(ControllerConfig.table1('gpmpc', solver_threads=threads))
+        plant = Plant(plant_config, O0_TABLE1)
+        o, inputs = plant.observe(), []
+        for _ in range(60):
+            inputs.append(controller.step(o))
+            o = plant.step(inputs[-1])
+        runs.append(np.array(inputs))
+    np.testing.assert_array_equal(*runs)

@@ -1,7 +1,11 @@
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
+import numpy as np
+import pytest
+
 import gpmpc_ros.core.kernels as kernels
-from gpmpc_ros.core.kernels import SOURCES_STAMP, drop_stale_kernel_caches, kernel_cache_dir, sources_digest
+from gpmpc_ros.core.kernels import SOURCES_STAMP, drop_stale_kernel_caches, kernel_cache_dir, njit, sources_digest
 
 
 def _cached(cache: Path, *names: str) -> None:
@@ -37,3 +41,38 @@ def test_the_kernel_cache_is_stamped_when_kernels_load():
     cache = kernel_cache_dir(source_dir)
     assert cache is not None and cache.is_dir()
     assert (cache / SOURCES_STAMP).read_text().strip() == sources_digest(source_dir)
+
+
+@njit(nogil=True)
+def _produce(values, counter, abort_after):
+    for t in range(values.shape[0]):
+        if t == abort_after:
+            kernels.store_release(counter, -t - 1)
+            return
+        values[t] = 3.0 * t + 1.0
+        kernels.store_release(counter, t + 1)
+
+
+@njit(nogil=True)
+def _consume(values, counter, out):
+    for t in range(values.shape[0]):
+        got = kernels.wait_for(counter, t + 1)
+        if got < 0 and -got - 1 <= t:
+            return t
+        out[t] = values[t]
+    return values.shape[0]
+
+
+@pytest.mark.parametrize('abort_after', [-1, 0, 37])
+def test_a_kernel_on_another_thread_reads_what_the_counter_says_is_written(abort_after):
+    n = 200
+    for _ in range(20):
+        values, out, counter = np.zeros(n), np.full(n, np.nan), np.zeros(1, dtype=np.int64)
+        with ThreadPoolExecutor(1) as pool:
+            consumer = pool.submit(_consume, values, counter, out)
+            _produce(values, counter, abort_after)
+            stopped = consumer.result(timeout=10)
+        complete = n if abort_after < 0 else abort_after
+        assert stopped == complete                          # it stops where the producer did
+        np.testing.assert_array_equal(out[:complete], 3.0 * np.arange(complete) + 1.0)
+        assert np.isnan(out[complete:]).all()

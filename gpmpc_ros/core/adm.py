@@ -19,7 +19,7 @@ from __future__ import annotations
 import numpy as np
 
 from .costs import N_ADM
-from .gp import posterior
+from .gp import posterior_gradients, posterior_values
 from .kernels import njit
 from .nominal import N_FEATURE, N_INPUT, N_STATE, nominal_hessian, nominal_jacobian, nominal_step
 
@@ -86,9 +86,31 @@ def _write_vec(dst: np.ndarray, M: np.ndarray) -> None:
 
 
 @njit(cache=True)
-def propagate(s: np.ndarray, u: np.ndarray, T: float, y_c: float, lag: np.ndarray, noise_var: np.ndarray,
-              gp_arrays: tuple, use_gp: bool, form: int, with_jacobians: bool):
-    """One ADM step F(s, u); with `with_jacobians`, also F_s (30,30) and F_u (30,2), else zeros.
+def _nominal_parts(mu: np.ndarray, u: np.ndarray, T: float, y_c: float, lag: np.ndarray):
+    """z = [mu; u], the lag-corrected velocities' mu_l, u_l, and dm/dz through the lag (7 columns)."""
+    z = np.empty(N_FEATURE)
+    z[:N_STATE] = mu
+    z[N_STATE:] = u
+    zl = _matmul(lag, z.reshape(N_FEATURE, 1))[:, 0]   # the velocities the corrected nominal model applies
+    mu_l = zl[:N_STATE].copy()
+    u_l = zl[N_STATE:].copy()
+    return z, mu_l, u_l, _matmul(nominal_jacobian(mu_l, u_l, T, y_c), lag)
+
+
+@njit(cache=True)
+def _factor(s: np.ndarray) -> np.ndarray:
+    L = np.zeros((N_STATE, N_STATE))
+    for j in range(N_STATE):
+        for i in range(N_STATE):
+            L[i, j] = s[N_STATE + N_STATE * j + i]
+    return L
+
+
+@njit(cache=True)
+def next_state(s: np.ndarray, u: np.ndarray, T: float, y_c: float, lag: np.ndarray, noise_var: np.ndarray,
+               gp_arrays: tuple, use_gp: bool, form: int, kernel: np.ndarray, solved: np.ndarray,
+               var: np.ndarray, keep: bool) -> np.ndarray:
+    """One ADM step F(s, u) (33)-(42); NaN where the new covariance has no Cholesky factor.
 
     Args:
         s: ADM state (30,). u: input (2,). T: sample time [s]. y_c: feature height [m].
@@ -96,36 +118,22 @@ def propagate(s: np.ndarray, u: np.ndarray, T: float, y_c: float, lag: np.ndarra
         noise_var: Sigma_eps diagonal (5,). gp_arrays: `ResidualGP.kernel_arrays()`.
         use_gp: False gives the nominal model with zero covariance (T-MPC).
         form: PAPER or COMPLETE covariance propagation.
+        kernel, solved (p, n), var (p,): receive the GP's `posterior_values` at z = [mu; u], all of
+            it for `next_state_jacobians` if `keep` (else solved is scratch).
     """
-    mu = s[:N_STATE].copy()
-    z = np.empty(N_FEATURE)
-    z[:N_STATE] = mu
-    z[N_STATE:] = u
+    z, mu_l, u_l, Jm = _nominal_parts(s[:N_STATE].copy(), u, T, y_c, lag)
     s_next = np.zeros(N_ADM)
-    F_s = np.zeros((N_ADM, N_ADM))
-    F_u = np.zeros((N_ADM, N_INPUT))
-    zl = _matmul(lag, z.reshape(N_FEATURE, 1))[:, 0]   # the velocities the corrected nominal model applies
-    mu_l = zl[:N_STATE].copy()
-    u_l = zl[N_STATE:].copy()
-    Jm = _matmul(nominal_jacobian(mu_l, u_l, T, y_c), lag)
     s_next[:N_STATE] = nominal_step(mu_l, u_l, T, y_c)
     if not use_gp:
-        if with_jacobians:
-            F_s[:N_STATE, :N_STATE] = Jm[:, :N_STATE]
-            F_u[:N_STATE, :] = Jm[:, N_STATE:]
-        return s_next, F_s, F_u
-
-    order = 2 if (with_jacobians and form == COMPLETE) else (1 if (with_jacobians or form == COMPLETE) else 0)
-    mean, dmean, d2mean, var, dvar = posterior(z, *gp_arrays, order)
+        return s_next
+    with_solved = keep or form == COMPLETE   # the complete form's gradient below needs it too
+    mean, variance = posterior_values(z, *gp_arrays, kernel, solved, with_solved)
+    var[:] = variance
     s_next[:N_STATE] += mean
     J = Jm[:, :N_STATE].copy()
     if form == COMPLETE:
-        J += dmean[:, :N_STATE]
-    L = np.zeros((N_STATE, N_STATE))
-    for j in range(N_STATE):
-        for i in range(N_STATE):
-            L[i, j] = s[N_STATE + N_STATE * j + i]
-    JL = _matmul(J, L)
+        J += posterior_gradients(z, *gp_arrays, kernel, solved, var, 1)[0][:, :N_STATE]
+    JL = _matmul(J, _factor(s))
     Sigma = _matmul(JL, JL.T)
     for i in range(N_STATE):
         Sigma[i, i] += var[i] + noise_var[i] + VARIANCE_FLOOR
@@ -133,11 +141,40 @@ def propagate(s: np.ndarray, u: np.ndarray, T: float, y_c: float, lag: np.ndarra
         L_next = np.linalg.cholesky(Sigma)
     except Exception:  # noqa: BLE001 - a diverging trial step lost definiteness in rounding: NaN, which
         s_next[:] = np.nan  # the line search rejects, instead of an exception that stops the controller
-        return s_next, F_s, F_u
+        return s_next
     _write_vec(s_next, L_next)
-    if not with_jacobians:
-        return s_next, F_s, F_u
+    return s_next
 
+
+@njit(cache=True)
+def next_state_jacobians(s: np.ndarray, u: np.ndarray, s_next: np.ndarray, T: float, y_c: float,
+                         lag: np.ndarray, gp_arrays: tuple, use_gp: bool, form: int, kernel: np.ndarray,
+                         solved: np.ndarray, var: np.ndarray):
+    """F_s (30,30) and F_u (30,2) of the step `next_state` took from s to s_next, with what it kept in
+    kernel, solved and var; zero if s_next is not finite.
+
+    Returns (F_s, F_u, ok): ok is False when s_next's factor has no finite inverse (seen at |s| ~
+    1e120), a step to be treated as diverged.
+    """
+    F_s = np.zeros((N_ADM, N_ADM))
+    F_u = np.zeros((N_ADM, N_INPUT))
+    if not np.all(np.isfinite(s_next)):
+        return F_s, F_u, True
+    mu = s[:N_STATE].copy()
+    z, mu_l, u_l, Jm = _nominal_parts(mu, u, T, y_c, lag)
+    if not use_gp:
+        F_s[:N_STATE, :N_STATE] = Jm[:, :N_STATE]
+        F_u[:N_STATE, :] = Jm[:, N_STATE:]
+        return F_s, F_u, True
+
+    order = 2 if form == COMPLETE else 1     # the complete form's J has the mean's gradient in it
+    dmean, d2mean, dvar = posterior_gradients(z, *gp_arrays, kernel, solved, var, order)
+    J = Jm[:, :N_STATE].copy()
+    if form == COMPLETE:
+        J += dmean[:, :N_STATE]
+    L = _factor(s)
+    JL = _matmul(J, L)
+    L_next = _factor(s_next)
     Jfull = Jm + dmean                          # d mu' / dz
     F_s[:N_STATE, :N_STATE] = Jfull[:, :N_STATE]
     F_u[:N_STATE, :] = Jfull[:, N_STATE:]
@@ -148,9 +185,8 @@ def propagate(s: np.ndarray, u: np.ndarray, T: float, y_c: float, lag: np.ndarra
     if form == COMPLETE:
         Hprop += d2mean
     L_inv = _lower_inverse(L_next)
-    if not np.all(np.isfinite(L_inv)):          # as for the Cholesky factor above (seen at |s| ~ 1e120)
-        s_next[:] = np.nan
-        return s_next, F_s, F_u
+    if not np.all(np.isfinite(L_inv)):
+        return F_s, F_u, False
     # dL = L_next Phi(L_next^-1 dSigma L_next^-T) for each direction of s and u.
     SJt = _matmul(_matmul(L, L.T), J.T)         # Sigma_o J^T
     col = np.empty(N_ADM)
@@ -181,6 +217,25 @@ def propagate(s: np.ndarray, u: np.ndarray, T: float, y_c: float, lag: np.ndarra
                     X[i, j] = X[j, i] = A_hat[i, p] * B_hat[j, q] + B_hat[i, q] * A_hat[j, p]
             _factor_derivative(L_next, X, col)
             F_s[N_STATE:, N_STATE + N_STATE * q + p] = col[N_STATE:]
+    return F_s, F_u, True
+
+
+@njit(cache=True)
+def propagate(s: np.ndarray, u: np.ndarray, T: float, y_c: float, lag: np.ndarray, noise_var: np.ndarray,
+              gp_arrays: tuple, use_gp: bool, form: int, with_jacobians: bool):
+    """One ADM step F(s, u) (`next_state`); with `with_jacobians`, also F_s (30,30) and F_u (30,2), else
+    zeros. A step whose Jacobians are not finite is NaN, as a diverged one."""
+    p = gp_arrays[4].shape[0]
+    n = gp_arrays[0].shape[0]
+    kernel = np.empty((p, n))
+    solved = np.empty((p, n))
+    var = np.empty(p)
+    s_next = next_state(s, u, T, y_c, lag, noise_var, gp_arrays, use_gp, form, kernel, solved, var, with_jacobians)
+    if not with_jacobians:
+        return s_next, np.zeros((N_ADM, N_ADM)), np.zeros((N_ADM, N_INPUT))
+    F_s, F_u, ok = next_state_jacobians(s, u, s_next, T, y_c, lag, gp_arrays, use_gp, form, kernel, solved, var)
+    if not ok:
+        s_next[:] = np.nan
     return s_next, F_s, F_u
 
 

@@ -142,6 +142,10 @@ class ControllerConfig:
     ahead_tolerance: float = 0.05                         # act: largest |o_k - predicted o_k| answered by feedback
     solve_budget: float = 0.0                             # [s wall] no iLQR iteration after the first that would
                                                           #     end later into a warm solve; 0 = none (reproducible)
+    solver_threads: int = 2                               # 1: a solve runs on the calling thread; 2: a linearising
+                                                          #     pass's derivatives follow it on a second, and line-search
+                                                          #     trials past one predicted to cross a kink run beside
+                                                          #     it. The same numbers either way
     goal_tolerance: tuple[float, float, float] = (0.01, 0.01, 0.035)   # |e_x|, |e_y|, |e_theta|
 
     def __post_init__(self):
@@ -162,7 +166,7 @@ class ControllerConfig:
             value = getattr(self, name)
             _check(math.isfinite(value) and value >= 0, name, '>= 0', value)
         for name, low in (('horizon', 1), ('iterations', 1), ('cold_start_iterations', 0), ('gp_budget', 1),
-                          ('gp_refit_every', 1), ('filter_error_window', 0)):
+                          ('gp_refit_every', 1), ('filter_error_window', 0), ('solver_threads', 1)):
             value = getattr(self, name)
             _check(isinstance(value, int) and value >= low, name, f'an integer >= {low}', value)
         for name, n in (('Q', N_STATE), ('R', N_INPUT), ('o_star', N_STATE), ('noise_var', N_STATE), ('process_noise_var', N_STATE),
@@ -283,7 +287,7 @@ def scenario_config(scenario: str, kind: str = 'gpmpc', **values) -> ControllerC
 
 #: controller_node parameters that go into its ControllerConfig, besides scenario and kind.
 NODE_PARAMETERS = ('y_c', 'horizon', 'iterations', 'cold_start_iterations', 'terminal_hessian', 'gp_refit_every',
-                   'ahead_tolerance', 'solve_budget', *TUNABLE)
+                   'ahead_tolerance', 'solve_budget', 'solver_threads', *TUNABLE)
 
 
 def node_config(parameters: dict, **values) -> ControllerConfig:
@@ -333,9 +337,10 @@ class Controller:
                                  refit_every=cfg.gp_refit_every, keep=cfg.gp_keep,
                                  learn_noise=cfg.gp_learn_noise)
         self._refit: Future | None = None
-        self._settings = ILQRSettings(max_iterations=cfg.iterations, tolerance=cfg.tolerance)
+        self._settings = ILQRSettings(max_iterations=cfg.iterations, tolerance=cfg.tolerance,
+                                      parallel_trials=cfg.solver_threads)
         self._cold_settings = ILQRSettings(max_iterations=cfg.cold_start_iterations or cfg.iterations,
-                                           tolerance=cfg.tolerance)
+                                           tolerance=cfg.tolerance, parallel_trials=cfg.solver_threads)
         self._weights = cfg.weights()
         self._lag = lag_map(np.asarray(cfg.nominal_lag_gain, float))
         self._u_min = np.asarray(cfg.u_min, float)
@@ -509,7 +514,8 @@ class Controller:
         use_gp = self.gp is not None
         return DMPCProblem(T=cfg.T, y_c=cfg.y_c, noise_var=np.asarray(cfg.process_noise_var, float),
                            weights=self._weights, gp_arrays=self.gp.kernel_arrays() if use_gp else self._no_gp,
-                           use_gp=use_gp, form=PROPAGATIONS[cfg.propagation], lag=self._lag)
+                           use_gp=use_gp, form=PROPAGATIONS[cfg.propagation], lag=self._lag,
+                           follow_on_thread=cfg.solver_threads > 1)
 
     def solve(self, o: np.ndarray, *, deadline: float | None = None) -> np.ndarray:
         """Solve problem (54) from o without learning; updates the warm start and the prediction.

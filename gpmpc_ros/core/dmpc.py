@@ -4,17 +4,24 @@ J'_k = sum_t [l(s_t, u_t) + l_bs(s_t)] + l_f(s_M) + l_bs(s_M)   (47), (51)-(53)
 
 The barrier acts on s_1..s_M, the predicted states (47); s_0 is the measurement. Input barriers are
 off (b_3 = b_4 = 0): inputs are saturated after the solve (paper, Section 4).
+
+A linearising forward pass can hand its derivatives to a second thread (`follow_on_thread`): the
+pass itself needs only the GP's values at each stage, and the follower computes F_s, F_u and the
+cost derivatives a stage behind it from the values the pass leaves, as a counter says they are
+there (`kernels.wait_for`). Followed, a linearising pass took 1.45 times a plain one instead of
+1.8 (0.94 against 1.19 ms), with the same numbers.
 """
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor, wait
 from dataclasses import dataclass
 
 import numpy as np
 
-from .adm import FREE_STATES, propagate
+from .adm import FREE_STATES, next_state, next_state_jacobians, propagate
 from .costs import (GAUSS_NEWTON, N_ADM, N_BOX, barrier_arguments, stage_cost, stage_cost_derivatives, terminal_cost,
                     terminal_cost_derivatives, visibility_barrier, visibility_barrier_derivatives)
-from .kernels import njit
+from .kernels import njit, publish, store_release, wait_for
 from .nominal import N_FEATURE, N_INPUT
 
 
@@ -37,49 +44,91 @@ class CostWeights:
     curvature: int = GAUSS_NEWTON   # terminal Hessian the solver uses: EXACT or GAUSS_NEWTON
 
 
+# What `_forward` does about derivatives
+PLAIN = 0      # none: the states and the cost only
+INLINE = 1     # each stage's right after the stage
+FOLLOWED = 2   # none itself: it counts its stages in `progress` for `_follow` on another thread
+
+
+@njit(cache=True)
+def _stage_derivatives(t, S, U_new, model, weights, values, derivs) -> bool:
+    """F_s[t], F_u[t] and the cost derivatives of stage t; False if its Jacobians are not finite."""
+    T, y_c, lag, _, gp_arrays, use_gp, form = model
+    Q, R, o_star, _, _, _, box_lo, box_hi, b_hi, b_lo, quantile, width, _ = weights
+    kernel, solved, var = values
+    F_s, F_u, l_s, l_u, l_ss, l_uu, _, _, _ = derivs
+    c = t % kernel.shape[0]
+    F_s[t], F_u[t], ok = next_state_jacobians(S[t], U_new[t], S[t + 1], T, y_c, lag, gp_arrays, use_gp, form,
+                                              kernel[c], solved[c], var[c])
+    l_s[t], l_u[t], l_ss[t], l_uu[t] = stage_cost_derivatives(S[t], U_new[t], o_star, Q, R)
+    if t > 0:
+        g, H = visibility_barrier_derivatives(S[t], box_lo, box_hi, b_hi, b_lo, quantile, width)
+        l_s[t] += g
+        l_ss[t] += H
+    return ok
+
+
+@njit(cache=True)
+def _terminal_derivatives(s, weights, derivs) -> None:
+    Q, _, o_star, eta, lam, l_alpha, box_lo, box_hi, b_hi, b_lo, quantile, width, curvature = weights
+    lf_s, lf_ss = derivs[7], derivs[8]
+    f_s, f_ss = terminal_cost_derivatives(s, o_star, Q, eta, lam, l_alpha, curvature)
+    g, H = visibility_barrier_derivatives(s, box_lo, box_hi, b_hi, b_lo, quantile, width)
+    f_s += g
+    f_ss += H
+    lf_s[:] = f_s
+    lf_ss[:] = f_ss
+
+
 @njit(cache=True, nogil=True)
-def _rollout(s0, U, S_ref, k, K, alpha, linearize, T, y_c, lag, noise_var, gp_arrays, use_gp, form,
-             Q, R, o_star, eta, lam, l_alpha, box_lo, box_hi, b_hi, b_lo, quantile, width, curvature):
+def _forward(s0, U, S_ref, k, K, alpha, model, weights, S, U_new, values, derivs, derivatives, progress):
+    """Forward pass (63) into S and U_new, and its cost (54a); the derivatives as `derivatives` says.
+
+    Stage t's GP values go to values[.][t] (slot 0 if there is one), and progress[0] counts the
+    stages whose states, input and GP values are written: -(t + 1) once stage t has diverged.
+    """
+    T, y_c, lag, noise_var, gp_arrays, use_gp, form = model
+    Q, R, o_star, eta, lam, l_alpha, box_lo, box_hi, b_hi, b_lo, quantile, _, _ = weights
+    kernel, solved, var = values
     M = U.shape[0]
-    S = np.zeros((M + 1, N_ADM))
-    U_new = np.zeros((M, N_INPUT))
-    L = M if linearize else 0      # derivative arrays are empty unless asked for
-    F_s = np.zeros((L, N_ADM, N_ADM))
-    F_u = np.zeros((L, N_ADM, N_INPUT))
-    l_s = np.zeros((L, N_ADM))
-    l_u = np.zeros((L, N_INPUT))
-    l_ss = np.zeros((L, N_ADM, N_ADM))
-    l_uu = np.zeros((L, N_INPUT, N_INPUT))
-    l_us = np.zeros((L, N_INPUT, N_ADM))
-    lf_s = np.zeros(N_ADM)
-    lf_ss = np.zeros((N_ADM, N_ADM))
     S[0] = s0
     cost = 0.0
     for t in range(M):
-        if not np.all(np.isfinite(S[t])):   # a diverged trial (see `propagate`): its cost is NaN
+        if not np.all(np.isfinite(S[t])):   # a diverged trial (see `next_state`): its cost is NaN
             S[t:] = np.nan
-            return S, U_new, np.nan, (F_s, F_u, l_s, l_u, l_ss, l_uu, l_us, lf_s, lf_ss)
+            store_release(progress, -t - 1)
+            return np.nan
         u = U[t] + alpha * k[t] + K[t] @ (S[t] - S_ref[t])
         U_new[t] = u
         cost += stage_cost(S[t], u, o_star, Q, R)
         if t > 0:
             cost += visibility_barrier(S[t], box_lo, box_hi, b_hi, b_lo, quantile)
-        S[t + 1], F_t, F_ut = propagate(S[t], u, T, y_c, lag, noise_var, gp_arrays, use_gp, form, linearize)
-        if linearize:
-            F_s[t], F_u[t] = F_t, F_ut
-            l_s[t], l_u[t], l_ss[t], l_uu[t] = stage_cost_derivatives(S[t], u, o_star, Q, R)
-            if t > 0:
-                g, H = visibility_barrier_derivatives(S[t], box_lo, box_hi, b_hi, b_lo, quantile, width)
-                l_s[t] += g
-                l_ss[t] += H
+        c = t % kernel.shape[0]
+        S[t + 1] = next_state(S[t], u, T, y_c, lag, noise_var, gp_arrays, use_gp, form, kernel[c], solved[c],
+                              var[c], derivatives != PLAIN)
+        if derivatives == INLINE and not _stage_derivatives(t, S, U_new, model, weights, values, derivs):
+            S[t + 1] = np.nan               # a step without finite Jacobians counts as diverged
+        store_release(progress, t + 1)
     cost += terminal_cost(S[M], o_star, Q, eta, lam, l_alpha)
     cost += visibility_barrier(S[M], box_lo, box_hi, b_hi, b_lo, quantile)
-    if linearize:
-        lf_s, lf_ss = terminal_cost_derivatives(S[M], o_star, Q, eta, lam, l_alpha, curvature)
-        g, H = visibility_barrier_derivatives(S[M], box_lo, box_hi, b_hi, b_lo, quantile, width)
-        lf_s += g
-        lf_ss += H
-    return S, U_new, cost, (F_s, F_u, l_s, l_u, l_ss, l_uu, l_us, lf_s, lf_ss)
+    if derivatives == INLINE:
+        _terminal_derivatives(S[M], weights, derivs)
+    return cost
+
+
+@njit(cache=True, nogil=True)
+def _follow(S, U_new, model, weights, values, derivs, progress) -> int:
+    """The derivatives along the trajectory a FOLLOWED `_forward` is writing, each stage as soon as
+    `progress` says it is there. Returns the first stage whose Jacobians are not finite, or -1."""
+    M = U_new.shape[0]
+    for t in range(M):
+        done = wait_for(progress, t + 1)
+        if done < 0 and -done - 1 <= t:
+            return -1                       # the trial diverged before stage t: no derivatives there
+        if not _stage_derivatives(t, S, U_new, model, weights, values, derivs):
+            return t
+    _terminal_derivatives(S[M], weights, derivs)
+    return -1
 
 
 @njit(cache=True)
@@ -97,19 +146,40 @@ def _crosses_kink(S, D, alphas, box_lo, box_hi, quantile, upper, lower):
     return crossing
 
 
+_FOLLOWERS: ThreadPoolExecutor | None = None
+
+
+def _follow_and_signal(finished: np.ndarray, *args) -> int:
+    """`_follow`, then finished[0] = 1 however it ended."""
+    try:
+        return _follow(*args)
+    finally:
+        publish(finished, 1)
+
+
+def _follower() -> ThreadPoolExecutor:
+    """The process's threads that compute a linearising pass's derivatives behind it: two, so that a
+    speculative line-search trial (`ilqr.ILQRSettings.parallel_trials`) has its own."""
+    global _FOLLOWERS
+    if _FOLLOWERS is None:
+        _FOLLOWERS = ThreadPoolExecutor(max_workers=2, thread_name_prefix='dmpc-derivatives')
+    return _FOLLOWERS
+
+
 class DMPCProblem:
     """Problem (54) for one control step: the ADM with the current GP, and the cost weights."""
 
     free_states = FREE_STATES   # the backward pass leaves out vec(L)'s structural zeros
 
     def __init__(self, *, T: float, y_c: float, noise_var: np.ndarray, weights: CostWeights,
-                 gp_arrays: tuple, use_gp: bool, form: int, lag: np.ndarray | None = None):
+                 gp_arrays: tuple, use_gp: bool, form: int, lag: np.ndarray | None = None,
+                 follow_on_thread: bool = False):
         lag = np.eye(N_FEATURE) if lag is None else np.ascontiguousarray(lag, dtype=float)
+        self.follow_on_thread = follow_on_thread and use_gp   # without a GP a pass is too short to share
         self._model = (T, y_c, lag, np.ascontiguousarray(noise_var, dtype=float), gp_arrays, use_gp, form)
         w = weights
-        self._cost = (w.Q, w.R, w.o_star, w.eta, w.lam, w.alpha, w.box_lo, w.box_hi, w.b_hi, w.b_lo,
-                      w.quantile, w.barrier_model_width)
-        self._curvature = w.curvature
+        self._weights = (w.Q, w.R, w.o_star, w.eta, w.lam, w.alpha, w.box_lo, w.box_hi, w.b_hi, w.b_lo,
+                         w.quantile, w.barrier_model_width, w.curvature)
         self._kinks = (w.box_lo, w.box_hi, w.quantile, w.b_hi > 0.0, w.b_lo > 0.0)
 
     def predict(self, s: np.ndarray, u: np.ndarray) -> np.ndarray:
@@ -138,7 +208,40 @@ class DMPCProblem:
 
     def rollout(self, s0, U, S_ref, k, K, alpha, linearize=False):
         """Forward pass (63), the cost (54a) of the new trajectory and, with `linearize`, F_s, F_u and
-        the cost derivatives along it for the backward pass (else None)."""
-        S, U_new, cost, derivs = _rollout(s0, U, S_ref, k, K, alpha, linearize, *self._model, *self._cost,
-                                          self._curvature)
-        return S, U_new, cost, derivs if linearize else None
+        the cost derivatives along it for the backward pass (else None).
+
+        With `follow_on_thread`, the derivatives are computed on a second thread stage by stage behind
+        the forward pass (the pass itself needs only the GP's values, which it hands over), so that a
+        linearising pass takes little longer than a plain one; the numbers are the same either way.
+        """
+        M = U.shape[0]
+        S = np.zeros((M + 1, N_ADM))
+        U_new = np.zeros((M, N_INPUT))
+        followed = linearize and self.follow_on_thread
+        p, n = self._model[4][4].shape[0], self._model[4][0].shape[0]
+        slots = M if followed else 1        # stage t's GP values, until its derivatives are done
+        values = (np.empty((slots, p, n)), np.empty((slots, p, n)), np.empty((slots, p)))
+        L = M if linearize else 0           # derivative arrays are empty unless asked for
+        derivs = (np.zeros((L, N_ADM, N_ADM)), np.zeros((L, N_ADM, N_INPUT)), np.zeros((L, N_ADM)),
+                  np.zeros((L, N_INPUT)), np.zeros((L, N_ADM, N_ADM)), np.zeros((L, N_INPUT, N_INPUT)),
+                  np.zeros((L, N_INPUT, N_ADM)), np.zeros(N_ADM), np.zeros((N_ADM, N_ADM)))
+        progress, finished = np.zeros(1, dtype=np.int64), np.zeros(1, dtype=np.int64)
+        mode = FOLLOWED if followed else INLINE if linearize else PLAIN
+        forward = (s0, U, S_ref, k, K, alpha, self._model, self._weights, S, U_new, values, derivs, mode, progress)
+        if not followed:
+            return S, U_new, _forward(*forward), derivs if linearize else None
+        follower = _follower().submit(_follow_and_signal, finished, S, U_new, self._model, self._weights, values,
+                                      derivs, progress)
+        try:
+            cost = _forward(*forward)
+        except BaseException:
+            publish(progress, -1)               # releases the follower: no stage is there
+            wait([follower])
+            raise
+        wait_for(finished, 1)                   # awake, unlike a thread the OS wakes for the future
+        diverged = follower.result()
+        if diverged >= 0:                       # as INLINE does: the trial diverged after that stage
+            S[diverged + 1:] = np.nan
+            U_new[diverged + 1:] = 0.0
+            cost = np.nan
+        return S, U_new, cost, derivs

@@ -11,7 +11,10 @@ K_i^-1 = W_i^T W_i, W_i lower triangular) and alpha_i = K_i^-1 y_i. Why W and no
 
 * prediction needs no triangular solve: v = W k gives the variance sf2 - |v|^2 (eq. 22) as a sum
   of squares, and beta = W^T v = K^-1 k (for the variance gradient) is accumulated in the same
-  pass over W's rows, so ``posterior`` reads each stored number once;
+  pass over W's rows, so ``posterior_values`` reads each stored number once. It keeps k and
+  beta, so that ``posterior_gradients`` can follow later, or on another thread (as in the
+  linearising forward pass of `dmpc`, where a second pass over W from the other core cost more
+  than it saved);
 * adding a point borders W (one new row, O(N^2)); removing point j compresses column j of W into
   one row by Givens rotations and drops that row (O(N^2)). Both are exact in exact arithmetic,
   and the rotations are orthogonal, so unlike partitioned-inverse updates of K^-1 the downdate
@@ -143,6 +146,102 @@ def _inverse_factor_pass(W: np.ndarray, k: np.ndarray, n: int, beta: np.ndarray,
 
 
 @njit(cache=True, fastmath=FASTMATH)
+def _differences(z: np.ndarray, Z: np.ndarray) -> np.ndarray:
+    """z - Z[j] input-major (d, n), so that the loops over points vectorise."""
+    n, d = Z.shape
+    diff = np.empty((d, n))
+    for j in range(n):
+        for a in range(d):
+            diff[a, j] = z[a] - Z[j, a]
+    return diff
+
+
+@njit(cache=True, fastmath=FASTMATH)
+def posterior_values(z: np.ndarray, Z: np.ndarray, W: np.ndarray, alpha: np.ndarray,
+                     inv_sq_lengthscales: np.ndarray, signal_var: np.ndarray, kernel: np.ndarray,
+                     solved: np.ndarray, with_solved: bool) -> tuple[np.ndarray, np.ndarray]:
+    """Posterior mean (21) and latent variance (22) of every output at one test input.
+
+    Args:
+        z: test input (d,).
+        Z, W, alpha, inv_sq_lengthscales, signal_var: the tuple of ``ResidualGP.kernel_arrays()``.
+        kernel, solved: (p, >= n) outputs for `posterior_gradients`: k_i = phi_i(z, Z) and, if
+            ``with_solved``, K_i^-1 k_i, accumulated in the variance's pass over W (else scratch).
+
+    Returns:
+        mean (p,), var (p,): var clipped at 0.
+    """
+    n, d = Z.shape
+    p = signal_var.shape[0]
+    mean = np.zeros(p)
+    var = np.zeros(p)
+    diff = _differences(z, Z)
+    for i in range(p):
+        lam = inv_sq_lengthscales[i]
+        k = kernel[i]
+        k[:n] = 0.0
+        for a in range(d):
+            for j in range(n):
+                k[j] += lam[a] * diff[a, j] * diff[a, j]
+        for j in range(n):
+            k[j] *= -0.5
+        _scaled_exp(k, n, signal_var[i], solved[i], k)   # eq. (17); solved[i] is free until the variance
+        mean[i] = _dot(k, alpha[i], n)   # eq. (21)
+        # eq. (22): phi(z, z) - k^T K^-1 k with k^T K^-1 k = |W k|^2; below 0 by rounding only
+        var[i] = max(signal_var[i] - _inverse_factor_pass(W[i], k, n, solved[i], with_solved), 0.0)
+    return mean, var
+
+
+@njit(cache=True, fastmath=FASTMATH)
+def posterior_gradients(z: np.ndarray, Z: np.ndarray, W: np.ndarray, alpha: np.ndarray,
+                        inv_sq_lengthscales: np.ndarray, signal_var: np.ndarray, kernel: np.ndarray,
+                        solved: np.ndarray, var: np.ndarray, order: int):
+    """Derivatives w.r.t. the test input of the posterior that `posterior_values` gave at z.
+
+    Args:
+        kernel, solved, var: what `posterior_values` returned at z (``with_solved``), same arrays.
+        order: 1 the mean's and the variance's gradients; 2 also the mean's Hessian.
+
+    Returns:
+        dmean (p, d), d2mean (p, d, d), dvar (p, d); d2mean is zero below order 2. The clipped
+        variance is flat where it was clipped: its gradient there is 0.
+    """
+    n, d = Z.shape
+    p = signal_var.shape[0]
+    dmean = np.zeros((p, d))
+    d2mean = np.zeros((p, d, d))
+    dvar = np.zeros((p, d))
+    diff = _differences(z, Z)
+    beta = np.empty(n)      # k_j [K^-1 k]_j
+    alpha_k = np.empty(n)   # alpha_j k_j
+    weighted = np.empty((d, n) if order >= 2 else (0, 0))   # alpha_j k_j diff_aj
+    for i in range(p):
+        lam = inv_sq_lengthscales[i]
+        k = kernel[i]
+        # dk_j/dz_a = -k_j lam_a (z - z_j)_a; dvar = -2 (dk/dz)^T K^-1 k
+        for j in range(n):
+            alpha_k[j] = alpha[i, j] * k[j]
+            beta[j] = solved[i, j] * k[j]
+        for a in range(d):
+            dmean[i, a] = -lam[a] * _dot(alpha_k, diff[a], n)
+            if var[i] > 0.0:
+                dvar[i, a] = 2.0 * lam[a] * _dot(beta, diff[a], n)
+        if order >= 2:
+            # d2k_j/dz_a dz_b = k_j (lam_a diff_a lam_b diff_b - lam_a delta_ab)
+            for a in range(d):
+                for j in range(n):
+                    weighted[a, j] = alpha_k[j] * diff[a, j]
+            ak_sum = 0.0
+            for j in range(n):
+                ak_sum += alpha_k[j]
+            for a in range(d):
+                for b in range(a + 1):
+                    d2mean[i, a, b] = d2mean[i, b, a] = lam[a] * lam[b] * _dot(weighted[a], diff[b], n)
+                d2mean[i, a, a] -= lam[a] * ak_sum
+    return dmean, d2mean, dvar
+
+
+@njit(cache=True, fastmath=FASTMATH)
 def posterior(z: np.ndarray, Z: np.ndarray, W: np.ndarray, alpha: np.ndarray,
               inv_sq_lengthscales: np.ndarray, signal_var: np.ndarray, order: int):
     """Posterior of every output at one test input, with derivatives w.r.t. the input.
@@ -158,54 +257,13 @@ def posterior(z: np.ndarray, Z: np.ndarray, W: np.ndarray, alpha: np.ndarray,
     """
     n, d = Z.shape
     p = signal_var.shape[0]
-    mean = np.zeros(p)
-    dmean = np.zeros((p, d))
-    d2mean = np.zeros((p, d, d))
-    var = np.zeros(p)
-    dvar = np.zeros((p, d))
-    diff = np.empty((d, n))   # input-major, so the loops over points vectorise
-    for j in range(n):
-        for a in range(d):
-            diff[a, j] = z[a] - Z[j, a]
-    k = np.empty(n)
-    beta = np.empty(n)      # K^-1 k, then k_j [K^-1 k]_j
-    alpha_k = np.empty(n)   # alpha_j k_j
-    weighted = np.empty((d, n) if order >= 2 else (0, 0))   # alpha_j k_j diff_aj
-    for i in range(p):
-        lam = inv_sq_lengthscales[i]
-        k[:] = 0.0
-        for a in range(d):
-            for j in range(n):
-                k[j] += lam[a] * diff[a, j] * diff[a, j]
-        for j in range(n):
-            k[j] *= -0.5
-        _scaled_exp(k, n, signal_var[i], beta, k)   # eq. (17); beta is free until the variance
-        mean[i] = _dot(k, alpha[i], n)   # eq. (21)
-        # eq. (22): phi(z, z) - k^T K^-1 k with k^T K^-1 k = |W k|^2
-        var[i] = signal_var[i] - _inverse_factor_pass(W[i], k, n, beta, order >= 1)
-        if order >= 1:
-            # dk_j/dz_a = -k_j lam_a (z - z_j)_a; dvar = -2 (dk/dz)^T K^-1 k
-            for j in range(n):
-                alpha_k[j] = alpha[i, j] * k[j]
-                beta[j] *= k[j]
-            for a in range(d):
-                dmean[i, a] = -lam[a] * _dot(alpha_k, diff[a], n)
-                dvar[i, a] = 2.0 * lam[a] * _dot(beta, diff[a], n)
-        if var[i] < 0.0:   # rounding only; the clipped function is flat there
-            var[i] = 0.0
-            dvar[i, :] = 0.0
-        if order >= 2:
-            # d2k_j/dz_a dz_b = k_j (lam_a diff_a lam_b diff_b - lam_a delta_ab)
-            for a in range(d):
-                for j in range(n):
-                    weighted[a, j] = alpha_k[j] * diff[a, j]
-            ak_sum = 0.0
-            for j in range(n):
-                ak_sum += alpha_k[j]
-            for a in range(d):
-                for b in range(a + 1):
-                    d2mean[i, a, b] = d2mean[i, b, a] = lam[a] * lam[b] * _dot(weighted[a], diff[b], n)
-                d2mean[i, a, a] -= lam[a] * ak_sum
+    kernel = np.empty((p, n))
+    solved = np.empty((p, n))
+    mean, var = posterior_values(z, Z, W, alpha, inv_sq_lengthscales, signal_var, kernel, solved, order >= 1)
+    if order == 0:
+        return mean, np.zeros((p, d)), np.zeros((p, d, d)), var, np.zeros((p, d))
+    dmean, d2mean, dvar = posterior_gradients(z, Z, W, alpha, inv_sq_lengthscales, signal_var, kernel, solved,
+                                              var, order)
     return mean, dmean, d2mean, var, dvar
 
 

@@ -1,4 +1,5 @@
-"""numba's `njit` for the core's kernels, once their caches are checked against all the core's sources.
+"""numba's `njit` for the core's kernels, once their caches are checked against all the core's sources,
+and the atomic counter by which one kernel waits for another's progress on another thread.
 
 Imported by every module with kernels, so a process that uses none (perception, the gyro) loads no numba.
 """
@@ -7,8 +8,11 @@ from __future__ import annotations
 import hashlib
 from pathlib import Path
 
-from numba import njit
+import numpy as np
+
+from numba import njit, types
 from numba.core.caching import CacheImpl
+from numba.extending import intrinsic
 
 SOURCES_STAMP = 'gpmpc_core_sources.sha256'  # in numba's cache directory: the sources its kernels were built from
 
@@ -60,4 +64,62 @@ def drop_stale_kernel_caches(source_dir: Path, cache_dir: Path | None) -> bool:
 # Before any kernel of the package is compiled or loaded: they all take `njit` from here.
 drop_stale_kernel_caches(Path(__file__).parent, kernel_cache_dir(Path(__file__).parent))
 
-__all__ = ['njit']
+
+
+def _int64_counter(counter) -> bool:
+    return isinstance(counter, types.Array) and counter.dtype == types.int64
+
+
+@intrinsic
+def load_acquire(typingctx, counter):
+    """counter[0] of an int64 array, read atomically with acquire ordering: what another thread wrote
+    before its `store_release` of this value is visible after."""
+    if not _int64_counter(counter):
+        return None
+
+    def codegen(context, builder, signature, args):
+        array = context.make_array(signature.args[0])(context, builder, args[0])
+        return builder.load_atomic(array.data, 'acquire', 8)
+    return types.int64(counter), codegen
+
+
+@intrinsic
+def store_release(typingctx, counter, value):
+    """counter[0] = value, written atomically with release ordering (see `load_acquire`)."""
+    if not (_int64_counter(counter) and isinstance(value, types.Integer)):
+        return None
+
+    def codegen(context, builder, signature, args):
+        array = context.make_array(signature.args[0])(context, builder, args[0])
+        builder.store_atomic(context.cast(builder, args[1], signature.args[1], types.int64), array.data,
+                             'release', 8)
+        return context.get_dummy_value()
+    return types.void(counter, value), codegen
+
+
+_sched_yield = types.ExternalFunction('sched_yield', types.intc())   # libc's, linked by name: cacheable
+_SPINS = 256   # reads of the counter between yields of the core: a stage takes ~30 us, a read ~10 ns
+
+
+@njit(cache=True, nogil=True)
+def publish(counter: np.ndarray, value: int) -> None:
+    """`store_release` for Python callers."""
+    store_release(counter, value)
+
+
+@njit(cache=True, nogil=True)
+def wait_for(counter: np.ndarray, needed: int) -> int:
+    """Wait until counter[0] >= needed or < 0, and return it. Spins (a waiting thread is awake when the
+    value comes, unlike one woken by the OS), yielding the core every `_SPINS` reads to any thread
+    that wants it."""
+    spins = 0
+    value = load_acquire(counter)
+    while 0 <= value < needed:
+        spins += 1
+        if spins % _SPINS == 0:
+            _sched_yield()
+        value = load_acquire(counter)
+    return value
+
+
+__all__ = ['njit', 'load_acquire', 'publish', 'store_release', 'wait_for']

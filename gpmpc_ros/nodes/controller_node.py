@@ -93,6 +93,12 @@ class ControllerNode(Node):
                 'if, at the pace of the one before, it ends in time (real time: the iterations the frame '
                 'leaves room for) [s]; 0 = always C, reproducibly (lock-step, replay)',
                 0.0, 1.0, read_only=True)).value
+        solver_threads = self.declare_parameter(
+            'solver_threads', ControllerConfig.solver_threads, int_param(
+                'threads of a solve: 1 = this node\'s executor thread only; 2 = a linearising forward pass\'s '
+                'derivatives follow it on a second thread, and line-search trials after one predicted to cross '
+                'a barrier\'s kink run beside it (the same commands, sooner: GPMPC step median ~8 % lower on 2 '
+                'cores)', 1, 4, read_only=True)).value
         self._latency_budget_ns = int(NS_PER_S * self.declare_parameter(
             'latency_budget', 0.0, float_param(
                 'the same as solve_budget, counted from the image\'s stamp (on this node\'s clock), so that a '
@@ -130,7 +136,7 @@ class ControllerNode(Node):
         config = scenario_config(scenario, kind, y_c=y_c, horizon=horizon, iterations=iterations, gp_refit=gp_refit,
                                  gp_refit_every=refit_every, terminal_hessian=terminal_hessian,
                                  ahead_tolerance=ahead_tolerance, cold_start_iterations=cold_iterations,
-                                 solve_budget=solve_budget, **tuning)
+                                 solve_budget=solve_budget, solver_threads=solver_threads, **tuning)
         # The fallback answers within the deadline even from cold: C iterations only.
         backup = (Controller(dataclasses.replace(config, kind='tmpc', cold_start_iterations=config.iterations))
                   if deadline and fallback == 'tmpc' else None)
