@@ -61,7 +61,8 @@ class RecordedState:
         """The DMPC problem (54) the controller posed at this step."""
         cfg = self.config
         return DMPCProblem(T=cfg.T, y_c=cfg.y_c, noise_var=self.process_noise_var, weights=cfg.weights(),
-                           gp_arrays=self.gp_arrays, use_gp=True, form=PROPAGATIONS[cfg.propagation])
+                           gp_arrays=self.gp_arrays, use_gp=True, form=PROPAGATIONS[cfg.propagation],
+                           follow_on_thread=cfg.solver_threads > 1)
 
     def rollout(self, U: np.ndarray) -> tuple[np.ndarray, float]:
         """ADM trajectory (M+1, 30) and cost (54a) of U, by the iLQR's own rollout (no feedback, alpha 0)."""
@@ -320,7 +321,8 @@ def ilqr_solve(state: RecordedState, *, iterations: int,
         state = replace(state, config=replace(state.config, barrier_model_width=barrier_model_width))
     t0 = time.perf_counter()
     result = solve(state.problem(), initial_state(state.o), state.warm_start,
-                   settings=ILQRSettings(max_iterations=iterations, tolerance=state.config.tolerance))
+                   settings=ILQRSettings(max_iterations=iterations, tolerance=state.config.tolerance,
+                                         parallel_trials=state.config.solver_threads))
     return result.U, result.cost, 1e3 * (time.perf_counter() - t0)
 
 

@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .costs import N_ADM
+from .costs import N_ADM, lower_factor
 from .gp import posterior_gradients, posterior_values
 from .kernels import njit
 from .nominal import N_FEATURE, N_INPUT, N_STATE, nominal_hessian, nominal_jacobian, nominal_step
@@ -98,15 +98,6 @@ def _nominal_parts(mu: np.ndarray, u: np.ndarray, T: float, y_c: float, lag: np.
 
 
 @njit(cache=True)
-def _factor(s: np.ndarray) -> np.ndarray:
-    L = np.zeros((N_STATE, N_STATE))
-    for j in range(N_STATE):
-        for i in range(N_STATE):
-            L[i, j] = s[N_STATE + N_STATE * j + i]
-    return L
-
-
-@njit(cache=True)
 def next_state(s: np.ndarray, u: np.ndarray, T: float, y_c: float, lag: np.ndarray, noise_var: np.ndarray,
                gp_arrays: tuple, use_gp: bool, form: int, kernel: np.ndarray, solved: np.ndarray,
                var: np.ndarray, keep: bool) -> np.ndarray:
@@ -133,7 +124,7 @@ def next_state(s: np.ndarray, u: np.ndarray, T: float, y_c: float, lag: np.ndarr
     J = Jm[:, :N_STATE].copy()
     if form == COMPLETE:
         J += posterior_gradients(z, *gp_arrays, kernel, solved, var, 1)[0][:, :N_STATE]
-    JL = _matmul(J, _factor(s))
+    JL = _matmul(J, lower_factor(s))
     Sigma = _matmul(JL, JL.T)
     for i in range(N_STATE):
         Sigma[i, i] += var[i] + noise_var[i] + VARIANCE_FLOOR
@@ -172,9 +163,9 @@ def next_state_jacobians(s: np.ndarray, u: np.ndarray, s_next: np.ndarray, T: fl
     J = Jm[:, :N_STATE].copy()
     if form == COMPLETE:
         J += dmean[:, :N_STATE]
-    L = _factor(s)
+    L = lower_factor(s)
     JL = _matmul(J, L)
-    L_next = _factor(s_next)
+    L_next = lower_factor(s_next)
     Jfull = Jm + dmean                          # d mu' / dz
     F_s[:N_STATE, :N_STATE] = Jfull[:, :N_STATE]
     F_u[:N_STATE, :] = Jfull[:, N_STATE:]

@@ -337,10 +337,12 @@ class Controller:
                                  refit_every=cfg.gp_refit_every, keep=cfg.gp_keep,
                                  learn_noise=cfg.gp_learn_noise)
         self._refit: Future | None = None
-        self._settings = ILQRSettings(max_iterations=cfg.iterations, tolerance=cfg.tolerance,
-                                      parallel_trials=cfg.solver_threads)
+        # Without a GP a forward pass (~0.05 ms) is shorter than handing it to a thread: T-MPC's steps took
+        # 7 % longer with speculative trials.
+        trials = cfg.solver_threads if self.gp is not None else 1
+        self._settings = ILQRSettings(max_iterations=cfg.iterations, tolerance=cfg.tolerance, parallel_trials=trials)
         self._cold_settings = ILQRSettings(max_iterations=cfg.cold_start_iterations or cfg.iterations,
-                                           tolerance=cfg.tolerance, parallel_trials=cfg.solver_threads)
+                                           tolerance=cfg.tolerance, parallel_trials=trials)
         self._weights = cfg.weights()
         self._lag = lag_map(np.asarray(cfg.nominal_lag_gain, float))
         self._u_min = np.asarray(cfg.u_min, float)

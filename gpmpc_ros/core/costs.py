@@ -23,7 +23,8 @@ _SIGMA_FLOOR = 1e-12                  # below this the std is treated as 0 (non-
 
 
 @njit(cache=True)
-def _lower_factor(s: np.ndarray) -> np.ndarray:
+def lower_factor(s: np.ndarray) -> np.ndarray:
+    """L (5, 5) of an ADM state s = [mu; vec(L)] (column-major vec, eq. 42)."""
     L = np.empty((N_STATE, N_STATE))
     for j in range(N_STATE):
         for i in range(N_STATE):
@@ -35,7 +36,7 @@ def _lower_factor(s: np.ndarray) -> np.ndarray:
 def stage_cost(s: np.ndarray, u: np.ndarray, o_star: np.ndarray, Q: np.ndarray, R: np.ndarray) -> float:
     """Expected stage cost l(s, u) of eq. (43): ||mu - o*||_Q + tr(Sigma Q) + ||u||_R."""
     e = s[:N_STATE] - o_star
-    L = _lower_factor(s)
+    L = lower_factor(s)
     return e @ Q @ e + np.sum(L * (Q @ L)) + u @ R @ u
 
 
@@ -46,7 +47,7 @@ def stage_cost_derivatives(s: np.ndarray, u: np.ndarray, o_star: np.ndarray, Q: 
     l_ss = np.zeros((N_ADM, N_ADM))
     e = s[:N_STATE] - o_star
     l_s[:N_STATE] = 2.0 * (Q @ e)
-    L = _lower_factor(s)
+    L = lower_factor(s)
     QL = Q @ L
     for blk in range(N_STATE + 1):      # Q1 = diag(Q, ..., Q): six blocks (eq. 43)
         o = blk * N_STATE
@@ -73,7 +74,7 @@ def terminal_cost(s: np.ndarray, o_star: np.ndarray, Q: np.ndarray, eta: float, 
     mu = s[:N_STATE]
     e = mu - o_star
     d2 = e @ Q @ e
-    L = _lower_factor(s)
+    L = lower_factor(s)
     B = terminal_weight(mu, o_star, Q, eta, lam, alpha)
     return eta * d2 + lam * np.log(d2 + alpha) + np.sum(L * (B @ L))
 
@@ -97,7 +98,7 @@ def terminal_cost_derivatives(s: np.ndarray, o_star: np.ndarray, Q: np.ndarray, 
     e = mu - o_star
     g = Q @ e
     c = e @ g + alpha
-    L = _lower_factor(s)
+    L = lower_factor(s)
     S = L @ L.T
     a = g @ S @ g
     b = np.sum(S * Q)
