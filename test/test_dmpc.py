@@ -11,6 +11,7 @@ from gpmpc_ros.core.controller import Controller, ControllerConfig
 from gpmpc_ros.core.costs import N_ADM
 from gpmpc_ros.core.dmpc import DMPCProblem
 from gpmpc_ros.core.ilqr import ILQRSettings, backward_pass, linear_direction, solve
+from gpmpc_ros.core.kernels import AwakeCall
 from gpmpc_ros.core.plant import Plant, PlantConfig
 
 M = 20
@@ -148,25 +149,24 @@ def test_derivatives_that_follow_on_a_thread_are_the_inline_ones(learned, scale,
 def test_a_forward_pass_that_raises_releases_its_follower(learned, monkeypatch):
     ctrl, o = learned
     followed, _ = _followed_and_inline(ctrl.problem())
-    submitted = []
-    pool = dmpc._follower()
+    calls = []
 
-    class Recording:
-        def submit(self, *args):
-            submitted.append(pool.submit(*args))
-            return submitted[-1]
+    class Recorded(AwakeCall):
+        def __init__(self, *args):
+            super().__init__(*args)
+            calls.append(self)
 
     def fail(*args):
         time.sleep(0.01)     # the follower is waiting for the first stage by now
         raise RuntimeError('forward pass failed')
 
-    monkeypatch.setattr(dmpc, '_follower', Recording)
+    monkeypatch.setattr(dmpc, 'AwakeCall', Recorded)
     monkeypatch.setattr(dmpc, '_forward', fail)
     with pytest.raises(RuntimeError, match='forward pass failed'):
         followed.rollout(initial_state(o), ctrl.warm_start, np.zeros((M + 1, N_ADM)), np.zeros((M, 2)),
                          np.zeros((M, 2, N_ADM)), 0.0, linearize=True)
-    assert len(submitted) == 1 and submitted[0].done()
-    assert submitted[0].result() == -1          # it saw that no stage would come, and computed none
+    assert len(calls) == 1
+    assert calls[0].result() == -1          # it saw that no stage would come, and computed none
 
 
 def test_solver_threads_change_no_number_of_a_closed_loop():

@@ -76,3 +76,12 @@ def test_a_kernel_on_another_thread_reads_what_the_counter_says_is_written(abort
         assert stopped == complete                          # it stops where the producer did
         np.testing.assert_array_equal(out[:complete], 3.0 * np.arange(complete) + 1.0)
         assert np.isnan(out[complete:]).all()
+
+
+def test_an_awake_call_returns_its_value_or_raises_its_exception():
+    with ThreadPoolExecutor(1) as pool:
+        assert kernels.AwakeCall(pool, lambda a, b: a + b, 2, 3).result() == 5
+        failing = kernels.AwakeCall(pool, lambda: 1 / 0)
+        failing.join()                      # waits without raising
+        with pytest.raises(ZeroDivisionError):
+            failing.result()

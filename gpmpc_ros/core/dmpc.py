@@ -13,7 +13,7 @@ there (`kernels.wait_for`). Followed, a linearising pass took 1.45 times a plain
 """
 from __future__ import annotations
 
-from concurrent.futures import ThreadPoolExecutor, wait
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
@@ -21,7 +21,7 @@ import numpy as np
 from .adm import FREE_STATES, next_state, next_state_jacobians, propagate
 from .costs import (GAUSS_NEWTON, N_ADM, N_BOX, barrier_arguments, stage_cost, stage_cost_derivatives, terminal_cost,
                     terminal_cost_derivatives, visibility_barrier, visibility_barrier_derivatives)
-from .kernels import njit, publish, store_release, wait_for
+from .kernels import AwakeCall, njit, publish, store_release, wait_for
 from .nominal import N_FEATURE, N_INPUT
 
 
@@ -149,14 +149,6 @@ def _crosses_kink(S, D, alphas, box_lo, box_hi, quantile, upper, lower):
 _FOLLOWERS: ThreadPoolExecutor | None = None
 
 
-def _follow_and_signal(finished: np.ndarray, *args) -> int:
-    """`_follow`, then finished[0] = 1 however it ended."""
-    try:
-        return _follow(*args)
-    finally:
-        publish(finished, 1)
-
-
 def _follower() -> ThreadPoolExecutor:
     """The process's threads that compute a linearising pass's derivatives behind it: two, so that a
     speculative line-search trial (`ilqr.ILQRSettings.parallel_trials`) has its own."""
@@ -225,20 +217,18 @@ class DMPCProblem:
         derivs = (np.zeros((L, N_ADM, N_ADM)), np.zeros((L, N_ADM, N_INPUT)), np.zeros((L, N_ADM)),
                   np.zeros((L, N_INPUT)), np.zeros((L, N_ADM, N_ADM)), np.zeros((L, N_INPUT, N_INPUT)),
                   np.zeros((L, N_INPUT, N_ADM)), np.zeros(N_ADM), np.zeros((N_ADM, N_ADM)))
-        progress, finished = np.zeros(1, dtype=np.int64), np.zeros(1, dtype=np.int64)
+        progress = np.zeros(1, dtype=np.int64)
         mode = FOLLOWED if followed else INLINE if linearize else PLAIN
         forward = (s0, U, S_ref, k, K, alpha, self._model, self._weights, S, U_new, values, derivs, mode, progress)
         if not followed:
             return S, U_new, _forward(*forward), derivs if linearize else None
-        follower = _follower().submit(_follow_and_signal, finished, S, U_new, self._model, self._weights, values,
-                                      derivs, progress)
+        follower = AwakeCall(_follower(), _follow, S, U_new, self._model, self._weights, values, derivs, progress)
         try:
             cost = _forward(*forward)
         except BaseException:
             publish(progress, -1)               # releases the follower: no stage is there
-            wait([follower])
+            follower.join()
             raise
-        wait_for(finished, 1)                   # awake, unlike a thread the OS wakes for the future
         diverged = follower.result()
         if diverged >= 0:                       # as INLINE does: the trial diverged after that stage
             S[diverged + 1:] = np.nan

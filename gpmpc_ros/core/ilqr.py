@@ -22,7 +22,7 @@ from typing import Protocol
 
 import numpy as np
 
-from .kernels import njit
+from .kernels import AwakeCall, njit
 
 
 class Problem(Protocol):
@@ -153,10 +153,10 @@ def _trials(trial, start: int, stop: int, width: int, likely_rejected: np.ndarra
         j = i
         while j + 1 < min(i + width, stop) and (likely_rejected is None or likely_rejected[j]):
             j += 1
-            ahead.append((j, _trial_pool(width - 1).submit(trial, j)))
+            ahead.append((j, AwakeCall(_trial_pool(width - 1), trial, j)))
         yield i, trial(i)
-        for j, future in ahead:
-            yield j, future.result()
+        for j, call in ahead:
+            yield j, call.result()
         i = j + 1
 
 

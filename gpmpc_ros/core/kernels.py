@@ -6,11 +6,16 @@ Imported by every module with kernels, so a process that uses none (perception, 
 from __future__ import annotations
 
 import hashlib
+import platform
+from collections.abc import Callable
+from concurrent.futures import Executor
 from pathlib import Path
 
 import numpy as np
 
+from llvmlite import ir
 from numba import njit, types
+from numba.core import cgutils
 from numba.core.caching import CacheImpl
 from numba.extending import intrinsic
 
@@ -98,7 +103,25 @@ def store_release(typingctx, counter, value):
 
 
 _sched_yield = types.ExternalFunction('sched_yield', types.intc())   # libc's, linked by name: cacheable
-_SPINS = 256   # reads of the counter between yields of the core: a stage takes ~30 us, a read ~10 ns
+_SPINS = 256   # reads of the counter between yields of the core (a read and a pause: ~20-40 ns)
+# The spin-wait hint: it keeps a spinning core from taking issue slots and memory-order flushes
+# from the work it waits for (and its sibling, if the host pairs this VM's cores as SMT threads).
+_MACHINE = platform.machine().lower()
+
+
+@intrinsic
+def _spin_hint(typingctx):
+    def codegen(context, builder, signature, args):
+        module = builder.module
+        if _MACHINE in ('x86_64', 'amd64'):
+            pause = cgutils.get_or_insert_function(module, ir.FunctionType(ir.VoidType(), []), 'llvm.x86.sse2.pause')
+            builder.call(pause, [])
+        elif _MACHINE in ('aarch64', 'arm64'):
+            hint = cgutils.get_or_insert_function(module, ir.FunctionType(ir.VoidType(), [ir.IntType(32)]),
+                                                  'llvm.aarch64.hint')
+            builder.call(hint, [ir.Constant(ir.IntType(32), 1)])   # YIELD
+        return context.get_dummy_value()
+    return types.void(), codegen
 
 
 @njit(cache=True, nogil=True)
@@ -115,6 +138,7 @@ def wait_for(counter: np.ndarray, needed: int) -> int:
     spins = 0
     value = load_acquire(counter)
     while 0 <= value < needed:
+        _spin_hint()
         spins += 1
         if spins % _SPINS == 0:
             _sched_yield()
@@ -122,4 +146,35 @@ def wait_for(counter: np.ndarray, needed: int) -> int:
     return value
 
 
-__all__ = ['njit', 'load_acquire', 'publish', 'store_release', 'wait_for']
+class AwakeCall:
+    """fn(*args) run on `pool`, whose caller waits for it awake: `result` spins on a counter
+    (`wait_for`) instead of sleeping on a future, which the OS woke ~0.1 ms late on this VM (480
+    such waits took 0.23 ms of each control step)."""
+
+    def __init__(self, pool: Executor, fn: Callable, *args) -> None:
+        self._done = np.zeros(1, dtype=np.int64)
+        self._outcome: list = []          # [(True, value)] or [(False, exception)], then _done[0] = 1
+        pool.submit(self._run, fn, args)
+
+    def _run(self, fn: Callable, args: tuple) -> None:
+        try:
+            self._outcome.append((True, fn(*args)))
+        except BaseException as error:   # noqa: BLE001 - handed to the caller, raised there
+            self._outcome.append((False, error))
+        finally:
+            publish(self._done, 1)
+
+    def join(self) -> None:
+        """Wait until the call has ended, however it ended."""
+        wait_for(self._done, 1)
+
+    def result(self):
+        """The call's value, or its exception raised here."""
+        self.join()
+        ok, value = self._outcome[0]
+        if not ok:
+            raise value
+        return value
+
+
+__all__ = ['njit', 'AwakeCall', 'load_acquire', 'publish', 'store_release', 'wait_for']
