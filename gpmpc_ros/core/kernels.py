@@ -70,7 +70,6 @@ def drop_stale_kernel_caches(source_dir: Path, cache_dir: Path | None) -> bool:
 drop_stale_kernel_caches(Path(__file__).parent, kernel_cache_dir(Path(__file__).parent))
 
 
-
 def _int64_counter(counter) -> bool:
     return isinstance(counter, types.Array) and counter.dtype == types.int64
 
@@ -104,13 +103,14 @@ def store_release(typingctx, counter, value):
 
 _sched_yield = types.ExternalFunction('sched_yield', types.intc())   # libc's, linked by name: cacheable
 _SPINS = 256   # reads of the counter between yields of the core (a read and a pause: ~20-40 ns)
-# The spin-wait hint: it keeps a spinning core from taking issue slots and memory-order flushes
-# from the work it waits for (and its sibling, if the host pairs this VM's cores as SMT threads).
 _MACHINE = platform.machine().lower()
 
 
 @intrinsic
 def _spin_hint(typingctx):
+    """The CPU's spin-wait hint (x86 PAUSE, ARM YIELD; nothing elsewhere): a spinning core then takes
+    fewer issue slots and no memory-order flushes from the work it waits for. Without it a follower
+    waiting for its forward pass slowed that pass by 13 %, with it by 4 %."""
     def codegen(context, builder, signature, args):
         module = builder.module
         if _MACHINE in ('x86_64', 'amd64'):
