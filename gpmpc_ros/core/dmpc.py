@@ -8,8 +8,8 @@ off (b_3 = b_4 = 0): inputs are saturated after the solve (paper, Section 4).
 A linearising forward pass can hand its derivatives to a second thread (`follow_on_thread`): the
 pass itself needs only the GP's values at each stage, and the follower computes F_s, F_u and the
 cost derivatives a stage behind it from the values the pass leaves, as a counter says they are
-there (`kernels.wait_for`). Followed, a linearising pass took 1.45 times a plain one instead of
-1.8 (0.94 against 1.19 ms), with the same numbers.
+there (`kernels.wait_for`). Followed, a linearising pass took 1.35 times a plain one instead of
+1.8 (0.87 against 1.19 ms, a plain pass 0.65 ms), with the same numbers.
 """
 from __future__ import annotations
 
