@@ -100,7 +100,7 @@ def _nominal_parts(mu: np.ndarray, u: np.ndarray, T: float, y_c: float, lag: np.
 @njit(cache=True)
 def next_state(s: np.ndarray, u: np.ndarray, T: float, y_c: float, lag: np.ndarray, noise_var: np.ndarray,
                gp_arrays: tuple, use_gp: bool, form: int, kernel: np.ndarray, solved: np.ndarray,
-               var: np.ndarray, keep: bool) -> np.ndarray:
+               diff: np.ndarray, var: np.ndarray, keep: bool) -> np.ndarray:
     """One ADM step F(s, u) (33)-(42); NaN where the new covariance has no Cholesky factor.
 
     Args:
@@ -109,8 +109,8 @@ def next_state(s: np.ndarray, u: np.ndarray, T: float, y_c: float, lag: np.ndarr
         noise_var: Sigma_eps diagonal (5,). gp_arrays: `ResidualGP.kernel_arrays()`.
         use_gp: False gives the nominal model with zero covariance (T-MPC).
         form: PAPER or COMPLETE covariance propagation.
-        kernel, solved (p, n), var (p,): receive the GP's `posterior_values` at z = [mu; u], all of
-            it for `next_state_jacobians` if `keep` (else solved is scratch).
+        kernel, solved (p, n), diff (7, n), var (p,): receive the GP's `posterior_values` at
+            z = [mu; u], all of it for `next_state_jacobians` if `keep` (else solved is scratch).
     """
     z, mu_l, u_l, Jm = _nominal_parts(s[:N_STATE].copy(), u, T, y_c, lag)
     s_next = np.zeros(N_ADM)
@@ -118,12 +118,12 @@ def next_state(s: np.ndarray, u: np.ndarray, T: float, y_c: float, lag: np.ndarr
     if not use_gp:
         return s_next
     with_solved = keep or form == COMPLETE   # the complete form's gradient below needs it too
-    mean, variance = posterior_values(z, *gp_arrays, kernel, solved, with_solved)
+    mean, variance = posterior_values(z, *gp_arrays, kernel, solved, diff, with_solved)
     var[:] = variance
     s_next[:N_STATE] += mean
     J = Jm[:, :N_STATE].copy()
     if form == COMPLETE:
-        J += posterior_gradients(z, *gp_arrays, kernel, solved, var, 1)[0][:, :N_STATE]
+        J += posterior_gradients(*gp_arrays, kernel, solved, diff, var, 1)[0][:, :N_STATE]
     JL = _matmul(J, lower_factor(s))
     Sigma = _matmul(JL, JL.T)
     for i in range(N_STATE):
@@ -140,9 +140,9 @@ def next_state(s: np.ndarray, u: np.ndarray, T: float, y_c: float, lag: np.ndarr
 @njit(cache=True)
 def next_state_jacobians(s: np.ndarray, u: np.ndarray, s_next: np.ndarray, T: float, y_c: float,
                          lag: np.ndarray, gp_arrays: tuple, use_gp: bool, form: int, kernel: np.ndarray,
-                         solved: np.ndarray, var: np.ndarray):
+                         solved: np.ndarray, diff: np.ndarray, var: np.ndarray):
     """F_s (30,30) and F_u (30,2) of the step `next_state` took from s to s_next, with what it kept in
-    kernel, solved and var; zero if s_next is not finite.
+    kernel, solved, diff and var; zero if s_next is not finite.
 
     Returns (F_s, F_u, ok): ok is False when s_next's factor has no finite inverse (seen at |s| ~
     1e120), a step to be treated as diverged.
@@ -151,15 +151,14 @@ def next_state_jacobians(s: np.ndarray, u: np.ndarray, s_next: np.ndarray, T: fl
     F_u = np.zeros((N_ADM, N_INPUT))
     if not np.all(np.isfinite(s_next)):
         return F_s, F_u, True
-    mu = s[:N_STATE].copy()
-    z, mu_l, u_l, Jm = _nominal_parts(mu, u, T, y_c, lag)
+    _, mu_l, u_l, Jm = _nominal_parts(s[:N_STATE].copy(), u, T, y_c, lag)
     if not use_gp:
         F_s[:N_STATE, :N_STATE] = Jm[:, :N_STATE]
         F_u[:N_STATE, :] = Jm[:, N_STATE:]
         return F_s, F_u, True
 
     order = 2 if form == COMPLETE else 1     # the complete form's J has the mean's gradient in it
-    dmean, d2mean, dvar = posterior_gradients(z, *gp_arrays, kernel, solved, var, order)
+    dmean, d2mean, dvar = posterior_gradients(*gp_arrays, kernel, solved, diff, var, order)
     J = Jm[:, :N_STATE].copy()
     if form == COMPLETE:
         J += dmean[:, :N_STATE]
@@ -220,11 +219,14 @@ def propagate(s: np.ndarray, u: np.ndarray, T: float, y_c: float, lag: np.ndarra
     n = gp_arrays[0].shape[0]
     kernel = np.empty((p, n))
     solved = np.empty((p, n))
+    diff = np.empty((N_FEATURE, n))
     var = np.empty(p)
-    s_next = next_state(s, u, T, y_c, lag, noise_var, gp_arrays, use_gp, form, kernel, solved, var, with_jacobians)
+    s_next = next_state(s, u, T, y_c, lag, noise_var, gp_arrays, use_gp, form, kernel, solved, diff, var,
+                        with_jacobians)
     if not with_jacobians:
         return s_next, np.zeros((N_ADM, N_ADM)), np.zeros((N_ADM, N_INPUT))
-    F_s, F_u, ok = next_state_jacobians(s, u, s_next, T, y_c, lag, gp_arrays, use_gp, form, kernel, solved, var)
+    F_s, F_u, ok = next_state_jacobians(s, u, s_next, T, y_c, lag, gp_arrays, use_gp, form, kernel, solved, diff,
+                                        var)
     if not ok:
         s_next[:] = np.nan
     return s_next, F_s, F_u

@@ -55,11 +55,11 @@ def _stage_derivatives(t, S, U_new, model, weights, values, derivs) -> bool:
     """F_s[t], F_u[t] and the cost derivatives of stage t; False if its Jacobians are not finite."""
     T, y_c, lag, _, gp_arrays, use_gp, form = model
     Q, R, o_star, _, _, _, box_lo, box_hi, b_hi, b_lo, quantile, width, _ = weights
-    kernel, solved, var = values
+    kernel, solved, diff, var = values
     F_s, F_u, l_s, l_u, l_ss, l_uu, _, _, _ = derivs
     c = t % kernel.shape[0]
     F_s[t], F_u[t], ok = next_state_jacobians(S[t], U_new[t], S[t + 1], T, y_c, lag, gp_arrays, use_gp, form,
-                                              kernel[c], solved[c], var[c])
+                                              kernel[c], solved[c], diff[c], var[c])
     l_s[t], l_u[t], l_ss[t], l_uu[t] = stage_cost_derivatives(S[t], U_new[t], o_star, Q, R)
     if t > 0:
         g, H = visibility_barrier_derivatives(S[t], box_lo, box_hi, b_hi, b_lo, quantile, width)
@@ -89,7 +89,7 @@ def _forward(s0, U, S_ref, k, K, alpha, model, weights, S, U_new, values, derivs
     """
     T, y_c, lag, noise_var, gp_arrays, use_gp, form = model
     Q, R, o_star, eta, lam, l_alpha, box_lo, box_hi, b_hi, b_lo, quantile, _, _ = weights
-    kernel, solved, var = values
+    kernel, solved, diff, var = values
     M = U.shape[0]
     S[0] = s0
     cost = 0.0
@@ -105,7 +105,7 @@ def _forward(s0, U, S_ref, k, K, alpha, model, weights, S, U_new, values, derivs
             cost += visibility_barrier(S[t], box_lo, box_hi, b_hi, b_lo, quantile)
         c = t % kernel.shape[0]
         S[t + 1] = next_state(S[t], u, T, y_c, lag, noise_var, gp_arrays, use_gp, form, kernel[c], solved[c],
-                              var[c], derivatives != PLAIN)
+                              diff[c], var[c], derivatives != PLAIN)
         if derivatives == INLINE and not _stage_derivatives(t, S, U_new, model, weights, values, derivs):
             S[t + 1] = np.nan               # a step without finite Jacobians counts as diverged
         store_release(progress, t + 1)
@@ -210,9 +210,10 @@ class DMPCProblem:
         S = np.zeros((M + 1, N_ADM))
         U_new = np.zeros((M, N_INPUT))
         followed = linearize and self.follow_on_thread
-        p, n = self._model[4][4].shape[0], self._model[4][0].shape[0]
+        Z, _, _, _, signal_var = self._model[4]
+        (n, d), p = Z.shape, signal_var.shape[0]
         slots = M if followed else 1        # stage t's GP values, until its derivatives are done
-        values = (np.empty((slots, p, n)), np.empty((slots, p, n)), np.empty((slots, p)))
+        values = (np.empty((slots, p, n)), np.empty((slots, p, n)), np.empty((slots, d, n)), np.empty((slots, p)))
         L = M if linearize else 0           # derivative arrays are empty unless asked for
         derivs = (np.zeros((L, N_ADM, N_ADM)), np.zeros((L, N_ADM, N_INPUT)), np.zeros((L, N_ADM)),
                   np.zeros((L, N_INPUT)), np.zeros((L, N_ADM, N_ADM)), np.zeros((L, N_INPUT, N_INPUT)),

@@ -146,20 +146,18 @@ def _inverse_factor_pass(W: np.ndarray, k: np.ndarray, n: int, beta: np.ndarray,
 
 
 @njit(cache=True, fastmath=FASTMATH)
-def _differences(z: np.ndarray, Z: np.ndarray) -> np.ndarray:
-    """z - Z[j] input-major (d, n), so that the loops over points vectorise."""
+def _differences(z: np.ndarray, Z: np.ndarray, diff: np.ndarray) -> None:
+    """diff[:, j] = z - Z[j], input-major (d, >= n), so that the loops over points vectorise."""
     n, d = Z.shape
-    diff = np.empty((d, n))
     for j in range(n):
         for a in range(d):
             diff[a, j] = z[a] - Z[j, a]
-    return diff
 
 
 @njit(cache=True, fastmath=FASTMATH)
 def posterior_values(z: np.ndarray, Z: np.ndarray, W: np.ndarray, alpha: np.ndarray,
                      inv_sq_lengthscales: np.ndarray, signal_var: np.ndarray, kernel: np.ndarray,
-                     solved: np.ndarray, with_solved: bool) -> tuple[np.ndarray, np.ndarray]:
+                     solved: np.ndarray, diff: np.ndarray, with_solved: bool) -> tuple[np.ndarray, np.ndarray]:
     """Posterior mean (21) and latent variance (22) of every output at one test input.
 
     Args:
@@ -167,6 +165,7 @@ def posterior_values(z: np.ndarray, Z: np.ndarray, W: np.ndarray, alpha: np.ndar
         Z, W, alpha, inv_sq_lengthscales, signal_var: the tuple of ``ResidualGP.kernel_arrays()``.
         kernel, solved: (p, >= n) outputs for `posterior_gradients`: k_i = phi_i(z, Z) and, if
             ``with_solved``, K_i^-1 k_i, accumulated in the variance's pass over W (else scratch).
+        diff: (d, >= n) output, z - Z[j] by input, for `posterior_gradients` too.
 
     Returns:
         mean (p,), var (p,): var clipped at 0.
@@ -175,7 +174,7 @@ def posterior_values(z: np.ndarray, Z: np.ndarray, W: np.ndarray, alpha: np.ndar
     p = signal_var.shape[0]
     mean = np.zeros(p)
     var = np.zeros(p)
-    diff = _differences(z, Z)
+    _differences(z, Z, diff)
     for i in range(p):
         lam = inv_sq_lengthscales[i]
         k = kernel[i]
@@ -193,13 +192,14 @@ def posterior_values(z: np.ndarray, Z: np.ndarray, W: np.ndarray, alpha: np.ndar
 
 
 @njit(cache=True, fastmath=FASTMATH)
-def posterior_gradients(z: np.ndarray, Z: np.ndarray, W: np.ndarray, alpha: np.ndarray,
-                        inv_sq_lengthscales: np.ndarray, signal_var: np.ndarray, kernel: np.ndarray,
-                        solved: np.ndarray, var: np.ndarray, order: int):
-    """Derivatives w.r.t. the test input of the posterior that `posterior_values` gave at z.
+def posterior_gradients(Z: np.ndarray, W: np.ndarray, alpha: np.ndarray, inv_sq_lengthscales: np.ndarray,
+                        signal_var: np.ndarray, kernel: np.ndarray, solved: np.ndarray, diff: np.ndarray,
+                        var: np.ndarray, order: int):
+    """Derivatives w.r.t. the test input z of the posterior that `posterior_values` gave there.
 
     Args:
-        kernel, solved, var: what `posterior_values` returned at z (``with_solved``), same arrays.
+        Z, W, alpha, inv_sq_lengthscales, signal_var: the tuple of ``ResidualGP.kernel_arrays()``.
+        kernel, solved, diff, var: what `posterior_values` left and returned at z (``with_solved``).
         order: 1 the mean's and the variance's gradients; 2 also the mean's Hessian.
 
     Returns:
@@ -211,7 +211,6 @@ def posterior_gradients(z: np.ndarray, Z: np.ndarray, W: np.ndarray, alpha: np.n
     dmean = np.zeros((p, d))
     d2mean = np.zeros((p, d, d))
     dvar = np.zeros((p, d))
-    diff = _differences(z, Z)
     beta = np.empty(n)      # k_j [K^-1 k]_j
     alpha_k = np.empty(n)   # alpha_j k_j
     weighted = np.empty((d, n) if order >= 2 else (0, 0))   # alpha_j k_j diff_aj
@@ -259,10 +258,11 @@ def posterior(z: np.ndarray, Z: np.ndarray, W: np.ndarray, alpha: np.ndarray,
     p = signal_var.shape[0]
     kernel = np.empty((p, n))
     solved = np.empty((p, n))
-    mean, var = posterior_values(z, Z, W, alpha, inv_sq_lengthscales, signal_var, kernel, solved, order >= 1)
+    diff = np.empty((d, n))
+    mean, var = posterior_values(z, Z, W, alpha, inv_sq_lengthscales, signal_var, kernel, solved, diff, order >= 1)
     if order == 0:
         return mean, np.zeros((p, d)), np.zeros((p, d, d)), var, np.zeros((p, d))
-    dmean, d2mean, dvar = posterior_gradients(z, Z, W, alpha, inv_sq_lengthscales, signal_var, kernel, solved,
+    dmean, d2mean, dvar = posterior_gradients(Z, W, alpha, inv_sq_lengthscales, signal_var, kernel, solved, diff,
                                               var, order)
     return mean, dmean, d2mean, var, dvar
 
