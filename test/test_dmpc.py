@@ -6,7 +6,7 @@ import pytest
 
 from gpmpc_ros.analysis.benchmarks import O0_TABLE1
 from gpmpc_ros.core import dmpc
-from gpmpc_ros.core.adm import initial_state
+from gpmpc_ros.core.adm import COMPLETE, PAPER, initial_state
 from gpmpc_ros.core.controller import Controller, ControllerConfig
 from gpmpc_ros.core.costs import N_ADM
 from gpmpc_ros.core.dmpc import DMPCProblem
@@ -119,36 +119,39 @@ def test_linearising_the_first_trial_clear_of_a_kink_changes_no_trial(learned, m
     assert with_kinks.cost == without.cost
 
 
-def _followed_and_inline(problem):
-    followed = DMPCProblem.__new__(DMPCProblem)
-    followed.__dict__.update(problem.__dict__, follow_on_thread=True)
-    inline = DMPCProblem.__new__(DMPCProblem)
-    inline.__dict__.update(problem.__dict__, follow_on_thread=False)
-    return followed, inline
+def _shared_and_alone(problem, form=None):
+    shared, alone = DMPCProblem.__new__(DMPCProblem), DMPCProblem.__new__(DMPCProblem)
+    model = problem._model if form is None else problem._model[:6] + (form,)
+    shared.__dict__.update(problem.__dict__, threads=2, _model=model)
+    alone.__dict__.update(problem.__dict__, threads=1, _model=model)
+    return shared, alone
 
 
+@pytest.mark.parametrize('form', [PAPER, COMPLETE])
+@pytest.mark.parametrize('linearize', [True, False])
 @pytest.mark.parametrize('scale, alpha', [(0.0, 0.0), (0.1, 0.5), (0.3, 1.0), (1e60, 1.0)])
-def test_derivatives_that_follow_on_a_thread_are_the_inline_ones(learned, scale, alpha):
+def test_a_pass_shared_with_a_second_thread_is_the_pass_alone(learned, scale, alpha, linearize, form):
     """The numbers do not depend on which thread computes them (1e60: a trial that diverges)."""
     ctrl, o = learned
-    followed, inline = _followed_and_inline(ctrl.problem())
+    shared, alone = _shared_and_alone(ctrl.problem(), form)
     s0, U, rng = initial_state(o), ctrl.warm_start, np.random.default_rng(1)
-    S_ref = inline.rollout(s0, U, np.zeros((M + 1, N_ADM)), np.zeros((M, 2)), np.zeros((M, 2, N_ADM)), 0.0)[0]
+    S_ref = alone.rollout(s0, U, np.zeros((M + 1, N_ADM)), np.zeros((M, 2)), np.zeros((M, 2, N_ADM)), 0.0)[0]
     k, K = scale * rng.normal(size=(M, 2)), 0.1 * scale * rng.normal(size=(M, 2, N_ADM))
-    for _ in range(3):   # the same again: no state is left behind by a followed pass
-        S, U_new, cost, derivs = followed.rollout(s0, U, S_ref, k, K, alpha, linearize=True)
-        S2, U_new2, cost2, derivs2 = inline.rollout(s0, U, S_ref, k, K, alpha, linearize=True)
+    for _ in range(3):   # the same again: no state is left behind by a shared pass
+        S, U_new, cost, derivs = shared.rollout(s0, U, S_ref, k, K, alpha, linearize=linearize)
+        S2, U_new2, cost2, derivs2 = alone.rollout(s0, U, S_ref, k, K, alpha, linearize=linearize)
         np.testing.assert_array_equal(S, S2)
         np.testing.assert_array_equal(U_new, U_new2)
         assert cost == cost2 or np.isnan(cost) and np.isnan(cost2)
-        for a, b in zip(derivs, derivs2):
+        assert (derivs is None) == (derivs2 is None) == (not linearize)
+        for a, b in zip(derivs or (), derivs2 or ()):
             np.testing.assert_array_equal(a, b)
     assert np.isnan(cost) == (scale > 1.0)
 
 
-def test_a_forward_pass_that_raises_releases_its_follower(learned, monkeypatch):
+def test_a_forward_pass_that_raises_releases_its_assistant(learned, monkeypatch):
     ctrl, o = learned
-    followed, _ = _followed_and_inline(ctrl.problem())
+    shared, _ = _shared_and_alone(ctrl.problem())
     calls = []
 
     class Recorded(AwakeCall):
@@ -157,13 +160,13 @@ def test_a_forward_pass_that_raises_releases_its_follower(learned, monkeypatch):
             calls.append(self)
 
     def fail(*args):
-        time.sleep(0.01)     # the follower is waiting for the first stage by now
+        time.sleep(0.01)     # the assistant is waiting for the first stage by now
         raise RuntimeError('forward pass failed')
 
     monkeypatch.setattr(dmpc, 'AwakeCall', Recorded)
     monkeypatch.setattr(dmpc, '_forward', fail)
     with pytest.raises(RuntimeError, match='forward pass failed'):
-        followed.rollout(initial_state(o), ctrl.warm_start, np.zeros((M + 1, N_ADM)), np.zeros((M, 2)),
+        shared.rollout(initial_state(o), ctrl.warm_start, np.zeros((M + 1, N_ADM)), np.zeros((M, 2)),
                          np.zeros((M, 2, N_ADM)), 0.0, linearize=True)
     assert len(calls) == 1
     assert calls[0].result() == -1          # it saw that no stage would come, and computed none

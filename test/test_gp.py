@@ -1,10 +1,13 @@
 """Tests of gpmpc_ros.core.gp: incremental factors against dense algebra, derivatives against
 finite differences, the budget rules, the hyperparameter fit, persistence and input checks."""
+from concurrent.futures import ThreadPoolExecutor
+
 import numpy as np
 import pytest
 from scipy.stats import multivariate_normal
 
-from gpmpc_ros.core.gp import ResidualGP, _scaled_exp, posterior
+from gpmpc_ros.core.gp import (ResidualGP, _scaled_exp, claim_outputs, crew, differences, moment_buffers, posterior,
+                               posterior_into, scratch_buffers)
 
 D, P = 7, 5
 # typical ranges of z = [x, y, theta, v_prev, w_prev, v_d, w_d]
@@ -185,6 +188,39 @@ def test_posterior_zero_fills_derivatives_beyond_order(order):
     np.testing.assert_allclose(var, full[3], rtol=1e-12)
     assert np.any(dmean != 0) == (order >= 1) and np.any(dvar != 0) == (order >= 1)
     assert np.any(d2mean != 0) == (order >= 2)
+
+
+@pytest.mark.parametrize('order', [0, 1, 2])
+def test_outputs_shared_between_threads_are_the_posterior(order):
+    """A thread that claims outputs from the last end beside `posterior_into`, from the first, leaves
+    the numbers `posterior` gives, each output computed once."""
+    gp = filled_gp(40)
+    arrays = gp.kernel_arrays()
+    (n, d), p = arrays[0].shape, arrays[4].shape[0]
+    stages = 6
+    zs = random_inputs(np.random.default_rng(3), stages)
+    team = crew(stages, d, p)
+    buffers = moment_buffers(stages, d, p)
+
+    def helper():
+        scratch = scratch_buffers(n, d, p)
+        for t in range(stages):
+            while team[0][0] < t + 1:
+                pass
+            differences(team[1][t], arrays[0], scratch[2])
+            claim_outputs(*arrays, scratch, tuple(b[t] for b in buffers), order, team[2][t], team[3][t:], True)
+
+    with ThreadPoolExecutor(1) as pool:
+        helping = pool.submit(helper)
+        scratch = scratch_buffers(n, d, p)
+        for t in range(stages):
+            posterior_into(zs[t], *arrays, scratch, tuple(b[t] for b in buffers), order, team, t)
+        helping.result(timeout=30)
+    assert (team[3] == p).all()   # p outputs written at each stage: none twice
+    for t in range(stages):
+        expected = posterior(zs[t], *arrays, order)
+        for got, want in zip((b[t] for b in buffers), expected):
+            np.testing.assert_array_equal(got, want)
 
 
 def _at_offset(array: np.ndarray, offset: int) -> np.ndarray:

@@ -78,6 +78,27 @@ def test_a_kernel_on_another_thread_reads_what_the_counter_says_is_written(abort
         assert np.isnan(out[complete:]).all()
 
 
+@njit(nogil=True)
+def _count(counter, times):
+    for _ in range(times):
+        kernels.fetch_add(counter, 1)
+
+
+def test_fetch_add_from_two_threads_loses_no_increment():
+    counter = np.zeros(1, dtype=np.int64)
+    with ThreadPoolExecutor(1) as pool:
+        other = pool.submit(_count, counter, 200_000)
+        _count(counter, 200_000)
+        other.result(timeout=30)
+    assert counter[0] == 400_000
+    assert _fetch_add(counter, -5) == 400_000 and counter[0] == 399_995
+
+
+@njit
+def _fetch_add(counter, value):
+    return kernels.fetch_add(counter, value)
+
+
 def test_an_awake_call_returns_its_value_or_raises_its_exception():
     with ThreadPoolExecutor(1) as pool:
         assert kernels.AwakeCall(pool, lambda a, b: a + b, 2, 3).result() == 5

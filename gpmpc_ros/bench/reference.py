@@ -62,7 +62,7 @@ class RecordedState:
         cfg = self.config
         return DMPCProblem(T=cfg.T, y_c=cfg.y_c, noise_var=self.process_noise_var, weights=cfg.weights(),
                            gp_arrays=self.gp_arrays, use_gp=True, form=PROPAGATIONS[cfg.propagation],
-                           follow_on_thread=cfg.solver_threads > 1)
+                           threads=cfg.solver_threads)
 
     def rollout(self, U: np.ndarray) -> tuple[np.ndarray, float]:
         """ADM trajectory (M+1, 30) and cost (54a) of U, by the iLQR's own rollout (no feedback, alpha 0)."""

@@ -19,7 +19,7 @@ from __future__ import annotations
 import numpy as np
 
 from .costs import N_ADM, lower_factor
-from .gp import posterior_gradients, posterior_values
+from .gp import alone, moment_buffers, posterior_into, scratch_buffers
 from .kernels import njit
 from .nominal import N_FEATURE, N_INPUT, N_STATE, nominal_hessian, nominal_jacobian, nominal_step
 
@@ -98,9 +98,18 @@ def _nominal_parts(mu: np.ndarray, u: np.ndarray, T: float, y_c: float, lag: np.
 
 
 @njit(cache=True)
+def gp_order(form: int, keep: bool) -> int:
+    """The derivative order of the GP posterior that `next_state` asks for: the mean's gradient for
+    the complete form's J, and with `keep` what `next_state_jacobians` needs."""
+    if keep:
+        return 2 if form == COMPLETE else 1
+    return 1 if form == COMPLETE else 0
+
+
+@njit(cache=True)
 def next_state(s: np.ndarray, u: np.ndarray, T: float, y_c: float, lag: np.ndarray, noise_var: np.ndarray,
-               gp_arrays: tuple, use_gp: bool, form: int, kernel: np.ndarray, solved: np.ndarray,
-               diff: np.ndarray, var: np.ndarray, keep: bool) -> np.ndarray:
+               gp_arrays: tuple, use_gp: bool, form: int, scratch: tuple, moments: tuple, keep: bool,
+               crew: tuple, stage: int) -> np.ndarray:
     """One ADM step F(s, u) (33)-(42); NaN where the new covariance has no Cholesky factor.
 
     Args:
@@ -109,21 +118,21 @@ def next_state(s: np.ndarray, u: np.ndarray, T: float, y_c: float, lag: np.ndarr
         noise_var: Sigma_eps diagonal (5,). gp_arrays: `ResidualGP.kernel_arrays()`.
         use_gp: False gives the nominal model with zero covariance (T-MPC).
         form: PAPER or COMPLETE covariance propagation.
-        kernel, solved (p, n), diff (7, n), var (p,): receive the GP's `posterior_values` at
-            z = [mu; u], all of it for `next_state_jacobians` if `keep` (else solved is scratch).
+        scratch, moments: `gp.posterior_into`'s, for the GP's posterior at z = [mu; u]: moments
+            receives the mean and variance, and if `keep` the gradients `next_state_jacobians` needs.
+        crew, stage: passed to `gp.posterior_into`: threads that share the GP's outputs, or `gp.alone()`.
     """
     z, mu_l, u_l, Jm = _nominal_parts(s[:N_STATE].copy(), u, T, y_c, lag)
     s_next = np.zeros(N_ADM)
     s_next[:N_STATE] = nominal_step(mu_l, u_l, T, y_c)
     if not use_gp:
         return s_next
-    with_solved = keep or form == COMPLETE   # the complete form's gradient below needs it too
-    mean, variance = posterior_values(z, *gp_arrays, kernel, solved, diff, with_solved)
-    var[:] = variance
+    posterior_into(z, *gp_arrays, scratch, moments, gp_order(form, keep), crew, stage)
+    mean, dmean, _, var, _ = moments
     s_next[:N_STATE] += mean
     J = Jm[:, :N_STATE].copy()
-    if form == COMPLETE:
-        J += posterior_gradients(*gp_arrays, kernel, solved, diff, var, 1)[0][:, :N_STATE]
+    if form == COMPLETE:                     # the complete form's J has the mean's gradient in it
+        J += dmean[:, :N_STATE]
     JL = _matmul(J, lower_factor(s))
     Sigma = _matmul(JL, JL.T)
     for i in range(N_STATE):
@@ -139,10 +148,9 @@ def next_state(s: np.ndarray, u: np.ndarray, T: float, y_c: float, lag: np.ndarr
 
 @njit(cache=True)
 def next_state_jacobians(s: np.ndarray, u: np.ndarray, s_next: np.ndarray, T: float, y_c: float,
-                         lag: np.ndarray, gp_arrays: tuple, use_gp: bool, form: int, kernel: np.ndarray,
-                         solved: np.ndarray, diff: np.ndarray, var: np.ndarray):
-    """F_s (30,30) and F_u (30,2) of the step `next_state` took from s to s_next, with what it kept in
-    kernel, solved, diff and var; zero if s_next is not finite.
+                         lag: np.ndarray, use_gp: bool, form: int, moments: tuple):
+    """F_s (30,30) and F_u (30,2) of the step `next_state` took from s to s_next, with the GP moments
+    it kept; zero if s_next is not finite.
 
     Returns (F_s, F_u, ok): ok is False when s_next's factor has no finite inverse (seen at |s| ~
     1e120), a step to be treated as diverged.
@@ -157,8 +165,7 @@ def next_state_jacobians(s: np.ndarray, u: np.ndarray, s_next: np.ndarray, T: fl
         F_u[:N_STATE, :] = Jm[:, N_STATE:]
         return F_s, F_u, True
 
-    order = 2 if form == COMPLETE else 1     # the complete form's J has the mean's gradient in it
-    dmean, d2mean, dvar = posterior_gradients(*gp_arrays, kernel, solved, diff, var, order)
+    _, dmean, d2mean, _, dvar = moments
     J = Jm[:, :N_STATE].copy()
     if form == COMPLETE:
         J += dmean[:, :N_STATE]
@@ -215,18 +222,15 @@ def propagate(s: np.ndarray, u: np.ndarray, T: float, y_c: float, lag: np.ndarra
               gp_arrays: tuple, use_gp: bool, form: int, with_jacobians: bool):
     """One ADM step F(s, u) (`next_state`); with `with_jacobians`, also F_s (30,30) and F_u (30,2), else
     zeros. A step whose Jacobians are not finite is NaN, as a diverged one."""
-    p = gp_arrays[4].shape[0]
-    n = gp_arrays[0].shape[0]
-    kernel = np.empty((p, n))
-    solved = np.empty((p, n))
-    diff = np.empty((N_FEATURE, n))
-    var = np.empty(p)
-    s_next = next_state(s, u, T, y_c, lag, noise_var, gp_arrays, use_gp, form, kernel, solved, diff, var,
-                        with_jacobians)
+    Z, signal_var = gp_arrays[0], gp_arrays[4]
+    (n, d), p = Z.shape, signal_var.shape[0]
+    buffers = moment_buffers(1, d, p)
+    moments = (buffers[0][0], buffers[1][0], buffers[2][0], buffers[3][0], buffers[4][0])
+    s_next = next_state(s, u, T, y_c, lag, noise_var, gp_arrays, use_gp, form, scratch_buffers(n, d, p), moments,
+                        with_jacobians, alone(), 0)
     if not with_jacobians:
         return s_next, np.zeros((N_ADM, N_ADM)), np.zeros((N_ADM, N_INPUT))
-    F_s, F_u, ok = next_state_jacobians(s, u, s_next, T, y_c, lag, gp_arrays, use_gp, form, kernel, solved, diff,
-                                        var)
+    F_s, F_u, ok = next_state_jacobians(s, u, s_next, T, y_c, lag, use_gp, form, moments)
     if not ok:
         s_next[:] = np.nan
     return s_next, F_s, F_u

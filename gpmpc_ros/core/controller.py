@@ -517,7 +517,7 @@ class Controller:
         return DMPCProblem(T=cfg.T, y_c=cfg.y_c, noise_var=np.asarray(cfg.process_noise_var, float),
                            weights=self._weights, gp_arrays=self.gp.kernel_arrays() if use_gp else self._no_gp,
                            use_gp=use_gp, form=PROPAGATIONS[cfg.propagation], lag=self._lag,
-                           follow_on_thread=cfg.solver_threads > 1)
+                           threads=cfg.solver_threads)
 
     def solve(self, o: np.ndarray, *, deadline: float | None = None) -> np.ndarray:
         """Solve problem (54) from o without learning; updates the warm start and the prediction.

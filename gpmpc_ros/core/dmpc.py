@@ -5,11 +5,11 @@ J'_k = sum_t [l(s_t, u_t) + l_bs(s_t)] + l_f(s_M) + l_bs(s_M)   (47), (51)-(53)
 The barrier acts on s_1..s_M, the predicted states (47); s_0 is the measurement. Input barriers are
 off (b_3 = b_4 = 0): inputs are saturated after the solve (paper, Section 4).
 
-A linearising forward pass can hand its derivatives to a second thread (`follow_on_thread`): the
-pass itself needs only the GP's values at each stage, and the follower computes F_s, F_u and the
-cost derivatives a stage behind it from the values the pass leaves, as a counter says they are
-there (`kernels.wait_for`). Followed, a linearising pass took 1.35 times a plain one instead of
-1.8 (0.87 against 1.19 ms, a plain pass 0.65 ms), with the same numbers.
+A pass can share its work with a second thread (`threads`). The five GP outputs of a stage are
+claimed one at a time by whichever thread is free (`gp.claim_outputs`); in a linearising pass the
+second thread also computes F_s, F_u and the cost derivatives a stage behind, from the values the
+pass left, and claims outputs when it has caught up. The pass itself needs only the GP's values, and
+the numbers are the same however the work falls.
 """
 from __future__ import annotations
 
@@ -18,10 +18,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .adm import FREE_STATES, next_state, next_state_jacobians, propagate
+from .adm import FREE_STATES, gp_order, next_state, next_state_jacobians, propagate
 from .costs import (GAUSS_NEWTON, N_ADM, N_BOX, barrier_arguments, stage_cost, stage_cost_derivatives, terminal_cost,
                     terminal_cost_derivatives, visibility_barrier, visibility_barrier_derivatives)
-from .kernels import AwakeCall, njit, publish, store_release, wait_for
+from .gp import alone, claim_outputs, differences, moment_buffers, scratch_buffers
+from .gp import crew as shared_crew
+from .kernels import AwakeCall, load_acquire, njit, publish, spin, store_release
 from .nominal import N_FEATURE, N_INPUT
 
 
@@ -47,19 +49,17 @@ class CostWeights:
 # What `_forward` does about derivatives
 PLAIN = 0      # none: the states and the cost only
 INLINE = 1     # each stage's right after the stage
-FOLLOWED = 2   # none itself: it counts its stages in `progress` for `_follow` on another thread
+FOLLOWED = 2   # none itself: `_assist` computes them on another thread
 
 
 @njit(cache=True)
-def _stage_derivatives(t, S, U_new, model, weights, values, derivs) -> bool:
+def _stage_derivatives(t, S, U_new, model, weights, moments, derivs) -> bool:
     """F_s[t], F_u[t] and the cost derivatives of stage t; False if its Jacobians are not finite."""
-    T, y_c, lag, _, gp_arrays, use_gp, form = model
+    T, y_c, lag, _, _, use_gp, form = model
     Q, R, o_star, _, _, _, box_lo, box_hi, b_hi, b_lo, quantile, width, _ = weights
-    kernel, solved, diff, var = values
     F_s, F_u, l_s, l_u, l_ss, l_uu, _, _, _ = derivs
-    c = t % kernel.shape[0]
-    F_s[t], F_u[t], ok = next_state_jacobians(S[t], U_new[t], S[t + 1], T, y_c, lag, gp_arrays, use_gp, form,
-                                              kernel[c], solved[c], diff[c], var[c])
+    F_s[t], F_u[t], ok = next_state_jacobians(S[t], U_new[t], S[t + 1], T, y_c, lag, use_gp, form,
+                                              _slot(moments, t))
     l_s[t], l_u[t], l_ss[t], l_uu[t] = stage_cost_derivatives(S[t], U_new[t], o_star, Q, R)
     if t > 0:
         g, H = visibility_barrier_derivatives(S[t], box_lo, box_hi, b_hi, b_lo, quantile, width)
@@ -80,35 +80,42 @@ def _terminal_derivatives(s, weights, derivs) -> None:
     lf_ss[:] = f_ss
 
 
+@njit(cache=True)
+def _slot(moments, t):
+    """Stage t's GP moments: its own slot if every stage has one, else the one slot all share."""
+    c = t % moments[0].shape[0]
+    return moments[0][c], moments[1][c], moments[2][c], moments[3][c], moments[4][c]
+
+
 @njit(cache=True, nogil=True)
-def _forward(s0, U, S_ref, k, K, alpha, model, weights, S, U_new, values, derivs, derivatives, progress):
+def _forward(s0, U, S_ref, k, K, alpha, model, weights, S, U_new, scratch, moments, derivs, derivatives, crew):
     """Forward pass (63) into S and U_new, and its cost (54a); the derivatives as `derivatives` says.
 
-    Stage t's GP values go to values[.][t] (slot 0 if there is one), and progress[0] counts the
-    stages whose states, input and GP values are written: -(t + 1) once stage t has diverged.
+    Stage t's GP moments go to `_slot(moments, t)`, shared with the `_assist` of `crew` if it has one:
+    crew[0] says how far the pass is, t + 1 once stage t's state, input and GP input are written
+    (`gp.posterior_into` publishes it), M + 1 once s_M is, and -(t + 1) once stage t has diverged.
     """
     T, y_c, lag, noise_var, gp_arrays, use_gp, form = model
     Q, R, o_star, eta, lam, l_alpha, box_lo, box_hi, b_hi, b_lo, quantile, _, _ = weights
-    kernel, solved, diff, var = values
+    opened = crew[0]
     M = U.shape[0]
     S[0] = s0
     cost = 0.0
     for t in range(M):
         if not np.all(np.isfinite(S[t])):   # a diverged trial (see `next_state`): its cost is NaN
             S[t:] = np.nan
-            store_release(progress, -t - 1)
+            store_release(opened, -t - 1)
             return np.nan
         u = U[t] + alpha * k[t] + K[t] @ (S[t] - S_ref[t])
         U_new[t] = u
         cost += stage_cost(S[t], u, o_star, Q, R)
         if t > 0:
             cost += visibility_barrier(S[t], box_lo, box_hi, b_hi, b_lo, quantile)
-        c = t % kernel.shape[0]
-        S[t + 1] = next_state(S[t], u, T, y_c, lag, noise_var, gp_arrays, use_gp, form, kernel[c], solved[c],
-                              diff[c], var[c], derivatives != PLAIN)
-        if derivatives == INLINE and not _stage_derivatives(t, S, U_new, model, weights, values, derivs):
+        S[t + 1] = next_state(S[t], u, T, y_c, lag, noise_var, gp_arrays, use_gp, form, scratch, _slot(moments, t),
+                              derivatives != PLAIN, crew, t)
+        if derivatives == INLINE and not _stage_derivatives(t, S, U_new, model, weights, moments, derivs):
             S[t + 1] = np.nan               # a step without finite Jacobians counts as diverged
-        store_release(progress, t + 1)
+    store_release(opened, M + 1)
     cost += terminal_cost(S[M], o_star, Q, eta, lam, l_alpha)
     cost += visibility_barrier(S[M], box_lo, box_hi, b_hi, b_lo, quantile)
     if derivatives == INLINE:
@@ -117,18 +124,42 @@ def _forward(s0, U, S_ref, k, K, alpha, model, weights, S, U_new, values, derivs
 
 
 @njit(cache=True, nogil=True)
-def _follow(S, U_new, model, weights, values, derivs, progress) -> int:
-    """The derivatives along the trajectory a FOLLOWED `_forward` is writing, each stage as soon as
-    `progress` says it is there. Returns the first stage whose Jacobians are not finite, or -1."""
+def _assist(S, U_new, model, weights, moments, derivs, crew, with_derivatives) -> int:
+    """The second thread of a `_forward` that shares with `crew`: claims GP outputs of each stage the
+    pass opens and, `with_derivatives`, computes stage t's derivatives once stage t + 1 is open (its
+    next state written), helping with outputs first whenever a new stage opens. Returns the first
+    stage whose Jacobians are not finite, or -1.
+
+    The outputs' gradients are computed by whichever thread computes their values, where the kernel
+    rows are in its cache; only the moments cross between the cores.
+    """
+    gp_arrays, form = model[4], model[6]
+    Z, signal_var = gp_arrays[0], gp_arrays[4]
+    order = gp_order(form, with_derivatives)
+    opened, inputs, claimed, done = crew
+    scratch = scratch_buffers(Z.shape[0], Z.shape[1], signal_var.shape[0])
     M = U_new.shape[0]
-    for t in range(M):
-        done = wait_for(progress, t + 1)
-        if done < 0 and -done - 1 <= t:
-            return -1                       # the trial diverged before stage t: no derivatives there
-        if not _stage_derivatives(t, S, U_new, model, weights, values, derivs):
-            return t
-    _terminal_derivatives(S[M], weights, derivs)
-    return -1
+    seen = 0                # stages opened, as last read
+    derived = 0             # stages whose derivatives are done
+    spins = 0
+    while True:
+        now = load_acquire(opened)
+        ready = min(-now - 1 if now < 0 else now - 1, M)   # stages whose next state is written
+        if 0 < now <= M and now > seen:
+            seen = now
+            t = now - 1
+            differences(inputs[t], Z, scratch[2])
+            claim_outputs(*gp_arrays, scratch, _slot(moments, t), order, claimed[t], done[t:], True)
+        elif with_derivatives and derived < ready:
+            if not _stage_derivatives(derived, S, U_new, model, weights, moments, derivs):
+                return derived
+            derived += 1
+        elif now < 0 or now == M + 1:
+            if with_derivatives and now == M + 1:
+                _terminal_derivatives(S[M], weights, derivs)
+            return -1
+        else:
+            spins = spin(spins)
 
 
 @njit(cache=True)
@@ -146,16 +177,16 @@ def _crosses_kink(S, D, alphas, box_lo, box_hi, quantile, upper, lower):
     return crossing
 
 
-_FOLLOWERS: ThreadPoolExecutor | None = None
+_ASSISTANTS: ThreadPoolExecutor | None = None
 
 
-def _follower() -> ThreadPoolExecutor:
-    """The process's threads that compute a linearising pass's derivatives behind it: two, so that a
-    speculative line-search trial (`ilqr.ILQRSettings.parallel_trials`) has its own."""
-    global _FOLLOWERS
-    if _FOLLOWERS is None:
-        _FOLLOWERS = ThreadPoolExecutor(max_workers=2, thread_name_prefix='dmpc-derivatives')
-    return _FOLLOWERS
+def _assistants() -> ThreadPoolExecutor:
+    """The process's threads that share forward passes (`_assist`): two, so that a speculative
+    line-search trial (`ilqr.ILQRSettings.parallel_trials`) has its own."""
+    global _ASSISTANTS
+    if _ASSISTANTS is None:
+        _ASSISTANTS = ThreadPoolExecutor(max_workers=2, thread_name_prefix='dmpc-assist')
+    return _ASSISTANTS
 
 
 class DMPCProblem:
@@ -165,9 +196,9 @@ class DMPCProblem:
 
     def __init__(self, *, T: float, y_c: float, noise_var: np.ndarray, weights: CostWeights,
                  gp_arrays: tuple, use_gp: bool, form: int, lag: np.ndarray | None = None,
-                 follow_on_thread: bool = False):
+                 threads: int = 1):
         lag = np.eye(N_FEATURE) if lag is None else np.ascontiguousarray(lag, dtype=float)
-        self.follow_on_thread = follow_on_thread and use_gp   # without a GP a pass is too short to share
+        self.threads = threads if use_gp else 1   # without a GP a pass is too short to share
         self._model = (T, y_c, lag, np.ascontiguousarray(noise_var, dtype=float), gp_arrays, use_gp, form)
         w = weights
         self._weights = (w.Q, w.R, w.o_star, w.eta, w.lam, w.alpha, w.box_lo, w.box_hi, w.b_hi, w.b_lo,
@@ -202,37 +233,38 @@ class DMPCProblem:
         """Forward pass (63), the cost (54a) of the new trajectory and, with `linearize`, F_s, F_u and
         the cost derivatives along it for the backward pass (else None).
 
-        With `follow_on_thread`, the derivatives are computed on a second thread stage by stage behind
-        the forward pass (the pass itself needs only the GP's values, which it hands over), so that a
-        linearising pass takes little longer than a plain one; the numbers are the same either way.
+        With `threads` 2, a second thread shares the GP's outputs at each stage and computes the
+        derivatives a stage behind the pass (`_assist`); the numbers are the same either way.
         """
         M = U.shape[0]
         S = np.zeros((M + 1, N_ADM))
         U_new = np.zeros((M, N_INPUT))
-        followed = linearize and self.follow_on_thread
+        shared = self.threads > 1
+        followed = linearize and shared
         Z, _, _, _, signal_var = self._model[4]
         (n, d), p = Z.shape, signal_var.shape[0]
-        slots = M if followed else 1        # stage t's GP values, until its derivatives are done
-        values = (np.empty((slots, p, n)), np.empty((slots, p, n)), np.empty((slots, d, n)), np.empty((slots, p)))
+        moments = moment_buffers(M if linearize else 1, d, p)   # kept for the derivatives
         L = M if linearize else 0           # derivative arrays are empty unless asked for
         derivs = (np.zeros((L, N_ADM, N_ADM)), np.zeros((L, N_ADM, N_INPUT)), np.zeros((L, N_ADM)),
                   np.zeros((L, N_INPUT)), np.zeros((L, N_ADM, N_ADM)), np.zeros((L, N_INPUT, N_INPUT)),
                   np.zeros((L, N_INPUT, N_ADM)), np.zeros(N_ADM), np.zeros((N_ADM, N_ADM)))
-        progress = np.zeros(1, dtype=np.int64)
+        crew = shared_crew(M, d, p) if shared else alone()
         mode = FOLLOWED if followed else INLINE if linearize else PLAIN
-        forward = (s0, U, S_ref, k, K, alpha, self._model, self._weights, S, U_new, values, derivs, mode, progress)
-        if not followed:
+        forward = (s0, U, S_ref, k, K, alpha, self._model, self._weights, S, U_new, scratch_buffers(n, d, p), moments,
+                   derivs, mode, crew)
+        if not shared:
             return S, U_new, _forward(*forward), derivs if linearize else None
-        follower = AwakeCall(_follower(), _follow, S, U_new, self._model, self._weights, values, derivs, progress)
+        assistant = AwakeCall(_assistants(), _assist, S, U_new, self._model, self._weights, moments, derivs, crew,
+                              followed)
         try:
             cost = _forward(*forward)
         except BaseException:
-            publish(progress, -1)               # releases the follower: no stage is there
-            follower.join()
+            publish(crew[0], -1)                # releases the assistant: no stage is there
+            assistant.join()
             raise
-        diverged = follower.result()
-        if diverged >= 0:                       # as INLINE does: the trial diverged after that stage
-            S[diverged + 1:] = np.nan
-            U_new[diverged + 1:] = 0.0
+        failed = assistant.result()
+        if failed >= 0:                         # as INLINE does: the trial diverged after that stage
+            S[failed + 1:] = np.nan
+            U_new[failed + 1:] = 0.0
             cost = np.nan
-        return S, U_new, cost, derivs
+        return S, U_new, cost, derivs if linearize else None

@@ -39,7 +39,7 @@ import numpy as np
 from scipy.linalg import lapack, solve_triangular
 from scipy.optimize import minimize
 
-from .kernels import njit
+from .kernels import fetch_add, njit, store_release, wait_for
 
 KEEP_RULES = ('informative', 'recent')
 _LOG_2PI = math.log(2.0 * math.pi)
@@ -146,7 +146,7 @@ def _inverse_factor_pass(W: np.ndarray, k: np.ndarray, n: int, beta: np.ndarray,
 
 
 @njit(cache=True, fastmath=FASTMATH)
-def _differences(z: np.ndarray, Z: np.ndarray, diff: np.ndarray) -> None:
+def differences(z: np.ndarray, Z: np.ndarray, diff: np.ndarray) -> None:
     """diff[:, j] = z - Z[j], input-major (d, >= n), so that the loops over points vectorise."""
     n, d = Z.shape
     for j in range(n):
@@ -155,89 +155,123 @@ def _differences(z: np.ndarray, Z: np.ndarray, diff: np.ndarray) -> None:
 
 
 @njit(cache=True, fastmath=FASTMATH)
-def posterior_values(z: np.ndarray, Z: np.ndarray, W: np.ndarray, alpha: np.ndarray,
-                     inv_sq_lengthscales: np.ndarray, signal_var: np.ndarray, kernel: np.ndarray,
-                     solved: np.ndarray, diff: np.ndarray, with_solved: bool) -> tuple[np.ndarray, np.ndarray]:
-    """Posterior mean (21) and latent variance (22) of every output at one test input.
+def _output(i: int, Z: np.ndarray, W: np.ndarray, alpha: np.ndarray, inv_sq_lengthscales: np.ndarray,
+            signal_var: np.ndarray, scratch: tuple, moments: tuple, order: int) -> None:
+    """Posterior moments of output i at the test input whose differences are in scratch[2]."""
+    n, d = Z.shape
+    kernel, solved, diff = scratch
+    mean, dmean, d2mean, var, dvar = moments
+    lam = inv_sq_lengthscales[i]
+    k = kernel[i]
+    k[:n] = 0.0
+    for a in range(d):
+        for j in range(n):
+            k[j] += lam[a] * diff[a, j] * diff[a, j]
+    for j in range(n):
+        k[j] *= -0.5
+    beta = solved[i]
+    _scaled_exp(k, n, signal_var[i], beta, k)   # eq. (17); beta is free until the variance
+    mean[i] = _dot(k, alpha[i], n)   # eq. (21)
+    # eq. (22): phi(z, z) - k^T K^-1 k with k^T K^-1 k = |W k|^2; below 0 by rounding only
+    var[i] = max(signal_var[i] - _inverse_factor_pass(W[i], k, n, beta, order >= 1), 0.0)
+    if order == 0:
+        return
+    # dk_j/dz_a = -k_j lam_a (z - z_j)_a; dvar = -2 (dk/dz)^T K^-1 k, with beta = K^-1 k
+    for j in range(n):
+        beta[j] *= k[j]
+        k[j] *= alpha[i, j]          # from here k holds alpha_j k_j
+    for a in range(d):
+        dmean[i, a] = -lam[a] * _dot(k, diff[a], n)
+        # the clipped variance is flat where it was clipped: its gradient there is 0
+        dvar[i, a] = 2.0 * lam[a] * _dot(beta, diff[a], n) if var[i] > 0.0 else 0.0
+    if order >= 2:
+        # d2k_j/dz_a dz_b = k_j (lam_a diff_a lam_b diff_b - lam_a delta_ab)
+        weighted = np.empty((d, n))   # alpha_j k_j diff_aj
+        for a in range(d):
+            for j in range(n):
+                weighted[a, j] = k[j] * diff[a, j]
+        ak_sum = 0.0
+        for j in range(n):
+            ak_sum += k[j]
+        for a in range(d):
+            for b in range(a + 1):
+                d2mean[i, a, b] = d2mean[i, b, a] = lam[a] * lam[b] * _dot(weighted[a], diff[b], n)
+            d2mean[i, a, a] -= lam[a] * ak_sum
+
+
+@njit(cache=True, nogil=True)
+def claim_outputs(Z: np.ndarray, W: np.ndarray, alpha: np.ndarray, inv_sq_lengthscales: np.ndarray,
+                  signal_var: np.ndarray, scratch: tuple, moments: tuple, order: int, claimed: np.ndarray,
+                  done: np.ndarray, descending: bool) -> None:
+    """The outputs at the test input of `scratch` that no other thread has claimed, each claimed on
+    its counter in `claimed` (p,) before it is computed; done[0] counts the outputs written.
+
+    Threads that share a test input go through the outputs from opposite ends (`descending`), so each
+    keeps reading the same outputs' W from its own cache, and computes each output once.
+    """
+    p = signal_var.shape[0]
+    for r in range(p):
+        i = p - 1 - r if descending else r
+        if fetch_add(claimed[i:], 1) == 0:
+            _output(i, Z, W, alpha, inv_sq_lengthscales, signal_var, scratch, moments, order)
+            fetch_add(done, 1)
+
+
+@njit(cache=True)
+def scratch_buffers(n: int, d: int, p: int) -> tuple:
+    """A thread's room for the kernel rows k_i, K_i^-1 k_i (p, n) and the differences z - Z_j (d, n)."""
+    return np.empty((p, n)), np.empty((p, n)), np.empty((d, n))
+
+
+@njit(cache=True)
+def moment_buffers(slots: int, d: int, p: int) -> tuple:
+    """Room for the posterior moments at `slots` test inputs: mean (slots, p), dmean (slots, p, d),
+    d2mean (slots, p, d, d), var (slots, p), dvar (slots, p, d)."""
+    return (np.zeros((slots, p)), np.zeros((slots, p, d)), np.zeros((slots, p, d, d)), np.zeros((slots, p)),
+            np.zeros((slots, p, d)))
+
+
+@njit(cache=True)
+def alone() -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The `posterior_into` crew of a thread that computes every output itself."""
+    return np.zeros(1, dtype=np.int64), np.zeros((0, 0)), np.zeros((0, 0), dtype=np.int64), np.zeros(0, dtype=np.int64)
+
+
+def crew(stages: int, inputs: int, outputs: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The `posterior_into` crew of threads that share `stages` test inputs: (opened (1,), inputs
+    (stages, d), claimed (stages, p), done (stages,))."""
+    return (np.zeros(1, dtype=np.int64), np.zeros((stages, inputs)), np.zeros((stages, outputs), dtype=np.int64),
+            np.zeros(stages, dtype=np.int64))
+
+
+@njit(cache=True, fastmath=FASTMATH)
+def posterior_into(z: np.ndarray, Z: np.ndarray, W: np.ndarray, alpha: np.ndarray,
+                   inv_sq_lengthscales: np.ndarray, signal_var: np.ndarray, scratch: tuple, moments: tuple,
+                   order: int, crew: tuple, stage: int) -> None:
+    """`posterior` at one test input, into `moments`, with `scratch` for the kernel rows.
 
     Args:
         z: test input (d,).
         Z, W, alpha, inv_sq_lengthscales, signal_var: the tuple of ``ResidualGP.kernel_arrays()``.
-        kernel, solved: (p, >= n) outputs for `posterior_gradients`: k_i = phi_i(z, Z) and, if
-            ``with_solved``, K_i^-1 k_i, accumulated in the variance's pass over W (else scratch).
-        diff: (d, >= n) output, z - Z[j] by input, for `posterior_gradients` too.
-
-    Returns:
-        mean (p,), var (p,): var clipped at 0.
+        scratch: `scratch_buffers`. moments: one slot of `moment_buffers` (mean, dmean, d2mean,
+            var, dvar); what is beyond ``order`` is not written.
+        order: as in `posterior`.
+        crew, stage: `alone()`, or a `crew` of threads that share the outputs: then z goes to
+            inputs[stage] and stage + 1 to opened[0], this thread claims outputs from the first
+            (`claim_outputs`) while the others claim from the last, and it returns when all are written.
     """
-    n, d = Z.shape
     p = signal_var.shape[0]
-    mean = np.zeros(p)
-    var = np.zeros(p)
-    _differences(z, Z, diff)
-    for i in range(p):
-        lam = inv_sq_lengthscales[i]
-        k = kernel[i]
-        k[:n] = 0.0
-        for a in range(d):
-            for j in range(n):
-                k[j] += lam[a] * diff[a, j] * diff[a, j]
-        for j in range(n):
-            k[j] *= -0.5
-        _scaled_exp(k, n, signal_var[i], solved[i], k)   # eq. (17); solved[i] is free until the variance
-        mean[i] = _dot(k, alpha[i], n)   # eq. (21)
-        # eq. (22): phi(z, z) - k^T K^-1 k with k^T K^-1 k = |W k|^2; below 0 by rounding only
-        var[i] = max(signal_var[i] - _inverse_factor_pass(W[i], k, n, solved[i], with_solved), 0.0)
-    return mean, var
-
-
-@njit(cache=True, fastmath=FASTMATH)
-def posterior_gradients(Z: np.ndarray, W: np.ndarray, alpha: np.ndarray, inv_sq_lengthscales: np.ndarray,
-                        signal_var: np.ndarray, kernel: np.ndarray, solved: np.ndarray, diff: np.ndarray,
-                        var: np.ndarray, order: int):
-    """Derivatives w.r.t. the test input z of the posterior that `posterior_values` gave there.
-
-    Args:
-        Z, W, alpha, inv_sq_lengthscales, signal_var: the tuple of ``ResidualGP.kernel_arrays()``.
-        kernel, solved, diff, var: what `posterior_values` left and returned at z (``with_solved``).
-        order: 1 the mean's and the variance's gradients; 2 also the mean's Hessian.
-
-    Returns:
-        dmean (p, d), d2mean (p, d, d), dvar (p, d); d2mean is zero below order 2. The clipped
-        variance is flat where it was clipped: its gradient there is 0.
-    """
-    n, d = Z.shape
-    p = signal_var.shape[0]
-    dmean = np.zeros((p, d))
-    d2mean = np.zeros((p, d, d))
-    dvar = np.zeros((p, d))
-    beta = np.empty(n)      # k_j [K^-1 k]_j
-    alpha_k = np.empty(n)   # alpha_j k_j
-    weighted = np.empty((d, n) if order >= 2 else (0, 0))   # alpha_j k_j diff_aj
-    for i in range(p):
-        lam = inv_sq_lengthscales[i]
-        k = kernel[i]
-        # dk_j/dz_a = -k_j lam_a (z - z_j)_a; dvar = -2 (dk/dz)^T K^-1 k
-        for j in range(n):
-            alpha_k[j] = alpha[i, j] * k[j]
-            beta[j] = solved[i, j] * k[j]
-        for a in range(d):
-            dmean[i, a] = -lam[a] * _dot(alpha_k, diff[a], n)
-            if var[i] > 0.0:
-                dvar[i, a] = 2.0 * lam[a] * _dot(beta, diff[a], n)
-        if order >= 2:
-            # d2k_j/dz_a dz_b = k_j (lam_a diff_a lam_b diff_b - lam_a delta_ab)
-            for a in range(d):
-                for j in range(n):
-                    weighted[a, j] = alpha_k[j] * diff[a, j]
-            ak_sum = 0.0
-            for j in range(n):
-                ak_sum += alpha_k[j]
-            for a in range(d):
-                for b in range(a + 1):
-                    d2mean[i, a, b] = d2mean[i, b, a] = lam[a] * lam[b] * _dot(weighted[a], diff[b], n)
-                d2mean[i, a, a] -= lam[a] * ak_sum
-    return dmean, d2mean, dvar
+    differences(z, Z, scratch[2])
+    opened, inputs, claimed, done = crew
+    if inputs.shape[0] == 0:
+        for i in range(p):
+            _output(i, Z, W, alpha, inv_sq_lengthscales, signal_var, scratch, moments, order)
+        return
+    inputs[stage] = z
+    store_release(opened, stage + 1)
+    claim_outputs(Z, W, alpha, inv_sq_lengthscales, signal_var, scratch, moments, order, claimed[stage],
+                  done[stage:], False)
+    wait_for(done[stage:], p)
 
 
 @njit(cache=True, fastmath=FASTMATH)
@@ -256,15 +290,10 @@ def posterior(z: np.ndarray, Z: np.ndarray, W: np.ndarray, alpha: np.ndarray,
     """
     n, d = Z.shape
     p = signal_var.shape[0]
-    kernel = np.empty((p, n))
-    solved = np.empty((p, n))
-    diff = np.empty((d, n))
-    mean, var = posterior_values(z, Z, W, alpha, inv_sq_lengthscales, signal_var, kernel, solved, diff, order >= 1)
-    if order == 0:
-        return mean, np.zeros((p, d)), np.zeros((p, d, d)), var, np.zeros((p, d))
-    dmean, d2mean, dvar = posterior_gradients(Z, W, alpha, inv_sq_lengthscales, signal_var, kernel, solved, diff,
-                                              var, order)
-    return mean, dmean, d2mean, var, dvar
+    moments = moment_buffers(1, d, p)
+    one = (moments[0][0], moments[1][0], moments[2][0], moments[3][0], moments[4][0])
+    posterior_into(z, Z, W, alpha, inv_sq_lengthscales, signal_var, scratch_buffers(n, d, p), one, order, alone(), 0)
+    return one
 
 
 @njit(cache=True)

@@ -101,6 +101,19 @@ def store_release(typingctx, counter, value):
     return types.void(counter, value), codegen
 
 
+@intrinsic
+def fetch_add(typingctx, counter, value):
+    """counter[0] += value atomically (acquire and release ordering); returns the value before."""
+    if not (_int64_counter(counter) and isinstance(value, types.Integer)):
+        return None
+
+    def codegen(context, builder, signature, args):
+        array = context.make_array(signature.args[0])(context, builder, args[0])
+        return builder.atomic_rmw('add', array.data, context.cast(builder, args[1], signature.args[1], types.int64),
+                                  'acq_rel')
+    return types.int64(counter, value), codegen
+
+
 _sched_yield = types.ExternalFunction('sched_yield', types.intc())   # libc's, linked by name: cacheable
 _SPINS = 256   # reads of the counter between yields of the core (a read and a pause: ~20-40 ns)
 _MACHINE = platform.machine().lower()
@@ -131,17 +144,23 @@ def publish(counter: np.ndarray, value: int) -> None:
 
 
 @njit(cache=True, nogil=True)
+def spin(spins: int) -> int:
+    """One turn of a spin-wait, the `spins`-th: the CPU's hint, and the core yielded every `_SPINS`
+    turns to any thread that wants it. Returns spins + 1."""
+    _spin_hint()
+    if (spins + 1) % _SPINS == 0:
+        _sched_yield()
+    return spins + 1
+
+
+@njit(cache=True, nogil=True)
 def wait_for(counter: np.ndarray, needed: int) -> int:
     """Wait until counter[0] >= needed or < 0, and return it. Spins (a waiting thread is awake when the
-    value comes, unlike one woken by the OS), yielding the core every `_SPINS` reads to any thread
-    that wants it."""
+    value comes, unlike one woken by the OS; see `spin`)."""
     spins = 0
     value = load_acquire(counter)
     while 0 <= value < needed:
-        _spin_hint()
-        spins += 1
-        if spins % _SPINS == 0:
-            _sched_yield()
+        spins = spin(spins)
         value = load_acquire(counter)
     return value
 
@@ -177,4 +196,4 @@ class AwakeCall:
         return value
 
 
-__all__ = ['njit', 'AwakeCall', 'load_acquire', 'publish', 'store_release', 'wait_for']
+__all__ = ['njit', 'AwakeCall', 'fetch_add', 'load_acquire', 'publish', 'spin', 'store_release', 'wait_for']
