@@ -208,7 +208,7 @@ def test_outputs_shared_between_threads_are_the_posterior(order):
             while team[0][0] < t + 1:
                 pass
             differences(team[1][t], arrays[0], scratch[2])
-            claim_outputs(*arrays, scratch, tuple(b[t] for b in buffers), order, team[2][t], team[3][t:], True)
+            claim_outputs(*arrays, scratch, tuple(b[t] for b in buffers), order, team[2][t], team[3][t:], True, p)
 
     with ThreadPoolExecutor(1) as pool:
         helping = pool.submit(helper)

@@ -1,7 +1,4 @@
 """iLQR against the discrete Riccati solution on a linear-quadratic problem."""
-import time
-from collections import Counter
-from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -82,9 +79,6 @@ def test_ilqr_rejects_bad_settings():
         ILQRSettings(regularisation='diagonal')
     with pytest.raises(ValueError, match='longer_ratio'):
         ILQRSettings(longer_ratio=-1.0)
-    for bad in (0, 1.5):
-        with pytest.raises(ValueError, match='parallel_trials'):
-            ILQRSettings(parallel_trials=bad)
 
 
 class Recording(LinearQuadratic):
@@ -162,48 +156,3 @@ def test_an_accepted_later_trial_is_linearised_before_the_next_iteration():
     result = solve(problem, x0, np.zeros((10, 2)), settings=settings)
     assert result.accepted[0] == 1.0
     assert problem.trials[:5] == [(0.0, True), (10.0, True), (1.0, False), (0.0, True), (1.0, False)]
-
-
-def _settled(calls: list, quiet: float = 0.1) -> None:
-    """Wait until no speculative trial is still adding to `calls`."""
-    seen = -1
-    while seen != len(calls):
-        seen = len(calls)
-        time.sleep(quiet)
-
-
-@pytest.mark.parametrize('width', [1, 2, 3])
-@pytest.mark.parametrize('likely_rejected', [None, [True, False, True, True, False, True, False]])
-def test_trials_come_in_order_however_many_run_at_once(width, likely_rejected):
-    calls = []
-
-    def trial(i):
-        calls.append(i)
-        return 10 * i
-
-    mask = None if likely_rejected is None else np.array(likely_rejected)
-    assert list(ilqr._trials(trial, 1, 7, width, mask)) == [(i, 10 * i) for i in range(1, 7)]
-    assert sorted(calls) == list(range(1, 7))
-    calls.clear()
-    for i, _ in ilqr._trials(trial, 0, 7, width, mask):   # a search that accepts its first trial
-        break
-    _settled(calls)
-    # a round goes on past a trial as long as that one is likely rejected, to `width` trials
-    speculated = next((j for j in range(width - 1) if mask is not None and not mask[j]), width - 1)
-    assert sorted(calls) == list(range(1 + speculated))   # it ran only the trials of its round
-
-
-@pytest.mark.parametrize('width', [2, 3])
-def test_speculative_trials_take_the_same_steps(width):
-    problem, x0 = lq_problem(Recording)
-    settings = ILQRSettings(max_iterations=4, tolerance=0.0, alphas=(10.0, 5.0, 1.0, 0.5))   # 10, 5 overshoot
-    one = solve(problem, x0, np.zeros((10, 2)), settings=settings)
-    sequential = Counter(problem.trials)
-    problem.trials.clear()
-    many = solve(problem, x0, np.zeros((10, 2)), settings=replace(settings, parallel_trials=width))
-    _settled(problem.trials)
-    assert many.accepted == one.accepted and many.first_alpha == one.first_alpha
-    np.testing.assert_array_equal(many.U, one.U)
-    assert many.cost == one.cost
-    assert Counter(problem.trials) >= sequential     # speculation adds trials, and never skips one
-    assert Counter(problem.trials) != sequential     # (10 and 5 are rejected: there was some)

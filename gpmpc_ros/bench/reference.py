@@ -321,8 +321,7 @@ def ilqr_solve(state: RecordedState, *, iterations: int,
         state = replace(state, config=replace(state.config, barrier_model_width=barrier_model_width))
     t0 = time.perf_counter()
     result = solve(state.problem(), initial_state(state.o), state.warm_start,
-                   settings=ILQRSettings(max_iterations=iterations, tolerance=state.config.tolerance,
-                                         parallel_trials=state.config.solver_threads))
+                   settings=ILQRSettings(max_iterations=iterations, tolerance=state.config.tolerance))
     return result.U, result.cost, 1e3 * (time.perf_counter() - t0)
 
 

@@ -142,10 +142,10 @@ class ControllerConfig:
     ahead_tolerance: float = 0.05                         # act: largest |o_k - predicted o_k| answered by feedback
     solve_budget: float = 0.0                             # [s wall] no iLQR iteration after the first that would
                                                           #     end later into a warm solve; 0 = none (reproducible)
-    solver_threads: int = 2                               # 1: a solve runs on the calling thread; 2: a linearising
-                                                          #     pass's derivatives follow it on a second, and line-search
-                                                          #     trials past one predicted to cross a kink run beside
-                                                          #     it. The same numbers either way
+    solver_threads: int = 2                               # 1: a solve runs on the calling thread; 2: its forward
+                                                          #     passes share each stage's GP outputs with a second, which
+                                                          #     also computes a linearising pass's derivatives a stage
+                                                          #     behind. The same numbers either way
     goal_tolerance: tuple[float, float, float] = (0.01, 0.01, 0.035)   # |e_x|, |e_y|, |e_theta|
 
     def __post_init__(self):
@@ -337,12 +337,9 @@ class Controller:
                                  refit_every=cfg.gp_refit_every, keep=cfg.gp_keep,
                                  learn_noise=cfg.gp_learn_noise)
         self._refit: Future | None = None
-        # Without a GP a forward pass (~0.05 ms) is shorter than handing it to a thread: T-MPC's steps took
-        # 7 % longer with speculative trials.
-        trials = cfg.solver_threads if self.gp is not None else 1
-        self._settings = ILQRSettings(max_iterations=cfg.iterations, tolerance=cfg.tolerance, parallel_trials=trials)
+        self._settings = ILQRSettings(max_iterations=cfg.iterations, tolerance=cfg.tolerance)
         self._cold_settings = ILQRSettings(max_iterations=cfg.cold_start_iterations or cfg.iterations,
-                                           tolerance=cfg.tolerance, parallel_trials=trials)
+                                           tolerance=cfg.tolerance)
         self._weights = cfg.weights()
         self._lag = lag_map(np.asarray(cfg.nominal_lag_gain, float))
         self._u_min = np.asarray(cfg.u_min, float)

@@ -127,19 +127,23 @@ def _forward(s0, U, S_ref, k, K, alpha, model, weights, S, U_new, scratch, momen
 def _assist(S, U_new, model, weights, moments, derivs, crew, with_derivatives) -> int:
     """The second thread of a `_forward` that shares with `crew`: claims GP outputs of each stage the
     pass opens and, `with_derivatives`, computes stage t's derivatives once stage t + 1 is open (its
-    next state written), helping with outputs first whenever a new stage opens. Returns the first
-    stage whose Jacobians are not finite, or -1.
+    next state written). Returns the first stage whose Jacobians are not finite, or -1.
 
-    The outputs' gradients are computed by whichever thread computes their values, where the kernel
-    rows are in its cache; only the moments cross between the cores.
+    With derivatives to do it claims one output of a new stage, then the derivatives it can do, then
+    what outputs are left: the pass waits for every output of a stage before the next, and in the
+    time of one stage's derivatives it computes about three outputs itself. The outputs' gradients
+    come with their values (`gp.posterior_into`), from the thread whose cache holds the kernel rows.
     """
     gp_arrays, form = model[4], model[6]
     Z, signal_var = gp_arrays[0], gp_arrays[4]
+    p = signal_var.shape[0]
     order = gp_order(form, with_derivatives)
+    first = 1 if with_derivatives else p    # outputs claimed as a stage opens
     opened, inputs, claimed, done = crew
-    scratch = scratch_buffers(Z.shape[0], Z.shape[1], signal_var.shape[0])
+    scratch = scratch_buffers(Z.shape[0], Z.shape[1], p)
     M = U_new.shape[0]
     seen = 0                # stages opened, as last read
+    left = False            # whether the stage seen may have outputs left to claim
     derived = 0             # stages whose derivatives are done
     spins = 0
     while True:
@@ -147,13 +151,18 @@ def _assist(S, U_new, model, weights, moments, derivs, crew, with_derivatives) -
         ready = min(-now - 1 if now < 0 else now - 1, M)   # stages whose next state is written
         if 0 < now <= M and now > seen:
             seen = now
-            t = now - 1
-            differences(inputs[t], Z, scratch[2])
-            claim_outputs(*gp_arrays, scratch, _slot(moments, t), order, claimed[t], done[t:], True)
+            differences(inputs[now - 1], Z, scratch[2])
+            claim_outputs(*gp_arrays, scratch, _slot(moments, now - 1), order, claimed[now - 1], done[now - 1:],
+                          True, first)
+            left = first < p
         elif with_derivatives and derived < ready:
             if not _stage_derivatives(derived, S, U_new, model, weights, moments, derivs):
                 return derived
             derived += 1
+        elif left and now == seen:
+            claim_outputs(*gp_arrays, scratch, _slot(moments, now - 1), order, claimed[now - 1], done[now - 1:],
+                          True, p)
+            left = False
         elif now < 0 or now == M + 1:
             if with_derivatives and now == M + 1:
                 _terminal_derivatives(S[M], weights, derivs)
@@ -181,8 +190,8 @@ _ASSISTANTS: ThreadPoolExecutor | None = None
 
 
 def _assistants() -> ThreadPoolExecutor:
-    """The process's threads that share forward passes (`_assist`): two, so that a speculative
-    line-search trial (`ilqr.ILQRSettings.parallel_trials`) has its own."""
+    """The process's threads that share forward passes (`_assist`): two, so that two controllers
+    solving at once each have one."""
     global _ASSISTANTS
     if _ASSISTANTS is None:
         _ASSISTANTS = ThreadPoolExecutor(max_workers=2, thread_name_prefix='dmpc-assist')

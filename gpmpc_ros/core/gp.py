@@ -202,19 +202,25 @@ def _output(i: int, Z: np.ndarray, W: np.ndarray, alpha: np.ndarray, inv_sq_leng
 @njit(cache=True, nogil=True)
 def claim_outputs(Z: np.ndarray, W: np.ndarray, alpha: np.ndarray, inv_sq_lengthscales: np.ndarray,
                   signal_var: np.ndarray, scratch: tuple, moments: tuple, order: int, claimed: np.ndarray,
-                  done: np.ndarray, descending: bool) -> None:
-    """The outputs at the test input of `scratch` that no other thread has claimed, each claimed on
-    its counter in `claimed` (p,) before it is computed; done[0] counts the outputs written.
+                  done: np.ndarray, descending: bool, most: int) -> int:
+    """Up to `most` outputs at the test input of `scratch` that no other thread has claimed, each
+    claimed on its counter in `claimed` (p,) before it is computed; done[0] counts the outputs
+    written. Returns how many this call computed.
 
     Threads that share a test input go through the outputs from opposite ends (`descending`), so each
     keeps reading the same outputs' W from its own cache, and computes each output once.
     """
     p = signal_var.shape[0]
+    computed = 0
     for r in range(p):
+        if computed == most:
+            break
         i = p - 1 - r if descending else r
         if fetch_add(claimed[i:], 1) == 0:
             _output(i, Z, W, alpha, inv_sq_lengthscales, signal_var, scratch, moments, order)
             fetch_add(done, 1)
+            computed += 1
+    return computed
 
 
 @njit(cache=True)
@@ -270,7 +276,7 @@ def posterior_into(z: np.ndarray, Z: np.ndarray, W: np.ndarray, alpha: np.ndarra
     inputs[stage] = z
     store_release(opened, stage + 1)
     claim_outputs(Z, W, alpha, inv_sq_lengthscales, signal_var, scratch, moments, order, claimed[stage],
-                  done[stage:], False)
+                  done[stage:], False, p)
     wait_for(done[stage:], p)
 
 

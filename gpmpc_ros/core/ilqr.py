@@ -10,19 +10,17 @@ The solver is problem-agnostic: a problem supplies `rollout` (the forward pass, 
 the derivatives along the new trajectory); `backward_pass` works on the stacked arrays. The first
 trial step of each line search also linearises, since it is usually the one accepted (or, if the
 problem can tell, the first trial not predicted to cross a kink of its cost); the last iteration's
-never does. Trials can run speculatively side by side on threads (`parallel_trials`), with the
-same outcome as one after the other.
+never does.
 """
 from __future__ import annotations
 
 import time
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Protocol
 
 import numpy as np
 
-from .kernels import AwakeCall, njit
+from .kernels import njit
 
 
 class Problem(Protocol):
@@ -37,9 +35,6 @@ class Problem(Protocol):
     quadratic model of the backward pass cannot see, so that such a step is mostly rejected). The
     line search then linearises its first trial that does not, instead of its first trial: the
     trials and their outcome are the same, only the derivatives are computed where they are used.
-
-    With `parallel_trials` > 1, `rollout` is called from several threads at once: it must not change
-    shared state, and it gains only if it releases the GIL (a numba `nogil` kernel does).
     """
 
     def rollout(self, s0: np.ndarray, U: np.ndarray, S_ref: np.ndarray, k: np.ndarray, K: np.ndarray,
@@ -127,39 +122,6 @@ def linear_direction(F_s: np.ndarray, F_u: np.ndarray, k: np.ndarray, K: np.ndar
     return D
 
 
-_TRIAL_POOLS: dict[int, ThreadPoolExecutor] = {}   # by worker count, made on first use
-
-
-def _trial_pool(workers: int) -> ThreadPoolExecutor:
-    """The process's threads for speculative line-search trials."""
-    if workers not in _TRIAL_POOLS:
-        _TRIAL_POOLS[workers] = ThreadPoolExecutor(max_workers=workers, thread_name_prefix='ilqr-trial')
-    return _TRIAL_POOLS[workers]
-
-
-def _trials(trial, start: int, stop: int, width: int, likely_rejected: np.ndarray | None = None):
-    """Yield (i, trial(i)) for i = start, start + 1, ... < stop, in order, up to `width` at a time.
-
-    The trials of a round run at once: the first on the calling thread, the next ones on the pool,
-    submitted before it starts, as long as the trial before is `likely_rejected` (None: always).
-    A caller that stops early leaves a round's later trials to finish unread; they change nothing.
-    Every trial is computed as it would be alone, so the line search takes the same steps whatever
-    the width: speculation buys time, never a different answer (Plancher and Kuindersma 2018 run a
-    DDP's line-search trials in parallel the same way).
-    """
-    i = start
-    while i < stop:
-        ahead = []
-        j = i
-        while j + 1 < min(i + width, stop) and (likely_rejected is None or likely_rejected[j]):
-            j += 1
-            ahead.append((j, AwakeCall(_trial_pool(width - 1), trial, j)))
-        yield i, trial(i)
-        for j, call in ahead:
-            yield j, call.result()
-        i = j + 1
-
-
 @dataclass(frozen=True)
 class ILQRSettings:
     """Iteration limits and the regularisation / line-search schedule."""
@@ -173,7 +135,6 @@ class ILQRSettings:
     alphas: tuple[float, ...] = (1.0, 0.5, 0.25, 0.1, 0.03, 0.01, 0.003, 0.001)
     armijo: float = 1e-4             # accept when actual decrease >= armijo * expected decrease
     longer_ratio: float = 0.5        # the next search starts one size longer after a first-trial step this good
-    parallel_trials: int = 1         # line-search trials run at once, on threads (1: one after the other)
     regularisation: str = 'state'    # state: V_ss + mu I | control: Q_uu + mu I
 
     def __post_init__(self):
@@ -181,8 +142,6 @@ class ILQRSettings:
             raise ValueError(f'max_iterations: must be >= 1, got {self.max_iterations}')
         if self.regularisation not in ('state', 'control'):
             raise ValueError(f"regularisation: must be 'state' or 'control', got {self.regularisation!r}")
-        if not (isinstance(self.parallel_trials, int) and self.parallel_trials >= 1):
-            raise ValueError(f'parallel_trials: must be an integer >= 1, got {self.parallel_trials!r}')
         if not self.longer_ratio >= 0.0:
             raise ValueError(f'longer_ratio: must be >= 0, got {self.longer_ratio}')
         if not 0.0 < self.reg_min <= self.reg_init <= self.reg_max:
@@ -252,21 +211,14 @@ def solve(problem: Problem, s0: np.ndarray, U0: np.ndarray, *, settings: ILQRSet
         accepted = 0.0
         if ok:
             linearised = first
-            crossing = None   # per step size, from `first`: predicted to cross a kink, so likely rejected
-            if crosses_kink is not None and (another or settings.parallel_trials > 1):
-                crossing = np.zeros(len(settings.alphas), dtype=bool)
-                crossing[first:] = crosses_kink(result.S, linear_direction(derivs[0], derivs[1], k, K),
-                                                np.array(settings.alphas[first:]))
-                clear = np.flatnonzero(~crossing[first:])
-                linearised += int(clear[0]) if another and len(clear) else 0
-
-            # arguments bound now: a speculative trial may still run after the search has moved on
-            def trial(i, U=result.U, S=result.S, k=k, K=K, linearised=linearised, another=another):
-                return problem.rollout(s0, U, S, k, K, settings.alphas[i], linearize=another and i == linearised)
-
-            for i, (S_new, U_new, cost_new, derivs_new) in _trials(trial, first, len(settings.alphas),
-                                                                    settings.parallel_trials, crossing):
+            if another and crosses_kink is not None:
+                clear = np.flatnonzero(~crosses_kink(result.S, linear_direction(derivs[0], derivs[1], k, K),
+                                                     np.array(settings.alphas[first:])))
+                linearised += int(clear[0]) if len(clear) else 0
+            for i in range(first, len(settings.alphas)):
                 alpha = settings.alphas[i]
+                S_new, U_new, cost_new, derivs_new = problem.rollout(s0, result.U, result.S, k, K, alpha,
+                                                                     linearize=another and i == linearised)
                 expected = -(alpha * dV[0] + alpha * alpha * dV[1])
                 actual = result.cost - cost_new
                 if np.isfinite(cost_new) and actual >= settings.armijo * max(expected, 0.0) and actual > 0.0:
