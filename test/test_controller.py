@@ -31,6 +31,7 @@ from gpmpc_ros.core.plant import Plant, PlantConfig
     ({'cold_start_iterations': -1}, 'cold_start_iterations'),
     ({'solve_budget': -0.01}, 'solve_budget'),
     ({'solver_threads': 0}, 'solver_threads'),
+    ({'solver_threads': 3}, 'solver_threads'),
 ])
 def test_bad_configuration_names_the_parameter(overrides, name):
     with pytest.raises(ValueError, match=name):

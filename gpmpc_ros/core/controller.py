@@ -166,9 +166,11 @@ class ControllerConfig:
             value = getattr(self, name)
             _check(math.isfinite(value) and value >= 0, name, '>= 0', value)
         for name, low in (('horizon', 1), ('iterations', 1), ('cold_start_iterations', 0), ('gp_budget', 1),
-                          ('gp_refit_every', 1), ('filter_error_window', 0), ('solver_threads', 1)):
+                          ('gp_refit_every', 1), ('filter_error_window', 0)):
             value = getattr(self, name)
             _check(isinstance(value, int) and value >= low, name, f'an integer >= {low}', value)
+        _check(self.solver_threads in (1, 2) and isinstance(self.solver_threads, int), 'solver_threads', '1 or 2',
+               self.solver_threads)
         for name, n in (('Q', N_STATE), ('R', N_INPUT), ('o_star', N_STATE), ('noise_var', N_STATE), ('process_noise_var', N_STATE),
                         ('box_min', 2), ('box_max', 2), ('u_min', N_INPUT), ('u_max', N_INPUT),
                         ('goal_tolerance', 3)):

@@ -5,11 +5,11 @@ J'_k = sum_t [l(s_t, u_t) + l_bs(s_t)] + l_f(s_M) + l_bs(s_M)   (47), (51)-(53)
 The barrier acts on s_1..s_M, the predicted states (47); s_0 is the measurement. Input barriers are
 off (b_3 = b_4 = 0): inputs are saturated after the solve (paper, Section 4).
 
-A pass can share its work with a second thread (`threads`). The five GP outputs of a stage are
-claimed one at a time by whichever thread is free (`gp.claim_outputs`); in a linearising pass the
-second thread also computes F_s, F_u and the cost derivatives a stage behind, from the values the
-pass left, and claims outputs when it has caught up. The pass itself needs only the GP's values, and
-the numbers are the same however the work falls.
+A pass can share its work with a second thread (`threads` 2, `_assist`). The five GP outputs of a
+stage are claimed one at a time (`gp.claim_outputs`), by the pass from the first and by the second
+thread from the last; in a linearising pass the second thread also computes F_s, F_u and the cost
+derivatives a stage behind, from the moments the stages left. Each output is computed by one thread
+as it would be alone, so the numbers are the same however the work falls.
 """
 from __future__ import annotations
 

@@ -95,10 +95,10 @@ class ControllerNode(Node):
                 0.0, 1.0, read_only=True)).value
         solver_threads = self.declare_parameter(
             'solver_threads', ControllerConfig.solver_threads, int_param(
-                'threads of a solve: 1 = this node\'s executor thread only; 2 = a linearising forward pass\'s '
-                'derivatives follow it on a second thread, and line-search trials after one predicted to cross '
-                'a barrier\'s kink run beside it (the same commands, sooner: GPMPC step median ~8 % lower on 2 '
-                'cores)', 1, 4, read_only=True)).value
+                'threads of a solve: 1 = this node\'s executor thread only; 2 = its forward passes share each '
+                'stage\'s GP outputs with a second thread, which also computes a linearising pass\'s derivatives '
+                'a stage behind (the same commands, sooner: GPMPC step median ~12 % lower on 2 cores)', 1, 2,
+                read_only=True)).value
         self._latency_budget_ns = int(NS_PER_S * self.declare_parameter(
             'latency_budget', 0.0, float_param(
                 'the same as solve_budget, counted from the image\'s stamp (on this node\'s clock), so that a '
