@@ -71,9 +71,10 @@ controller_node:
     ahead_tolerance: 0.05         # solve_ahead: a state further than this from its prediction is solved in full
     solve_budget: 0.0             # [s] no iLQR iteration after the first ends later into a warm solve; 0 =
                                   #     none (lock-step: reproducible); `gpmpc loop --real-time` sets 0.010
-    solver_threads: 2             # 1: a solve on the executor's thread only; 2: its forward passes share each
-                                  #     stage's GP outputs with a second thread, which also computes a linearising
-                                  #     pass's derivatives a stage behind (the same commands, sooner)
+    solver_threads: 1             # 1: a solve on the executor's thread only; 2: its forward passes share each
+                                  #     stage's GP outputs with a second thread (the same commands, sooner). 1 here:
+                                  #     beside perception and the sim on 2 cores, 2 made the latency's tail worse
+                                  #     (real-time loop p99 29.9-39.9 ms, max to 351, against 27.8-32.5 and 115)
     latency_budget: 0.0           # [s] the same counted from the image's stamp (real time only: 0 with
                                   #     use_sim_time); `gpmpc loop --real-time` sets 0.020
     gp_refit_every: 10            # refit the GP hyperparameters every 10 new points (~3 per second at 30 fps)

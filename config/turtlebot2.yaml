@@ -69,9 +69,10 @@ controller_node:
     ahead_tolerance: 0.05         # solve_ahead: a state further than this from its prediction is solved in full
     solve_budget: 0.010           # [s] no iLQR iteration after the first ends later into a warm solve:
                                   #     C = 10 is ~14 ms uncontended, and the frame is 33 ms with perception in it
-    solver_threads: 2             # 1: a solve on the executor's thread only; 2: its forward passes share each
-                                  #     stage's GP outputs with a second thread, which also computes a linearising
-                                  #     pass's derivatives a stage behind (the same commands, sooner)
+    solver_threads: 1             # 1: a solve on the executor's thread only; 2: its forward passes share each
+                                  #     stage's GP outputs with a second thread (the same commands, sooner). 2 only
+                                  #     with a core to spare beside the camera driver and perception: on 2 shared
+                                  #     cores it made the sim loop's latency tail worse (p99 ~35 against ~30 ms)
     latency_budget: 0.0           # [s] the same counted from the image's stamp; off: a D435's stamps lag its
                                   #     frames' arrival by the USB transfer. Measure that age first (diagnostics'
                                   #     image_to_twist_ms less step_ms) and set it to that plus ~0.015
