@@ -11,10 +11,9 @@ K_i^-1 = W_i^T W_i, W_i lower triangular) and alpha_i = K_i^-1 y_i. Why W and no
 
 * prediction needs no triangular solve: v = W k gives the variance sf2 - |v|^2 (eq. 22) as a sum
   of squares, and beta = W^T v = K^-1 k (for the variance gradient) is accumulated in the same
-  pass over W's rows, so ``posterior_values`` reads each stored number once. It keeps k and
-  beta, so that ``posterior_gradients`` can follow later, or on another thread (as in the
-  linearising forward pass of `dmpc`, where a second pass over W from the other core cost more
-  than it saved);
+  pass over W's rows, so ``posterior_into`` reads each stored number once, and takes the
+  gradients from k and beta while they are in cache. Threads can share the outputs of one test
+  input (``claim_outputs``), each output computed by one of them, as the forward pass of `dmpc` does;
 * adding a point borders W (one new row, O(N^2)); removing point j compresses column j of W into
   one row by Givens rotations and drops that row (O(N^2)). Both are exact in exact arithmetic,
   and the rotations are orthogonal, so unlike partitioned-inverse updates of K^-1 the downdate

@@ -1,5 +1,5 @@
 """numba's `njit` for the core's kernels, once their caches are checked against all the core's sources,
-and the atomic counter by which one kernel waits for another's progress on another thread.
+and the atomic counters by which kernels on two threads share work and wait for each other's progress.
 
 Imported by every module with kernels, so a process that uses none (perception, the gyro) loads no numba.
 """
@@ -122,8 +122,8 @@ _MACHINE = platform.machine().lower()
 @intrinsic
 def _spin_hint(typingctx):
     """The CPU's spin-wait hint (x86 PAUSE, ARM YIELD; nothing elsewhere): a spinning core then takes
-    fewer issue slots and no memory-order flushes from the work it waits for. Without it a follower
-    waiting for its forward pass slowed that pass by 13 %, with it by 4 %."""
+    fewer issue slots and no memory-order flushes from the work it waits for. Without it a thread
+    waiting for a forward pass's stages slowed that pass by 13 %, with it by 4 % (stop 17)."""
     def codegen(context, builder, signature, args):
         module = builder.module
         if _MACHINE in ('x86_64', 'amd64'):
