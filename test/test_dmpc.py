@@ -172,6 +172,21 @@ def test_a_forward_pass_that_raises_releases_its_assistant(learned, monkeypatch)
     assert calls[0].result() == -1          # it saw that no stage would come, and computed none
 
 
+@pytest.mark.parametrize('linearize', [True, False])
+def test_an_assistant_that_fails_fails_the_pass_without_stalling_it(learned, monkeypatch, linearize):
+    """The pass computes every output it is not helped with, and then raises the assistant's error."""
+    ctrl, o = learned
+    shared, _ = _shared_and_alone(ctrl.problem())
+
+    def fail(*args):
+        raise MemoryError('assistant failed')
+
+    monkeypatch.setattr(dmpc, '_assist', fail)
+    with pytest.raises(MemoryError, match='assistant failed'):
+        shared.rollout(initial_state(o), ctrl.warm_start, np.zeros((M + 1, N_ADM)), np.zeros((M, 2)),
+                       np.zeros((M, 2, N_ADM)), 0.0, linearize=linearize)
+
+
 def test_solver_threads_change_no_number_of_a_closed_loop():
     plant_config = PlantConfig.table1()
     runs = []

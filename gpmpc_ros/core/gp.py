@@ -158,7 +158,7 @@ def _output(i: int, Z: np.ndarray, W: np.ndarray, alpha: np.ndarray, inv_sq_leng
             signal_var: np.ndarray, scratch: tuple, moments: tuple, order: int) -> None:
     """Posterior moments of output i at the test input whose differences are in scratch[2]."""
     n, d = Z.shape
-    kernel, solved, diff = scratch
+    kernel, solved, diff, weighted = scratch
     mean, dmean, d2mean, var, dvar = moments
     lam = inv_sq_lengthscales[i]
     k = kernel[i]
@@ -185,8 +185,7 @@ def _output(i: int, Z: np.ndarray, W: np.ndarray, alpha: np.ndarray, inv_sq_leng
         dvar[i, a] = 2.0 * lam[a] * _dot(beta, diff[a], n) if var[i] > 0.0 else 0.0
     if order >= 2:
         # d2k_j/dz_a dz_b = k_j (lam_a diff_a lam_b diff_b - lam_a delta_ab)
-        weighted = np.empty((d, n))   # alpha_j k_j diff_aj
-        for a in range(d):
+        for a in range(d):            # weighted: alpha_j k_j diff_aj
             for j in range(n):
                 weighted[a, j] = k[j] * diff[a, j]
         ak_sum = 0.0
@@ -224,8 +223,10 @@ def claim_outputs(Z: np.ndarray, W: np.ndarray, alpha: np.ndarray, inv_sq_length
 
 @njit(cache=True)
 def scratch_buffers(n: int, d: int, p: int) -> tuple:
-    """A thread's room for the kernel rows k_i, K_i^-1 k_i (p, n) and the differences z - Z_j (d, n)."""
-    return np.empty((p, n)), np.empty((p, n)), np.empty((d, n))
+    """A thread's room for the kernel rows k_i, K_i^-1 k_i (p, n), the differences z - Z_j (d, n), and
+    the mean's Hessian's weighted differences (d, n). Allocated before any output is claimed, so that
+    a thread that has claimed one cannot fail before it is written: the others would wait for it."""
+    return np.empty((p, n)), np.empty((p, n)), np.empty((d, n)), np.empty((d, n))
 
 
 @njit(cache=True)
