@@ -19,7 +19,7 @@ from __future__ import annotations
 import numpy as np
 
 from .costs import N_ADM, lower_factor
-from .gp import alone, moment_buffers, posterior_into, scratch_buffers
+from .gp import alone, moment_buffers, moment_slot, posterior_into, scratch_buffers
 from .kernels import njit
 from .nominal import N_FEATURE, N_INPUT, N_STATE, nominal_hessian, nominal_jacobian, nominal_step
 
@@ -224,8 +224,7 @@ def propagate(s: np.ndarray, u: np.ndarray, T: float, y_c: float, lag: np.ndarra
     zeros. A step whose Jacobians are not finite is NaN, as a diverged one."""
     Z, signal_var = gp_arrays[0], gp_arrays[4]
     (n, d), p = Z.shape, signal_var.shape[0]
-    buffers = moment_buffers(1, d, p)
-    moments = (buffers[0][0], buffers[1][0], buffers[2][0], buffers[3][0], buffers[4][0])
+    moments = moment_slot(moment_buffers(1, d, p), 0)
     s_next = next_state(s, u, T, y_c, lag, noise_var, gp_arrays, use_gp, form, scratch_buffers(n, d, p), moments,
                         with_jacobians, alone(), 0)
     if not with_jacobians:

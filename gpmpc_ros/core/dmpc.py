@@ -21,7 +21,7 @@ import numpy as np
 from .adm import FREE_STATES, gp_order, next_state, next_state_jacobians, propagate
 from .costs import (GAUSS_NEWTON, N_ADM, N_BOX, barrier_arguments, stage_cost, stage_cost_derivatives, terminal_cost,
                     terminal_cost_derivatives, visibility_barrier, visibility_barrier_derivatives)
-from .gp import alone, claim_outputs, differences, moment_buffers, scratch_buffers
+from .gp import alone, claim_outputs, differences, moment_buffers, moment_slot, scratch_buffers
 from .gp import crew as shared_crew
 from .kernels import AwakeCall, load_acquire, njit, publish, spin, store_release
 from .nominal import N_FEATURE, N_INPUT
@@ -59,7 +59,7 @@ def _stage_derivatives(t, S, U_new, model, weights, moments, derivs) -> bool:
     Q, R, o_star, _, _, _, box_lo, box_hi, b_hi, b_lo, quantile, width, _ = weights
     F_s, F_u, l_s, l_u, l_ss, l_uu, _, _, _ = derivs
     F_s[t], F_u[t], ok = next_state_jacobians(S[t], U_new[t], S[t + 1], T, y_c, lag, use_gp, form,
-                                              _slot(moments, t))
+                                              moment_slot(moments, t))
     l_s[t], l_u[t], l_ss[t], l_uu[t] = stage_cost_derivatives(S[t], U_new[t], o_star, Q, R)
     if t > 0:
         g, H = visibility_barrier_derivatives(S[t], box_lo, box_hi, b_hi, b_lo, quantile, width)
@@ -80,20 +80,13 @@ def _terminal_derivatives(s, weights, derivs) -> None:
     lf_ss[:] = f_ss
 
 
-@njit(cache=True)
-def _slot(moments, t):
-    """Stage t's GP moments: its own slot if every stage has one, else the one slot all share."""
-    c = t % moments[0].shape[0]
-    return moments[0][c], moments[1][c], moments[2][c], moments[3][c], moments[4][c]
-
-
 @njit(cache=True, nogil=True)
 def _forward(s0, U, S_ref, k, K, alpha, model, weights, S, U_new, scratch, moments, derivs, derivatives, crew):
     """Forward pass (63) into S and U_new, and its cost (54a); the derivatives as `derivatives` says.
 
-    Stage t's GP moments go to `_slot(moments, t)`, shared with the `_assist` of `crew` if it has one:
-    crew[0] says how far the pass is, t + 1 once stage t's state, input and GP input are written
-    (`gp.posterior_into` publishes it), M + 1 once s_M is, and -(t + 1) once stage t has diverged.
+    Stage t's GP moments go to `gp.moment_slot(moments, t)`, shared with the `_assist` of `crew` if it
+    has one. crew[0] says how far the pass is: t + 1 once stage t's state, input and GP input are
+    written (`gp.posterior_into` publishes it), M + 1 once s_M is, and -(t + 1) once stage t diverged.
     """
     T, y_c, lag, noise_var, gp_arrays, use_gp, form = model
     Q, R, o_star, eta, lam, l_alpha, box_lo, box_hi, b_hi, b_lo, quantile, _, _ = weights
@@ -111,8 +104,8 @@ def _forward(s0, U, S_ref, k, K, alpha, model, weights, S, U_new, scratch, momen
         cost += stage_cost(S[t], u, o_star, Q, R)
         if t > 0:
             cost += visibility_barrier(S[t], box_lo, box_hi, b_hi, b_lo, quantile)
-        S[t + 1] = next_state(S[t], u, T, y_c, lag, noise_var, gp_arrays, use_gp, form, scratch, _slot(moments, t),
-                              derivatives != PLAIN, crew, t)
+        S[t + 1] = next_state(S[t], u, T, y_c, lag, noise_var, gp_arrays, use_gp, form, scratch,
+                              moment_slot(moments, t), derivatives != PLAIN, crew, t)
         if derivatives == INLINE and not _stage_derivatives(t, S, U_new, model, weights, moments, derivs):
             S[t + 1] = np.nan               # a step without finite Jacobians counts as diverged
     store_release(opened, M + 1)
@@ -152,16 +145,16 @@ def _assist(S, U_new, model, weights, moments, derivs, crew, with_derivatives) -
         if 0 < now <= M and now > seen:
             seen = now
             differences(inputs[now - 1], Z, scratch[2])
-            claim_outputs(*gp_arrays, scratch, _slot(moments, now - 1), order, claimed[now - 1], done[now - 1:],
-                          True, first)
+            claim_outputs(*gp_arrays, scratch, moment_slot(moments, now - 1), order, claimed[now - 1],
+                          done[now - 1:], True, first)
             left = first < p
         elif with_derivatives and derived < ready:
             if not _stage_derivatives(derived, S, U_new, model, weights, moments, derivs):
                 return derived
             derived += 1
         elif left and now == seen:
-            claim_outputs(*gp_arrays, scratch, _slot(moments, now - 1), order, claimed[now - 1], done[now - 1:],
-                          True, p)
+            claim_outputs(*gp_arrays, scratch, moment_slot(moments, now - 1), order, claimed[now - 1],
+                          done[now - 1:], True, p)
             left = False
         elif now < 0 or now == M + 1:
             if with_derivatives and now == M + 1:

@@ -238,6 +238,13 @@ def moment_buffers(slots: int, d: int, p: int) -> tuple:
 
 
 @njit(cache=True)
+def moment_slot(moments: tuple, t: int) -> tuple:
+    """Test input t's slot of `moment_buffers`: its own if every input has one, else the one all share."""
+    c = t % moments[0].shape[0]
+    return moments[0][c], moments[1][c], moments[2][c], moments[3][c], moments[4][c]
+
+
+@njit(cache=True)
 def alone() -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """The `posterior_into` crew of a thread that computes every output itself."""
     return np.zeros(1, dtype=np.int64), np.zeros((0, 0)), np.zeros((0, 0), dtype=np.int64), np.zeros(0, dtype=np.int64)
@@ -296,8 +303,7 @@ def posterior(z: np.ndarray, Z: np.ndarray, W: np.ndarray, alpha: np.ndarray,
     """
     n, d = Z.shape
     p = signal_var.shape[0]
-    moments = moment_buffers(1, d, p)
-    one = (moments[0][0], moments[1][0], moments[2][0], moments[3][0], moments[4][0])
+    one = moment_slot(moment_buffers(1, d, p), 0)
     posterior_into(z, Z, W, alpha, inv_sq_lengthscales, signal_var, scratch_buffers(n, d, p), one, order, alone(), 0)
     return one
 
