@@ -2,6 +2,8 @@
 from pathlib import Path
 
 import pytest
+from rosbags.rosbag1 import Writer as Ros1Writer
+from rosbags.typesys import Stores, get_typestore
 
 from gpmpc_ros.io.bags import TYPESTORE, BagError, BagWriter, read_cdr, read_messages, topic_types
 
@@ -57,11 +59,32 @@ def test_ros1_bag_reads_and_converts_to_cdr():
     assert imu.header.frame_id == 'base_link'
 
 
-def _truncated(tmp_path: Path) -> Path:
-    source = next(_write(tmp_path / 'whole').glob('*.mcap')).read_bytes()
-    path = tmp_path / 'cut.mcap'
-    path.write_bytes(source[: len(source) // 2])
+def _cut(source: Path, path: Path) -> Path:
+    """`path` holding the first half of the file `source`, as a recording killed or copied incompletely."""
+    data = source.read_bytes()
+    path.write_bytes(data[: len(data) // 2])
     return path
+
+
+def _truncated(tmp_path: Path) -> Path:
+    return _cut(next(_write(tmp_path / 'whole').glob('*.mcap')), tmp_path / 'cut.mcap')
+
+
+def _truncated_sqlite3(tmp_path: Path) -> Path:
+    return _cut(next(_write(tmp_path / 'whole', 'sqlite3', n=3000).glob('*.db3')), tmp_path / 'cut.db3')
+
+
+def _truncated_ros1(tmp_path: Path) -> Path:
+    noetic = get_typestore(Stores.ROS1_NOETIC)
+    whole = tmp_path / 'whole.bag'
+    with Ros1Writer(whole) as writer:
+        conn = writer.add_connection('/cmd_vel', TWIST, typestore=noetic)
+        for i in range(50):
+            twist = noetic.types[TWIST](linear=noetic.types['geometry_msgs/msg/Vector3'](x=0.1 * i, y=0.0, z=0.0),
+                                        angular=noetic.types['geometry_msgs/msg/Vector3'](x=0.0, y=0.0, z=0.0))
+            writer.write(conn, 10**9 + 1_000 * i, noetic.serialize_ros1(twist, TWIST))
+    assert len(list(read_messages(whole))) == 50
+    return _cut(whole, tmp_path / 'cut.bag')
 
 
 @pytest.mark.parametrize('make, what', [
@@ -69,10 +92,14 @@ def _truncated(tmp_path: Path) -> Path:
     (lambda d: (d / 'empty.mcap').touch() or d / 'empty.mcap', 'empty file'),
     (lambda d: (d / 'notes.bag').write_text('not a bag') and d / 'notes.bag', 'cannot read bag'),
     (lambda d: d, 'without metadata.yaml'),
-    (_truncated, 'cannot read bag'),
+    (_truncated, 'damaged or truncated bag: the MCAP file has no end record'),
+    (_truncated_sqlite3, 'damaged or truncated bag: the sqlite3 database is malformed'),
+    (_truncated_ros1, 'damaged or truncated bag: the ROS 1 index cannot be read$'),
 ])
-def test_damaged_bags_raise_one_error_naming_the_file(tmp_path, make, what):
+@pytest.mark.parametrize('read', [lambda p: list(read_messages(p)), topic_types], ids=['read_messages', 'topic_types'])
+def test_damaged_bags_raise_one_error_naming_the_file(tmp_path, make, what, read):
     path = make(tmp_path)
     with pytest.raises(BagError, match=what) as err:
-        list(read_messages(path))
-    assert str(path) in str(err.value)
+        read(path)
+    assert str(err.value).startswith(f'{path}: ')
+    assert '(' not in str(err.value)  # no tuple repr of rosbags' inner error

@@ -106,3 +106,11 @@ def test_odom_reference_needs_no_commands() -> None:
 def test_bad_options_name_the_field(field: str, value: object) -> None:
     with pytest.raises(ValueError, match=field):
         AnalysisOptions(**{field: value}).validate()
+
+
+@pytest.mark.parametrize('duration, fit_fraction', [(0.8, 0.7), (2.0, 0.2), (1.5, 0.9)])
+def test_a_recording_too_short_for_either_part_is_an_error_naming_it(duration: float, fit_fraction: float) -> None:
+    recording = scenario_recording(SCENARIOS['first_order_lag'], 11, duration_s=duration)
+    recording.source = 'short.mcap'
+    with pytest.raises(ValueError, match=r'short\.mcap: too short to analyse: .* usable samples'):
+        analyse(recording, options=AnalysisOptions(fit_fraction=fit_fraction))

@@ -1,20 +1,51 @@
 """`gpmpc mismatch` end to end: MCAP bags written with rosbags, damaged bags, real recordings."""
 import json
+import math
 import os
+import stat
 from pathlib import Path
 
 import numpy as np
 import pytest
 import yaml
 
-from gpmpc_ros.analysis.recording import load_recording, write_recording
+from gpmpc_ros.analysis.mismatch import analyse
+from gpmpc_ros.analysis.recording import TopicNames, load_recording, write_recording
+from gpmpc_ros.analysis.report import write_report
 from gpmpc_ros.analysis.synthetic import scenario_recording, scenarios
 from gpmpc_ros.cli import main
 from gpmpc_ros.core.plant import PlantConfig
+from gpmpc_ros.io.bags import TYPESTORE, BagError, BagWriter, read_messages
 
 SCENARIOS = {s.name: s for s in scenarios()}
 REPO = Path(__file__).resolve().parents[1]
 REAL = Path(os.environ.get('GPMPC_SHARED_DATA', REPO.parent / 'shared' / 'data')) / 'real_robots'
+REPORT = {'report.json', 'report.md', 'corrected_sim.yaml', 'overlay.png', 'residuals.png'}
+WALL_NS = 1_797_598_404 * 10**9  # a receive time on the wall clock, as `gpmpc loop` records it
+
+
+def _strict_json(text: str) -> object:
+    """json.loads that rejects NaN and Infinity, as jq and JavaScript do."""
+    def reject(constant: str) -> None:
+        raise ValueError(f'not strict JSON: {constant}')
+    return json.loads(text, parse_constant=reject)
+
+
+def _loop_like_bag(path: Path, duration_s: float = 5.0, *, stamped_commands: bool = True) -> Path:
+    """A bag as `gpmpc loop` records one: header stamps on sim time from 1 s, receive times on the wall
+    clock, /cmd_vel an unstamped Twist and (`stamped_commands`) /gpmpc/command the same commands stamped."""
+    sim = path.parent / f'{path.name}_sim'
+    write_recording(sim, scenario_recording(SCENARIOS['none'], 0, duration_s=duration_s), start_ns=10**9)
+    T = TYPESTORE.types
+    with BagWriter(path) as bag:
+        for m in read_messages(sim):
+            bag.write(m.topic, m.msgtype, WALL_NS + m.timestamp, m.msg)
+            if m.topic == '/cmd_vel' and stamped_commands:
+                stamp = T['builtin_interfaces/msg/Time'](sec=m.timestamp // 10**9, nanosec=m.timestamp % 10**9)
+                command = T['geometry_msgs/msg/TwistStamped'](
+                    header=T['std_msgs/msg/Header'](stamp=stamp, frame_id='base_link'), twist=m.msg)
+                bag.write('/gpmpc/command', 'geometry_msgs/msg/TwistStamped', WALL_NS + m.timestamp, command)
+    return path
 
 
 @pytest.fixture(scope='module')
@@ -39,8 +70,7 @@ def test_cli_writes_complete_report_and_usable_config(lag_bag: Path, tmp_path: P
     assert main(['mismatch', str(lag_bag), '--out', str(out)]) == 0
     report = json.loads((out / 'report.json').read_text())
     assert [e['name'] for e in report['effects']] == ['first_order_lag']
-    assert {p.name for p in out.iterdir()} == {'report.json', 'report.md', 'corrected_sim.yaml', 'overlay.png',
-                                               'residuals.png'}
+    assert {p.name for p in out.iterdir()} == REPORT
     assert Path(report['corrected_sim']) == out / 'corrected_sim.yaml'
     config = PlantConfig.from_dict(yaml.safe_load((out / 'corrected_sim.yaml').read_text()))
     assert config.linear.time_constant_s == pytest.approx(0.04, rel=0.25)
@@ -84,3 +114,136 @@ def test_real_jackal_recording(tmp_path: Path) -> None:
     report = json.loads((out / 'report.json').read_text())
     assert report['mismatch_found']
     assert report['fit']['gyro']['heldout_rmse_after'] < report['fit']['gyro']['heldout_rmse_before']
+
+
+@pytest.mark.parametrize('where', ['cwd', 'existing', 'previous report', 'new nested'])
+def test_out_keeps_what_the_command_did_not_write(lag_bag: Path, tmp_path: Path, where: str,
+                                                  monkeypatch: pytest.MonkeyPatch) -> None:
+    out = tmp_path / 'a' / 'b' if where == 'new nested' else tmp_path / 'out'
+    mine: set[str] = set()
+    if where != 'new nested':
+        out.mkdir()
+        (out / 'data.txt').write_text('keep\n')
+        (out / 'keepdir').mkdir()
+        (out / 'keepdir' / 'thesis.tex').write_text('keep\n')
+        mine = {'data.txt', 'keepdir'}
+    if where == 'previous report':
+        (out / 'report.md').write_text('old\n')
+        (out / 'report.json').write_text('{}')
+    if where == 'cwd':
+        monkeypatch.chdir(out)
+    assert main(['mismatch', str(lag_bag), '--out', '.' if where == 'cwd' else str(out)]) == 0
+    assert {p.name for p in out.iterdir()} == REPORT | mine  # no staging directory left
+    if mine:
+        assert (out / 'keepdir' / 'thesis.tex').read_text() == 'keep\n'
+    assert (out / 'report.md').read_text().startswith('# Mismatch report')
+    report = _strict_json((out / 'report.json').read_text())
+    assert [e['name'] for e in report['effects']] == ['first_order_lag']
+    umask = os.umask(0)
+    os.umask(umask)
+    assert stat.S_IMODE(out.stat().st_mode) == 0o777 & ~umask  # not mkdtemp's 0700
+
+
+def test_failed_run_leaves_an_existing_out_as_it_was(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    out = tmp_path / 'out'
+    out.mkdir()
+    (out / 'report.json').write_text('{"previous": true}')
+    bad = tmp_path / 'bad.mcap'
+    bad.write_text('not a bag\n')
+    assert main(['mismatch', str(bad), '--out', str(out)]) == 2
+    assert [p.name for p in out.iterdir()] == ['report.json']
+    assert (out / 'report.json').read_text() == '{"previous": true}'
+
+
+def test_out_that_is_a_file_fails_first_naming_it(lag_bag: Path, tmp_path: Path,
+                                                  capsys: pytest.CaptureFixture) -> None:
+    out = tmp_path / 'thesis.tex'
+    out.write_text('keep\n')
+    assert main(['mismatch', str(lag_bag), '--out', str(out / 'report')]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and str(out) in err[0] and 'not a directory' in err[0]
+    assert '[mismatch] read' not in ''.join(err)  # before the bag was read
+    assert out.read_text() == 'keep\n'
+
+
+def test_report_json_is_strict_json(tmp_path: Path) -> None:
+    result = analyse(scenario_recording(SCENARIOS['none'], 0, duration_s=5.0))
+    result.report['fit']['gyro']['heldout_rmse_after'] = float('nan')  # e.g. no usable held-out sample
+    result.report['located'].append({'channel': 'gyro', 't_start': 0.0, 't_end': 2.0, 'regime': 'bump',
+                                     'statistic': math.inf, 'p_value': 0.0})
+    write_report(result, tmp_path)
+    report = _strict_json((tmp_path / 'report.json').read_text())
+    assert report['fit']['gyro']['heldout_rmse_after'] is None
+    assert report['located'][-1]['statistic'] is None
+
+
+def test_stdout_is_strict_json(lag_bag: Path, tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    assert main(['mismatch', str(lag_bag), '--out', str(tmp_path / 'out')]) == 0
+    fit = _strict_json(capsys.readouterr().out.strip().splitlines()[-1])
+    assert set(fit) == {'linear', 'angular', 'gyro'}
+
+
+@pytest.mark.parametrize('stamped_commands', [True, False])
+def test_streams_on_two_clocks_are_an_error_naming_a_stamped_topic(tmp_path: Path, stamped_commands: bool) -> None:
+    bag = _loop_like_bag(tmp_path / 'loop_bag', stamped_commands=stamped_commands)
+    with pytest.raises(BagError) as err:
+        load_recording(bag)
+    message = str(err.value)
+    assert message.startswith(f'{bag}: /cmd_vel has no header stamps') and 'another clock (sim time?)' in message
+    assert '/odom, /imu' in message
+    assert ('--cmd-topic (TwistStamped in this bag: /gpmpc/command)' in message) == stamped_commands
+    assert ('no TwistStamped' in message) != stamped_commands
+
+
+@pytest.mark.parametrize('topics, need_cmd', [(TopicNames(cmd='/gpmpc/command'), True),
+                                              (TopicNames(), False),
+                                              (TopicNames(cmd='/imu'), False)])  # not a Twist: not looked at
+def test_stamped_or_no_commands_read_a_loop_bag_on_sim_time(tmp_path: Path, topics: TopicNames,
+                                                            need_cmd: bool) -> None:
+    recording = load_recording(_loop_like_bag(tmp_path / 'loop_bag'), topics, need_cmd=need_cmd)
+    assert recording.duration == pytest.approx(5.0, abs=0.1)
+    assert (recording.cmd is None) != need_cmd
+
+
+def test_odometry_reference_on_a_loop_bag_ignores_the_command_topic(tmp_path: Path) -> None:
+    bag = _loop_like_bag(tmp_path / 'loop_bag', duration_s=20.0)
+    out = tmp_path / 'out'
+    assert main(['mismatch', str(bag), '--reference', 'odom-yaw-rate', '--cmd-topic', '/imu', '--out', str(out)]) == 0
+    report = _strict_json((out / 'report.json').read_text())
+    assert report['duration_s'] == pytest.approx(20.0, abs=0.1)
+    assert all(v is not None for v in report['fit']['gyro'].values())
+
+
+@pytest.mark.parametrize('argv, named', [
+    (['--demo', '--duration', '0'], '--duration: must be'),
+    (['--demo', '--duration', '-5'], '--duration: must be'),
+    (['--demo', '--duration', '2.5'], '--duration: must be'),
+    (['--demo', '--duration', 'nan'], '--duration: must be'),
+    (['--demo', '--seeds', '0'], '--seeds: must be >= 1'),
+    (['--demo', '--dt', '0'], 'dt must be'),
+    (['--demo', '--fit-fraction', '1'], 'fit_fraction must be'),
+    (['--demo', '--fit-fraction', '0'], 'fit_fraction must be'),
+    (['--demo', '--max-effects', '-1'], 'max_effects must be'),
+    (['BAG', '--demo'], 'give either a BAG or --demo'),
+    (['BAG', '--dt', '-0.01'], 'dt must be'),
+])
+def test_bad_arguments_are_one_line_and_no_output(lag_bag: Path, tmp_path: Path, argv: list[str], named: str,
+                                                  capsys: pytest.CaptureFixture) -> None:
+    out = tmp_path / 'out'
+    argv = [str(lag_bag) if a == 'BAG' else a for a in argv]
+    assert main(['mismatch', *argv, '--out', str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and named in err[0], err
+    assert not out.exists()
+
+
+def test_shortest_demo_runs_and_keeps_foreign_files(tmp_path: Path) -> None:
+    out = tmp_path / 'demo'
+    out.mkdir()
+    (out / 'notes.txt').write_text('keep\n')
+    assert main(['mismatch', '--demo', '--duration', '10', '--seeds', '1', '--fit-fraction', '0.2',
+                 '--out', str(out)]) == 0
+    assert {p.name for p in out.iterdir()} == {'notes.txt', 'bags', 'reports', 'detection.json', 'detection.md'}
+    table = _strict_json((out / 'detection.json').read_text())
+    assert len(table['rows']) == len(SCENARIOS) and table['analysis_time_s']['recording_s'] == 10.0
+    assert {p.name for p in (out / 'reports' / 'none').iterdir()} == REPORT

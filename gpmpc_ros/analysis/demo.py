@@ -1,7 +1,7 @@
 """`gpmpc mismatch --demo`: concealed-effect MCAP bags from the plant, analysed, tabulated."""
 from __future__ import annotations
 
-import json
+import math
 import time
 from pathlib import Path
 from typing import Callable
@@ -12,6 +12,12 @@ from gpmpc_ros.analysis.mismatch import AnalysisOptions, analyse
 from gpmpc_ros.analysis.recording import load_recording, write_recording
 from gpmpc_ros.analysis.report import staged_directory, write_report
 from gpmpc_ros.analysis.synthetic import effect_to_noise, judge, scenario_recording, scenarios
+from gpmpc_ros.io.output import write_json
+
+#: [s] Shortest recording the demo accepts. The analysis needs 41 usable samples of 50 Hz odometry on
+#: each side of the split (`mismatch.analyse`), and skips the first 0.5 s: 6.6 s at fit_fraction 0.2,
+#: 8.2 s at 0.9.
+MIN_DEMO_DURATION_S = 10.0
 
 
 def run_demo(out: Path, *, seeds: int, duration_s: float, options: AnalysisOptions,
@@ -19,11 +25,17 @@ def run_demo(out: Path, *, seeds: int, duration_s: float, options: AnalysisOptio
     """Run every scenario over `seeds` seeds; write bags, one report per scenario, and the detection table.
 
     Returns the detection table (also written as `detection.json` and `detection.md`).
+
+    Raises:
+        ValueError: `seeds` < 1 or `duration_s` below `MIN_DEMO_DURATION_S` (named by their options).
     """
     if seeds < 1:
-        raise ValueError(f'seeds must be >= 1, got {seeds}')
+        raise ValueError(f'--seeds: must be >= 1, got {seeds}')
+    if not (math.isfinite(duration_s) and duration_s >= MIN_DEMO_DURATION_S):
+        raise ValueError(f'--duration: must be a finite number of seconds >= {MIN_DEMO_DURATION_S:g} (the analysis '
+                         f'skips the first 0.5 s and fits on the first --fit-fraction), got {duration_s:g}')
     rows, timings = [], []
-    with staged_directory(out) as tmp:
+    with staged_directory(out, marker='detection.json') as tmp:
         for scenario in scenarios():
             outcomes, ratios = [], []
             for seed in range(seeds):
@@ -55,8 +67,8 @@ def run_demo(out: Path, *, seeds: int, duration_s: float, options: AnalysisOptio
                  'spurious_effects_per_recording': sum(r['false_alarms'] for r in rows) / sum(r['seeds'] for r in rows),
                  'analysis_time_s': {'median': float(np.median(timings)), 'max': float(np.max(timings)),
                                      'recording_s': duration_s}}
-        (tmp / 'detection.json').write_text(json.dumps(table, indent=2))
         (tmp / 'detection.md').write_text(detection_markdown(table))
+        write_json(tmp / 'detection.json', table)
     return table
 
 

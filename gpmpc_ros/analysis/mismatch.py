@@ -322,6 +322,18 @@ def _rmse(x: np.ndarray) -> float:
     return float(np.sqrt(np.mean(np.square(x)))) if len(x) else float('nan')
 
 
+def _check_length(recording: Recording, channel: Channel, t_split: float, options: AnalysisOptions) -> None:
+    """A ValueError naming the recording when `channel` has too few usable samples on either side of the
+    split: the whiteness tests correlate over ±`ljung_box_lags` samples of each part."""
+    need = 2 * options.ljung_box_lags + 1
+    fit = int(np.count_nonzero(channel.usable & channel.fit))
+    held = int(np.count_nonzero(channel.usable & ~channel.fit))
+    if min(fit, held) < need:
+        raise ValueError(f'{recording.source}: too short to analyse: {channel.name} has {fit} usable samples before '
+                         f'the split at {t_split:.2f} s and {held} after it (the first 0.5 s is not used), need '
+                         f'{need} in each; record longer or change --fit-fraction')
+
+
 def analyse(recording: Recording, *, base: PlantConfig | None = None, options: AnalysisOptions | None = None,
             progress: Callable[[str], None] = lambda message: None) -> MismatchResult:
     """Locate, name, fit and validate the mismatch between `recording` and the simulator `base`.
@@ -348,6 +360,7 @@ def analyse(recording: Recording, *, base: PlantConfig | None = None, options: A
             bump[np.clip(spikes + offset, 0, len(c.t) - 1)] = True
         c.usable = ~bump & (c.t >= 0.5)  # the first half second: the robot's state before recording is unknown
         c.fit = c.t < t_split
+        _check_length(recording, c, t_split, options)
         regimes[c.name] = _regimes(c, inputs, bump)
         if spikes.size:
             p0 = 2.0 * sps.norm.sf(options.spike_sigma)

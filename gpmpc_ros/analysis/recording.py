@@ -3,7 +3,9 @@
 `load_recording` reads a bag (ROS 2 MCAP/sqlite3 or ROS 1, through `gpmpc_ros.io.bags`);
 `write_recording` writes one as a ROS 2 Jazzy MCAP bag (the concealed-effect test data).
 Times are seconds from the first message of any stream; header stamps are used where messages have
-them (Odometry, Imu, TwistStamped) and are non-zero, the bag's receive time otherwise.
+them (Odometry, Imu, TwistStamped) and are non-zero, the bag's receive time otherwise. A bag whose
+streams are on two clocks (an unstamped Twist on receive time beside sim-time stamps) is an error,
+not a guess.
 """
 from __future__ import annotations
 
@@ -14,10 +16,13 @@ import numpy as np
 
 from gpmpc_ros.io.bags import TYPESTORE, BagError, BagWriter, read_messages, topic_types
 
-TWIST_TYPES = ('geometry_msgs/msg/Twist', 'geometry_msgs/msg/TwistStamped')
+TWIST_STAMPED = 'geometry_msgs/msg/TwistStamped'
+TWIST_TYPES = ('geometry_msgs/msg/Twist', TWIST_STAMPED)
 ODOM_TYPE = 'nav_msgs/msg/Odometry'
 IMU_TYPE = 'sensor_msgs/msg/Imu'
 IMU_AXES = {f'{sign}{axis}' for sign in ('', '-') for axis in 'xyz'}
+#: [s] Header stamps further than this (median) from the bag's receive times are on another clock.
+MAX_CLOCK_OFFSET_S = 1.0
 
 
 @dataclass
@@ -76,12 +81,36 @@ def _pick(types: dict[str, str], wanted: str | None, accepted: tuple[str, ...], 
     raise BagError(f'{path}: no {what} topic {wanted!r} and {found}; name it with --{what}-topic')
 
 
-def _stamp_ns(msg: object, receive_ns: int) -> int:
+def _stamp_ns(msg: object) -> int | None:
+    """The header stamp [ns], or None for a message without one (or with a zero stamp)."""
     # Integer nanoseconds: epoch seconds as float64 would lose ~0.2 µs.
     header = getattr(msg, 'header', None)
     if header is not None and (header.stamp.sec or header.stamp.nanosec):
         return header.stamp.sec * 10**9 + header.stamp.nanosec
-    return receive_ns
+    return None
+
+
+def _check_one_clock(path: Path, types: dict[str, str], unstamped: dict[str, int],
+                     offsets: dict[str, list[int]], cmd_topic: str | None) -> None:
+    """Raise BagError if a stream timed by receive time meets header stamps on another clock.
+
+    Args:
+        unstamped: topic -> messages timed by the bag's receive time.
+        offsets: topic -> receive time − header stamp [ns] of its stamped messages.
+    """
+    on_receive = [topic for topic, n in unstamped.items() if n]
+    far = {topic: 1e-9 * float(np.median(d)) for topic, d in offsets.items() if d}
+    far = {topic: d for topic, d in far.items() if abs(d) > MAX_CLOCK_OFFSET_S}
+    if not on_receive or not far:
+        return
+    message = (f'{path}: {", ".join(on_receive)} has no header stamps (timed by the bag\'s receive time), but '
+               f'{", ".join(far)} carry header stamps {float(np.median(list(far.values()))):.3g} s from their '
+               'receive times: another clock (sim time?), so the streams have no common time axis')
+    if cmd_topic in on_receive:
+        stamped = sorted(t for t, ty in types.items() if ty == TWIST_STAMPED)
+        message += (f'; name a stamped command topic with --cmd-topic (TwistStamped in this bag: {", ".join(stamped)})'
+                    if stamped else '; this bag has no TwistStamped command topic to use instead')
+    raise BagError(message)
 
 
 def _stream(rows: list[tuple[float, ...]]) -> Stream:
@@ -92,18 +121,32 @@ def _stream(rows: list[tuple[float, ...]]) -> Stream:
 def load_recording(path: str | Path, topics: TopicNames | None = None, *, need_cmd: bool = True) -> Recording:
     """Read command, odometry and gyro streams of a bag.
 
+    Args:
+        need_cmd: read the command topic; without it (the odometry-yaw-rate reference) `cmd` is None
+            and the command topic is not looked at.
+
     Raises:
-        BagError: unreadable bag, missing topic, or a stream with fewer than 10 samples.
+        BagError: unreadable bag, missing topic, a stream with fewer than 10 samples, or streams on
+            different clocks.
     """
     path = Path(path)
     topics = topics or TopicNames()
     types = topic_types(path)
-    cmd_topic = _pick(types, topics.cmd, TWIST_TYPES, 'cmd', path, required=need_cmd)
+    cmd_topic = _pick(types, topics.cmd, TWIST_TYPES, 'cmd', path, required=True) if need_cmd else None
     odom_topic = _pick(types, topics.odom, (ODOM_TYPE,), 'odom', path, required=True)
     imu_topic = _pick(types, topics.imu, (IMU_TYPE,), 'imu', path, required=True)
+    read = [t for t in (cmd_topic, odom_topic, imu_topic) if t]
     rows: dict[str, list[tuple[float, ...]]] = {'cmd': [], 'odom': [], 'imu': []}
-    for m in read_messages(path, topics=[t for t in (cmd_topic, odom_topic, imu_topic) if t]):
-        t = _stamp_ns(m.msg, m.timestamp)
+    unstamped: dict[str, int] = dict.fromkeys(read, 0)
+    offsets: dict[str, list[int]] = {topic: [] for topic in read}
+    for m in read_messages(path, topics=read):
+        stamp = _stamp_ns(m.msg)
+        if stamp is None:
+            unstamped[m.topic] += 1
+            t = m.timestamp
+        else:
+            offsets[m.topic].append(m.timestamp - stamp)
+            t = stamp
         if m.topic == cmd_topic:
             twist = m.msg.twist if hasattr(m.msg, 'twist') else m.msg
             rows['cmd'].append((t, twist.linear.x, twist.angular.z))
@@ -116,6 +159,7 @@ def load_recording(path: str | Path, topics: TopicNames | None = None, *, need_c
     for name, topic in (('cmd', cmd_topic), ('odom', odom_topic), ('imu', imu_topic)):
         if topic is not None and len(rows[name]) < 10:
             raise BagError(f'{path}: topic {topic} has {len(rows[name])} messages, need at least 10')
+    _check_one_clock(path, types, unstamped, offsets, cmd_topic)
     t0 = min(r[0][0] for r in rows.values() if r)
     shifted = {k: [(1e-9 * (r[0] - t0), *r[1:]) for r in v] for k, v in rows.items()}
     return Recording(cmd=_stream(shifted['cmd']) if cmd_topic else None, odom=_stream(shifted['odom']),

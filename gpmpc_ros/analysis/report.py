@@ -1,11 +1,13 @@
 """Writing a mismatch result: report.json, report.md, corrected_sim.yaml and PNG figures.
 
-Everything is written into a temporary sibling directory that is renamed onto the destination at
-the end, so an interrupted run never leaves a report that looks complete.
+Everything is written into a hidden staging directory inside the destination and moved into place
+at the end, the completion marker (report.json) last, so an interrupted run never leaves a report
+that looks complete; whatever else the destination holds is left alone.
 """
 from __future__ import annotations
 
-import json
+import contextlib
+import os
 import shutil
 import tempfile
 from pathlib import Path
@@ -18,28 +20,57 @@ import numpy as np  # noqa: E402
 import yaml  # noqa: E402
 
 from gpmpc_ros.analysis.mismatch import MismatchResult  # noqa: E402
+from gpmpc_ros.io.output import output_directory, write_json  # noqa: E402
 
 UNITS = {'linear': 'v [m/s]', 'angular': 'w [rad/s]', 'gyro': 'gyro [rad/s]'}
 
 
 class staged_directory:
-    """Context manager yielding a temporary directory that replaces `final` only on success."""
+    """Context manager yielding a staging directory whose entries are moved into `final` on success.
 
-    def __init__(self, final: str | Path) -> None:
+    `final` is created (or validated) on entry, so an unusable destination fails before the work.
+    On success each staged entry replaces the entry of the same name in `final`, `marker` last
+    (after the old marker is removed: a half-moved output must not look complete); nothing else in
+    `final` is touched. On failure only the staging directory is removed, and the directories this
+    created, if they are still empty.
+    """
+
+    def __init__(self, final: str | Path, *, marker: str) -> None:
         self.final = Path(final)
+        self.marker = marker
 
     def __enter__(self) -> Path:
-        self.final.parent.mkdir(parents=True, exist_ok=True)
-        self.tmp = Path(tempfile.mkdtemp(prefix=f'.{self.final.name}.', dir=self.final.parent))
+        self.created = [p for p in (self.final, *self.final.parents) if not p.exists()]
+        output_directory(self.final)
+        self.tmp = Path(tempfile.mkdtemp(prefix='.staging-', dir=self.final))
         return self.tmp
 
     def __exit__(self, exc_type, exc, tb) -> None:
-        if exc_type is not None:
+        done = False
+        try:
+            if exc_type is None:
+                self._publish()
+                done = True
+        finally:
             shutil.rmtree(self.tmp, ignore_errors=True)
-            return
-        if self.final.exists():
-            shutil.rmtree(self.final)
-        self.tmp.rename(self.final)
+            if not done:
+                for directory in self.created:  # deepest first; rmdir refuses one that is not empty
+                    with contextlib.suppress(OSError):
+                        directory.rmdir()
+
+    def _publish(self) -> None:
+        names = sorted(p.name for p in self.tmp.iterdir() if p.name != self.marker)
+        replaced = Path(tempfile.mkdtemp(prefix='.replaced-', dir=self.tmp))  # removed with the staging dir
+
+        def set_aside(name: str) -> None:
+            target = self.final / name
+            if target.exists() or target.is_symlink():
+                os.replace(target, replaced / name)
+
+        set_aside(self.marker)
+        for name in [*names, self.marker]:
+            set_aside(name)
+            os.replace(self.tmp / name, self.final / name)
 
 
 def write_report(result: MismatchResult, out: Path, *, final_dir: Path | None = None) -> dict:
@@ -52,8 +83,8 @@ def write_report(result: MismatchResult, out: Path, *, final_dir: Path | None = 
     (out / 'corrected_sim.yaml').write_text(yaml.safe_dump(result.config_after.to_dict(), sort_keys=False))
     _plot_overlay(result, out / 'overlay.png')
     _plot_residuals(result, out / 'residuals.png')
-    (out / 'report.json').write_text(json.dumps(report, indent=2, default=float))
     (out / 'report.md').write_text(_markdown(report))
+    write_json(out / 'report.json', report)  # last: marks the report complete
     return report
 
 

@@ -2,26 +2,32 @@
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
 
+from gpmpc_ros.analysis.demo import MIN_DEMO_DURATION_S, run_demo
 from gpmpc_ros.analysis.mismatch import REFERENCES, AnalysisOptions, analyse
 from gpmpc_ros.analysis.recording import TopicNames, load_recording
 from gpmpc_ros.analysis.report import staged_directory, write_report
 from gpmpc_ros.core.plant import PlantConfig
 from gpmpc_ros.io.config import load_yaml
+from gpmpc_ros.io.output import json_text
 
 
 def add_parser(parser: argparse.ArgumentParser) -> None:
     """Arguments of `gpmpc mismatch`."""
     parser.add_argument('bag', nargs='?', help='ROS 2 bag (directory, .mcap, .db3) or ROS 1 .bag')
     parser.add_argument('--sim', metavar='CONFIG', help='reference plant configuration (YAML); default: nominal model')
-    parser.add_argument('--out', default='mismatch_report', help='output directory (replaced when complete)')
+    parser.add_argument('--out', default='mismatch_report',
+                        help='output directory (created if needed); once the output is complete its entries of '
+                             'the same names are replaced, report.json (--demo: detection.json) last; anything '
+                             'else in it is kept')
     parser.add_argument('--reference', choices=REFERENCES, default='commands',
                         help="'commands': replay /cmd_vel; 'odom-yaw-rate': odometry w drives, gyro measures")
-    parser.add_argument('--cmd-topic', default='/cmd_vel', help='Twist or TwistStamped commands')
+    parser.add_argument('--cmd-topic', default='/cmd_vel',
+                        help="Twist or TwistStamped commands (--reference commands only); a Twist is timed by the "
+                             "bag's receive time, so with sim-time stamps elsewhere use a TwistStamped topic")
     parser.add_argument('--odom-topic', default='/odom', help='nav_msgs/Odometry (else the only Odometry topic)')
     parser.add_argument('--imu-topic', default='/imu', help='sensor_msgs/Imu (else the only Imu topic)')
     parser.add_argument('--imu-axis', default='z', choices=['x', 'y', 'z', '-x', '-y', '-z'],
@@ -36,7 +42,8 @@ def add_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--demo', action='store_true',
                         help='generate concealed-effect bags with the plant, analyse them, write the detection table')
     parser.add_argument('--seeds', type=int, default=5, help='--demo: seeds per scenario')
-    parser.add_argument('--duration', type=float, default=60.0, help='--demo: recording length [s]')
+    parser.add_argument('--duration', type=float, default=60.0,
+                        help=f'--demo: recording length [s], at least {MIN_DEMO_DURATION_S:g}')
 
 
 def _progress(message: str) -> None:
@@ -45,11 +52,12 @@ def _progress(message: str) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Analyse one bag, or run the demo."""
+    if args.demo and args.bag is not None:
+        raise ValueError(f'give either a BAG or --demo, not both (got {args.bag} and --demo)')
     options = AnalysisOptions(reference=args.reference, dt=args.dt, fit_fraction=args.fit_fraction,
                               bic_threshold=args.bic_threshold, max_effects=args.max_effects)
     options.validate()
     if args.demo:
-        from gpmpc_ros.analysis.demo import run_demo
         run_demo(Path(args.out), seeds=args.seeds, duration_s=args.duration, options=options, progress=_progress)
         return 0
     if args.bag is None:
@@ -63,15 +71,15 @@ def run(args: argparse.Namespace) -> int:
             raise ValueError(f'{args.sim}: {exc}') from exc
     start = time.perf_counter()
     topics = TopicNames(cmd=args.cmd_topic, odom=args.odom_topic, imu=args.imu_topic, imu_axis=args.imu_axis)
-    recording = load_recording(args.bag, topics, need_cmd=args.reference == 'commands')
-    _progress(f'read {args.bag}: {recording.duration:.1f} s in {time.perf_counter() - start:.2f} s')
-    result = analyse(recording, base=base, options=options, progress=_progress)
     out = Path(args.out)
-    with staged_directory(out) as tmp:
+    with staged_directory(out, marker='report.json') as tmp:
+        recording = load_recording(args.bag, topics, need_cmd=args.reference == 'commands')
+        _progress(f'read {args.bag}: {recording.duration:.1f} s in {time.perf_counter() - start:.2f} s')
+        result = analyse(recording, base=base, options=options, progress=_progress)
         report = write_report(result, tmp, final_dir=out)
     elapsed = time.perf_counter() - start
     _progress(f'wrote {out}/report.md in {elapsed:.2f} s total')
     for effect in report['effects']:
         print(effect['explanation'])
-    print(json.dumps({name: {k: round(v, 5) for k, v in f.items()} for name, f in report['fit'].items()}))
+    print(json_text({name: {k: round(v, 5) for k, v in f.items()} for name, f in report['fit'].items()}, indent=None))
     return 0

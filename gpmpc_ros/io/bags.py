@@ -22,6 +22,12 @@ TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
 
 _STORAGE = {'mcap': StoragePlugin.MCAP, 'sqlite3': StoragePlugin.SQLITE3}
 
+#: rosbags' words for a file cut short or overwritten (a recording killed or copied incompletely), and
+#: what they mean; its own messages name neither the cause nor, for ROS 1, more than a tuple's repr.
+_DAMAGE = (('File end magic is invalid', 'the MCAP file has no end record'),
+           ('Bag index looks damaged', 'the ROS 1 index cannot be read'),
+           ('database disk image is malformed', 'the sqlite3 database is malformed'))
+
 
 class BagError(ValueError):
     """A bag that cannot be opened, read or written; the message names the file."""
@@ -55,6 +61,15 @@ def _bag_paths(path: Path) -> list[Path]:
     return [path]
 
 
+def _read_error(path: Path, exc: Exception) -> BagError:
+    """One BagError for whatever rosbags raised: the file first, then the likely cause where it is known."""
+    text = str(exc) or type(exc).__name__
+    for sign, meaning in _DAMAGE:
+        if sign in text:
+            return BagError(f'{path}: damaged or truncated bag: {meaning}')
+    return BagError(f'{path}: cannot read bag: {text}')
+
+
 def _iterate(path: str | Path, topics: Iterable[str] | None, *, cdr: bool) -> Iterator[BagMessage]:
     path = Path(path)
     wanted = None if topics is None else set(topics)
@@ -80,7 +95,7 @@ def _iterate(path: str | Path, topics: Iterable[str] | None, *, cdr: bool) -> It
     except BagError:
         raise
     except Exception as exc:  # rosbags raises many types for damaged files: name the file once
-        raise BagError(f'{path}: cannot read bag: {exc or type(exc).__name__}') from exc
+        raise _read_error(path, exc) from exc
 
 
 def read_messages(path: str | Path, *, topics: Iterable[str] | None = None) -> Iterator[BagMessage]:
@@ -114,7 +129,7 @@ def topic_types(path: str | Path) -> dict[str, str]:
     except BagError:
         raise
     except Exception as exc:
-        raise BagError(f'{path}: cannot read bag: {exc or type(exc).__name__}') from exc
+        raise _read_error(path, exc) from exc
 
 
 class BagWriter:
