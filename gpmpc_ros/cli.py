@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import math
 import sys
 
 # Each module defines `add_parser(subparsers)` and `run(args) -> int`; imported lazily so that
@@ -16,6 +17,21 @@ COMMANDS = {
     'mismatch': 'sim-versus-real mismatch analysis of a recording',
     'stress': 'fault, load and soak measurements of the sim loop',
 }
+
+
+def check_option(option: str, value: float, *, at_least: float | None = None, above: float | None = None,
+                 at_most: float | None = None) -> None:
+    """Refuse a numeric option that is not finite or is outside its range.
+
+    Raises:
+        ValueError: `OPTION: must be RANGE, got VALUE`, e.g. `--steps: must be >= 2, got 0`.
+    """
+    bounds = {'>=': at_least, '>': above, '<=': at_most}
+    ok = math.isfinite(value) and (at_least is None or value >= at_least) and (above is None or value > above) \
+        and (at_most is None or value <= at_most)
+    if not ok:
+        allowed = ' and '.join(f'{op} {bound:g}' for op, bound in bounds.items() if bound is not None)
+        raise ValueError(f'{option}: must be {allowed}, got {value}')
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -22,11 +22,67 @@ def test_reference_starts_outside_their_range_are_refused(tmp_path: Path, capsys
     assert not out.exists()
 
 
-@pytest.mark.parametrize('with_reference', [False, True])
-def test_the_summary_png_is_written_with_or_without_the_reference(tmp_path: Path, with_reference: bool) -> None:
-    result = {'controller_step_ms': {'gpmpc': TIMING, 'tmpc': TIMING}}
-    if with_reference:
-        result['reference_solver'] = {'ilqr_step_ms': TIMING, 'step_ms': TIMING, 'input_bounded': {'step_ms': TIMING},
-                                      'cost_ratios': [1.4, 35.3, 1.0], 'cost_ratio': 12.6, 'cost_ratio_median': 1.4}
+REFERENCE = {'ilqr_step_ms': TIMING, 'step_ms': TIMING, 'input_bounded': {'step_ms': TIMING},
+             'cost_ratios': [1.4, 35.3, 1.0], 'cost_ratio': 12.6, 'cost_ratio_median': 1.4}
+LOOP = {'at_recorder': {'p50': 20.0, 'p95': 25.0, 'p99': 29.0, 'max': 31.0, 'n': 400}}
+NO_COMMAND = {'at_recorder': {'p50': None, 'p95': None, 'p99': None, 'max': None, 'n': 0}}
+
+
+@pytest.mark.parametrize('result', [
+    {'controller_step_ms': {'gpmpc': TIMING, 'tmpc': TIMING}},
+    {'controller_step_ms': {'gpmpc': TIMING, 'tmpc': TIMING}, 'reference_solver': REFERENCE},
+    {'image_to_twist_ms': LOOP},
+    {'image_to_twist_ms': NO_COMMAND},  # nothing measured: the PNG says so
+], ids=['controller', 'with reference', 'loop alone', 'loop without a command'])
+def test_the_summary_png_is_written_for_any_sections(tmp_path: Path, result: dict) -> None:
     _plot(result, tmp_path / 'bench.png')
     assert (tmp_path / 'bench.png').read_bytes()[:8] == b'\x89PNG\r\n\x1a\n'
+
+
+@pytest.mark.parametrize('args, error', [
+    (['--only', 'controller', '--steps', '0'], '--steps: must be >= 1, got 0'),
+    (['--only', 'controller', '--steps', '-1'], '--steps: must be >= 1, got -1'),
+    (['--reference-states', '0', '--reference-starts', '0'], '--reference-states: must be >= 1, got 0'),
+    (['--only', 'loop', '--loop-seconds', '0'], '--loop-seconds: must be > 0, got 0.0'),
+    (['--only', 'loop', '--loop-seconds', '-2'], '--loop-seconds: must be > 0, got -2.0'),
+    (['--only', 'loop', '--loop-seconds', 'nan'], '--loop-seconds: must be > 0, got nan'),
+])
+def test_numeric_options_outside_their_range_are_refused(tmp_path: Path, capsys, args: list[str], error: str) -> None:
+    out = tmp_path / 'bench.json'
+    code = main(['bench', *args, '--out', str(out)])
+    assert code == 2
+    assert capsys.readouterr().err.strip().splitlines() == [f'gpmpc bench: error: {error}']
+    assert not out.exists()
+
+
+@pytest.mark.parametrize('out, error', [
+    ('afile/b.json', '{tmp}/afile: {tmp}/afile exists and is not a directory'),
+    ('adir', '{tmp}/adir: is a directory, expected a file name'),
+    ('b.png', '--out: {tmp}/b.png: the PNG is written beside the JSON'),
+])
+def test_an_unusable_output_path_is_refused_before_any_work(tmp_path: Path, capsys, out: str, error: str) -> None:
+    (tmp_path / 'afile').write_text('')
+    (tmp_path / 'adir').mkdir()
+    code = main(['bench', '--only', 'controller', '--out', str(tmp_path / out)])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2
+    assert len(err) == 1 and err[0].startswith('gpmpc bench: error: ' + error.format(tmp=tmp_path)), err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ['adir', 'afile']
+
+
+def test_the_json_is_strict_and_the_png_written_for_the_loop_alone(tmp_path: Path, monkeypatch, capsys) -> None:
+    """A loop figure that is NaN (a diagnostic never published) is null in the file and on stdout."""
+    import json
+
+    from gpmpc_ros.commands import loop
+
+    measured = {'at_publish': {'p50': 19.0, 'p99': 28.0}, 'at_recorder': {'p50': 20.0, 'p95': 25.0, 'p99': 29.0,
+                                                                          'max': 31.0, 'n': 400},
+                'step_ms_max': float('nan')}
+    monkeypatch.setattr(loop, 'measure_image_to_twist', lambda duration_s: measured)
+    out = tmp_path / 'b.json'
+    assert main(['bench', '--only', 'loop', '--loop-seconds', '1', '--out', str(out)]) == 0
+    strict = {'parse_constant': lambda name: pytest.fail(f'non-standard literal {name}')}
+    for text in (out.read_text(), capsys.readouterr().out):
+        assert json.loads(text, **strict)['image_to_twist_ms']['step_ms_max'] is None
+    assert (tmp_path / 'b.png').read_bytes()[:8] == b'\x89PNG\r\n\x1a\n'

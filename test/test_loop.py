@@ -145,3 +145,65 @@ def test_a_loop_without_a_feature_gives_up_and_says_why(tmp_path, monkeypatch, c
     assert result.died == []
     assert not result.summary['converged']
     assert 'is the tag in view' in capsys.readouterr().err
+
+
+@pytest.mark.parametrize('args, error', [
+    (['--duration', '-1'], '--duration: must be > 0, got -1.0'),
+    (['--duration', '0'], '--duration: must be > 0, got 0.0'),
+    (['--duration', 'nan'], '--duration: must be > 0, got nan'),
+    (['--stop-when-reached', '-1'], '--stop-when-reached: must be >= 0, got -1.0'),
+    (['--domain-id', '-1'], '--domain-id: must be >= 0 and <= 232, got -1'),
+    (['--domain-id', '233'], '--domain-id: must be >= 0 and <= 232, got 233'),
+])
+def test_bad_options_are_one_line_before_anything_starts(tmp_path, capsys, args, error):
+    from gpmpc_ros.cli import main
+
+    assert main(['loop', '--out', str(tmp_path / 'run'), *args]) == 2
+    assert capsys.readouterr().err.strip().splitlines() == [f'gpmpc loop: error: {error}']
+    assert not (tmp_path / 'run').exists()
+
+
+@pytest.mark.parametrize('case', ['existing bag', 'file in the output path', 'file in the bag path'])
+def test_unusable_paths_are_refused_before_anything_is_written(tmp_path, case):
+    (tmp_path / 'afile').write_text('')
+    (tmp_path / 'rec1').mkdir()
+    out, record, error = tmp_path / 'run', None, None
+    if case == 'existing bag':
+        record, error = tmp_path / 'rec1', f'{tmp_path}/rec1: exists already; record to a new path'
+    elif case == 'file in the output path':
+        out, error = tmp_path / 'afile' / 'run', f'{tmp_path}/afile/run: {tmp_path}/afile exists and is not a directory'
+    else:
+        record, error = tmp_path / 'afile' / 'bag', f'{tmp_path}/afile: {tmp_path}/afile exists and is not a directory'
+    with pytest.raises(ValueError) as raised:
+        run_loop(duration_s=1.0, out=out, record=record, progress=False)
+    assert str(raised.value) == error
+    assert sorted(p.name for p in tmp_path.iterdir()) == ['afile', 'rec1'] and not any((tmp_path / 'rec1').iterdir())
+
+
+@pytest.mark.parametrize('heading_z', [None, float('nan')])  # none yet; the gyro's still period
+def test_progress_says_the_loop_waits_for_a_heading_instead_of_printing_nan(capsys, heading_z):
+    from types import SimpleNamespace
+
+    from geometry_msgs.msg import PointStamped, Vector3Stamped
+    from rclpy.serialization import serialize_message
+
+    from gpmpc_ros.commands.loop import _supervise
+    from gpmpc_ros.core.controller import ControllerConfig
+
+    feature = PointStamped()
+    feature.header.stamp.sec = 1
+    latest = {'/gpmpc/feature': (0, serialize_message(feature))}
+    if heading_z is not None:
+        heading = Vector3Stamped()
+        heading.header.stamp.sec, heading.vector.z = 1, heading_z
+        latest['/gpmpc/heading'] = (0, serialize_message(heading))
+    polls = []
+
+    def hook(nodes, recorder):  # past the first progress line, 2 s in
+        polls.append(1)
+        return len(polls) > 25
+
+    _supervise(SimpleNamespace(died=lambda: []), SimpleNamespace(latest=latest), ControllerConfig.experiment(),
+               duration_s=10.0, real_time=False, stop_when_reached_s=None, progress=True, hook=hook)
+    lines = capsys.readouterr().out.strip().splitlines()
+    assert lines and all("θ: waiting for the gyro's first heading" in line and 'nan' not in line for line in lines), lines

@@ -1,5 +1,9 @@
-"""gpmpc replay: a bag of rendered frames, IMU and odometry gives the same commands twice."""
+"""gpmpc replay: a bag of rendered frames, IMU and odometry gives the same commands twice; its topics and
+options are checked before any output."""
+import json
 import math
+import re
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -22,14 +26,17 @@ def _header(ns):
                                     frame_id='camera')
 
 
-def _write_bag(path, frames=45, *, disorder=False):
+def _write_bag(path, frames=45, *, disorder=False, info_size=None):
     """A bag as the sim would record it, with the robot creeping forward and turning.
 
     disorder: frame 10's image recorded twice (a lock-step resend), frame 20's IMU recorded after its image.
+    info_size: (width, height) the camera_info claims, if not the images'.
     """
     sim = SimRobot(PlantConfig.experiment(), np.array([0.5, 0.07, -math.pi / 6, 0, 0]), tag_size=0.16, tag_id=0,
                    intrinsics=(607.5, 606.2, 325.5, 243.8))
     info = sim.camera_info()
+    if info_size is not None:
+        info['width'], info['height'] = info_size
     with BagWriter(path) as writer:
         for k in range(frames):
             ns = 10**9 + k * 10**9 // 30
@@ -73,6 +80,12 @@ def test_replay_twice_gives_identical_commands(tmp_path, solve_ahead):
     np.testing.assert_array_equal(runs[0].feature, runs[1].feature)
 
 
+def test_frames_of_another_size_than_the_camera_info_are_skipped(tmp_path):
+    bag = _write_bag(tmp_path / 'in', frames=10, info_size=(320, 240))
+    counts = replay(bag, tmp_path / 'out', params=config_file('sim.yaml'), topics=TOPICS)
+    assert counts == {'images': 10, 'features': 0, 'commands': 0, 'skipped': 10}
+
+
 def test_replay_acts_on_a_resent_frame_once_and_in_stamp_order(tmp_path):
     """A resent image and an IMU sample recorded after its image change nothing."""
     params = config_file('sim.yaml')
@@ -83,3 +96,112 @@ def test_replay_acts_on_a_resent_frame_once_and_in_stamp_order(tmp_path):
     clean, disordered = (load_run(tmp_path / name, prefix=PREFIX) for name in ('out_clean', 'out_disordered'))
     np.testing.assert_array_equal(clean.command, disordered.command)
     np.testing.assert_array_equal(clean.heading, disordered.heading)
+
+
+RECORDED = {'/camera/color/image_raw': 'sensor_msgs/msg/Image', '/camera/color/camera_info': 'sensor_msgs/msg/CameraInfo',
+            '/imu': 'sensor_msgs/msg/Imu', '/odom': 'nav_msgs/msg/Odometry'}
+
+
+@pytest.mark.parametrize('named, error', [
+    ({'imu': '/odom'}, 'bag: --imu-topic /odom is nav_msgs/msg/Odometry, expected sensor_msgs/msg/Imu'),
+    ({'info': '/imu'}, 'bag: --info-topic /imu is sensor_msgs/msg/Imu, expected sensor_msgs/msg/CameraInfo'),
+    ({'image': '/imu'}, 'bag: --image-topic /imu is sensor_msgs/msg/Imu, expected sensor_msgs/msg/Image'),
+    ({'odom': '/camera/color/image_raw'},
+     'bag: --odom-topic /camera/color/image_raw is sensor_msgs/msg/Image, expected nav_msgs/msg/Odometry'),
+    ({'info': '/nope'}, 'bag: no /nope (--info-topic) to replay (topics: /camera/color/camera_info, '),
+    ({'imu': '/nope'}, 'bag: no /nope (--imu-topic) to replay'),
+    ({'odom': '/nope'}, 'bag: no /nope (--odom-topic) to replay'),
+])
+def test_a_named_topic_must_be_in_the_bag_with_its_type(named, error):
+    from gpmpc_ros.commands.replay import input_topics
+    from gpmpc_ros.io.bags import BagError
+
+    with pytest.raises(BagError) as raised:
+        input_topics(Path('bag'), RECORDED, named)
+    assert str(raised.value).startswith(error), raised.value
+
+
+@pytest.mark.parametrize('absent, outcome', [
+    ('/camera/color/image_raw', 'bag: no /camera/color/image_raw (--image-topic) to replay'),
+    ('/camera/color/camera_info', 'bag: no /camera/color/camera_info (--info-topic) to replay'),
+    ('/imu', 'bag: no /imu (--imu-topic): replaying without it, no heading reaches the controller'),
+    ('/odom', 'bag: no /odom (--odom-topic): replaying without it, no odometry reaches the controller'),
+])
+def test_an_absent_default_topic_is_an_error_or_for_imu_and_odometry_a_warning(absent, outcome):
+    from gpmpc_ros.commands.replay import input_topics
+    from gpmpc_ros.io.bags import BagError
+
+    recorded = {topic: msgtype for topic, msgtype in RECORDED.items() if topic != absent}
+    if absent.startswith('/camera'):
+        with pytest.raises(BagError, match=re.escape(outcome)):
+            input_topics(Path('bag'), recorded, {})
+    else:
+        topics, warnings = input_topics(Path('bag'), recorded, {})
+        assert topics == TOPICS
+        assert len(warnings) == 1 and warnings[0].startswith(outcome), warnings
+
+
+def test_the_cli_warns_of_an_absent_default_input_and_refuses_a_wrong_topic(tmp_path, capsys):
+    from gpmpc_ros.cli import main
+
+    bag = _write_bag(tmp_path / 'in', frames=3)  # IMU, camera info and images: no odometry
+    assert main(['replay', str(bag), '--imu-topic', '/camera/color/camera_info', '--out', str(tmp_path / 'bad')]) == 2
+    assert capsys.readouterr().err.strip().splitlines() == [
+        f'gpmpc replay: error: {bag}: --imu-topic /camera/color/camera_info is sensor_msgs/msg/CameraInfo, '
+        'expected sensor_msgs/msg/Imu']
+    assert not (tmp_path / 'bad').exists()
+    assert main(['replay', str(bag), '--out', str(tmp_path / 'out')]) == 0
+    assert capsys.readouterr().err.strip().splitlines() == [
+        f'gpmpc replay: warning: {bag}: no /odom (--odom-topic): replaying without it, no odometry reaches the '
+        'controller, so every replayed command is zero']
+    # 0.1 s of IMU, within the gyro's still period: no heading, θ NaN, null in strict JSON
+    summary = json.loads((tmp_path / 'out' / 'summary.json').read_text(),
+                         parse_constant=lambda name: pytest.fail(f'non-standard literal {name}'))
+    assert summary['counts']['images'] == 3 and summary['replayed']['final_state']['theta'] is None
+
+
+@pytest.mark.parametrize('args, error', [
+    (['--params', '{params}'], '{params}: horizon: must be an integer >= 1, got -3'),
+    (['--publish', '--image-topic', '/x'], '--publish plays every topic of the bag as recorded: --image-topic does'),
+    (['--publish', '--params', '{params}'], '--publish plays every topic of the bag as recorded: --params'),
+    (['--out', '{tmp}/afile/sub'], '{tmp}/afile/sub: {tmp}/afile exists and is not a directory'),
+])
+def test_bad_options_are_one_line_naming_them_before_any_output(tmp_path, capsys, args, error):
+    from gpmpc_ros.cli import main
+
+    values = yaml.safe_load(config_file('sim.yaml').read_text())
+    values['controller_node']['ros__parameters']['horizon'] = -3
+    params = tmp_path / 'badp.yaml'
+    params.write_text(yaml.safe_dump(values))
+    (tmp_path / 'afile').write_text('')
+    bag = _write_bag(tmp_path / 'in', frames=1)
+    fill = {'params': params, 'tmp': tmp_path}
+    argv = ['replay', str(bag), *(a.format(**fill) for a in args)]
+    assert main(argv if '--out' in args or '--publish' in args else [*argv, '--out', str(tmp_path / 'out')]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith('gpmpc replay: error: ' + error.format(**fill)), err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ['afile', 'badp.yaml', 'in']
+
+
+def test_sigterm_ends_publish_as_quietly_as_ctrl_c(tmp_path):
+    """rclpy's handlers shut the context down under a publish in flight: RCLError, a traceback."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    bag = tmp_path / 'chatter'
+    with BagWriter(bag) as writer:
+        for k in range(600):  # 60 s at 10 Hz
+            writer.write('/chatter', 'std_msgs/msg/String', 10**9 + k * 10**8, T['std_msgs/msg/String'](data='hi'))
+    play = subprocess.Popen([sys.executable, '-m', 'gpmpc_ros.cli', 'replay', str(bag), '--publish'],
+                            stderr=subprocess.PIPE, text=True)
+    lines = []
+    deadline = time.monotonic() + 60.0
+    while not any(' messages' in line for line in lines) and time.monotonic() < deadline:  # publishing
+        lines.append(play.stderr.readline())
+    play.send_signal(signal.SIGTERM)
+    _, err = play.communicate(timeout=30)
+    err = ''.join(lines) + err
+    assert play.returncode == 0, err
+    assert 'Traceback' not in err and '[replay] interrupted' in err, err

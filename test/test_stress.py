@@ -1,8 +1,10 @@
 """gpmpc stress without the loop: the figures' arithmetic, the sim's mute and task restarts, the namespaces."""
 import os
+import re
 import shutil
 import subprocess
 import sys
+from functools import partial
 
 import numpy as np
 import pytest
@@ -10,7 +12,9 @@ import pytest
 from gpmpc_ros.core.plant import PlantConfig
 from gpmpc_ros.nodes.sim import SimRobot
 from gpmpc_ros.stress import analysis
-from gpmpc_ros.stress.soak import summarise_soak, task_outcomes
+from gpmpc_ros.stress.faults import run_faults
+from gpmpc_ros.stress.soak import run_soak, summarise_soak, task_outcomes
+from gpmpc_ros.stress.two_hosts import run_two_hosts
 
 
 def test_stop_latency_from_last_input_to_first_zero():
@@ -189,3 +193,50 @@ def test_a_restart_that_brings_no_command_back_is_repeated_once(monkeypatch, tmp
     schedule(nodes, recorder)
     assert schedule.events[0]['resumed_after_s'] == pytest.approx(clock.t - restart_t)
     assert schedule._pending is None
+
+
+@pytest.mark.parametrize('args, error', [
+    (['cuts', '--cuts', '-3'], '--cuts: must be >= 1, got -3'),
+    (['cuts', '--cuts', '0'], '--cuts: must be >= 1, got 0'),
+    (['cuts', '--timeout', '0'], '--timeout: must be > 0, got 0.0'),
+    (['soak', '--soak-minutes', '0'], '--soak-minutes: must be > 2, got 0.0'),
+    (['soak', '--soak-minutes', '2'], '--soak-minutes: must be > 2, got 2.0'),  # all warm-up
+    (['soak', '--task-period', '-1'], '--task-period: must be > 0, got -1.0'),
+    (['two-hosts', '--duration', '0'], '--duration: must be > 0, got 0.0'),
+    (['two-hosts', '--duration', 'inf'], '--duration: must be > 0, got inf'),
+])
+def test_cli_numeric_options_are_checked_before_anything_runs(tmp_path, capsys, args, error):
+    from gpmpc_ros.cli import main
+
+    assert main(['stress', *args, '--out', str(tmp_path / 'out')]) == 2
+    assert capsys.readouterr().err.strip().splitlines() == [f'gpmpc stress: error: {error}']
+    assert not (tmp_path / 'out').exists()
+
+
+@pytest.mark.parametrize('run, error', [
+    (partial(run_faults, item='cuts', cuts=-3), 'cuts: must be >= 1, got -3'),
+    (partial(run_faults, item='lidar'), "item: must be 'cuts' or 'kills', got 'lidar'"),
+    (partial(run_soak, sim_minutes=0.0), 'sim_minutes: must be > warmup_s / 60 = 2, got 0.0'),
+    (partial(run_two_hosts, duration_s=0.0), 'duration_s: must be > 0, got 0.0'),
+], ids=['cuts', 'item', 'soak', 'two-hosts'])
+def test_stress_runs_refuse_what_would_measure_nothing_before_starting(tmp_path, run, error):
+    with pytest.raises(ValueError, match=re.escape(error)):
+        run(out=tmp_path / 'out')
+    assert not (tmp_path / 'out').exists()
+
+
+def test_the_cuts_json_is_strict_when_a_figure_is_nan(tmp_path, monkeypatch):
+    """A cut with no input before it has a NaN last input time: null in cuts.json, not a bare NaN."""
+    import json
+
+    from gpmpc_ros.commands import loop
+    from gpmpc_ros.stress import faults
+
+    monkeypatch.setattr(loop, 'run_loop', lambda **kwargs: loop.LoopResult(summary={}, bag=tmp_path / 'bag'))
+    monkeypatch.setattr(faults, 'judge_cuts', lambda bag, events, on_s: {
+        'cuts': [], 'per_stream': {}, 'all': analysis.latency_stats([]), 'meets_target': False,
+        'first_cut': {'last_input_t': float('nan'), 'latency_s': np.float64(0.17)}})
+    faults.run_faults(out=tmp_path / 'out', item='cuts', cuts=1)
+    text = (tmp_path / 'out' / 'cuts.json').read_text()
+    report = json.loads(text, parse_constant=lambda name: pytest.fail(f'non-standard literal {name}'))
+    assert report['first_cut'] == {'last_input_t': None, 'latency_s': 0.17}

@@ -29,6 +29,8 @@ def controller_timing(*, kind: str = 'gpmpc', warmup_steps: int = 250, steps: in
     The loop restarts from o_0 whenever it has settled, so the solver keeps working on transients
     rather than timing a robot at rest; the GP carries over between restarts.
     """
+    if steps < 1 or warmup_steps < 0:
+        raise ValueError(f'steps: must be >= 1 and warmup_steps >= 0, got {steps}, {warmup_steps}')
     config = ControllerConfig.table1(kind, **(overrides or {}))
     controller = Controller(config)
     plant = Plant(PlantConfig.table1(), O0_TABLE1)
@@ -56,6 +58,8 @@ def controller_timing(*, kind: str = 'gpmpc', warmup_steps: int = 250, steps: in
 
 def gp_refit_timing(*, points: int = 200, repeats: int = 5, seed: int = 0) -> dict[str, float]:
     """Hyperparameter refits of a full GP on Table 1 transitions (what `gp_refit` moves off the loop)."""
+    if points < 1 or repeats < 1:
+        raise ValueError(f'points and repeats: must be >= 1, got {points}, {repeats}')
     config = ControllerConfig.table1('gpmpc', gp_refit_every=10 ** 6)
     controller = Controller(config)
     plant = Plant(PlantConfig.table1(), O0_TABLE1, seed=seed)

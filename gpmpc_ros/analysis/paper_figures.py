@@ -9,7 +9,7 @@ matplotlib.use('Agg')
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from .paper_study import Run  # noqa: E402
+from .paper_study import SNAPSHOT_STEPS, Run  # noqa: E402
 
 COLOURS = {'gpmpc': 'tab:red', 'tmpc': 'tab:blue', 'qgpmpc': 'tab:green'}
 LABELS = {'gpmpc': 'GPMPC', 'tmpc': 'T-MPC', 'qgpmpc': 'Q-GPMPC'}
@@ -45,8 +45,20 @@ def trajectories(runs: dict[str, Run], path: Path) -> None:
 
 
 def horizons(runs: dict[str, Run], path: Path, *, kinds=('tmpc', 'gpmpc')) -> None:
-    """Fig. 5: predicted horizons (mean, 95 % band) against the real horizon at a few steps."""
+    """Fig. 5: predicted horizons (mean, 95 % band) against the real horizon at a few steps.
+
+    A run too short for any snapshot gets a figure that says so, so that the set of files is always complete.
+    """
     kinds = [k for k in kinds if k in runs and runs[k].horizons]
+    if not kinds:
+        steps = max(run.inputs.shape[0] for run in runs.values())
+        fig, ax = plt.subplots(figsize=(8, 2))
+        ax.text(0.5, 0.5, f'no predicted horizon to show: the runs have {steps} steps, and the horizons are '
+                f'taken at steps {", ".join(map(str, SNAPSHOT_STEPS))}', ha='center', va='center', wrap=True)
+        ax.set_axis_off()
+        fig.savefig(path, dpi=100)
+        plt.close(fig)
+        return
     n_snap = max(len(runs[k].horizons) for k in kinds)
     fig, axes = plt.subplots(2 * len(kinds), n_snap, figsize=(4 * n_snap, 3.2 * 2 * len(kinds)), squeeze=False)
     for r, kind in enumerate(kinds):

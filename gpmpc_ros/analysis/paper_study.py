@@ -21,6 +21,9 @@ O0_TABLE1 = np.array([0.5, 0.1, 0.0, 0.0, 0.0])     # Table 1 initial state
 START_SPREAD = 1e-6                                 # [-] x_i between the starts of successive seeds
 STATIC_WINDOW_S = 2.0                               # [s] static error: mean |error| over the final 2 s
 EXPERIMENT_TOLERANCE = (0.01, 0.01, 0.035)          # |e_x|, |e_y|, |e_theta| [rad] (Section 5)
+SNAPSHOT_STEPS = (20, 60, 102)                      # Fig. 5's predicted horizons
+#: The control period statistics leave out the first step (the GP's first solve and numba's warm-up).
+MIN_STEPS = 2
 PAPER_RESULTS = {                                   # Section 4 / DESIGN.md §4
     'gpmpc': {'static_error': {'theta': 0.002, 'x': 0.002, 'y': 0.004}, 'control_period_s': 0.080,
               'visibility': 'stays inside'},
@@ -132,9 +135,17 @@ def start(seed: int) -> np.ndarray:
 
 
 def run_study(*, steps: int = 400, seeds: int = 1, plant_config: PlantConfig | None = None,
-              overrides: dict | None = None, snapshot_steps: tuple[int, ...] = (20, 60, 102),
+              overrides: dict | None = None, snapshot_steps: tuple[int, ...] = SNAPSHOT_STEPS,
               progress: bool = True) -> tuple[dict, dict[str, list[Run]]]:
-    """Run every controller `seeds` times; returns (results.json content, the runs)."""
+    """Run every controller `seeds` times; returns (results.json content, the runs).
+
+    Horizons are snapshot at those of `snapshot_steps` that lie inside the run (none when `steps` <= 20).
+    """
+    if steps < MIN_STEPS:
+        raise ValueError(f'steps: must be >= {MIN_STEPS}, got {steps}')
+    if seeds < 1:
+        raise ValueError(f'seeds: must be >= 1, got {seeds}')
+    snapshot_steps = tuple(k for k in snapshot_steps if 0 <= k < steps)
     plant_config = PlantConfig.table1() if plant_config is None else plant_config
     runs: dict[str, list[Run]] = {}
     for kind in ('gpmpc', 'tmpc', 'qgpmpc'):

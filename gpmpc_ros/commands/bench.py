@@ -2,9 +2,12 @@
 from __future__ import annotations
 
 import argparse
-import json
+import math
 import sys
 from pathlib import Path
+
+from gpmpc_ros.cli import check_option
+from gpmpc_ros.io.output import json_text, output_file, write_json
 
 SECTIONS = ('controller', 'reference', 'perception', 'loop')
 REFERENCE_RESTART = 210   # [step] the Table 1 loop starts again from o_0 here, its GP full (200 points)
@@ -32,9 +35,16 @@ def run(args: argparse.Namespace) -> int:
     from gpmpc_ros.analysis.benchmarks import controller_timing, gp_refit_timing
 
     sections = args.only or list(SECTIONS)
-    if 'reference' in sections and not 1 <= args.reference_starts <= args.reference_states:
+    check_option('--steps', args.steps, at_least=1)
+    check_option('--reference-states', args.reference_states, at_least=1)
+    if not 1 <= args.reference_starts <= args.reference_states:
         raise ValueError(f'--reference-starts: need 1 <= starts <= --reference-states ({args.reference_states}), '
                          f'got {args.reference_starts}')
+    check_option('--loop-seconds', args.loop_seconds, above=0)
+    if args.out.suffix == '.png':
+        raise ValueError(f'--out: {args.out}: the PNG is written beside the JSON, with the suffix .png; '
+                         'name the JSON file')
+    out = output_file(args.out)
     result: dict = {}
     if 'controller' in sections:
         step_ms, gp_ms = {}, {}
@@ -72,10 +82,9 @@ def run(args: argparse.Namespace) -> int:
 
         _progress(f'real-time sim loop, {args.loop_seconds:.0f} s, for image_to_twist')
         result['image_to_twist_ms'] = measure_image_to_twist(duration_s=args.loop_seconds)
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(result, indent=2))
-    _plot(result, args.out.with_suffix('.png'))
-    print(json.dumps(result, indent=2))
+    write_json(out, result)
+    _plot(result, out.with_suffix('.png'))
+    print(json_text(result))
     return 0
 
 
@@ -94,20 +103,28 @@ def _plot(result: dict, path: Path) -> None:
         bars['IPOPT, inputs bounded'] = result['reference_solver']['input_bounded']['step_ms']
     if 'perception_ms' in result:
         bars['perception'] = {'median': result['perception_ms']['median_ms'], 'p95': result['perception_ms']['p95_ms']}
-    if not bars:
-        return
+    if 'image_to_twist_ms' in result:
+        at_recorder = result['image_to_twist_ms']['at_recorder']
+        bars['image→Twist (loop)'] = {'median': at_recorder['p50'], 'p95': at_recorder['p95']}
+    # A section that measured nothing (e.g. a loop without a command) has None or NaN there: no bar.
+    bars = {name: t for name, t in bars.items() if all(isinstance(t[k], (int, float)) and math.isfinite(t[k])
+                                                      for k in ('median', 'p95'))}
     ratios = result.get('reference_solver', {}).get('cost_ratios')
     fig, axes = plt.subplots(1, 2 if ratios else 1, figsize=(14 if ratios else 8, 4), squeeze=False)
     ax = axes[0, 0]
-    names = list(bars)
-    x = range(len(names))
-    ax.bar([i - 0.2 for i in x], [bars[n]['median'] for n in names], width=0.4, label='median')
-    ax.bar([i + 0.2 for i in x], [bars[n]['p95'] for n in names], width=0.4, label='p95')
-    ax.set_xticks(list(x), names, rotation=20, ha='right')
-    ax.set_yscale('log')
-    ax.set_ylabel('ms (log)')
-    ax.legend()
-    ax.grid(alpha=0.3, axis='y')
+    if bars:
+        names = list(bars)
+        x = range(len(names))
+        ax.bar([i - 0.2 for i in x], [bars[n]['median'] for n in names], width=0.4, label='median')
+        ax.bar([i + 0.2 for i in x], [bars[n]['p95'] for n in names], width=0.4, label='p95')
+        ax.set_xticks(list(x), names, rotation=20, ha='right')
+        ax.set_yscale('log')
+        ax.set_ylabel('ms (log)')
+        ax.legend()
+        ax.grid(alpha=0.3, axis='y')
+    else:
+        ax.text(0.5, 0.5, 'no timing was measured', ha='center', va='center')
+        ax.set_axis_off()
     if ratios:
         _plot_cost_ratios(axes[0, 1], result['reference_solver'])
     fig.tight_layout()

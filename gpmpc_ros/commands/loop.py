@@ -7,7 +7,6 @@ heading and its figures and summary.json are written.
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import os
 import re
@@ -25,7 +24,9 @@ from pathlib import Path
 import numpy as np
 import yaml
 
+from gpmpc_ros.cli import check_option
 from gpmpc_ros.io.bags import BagWriter, read_messages
+from gpmpc_ros.io.output import json_text, output_directory, write_json
 from gpmpc_ros.io.report import CMD_VEL, COMMAND, FEATURE, HEADING, load_run, plot_run, summarise
 
 NODES = ('sim_robot_node', 'perception_node', 'gyro_node', 'controller_node')
@@ -35,6 +36,10 @@ STOP_GRACE_S = 5.0  # [s] after SIGINT before terminate, and again before kill
 #: killed by SIGKILL (a CI timeout, the OOM killer) leaves no node publishing on its domain for good.
 WITH_PARENT = ('setpriv', '--pdeathsig', 'TERM') if shutil.which('setpriv') else ()
 START_UP_LIMIT_S = 60.0  # [s] wall time the nodes may take to the first feature
+#: Fast DDS' well-known ports, 7400 + 250 * domain + 11 + 2 * participant, must fit in 16 bits (the ROS 2
+#: "About Domain ID" page): 232 is the highest domain. rcl refuses a negative one with a RuntimeError,
+#: and Fast DDS a higher one with a line on stdout only.
+MAX_DOMAIN_ID = 232
 DIAGNOSTICS = '/diagnostics'
 #: What the loop's judge (`load_run`) and the latency figures (`last_diagnostics`) read.
 JUDGED_TOPICS = '^(' + '|'.join(re.escape(topic) for topic in (FEATURE, HEADING, COMMAND, DIAGNOSTICS)) + ')$'
@@ -113,7 +118,8 @@ def add_parser(parser: argparse.ArgumentParser) -> None:
                         help='the sim on wall time instead of lock-step /clock (for latency figures)')
     parser.add_argument('--stop-when-reached', type=float, metavar='S',
                         help='stop S simulated seconds after the tolerance is first met')
-    parser.add_argument('--domain-id', type=int, help='ROS_DOMAIN_ID (default: derived from the pid)')
+    parser.add_argument('--domain-id', type=int,
+                        help=f'ROS_DOMAIN_ID, 0..{MAX_DOMAIN_ID} (default: derived from the pid)')
     parser.add_argument('--record-only', default='', metavar='REGEX',
                         help='record only the topics this regular expression matches (default: all; '
                              f'{JUDGED_TOPICS!r} is what the judge reads)')
@@ -213,11 +219,20 @@ def run_loop(*, scenario: str = 'experiment', kind: str = 'gpmpc', duration_s: f
     from gpmpc_ros.io.config import node_parameters
     from gpmpc_ros.nodes.recorder import Recorder
 
+    check_option('duration_s', duration_s, above=0)
+    if stop_when_reached_s is not None:
+        check_option('stop_when_reached_s', stop_when_reached_s, at_least=0)
+    if domain_id is not None:
+        check_option('domain_id', domain_id, at_least=0, at_most=MAX_DOMAIN_ID)
     try:
         re.compile(record_only)
     except re.error as exc:
         raise ValueError(f'record_only: {record_only!r} is not a regular expression ({exc})') from None
-    out.mkdir(parents=True, exist_ok=True)
+    if record is not None:
+        if record.exists():
+            raise ValueError(f'{record}: exists already; record to a new path')
+        output_directory(record.parent)
+    output_directory(out)
     bag = record if record is not None else out / 'loop_bag'
     if record is None and bag.exists():
         shutil.rmtree(bag)
@@ -282,7 +297,7 @@ def run_loop(*, scenario: str = 'experiment', kind: str = 'gpmpc', duration_s: f
                    bag=str(bag), nodes_died=died, recorder_lost=lost)
     plot_run(run, out, target=target, tolerance=tolerance, box_min=box_min, box_max=box_max,
              title=f'{kind} {scenario} loop')
-    (out / 'summary.json').write_text(json.dumps(summary, indent=2) + '\n')
+    write_json(out / 'summary.json', summary)
     return LoopResult(summary=summary, bag=bag, died=died)
 
 
@@ -339,8 +354,10 @@ def _supervise(nodes: NodeProcesses, recorder, config, *, duration_s: float, rea
                 reached_at = t
             if progress and elapsed - last_print >= 2.0:
                 last_print = elapsed
-                print(f'[loop] t={t - first_stamp:6.2f} s  x={o[0]:+.4f} y={o[1]:+.4f} θ={o[2]:+.4f}  '
-                      f'|e|=({abs(e[0]):.4f}, {abs(e[1]):.4f}, {abs(e[2]):.4f})'
+                # NaN: no heading yet, or the gyro reporting its still period (report_calibration)
+                state = (f'θ={o[2]:+.4f}  |e|=({abs(e[0]):.4f}, {abs(e[1]):.4f}, {abs(e[2]):.4f})'
+                         if math.isfinite(o[2]) else 'θ: waiting for the gyro\'s first heading')
+                print(f'[loop] t={t - first_stamp:6.2f} s  x={o[0]:+.4f} y={o[1]:+.4f} {state}'
                       f'{"  in tolerance" if reached_at is not None else ""}', flush=True)
             if t - first_stamp >= duration_s:
                 return []
@@ -452,17 +469,27 @@ def _interrupt(signum: int, frame: object) -> None:
     raise KeyboardInterrupt
 
 
+def stop_on_sigterm() -> None:
+    """From now on SIGTERM (a CI job's timeout, `kill`) raises KeyboardInterrupt, as Ctrl-C does."""
+    signal.signal(signal.SIGTERM, _interrupt)
+
+
 def run(args: argparse.Namespace) -> int:
     """`gpmpc loop`: 0 when the run converged inside the box, 1 if not, 3 if a node died.
 
-    SIGTERM (a CI job's timeout, `kill`) ends the run as Ctrl-C does: nodes stopped, bag and summary kept.
+    SIGTERM ends the run as Ctrl-C does: nodes stopped, bag and summary kept.
     """
-    signal.signal(signal.SIGTERM, _interrupt)
+    check_option('--duration', args.duration, above=0)
+    if args.stop_when_reached is not None:
+        check_option('--stop-when-reached', args.stop_when_reached, at_least=0)
+    if args.domain_id is not None:
+        check_option('--domain-id', args.domain_id, at_least=0, at_most=MAX_DOMAIN_ID)
+    stop_on_sigterm()
     result = run_loop(scenario=args.scenario, kind=args.kind, duration_s=args.duration, record=args.record,
                       out=args.out, real_time=args.real_time, stop_when_reached_s=args.stop_when_reached,
                       domain_id=args.domain_id, record_only=args.record_only)
     s = result.summary
-    print(json.dumps(s, indent=2))
+    print(json_text(s))
     if result.died:
         print(f'gpmpc loop: node(s) died: {", ".join(result.died)} (logs in {args.out})', file=sys.stderr)
         return 3

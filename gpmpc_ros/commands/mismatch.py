@@ -11,7 +11,7 @@ from gpmpc_ros.analysis.mismatch import REFERENCES, AnalysisOptions, analyse
 from gpmpc_ros.analysis.recording import TopicNames, load_recording
 from gpmpc_ros.analysis.report import staged_directory, write_report
 from gpmpc_ros.core.plant import PlantConfig
-from gpmpc_ros.io.config import load_yaml
+from gpmpc_ros.io.config import load_yaml, naming
 from gpmpc_ros.io.output import json_text
 
 
@@ -64,11 +64,9 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError('give a BAG to analyse, or --demo')
     base = None
     if args.sim:
-        data = load_yaml(args.sim)
-        try:
-            base = PlantConfig.from_dict(data)
-        except ValueError as exc:
-            raise ValueError(f'{args.sim}: {exc}') from exc
+        values = load_yaml(args.sim)   # names the file itself
+        with naming(args.sim):
+            base = PlantConfig.from_dict(values)
     start = time.perf_counter()
     topics = TopicNames(cmd=args.cmd_topic, odom=args.odom_topic, imu=args.imu_topic, imu_axis=args.imu_axis)
     out = Path(args.out)

@@ -2,39 +2,49 @@
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
-from gpmpc_ros.analysis.paper_study import format_table, run_study
+from gpmpc_ros.analysis.paper_study import MIN_STEPS, format_table, run_study
+from gpmpc_ros.cli import check_option
+from gpmpc_ros.core.controller import ControllerConfig
 from gpmpc_ros.core.plant import PlantConfig
-from gpmpc_ros.io.config import load_yaml
+from gpmpc_ros.io.config import load_yaml, naming
+from gpmpc_ros.io.output import output_directory, write_json
 
 
 def add_parser(parser: argparse.ArgumentParser) -> None:
     """Options of `gpmpc paper`."""
     parser.add_argument('--out', type=Path, default=Path('results/paper'), help='output directory')
     parser.add_argument('--seeds', type=int, default=1, help='runs per controller: plant seed k, started 1e-6·k from o_0 in x_i (the spread of a chaotic loop)')
-    parser.add_argument('--steps', type=int, default=400, help='samples per run (T = 0.05 s)')
+    parser.add_argument('--steps', type=int, default=400,
+                        help=f'samples per run (T = 0.05 s), at least {MIN_STEPS}; Fig. 5 shows the horizons at '
+                             'steps 20, 60 and 102 that lie inside the run')
     parser.add_argument('--plant', type=Path, help='plant configuration YAML instead of Table 1 (eq. 64)')
     parser.add_argument('--set', action='append', default=[], metavar='NAME=VALUE',
                         help='override a controller parameter (YAML value), e.g. --set propagation=complete')
 
 
 def run(args: argparse.Namespace) -> int:
-    """Run the study, print the table, write results.json and the figures."""
+    """Run the study, print the table, write the figures and results.json."""
     from gpmpc_ros.analysis.paper_figures import write_all
 
-    if args.seeds < 1:
-        raise ValueError(f'--seeds: must be >= 1, got {args.seeds}')
-    plant = PlantConfig.from_dict(load_yaml(args.plant)) if args.plant else PlantConfig.table1()
+    check_option('--seeds', args.seeds, at_least=1)
+    check_option('--steps', args.steps, at_least=MIN_STEPS)
+    plant = PlantConfig.table1()
+    if args.plant:
+        values = load_yaml(args.plant)   # names the file itself
+        with naming(args.plant):
+            plant = PlantConfig.from_dict(values)
     overrides = dict(_parse_override(item) for item in args.set)
+    _check_overrides(overrides)
+    out = output_directory(args.out)
     results, runs = run_study(steps=args.steps, seeds=args.seeds, plant_config=plant, overrides=overrides)
-    args.out.mkdir(parents=True, exist_ok=True)
     results['overrides'] = overrides
-    (args.out / 'results.json').write_text(json.dumps(results, indent=2))
-    figures = write_all({kind: rs[0] for kind, rs in runs.items()}, args.out)
+    (out / 'results.json').unlink(missing_ok=True)  # an earlier run's would pass for this one's until the end
+    figures = write_all({kind: rs[0] for kind, rs in runs.items()}, out)
+    write_json(out / 'results.json', results)  # last: marks the output complete
     print(format_table(results))
-    print(f'wrote {args.out / "results.json"} and {", ".join(str(p) for p in figures)}')
+    print(f'wrote {out / "results.json"} and {", ".join(str(p) for p in figures)}')
     return 0
 
 
@@ -45,3 +55,16 @@ def _parse_override(item: str) -> tuple[str, object]:
     if not sep or not name:
         raise ValueError(f'--set: expected NAME=VALUE, got {item!r}')
     return name, yaml.safe_load(value)
+
+
+def _check_overrides(overrides: dict[str, object]) -> None:
+    """Refuse, before the study, a name that is no controller parameter or a value it does not take."""
+    if 'kind' in overrides:
+        raise ValueError('--set kind: not settable, the study runs every kind (gpmpc, tmpc, qgpmpc)')
+    try:
+        ControllerConfig.from_dict(overrides)
+    except ValueError as exc:
+        raise ValueError(f'--set: {exc}') from None
+    except TypeError as exc:  # a value of the wrong type, e.g. text for a number
+        items = ', '.join(f'{name}={value!r}' for name, value in overrides.items())
+        raise ValueError(f'--set {items}: {exc}') from None

@@ -12,38 +12,73 @@ from __future__ import annotations
 
 import argparse
 import heapq
-import json
 import shutil
+import sys
 import time
-from pathlib import Path
 from collections.abc import Iterable, Iterator
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from gpmpc_ros.commands.loop import config_file
+from gpmpc_ros.commands.loop import config_file, stop_on_sigterm
 from gpmpc_ros.io.bags import TYPESTORE, BagError, BagWriter, read_cdr, read_messages, topic_types
-from gpmpc_ros.io.config import node_parameters
+from gpmpc_ros.io.config import naming, node_parameters
 from gpmpc_ros.io.messages import NS_PER_S, MessageError, header_time, imu_yaw_rate, odom_velocity, stamp_to_ns
+from gpmpc_ros.io.output import json_text, output_directory, write_json
 from gpmpc_ros.io.report import COMMAND, FEATURE, HEADING, load_run, plot_run, summarise
 
 PREFIX = '/replay'
 RECORDED = (FEATURE, HEADING, COMMAND)
 #: Look-ahead of the stamp ordering [messages]: a lock-step frame is about ten (inputs and /gpmpc topics).
 REORDER_WINDOW = 64
+#: Input -> (default topic, the message type it must have).
+INPUTS = {'image': ('/camera/color/image_raw', 'sensor_msgs/msg/Image'),
+          'info': ('/camera/color/camera_info', 'sensor_msgs/msg/CameraInfo'),
+          'imu': ('/imu', 'sensor_msgs/msg/Imu'),
+          'odom': ('/odom', 'nav_msgs/msg/Odometry')}
+#: Inputs a replay can go without, and what is replayed then: Servo holds a zero command until it has both.
+OPTIONAL = {'imu': 'no heading reaches the controller, so every replayed command is zero',
+            'odom': 'no odometry reaches the controller, so every replayed command is zero'}
+DEFAULT_OUT = 'replay_out'
+PUBLISH_PROGRESS_S = 2.0  # [s wall] between progress lines of --publish
 
 
 def add_parser(parser: argparse.ArgumentParser) -> None:
     """Arguments of `gpmpc replay`."""
     parser.add_argument('bag', type=Path, help='ROS 2 bag (MCAP or sqlite3) or ROS 1 .bag')
-    parser.add_argument('--out', type=Path, default=Path('replay_out'), metavar='DIR')
+    parser.add_argument('--out', type=Path, metavar='DIR', help=f'default ./{DEFAULT_OUT}')
     parser.add_argument('--params', type=Path, default=None, metavar='YAML',
                         help='node parameters (default config/sim.yaml)')
-    parser.add_argument('--image-topic', default='/camera/color/image_raw')
-    parser.add_argument('--info-topic', default='/camera/color/camera_info')
-    parser.add_argument('--imu-topic', default='/imu')
-    parser.add_argument('--odom-topic', default='/odom')
+    for name, (default, msgtype) in INPUTS.items():
+        absent = ('; absent: a warning, and ' + OPTIONAL[name]) if name in OPTIONAL else ''
+        parser.add_argument(f'--{name}-topic', metavar='TOPIC',
+                            help=f'{msgtype} topic (default {default}{absent}); one named here must be in the bag')
     parser.add_argument('--publish', action='store_true', help='play the bag onto live topics instead')
+
+
+def input_topics(bag: Path, recorded: dict[str, str], named: dict[str, str | None]) -> tuple[dict[str, str], list[str]]:
+    """The topic of each input (`named` by the user, or None for the default), checked against the bag.
+
+    Args:
+        recorded: topic -> message type of the bag (`topic_types`).
+    Returns: input -> topic, and a warning for each absent default topic of an optional input.
+    Raises:
+        BagError: a named or required topic is absent, or a topic has the wrong type; the message names
+            the bag, the option, the topic and the types.
+    """
+    topics, warnings = {}, []
+    for name, (default, msgtype) in INPUTS.items():
+        topic, option = named.get(name) or default, f'--{name}-topic'
+        if topic not in recorded:
+            if named.get(name) or name not in OPTIONAL:
+                raise BagError(f'{bag}: no {topic} ({option}) to replay '
+                               f'(topics: {", ".join(sorted(recorded)) or "none"})')
+            warnings.append(f'{bag}: no {topic} ({option}): replaying without it, {OPTIONAL[name]}')
+        elif recorded[topic] != msgtype:
+            raise BagError(f'{bag}: {option} {topic} is {recorded[topic]}, expected {msgtype}')
+        topics[name] = topic
+    return topics, warnings
 
 
 def _msg(msgtype: str, **fields: Any) -> Any:
@@ -83,17 +118,19 @@ def replay(bag: Path, out_bag: Path, *, params: Path, topics: dict[str, str]) ->
     from gpmpc_ros.perception.tags import TagDetector, finder
 
     p, g, c = (node_parameters(params, n) for n in ('perception_node', 'gyro_node', 'controller_node'))
-    detector = finder(TagDetector(family=p.get('family', 'tag36h11'), nthreads=1,
-                                  quad_decimate=p.get('quad_decimate', 2.0)),
-                      tag_id=p.get('tag_id', 0), roi_margin=p.get('roi_margin', 0.5))
-    gyro = HeadingIntegrator(initial_heading=g.get('initial_heading', 0.0), bias_duration_s=g.get('bias_duration', 1.0))
-    # The controller parameters the node passes on (absent ones: the preset's, as the node's defaults);
-    # inline refits whatever the node used: background refits land at a wall-clock-dependent step.
-    config = node_config(c, gp_refit='inline', solve_budget=0.0)   # reproducible: no wall-time cut
-    servo = Servo(Controller(config), timeout_s=c.get('timeout', 0.25), deadline_s=0.0,  # deadlines: wall time
-                  solve_ahead=c.get('solve_ahead', False))
+    with naming(params):
+        detector = finder(TagDetector(family=p.get('family', 'tag36h11'), nthreads=1,
+                                      quad_decimate=p.get('quad_decimate', 2.0)),
+                          tag_id=p.get('tag_id', 0), roi_margin=p.get('roi_margin', 0.5))
+        gyro = HeadingIntegrator(initial_heading=g.get('initial_heading', 0.0),
+                                 bias_duration_s=g.get('bias_duration', 1.0))
+        # The controller parameters the node passes on (absent ones: the preset's, as the node's defaults);
+        # inline refits whatever the node used: background refits land at a wall-clock-dependent step.
+        config = node_config(c, gp_refit='inline', solve_budget=0.0)   # reproducible: no wall-time cut
+        servo = Servo(Controller(config), timeout_s=c.get('timeout', 0.25), deadline_s=0.0,  # deadlines: wall time
+                      solve_ahead=c.get('solve_ahead', False))
     servo.warm_up()  # as the node does
-    camera = None
+    camera, image_size = None, None
     counts = {'images': 0, 'features': 0, 'commands': 0, 'skipped': 0}
     wanted = set(topics.values()) | set(RECORDED)
     with BagWriter(out_bag) as writer:
@@ -106,6 +143,7 @@ def replay(bag: Path, out_bag: Path, *, params: Path, topics: dict[str, str]) ->
                 if m.topic == topics['info']:
                     camera = CameraModel.from_camera_info(k=m.msg.k, d=m.msg.d,
                                                           distortion_model=m.msg.distortion_model)
+                    image_size = (m.msg.width, m.msg.height)
                     continue
                 now = header_time(m.msg)
                 if m.topic == topics['imu']:
@@ -120,7 +158,7 @@ def replay(bag: Path, out_bag: Path, *, params: Path, topics: dict[str, str]) ->
                 elif m.topic == topics['image'] and camera is not None:
                     counts['images'] += 1
                     found = perceive(message_fields(m.msg), detector=detector, camera=camera,
-                                     tag_id=p.get('tag_id', 0))
+                                     tag_id=p.get('tag_id', 0), image_size=image_size)
                     if found is None:
                         continue
                     if not servo.new_frame(stamp_to_ns(m.msg.header.stamp)):
@@ -159,16 +197,25 @@ def compare_commands(out_bag: Path) -> dict[str, Any]:
 
 
 def publish(bag: Path) -> int:
-    """Play every topic of the bag onto live topics at its recorded timing (like `ros2 bag play`)."""
+    """Play every topic of the bag onto live topics at its recorded timing (like `ros2 bag play`).
+
+    Ctrl-C or SIGTERM (made a KeyboardInterrupt by the caller) ends it between two messages.
+    """
+    recorded = topic_types(bag)  # a bad bag: one line, before rclpy loads
+    _progress(f'playing {bag} onto {len(recorded)} live topic(s): {", ".join(sorted(recorded))}')
     import rclpy
     from rclpy.qos import QoSProfile
+    from rclpy.signals import SignalHandlerOptions
 
     from gpmpc_ros.nodes.recorder import message_class
 
-    rclpy.init()
+    # rclpy's own handlers shut the context down under the publish in flight (RCLError on SIGTERM);
+    # Python's end the playing between two messages instead.
+    rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
     node = rclpy.create_node('gpmpc_replay')
     publishers: dict[str, Any] = {}
-    start_wall, start_bag = time.monotonic(), None
+    start_wall, start_bag, count = time.monotonic(), None, 0
+    last_progress = start_wall
     try:
         for m in read_cdr(bag):
             if m.topic not in publishers:
@@ -178,42 +225,61 @@ def publish(bag: Path) -> int:
             if delay > 0:
                 time.sleep(delay)
             publishers[m.topic].publish(m.msg)
+            count += 1
+            if time.monotonic() - last_progress >= PUBLISH_PROGRESS_S:
+                last_progress = time.monotonic()
+                _progress(f'{(m.timestamp - start_bag) / NS_PER_S:.1f} s of the bag, {count} messages')
     except KeyboardInterrupt:
-        pass
+        _progress('interrupted')
     finally:
         node.destroy_node()
         rclpy.try_shutdown()
+    _progress(f'published {count} messages')
     return 0
+
+
+def _progress(message: str) -> None:
+    print(f'[replay] {message}', file=sys.stderr, flush=True)
 
 
 def run(args: argparse.Namespace) -> int:
     """`gpmpc replay`."""
+    named = {name: getattr(args, f'{name}_topic') for name in INPUTS}
     if args.publish:
+        ignored = [f'--{name}-topic' for name, topic in named.items() if topic] + \
+            [option for option, value in (('--params', args.params), ('--out', args.out)) if value]
+        if ignored:
+            raise ValueError(f'--publish plays every topic of the bag as recorded: {", ".join(ignored)} '
+                             'does not apply')
+        stop_on_sigterm()
         return publish(args.bag)
+    from gpmpc_ros.core.controller import node_config
+
     params = args.params or config_file('sim.yaml')
-    c = node_parameters(params, 'controller_node')  # bad parameters or bag: fail before writing anything
-    recorded = topic_types(args.bag)
-    if args.image_topic not in recorded:
-        raise BagError(f'{args.bag}: no {args.image_topic} to replay (topics: {", ".join(sorted(recorded)) or "none"})')
-    out_bag = args.out / 'replay_bag'
+    out = args.out or Path(DEFAULT_OUT)
+    # Bad parameters, bag, topics or output directory: fail before writing anything.
+    c = node_parameters(params, 'controller_node')
+    with naming(params):
+        config = node_config(c)
+    topics, warnings = input_topics(args.bag, topic_types(args.bag), named)
+    out_bag = out / 'replay_bag'
     if out_bag.exists():
         raise ValueError(f'{out_bag}: exists already; choose another --out')
-    created = not args.out.exists()
-    args.out.mkdir(parents=True, exist_ok=True)
-    topics = {'image': args.image_topic, 'info': args.info_topic, 'imu': args.imu_topic, 'odom': args.odom_topic}
+    created = not out.exists()
+    output_directory(out)
+    for warning in warnings:
+        print(f'gpmpc replay: warning: {warning}', file=sys.stderr, flush=True)
     try:
         counts = replay(args.bag, out_bag, params=params, topics=topics)
-        from gpmpc_ros.core.controller import node_config
-        config = node_config(c)
         box = dict(target=np.asarray(config.o_star), tolerance=np.asarray(config.goal_tolerance),
                    box_min=np.asarray(config.box_min), box_max=np.asarray(config.box_max))
         replayed = load_run(out_bag, prefix=PREFIX)
         summary = {'bag': str(args.bag), 'counts': counts, 'commands': compare_commands(out_bag),
                    'replayed': summarise(replayed, latency=False, **box)}
-        plot_run(replayed, args.out, title='replay', **box)
-        (args.out / 'summary.json').write_text(json.dumps(summary, indent=2) + '\n')  # last: marks it complete
+        plot_run(replayed, out, title='replay', **box)
+        write_json(out / 'summary.json', summary)  # last: marks it complete
     except BaseException:
-        shutil.rmtree(args.out if created else out_bag, ignore_errors=True)
+        shutil.rmtree(out if created else out_bag, ignore_errors=True)
         raise
-    print(json.dumps(summary, indent=2))
+    print(json_text(summary))
     return 0

@@ -7,8 +7,10 @@ Each writes OUT/ITEM.json (and figures); a summary goes to stdout, progress to s
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
+
+from gpmpc_ros.cli import check_option
+from gpmpc_ros.io.output import json_text, output_directory
 
 ITEMS = ('cuts', 'kills', 'soak', 'two-hosts')
 
@@ -29,7 +31,8 @@ def add_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--cuts', type=int, default=20, metavar='N', help='cuts per input stream (default 20)')
     parser.add_argument('--timeout', type=float, default=0.15, metavar='S',
                         help='controller input timeout for cuts and kills [s] (default 0.15)')
-    parser.add_argument('--soak-minutes', type=float, default=30.0, metavar='M', help='simulated minutes (default 30)')
+    parser.add_argument('--soak-minutes', type=float, default=30.0, metavar='M',
+                        help='simulated minutes, more than the 2 min warm-up (default 30)')
     parser.add_argument('--task-period', type=float, default=30.0, metavar='S',
                         help='soak: a new servo task every S simulated seconds (default 30)')
     parser.add_argument('--duration', type=float, default=90.0, metavar='S',
@@ -39,9 +42,15 @@ def add_parser(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     """0 when every item run met its target, 1 otherwise."""
     from gpmpc_ros.stress.faults import run_faults
-    from gpmpc_ros.stress.soak import run_soak
+    from gpmpc_ros.stress.soak import WARMUP_S, run_soak
     from gpmpc_ros.stress.two_hosts import run_two_hosts
 
+    check_option('--cuts', args.cuts, at_least=1)
+    check_option('--timeout', args.timeout, above=0)
+    check_option('--soak-minutes', args.soak_minutes, above=WARMUP_S / 60.0)
+    check_option('--task-period', args.task_period, above=0)
+    check_option('--duration', args.duration, above=0)
+    output_directory(args.out)
     verdicts = {}
     for item in args.items or ITEMS:
         if item in ('cuts', 'kills'):
@@ -57,5 +66,5 @@ def run(args: argparse.Namespace) -> int:
         else:
             r = run_two_hosts(out=args.out, duration_s=args.duration)
             verdicts[item] = {'ok': bool(r['converged']), 'image_to_twist_ms': r['image_to_twist_ms']}
-    print(json.dumps(verdicts, indent=2))
+    print(json_text(verdicts))
     return 0 if all(v['ok'] for v in verdicts.values()) else 1

@@ -1,7 +1,8 @@
 """YAML configuration files: one clear error naming the file when it is missing or malformed."""
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -31,6 +32,15 @@ def load_yaml(path: str | Path) -> dict[str, Any]:
     if not isinstance(data, dict):
         raise ValueError(f'{path}: expected a mapping at the top level, got {type(data).__name__}')
     return data
+
+
+@contextmanager
+def naming(path: str | Path) -> Iterator[None]:
+    """Prefix a ValueError raised inside with `path`: a bad value is reported with the file that set it."""
+    try:
+        yield
+    except ValueError as exc:
+        raise ValueError(f'{path}: {exc}') from None
 
 
 def _parameter_sections(path: Path, data: dict, where: str) -> dict[str, dict[str, Any]]:

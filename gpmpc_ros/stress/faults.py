@@ -5,7 +5,6 @@ and each fault judged by `gpmpc_ros.stress.analysis` (stamps and receive times s
 """
 from __future__ import annotations
 
-import json
 import signal
 import time
 from dataclasses import dataclass, field
@@ -15,6 +14,7 @@ import numpy as np
 
 from gpmpc_ros.io.bags import read_messages
 from gpmpc_ros.io.messages import NS_PER_S, stamp_to_ns
+from gpmpc_ros.io.output import output_directory, write_json
 from gpmpc_ros.stress import analysis
 from gpmpc_ros.stress.probes import diagnostics, latest, progress, set_parameter
 
@@ -323,7 +323,13 @@ def run_faults(*, out: Path, item: str, cuts: int = 20, timeout_s: float = 0.15,
     from gpmpc_ros.commands.loop import run_loop
     from gpmpc_ros.core.controller import ControllerConfig
 
-    out.mkdir(parents=True, exist_ok=True)
+    if item not in ('cuts', 'kills'):
+        raise ValueError(f"item: must be 'cuts' or 'kills', got {item!r}")
+    if item == 'cuts' and cuts < 1:  # the schedule ends after cuts x streams cuts: never, below 1
+        raise ValueError(f'cuts: must be >= 1, got {cuts}')
+    if not timeout_s > 0:
+        raise ValueError(f'timeout_s: must be > 0, got {timeout_s}')
+    output_directory(out)
     loop_out = out / f'{item}_loop'
     controller = {'timeout': timeout_s, 'watchdog_period': 0.02}
     if item == 'cuts':
@@ -343,5 +349,5 @@ def run_faults(*, out: Path, item: str, cuts: int = 20, timeout_s: float = 0.15,
     else:
         report = judge_kills(result.bag, hook.events)
     report.update(kind=kind, nodes_died=result.died, loop_dir=str(loop_out))
-    (out / f'{item}.json').write_text(json.dumps(report, indent=2, default=float) + '\n')
+    write_json(out / f'{item}.json', report)
     return report

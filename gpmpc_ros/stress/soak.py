@@ -1,19 +1,20 @@
 """Item 5, soak: the lock-step loop for many simulated minutes of repeated servo tasks, memory sampled."""
 from __future__ import annotations
 
-import json
 import os
 import time
 from pathlib import Path
 
 import numpy as np
 
+from gpmpc_ros.io.output import json_text, output_directory, write_json
 from gpmpc_ros.stress import analysis
 from gpmpc_ros.stress.probes import diagnostics, latest_stamp, progress, rss_mb
 
 SAMPLE_PERIOD_S = 5.0  # [s wall] between memory samples
 STALL_S = 60.0         # [s wall] without simulated time advancing ends the run (e.g. the tag lost)
 MAX_GROWTH_MB = 5.0    # the target: RSS growth after warm-up
+WARMUP_S = 120.0       # [s sim] memory before this is start-up, not growth
 
 
 class SoakSampler:
@@ -54,7 +55,7 @@ class SoakSampler:
                   'gp_size': None if gp_size is None else int(gp_size)}
         self.samples.append(sample)
         with self._path.open('a') as f:
-            f.write(json.dumps(sample) + '\n')
+            f.write(json_text(sample, indent=None) + '\n')
         progress(f'soak: sim {sample["sim_s"] / 60:5.1f} / {self.duration_s / 60:.1f} min, wall '
                  f'{sample["wall_s"] / 60:5.1f} min, gp_size {sample["gp_size"]}, RSS [MB] '
                  + ' '.join(f'{k.split("_")[0]}={v:.0f}' for k, v in rss.items() if v is not None))
@@ -108,13 +109,17 @@ def plot_soak(samples: list[dict], path: Path, *, warmup_s: float) -> None:
     plt.close(fig)
 
 
-def run_soak(*, out: Path, sim_minutes: float, task_period_s: float = 20.0, warmup_s: float = 120.0,
+def run_soak(*, out: Path, sim_minutes: float, task_period_s: float = 20.0, warmup_s: float = WARMUP_S,
              kind: str = 'gpmpc') -> dict:
     """Run the soak; writes out/soak.json and out/soak.png; returns the JSON's content."""
     from gpmpc_ros.commands.loop import run_loop
     from gpmpc_ros.core.controller import ControllerConfig
 
-    out.mkdir(parents=True, exist_ok=True)
+    if not 60.0 * sim_minutes > warmup_s >= 0:  # no sample after the warm-up: no growth to measure
+        raise ValueError(f'sim_minutes: must be > warmup_s / 60 = {warmup_s / 60:g}, got {sim_minutes}')
+    if not task_period_s > 0:
+        raise ValueError(f'task_period_s: must be > 0, got {task_period_s}')
+    output_directory(out)
     duration_s = 60.0 * sim_minutes
     sampler = SoakSampler(duration_s=duration_s, samples_path=out / 'soak_samples.jsonl')
     start = time.monotonic()
@@ -130,6 +135,6 @@ def run_soak(*, out: Path, sim_minutes: float, task_period_s: float = 20.0, warm
               'tasks': len(tasks), 'tasks_reached': int(sum(tasks)), 'nodes_died': result.died,
               'stalled_at_sim_s': sampler.stalled_at_s,
               **summarise_soak(sampler.samples, warmup_s=warmup_s), 'samples': sampler.samples}
-    (out / 'soak.json').write_text(json.dumps(report, indent=2) + '\n')
+    write_json(out / 'soak.json', report)
     plot_soak(sampler.samples, out / 'soak.png', warmup_s=warmup_s)
     return report

@@ -15,6 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
+from gpmpc_ros.io.output import output_directory, write_json
+
 ROBOT_NS, OFFBOARD_NS = 'gpmpc_robot', 'gpmpc_offboard'
 ROBOT_IP, OFFBOARD_IP = '10.231.0.1', '10.231.0.2'  # /30, only inside these namespaces
 UDP_ONLY_PROFILE = """<?xml version="1.0" encoding="UTF-8" ?>
@@ -74,7 +76,9 @@ def run_two_hosts(*, out: Path, duration_s: float = 60.0) -> dict:
     """Create the namespaces, run the loop across them, delete them; writes out/two_hosts.json and .png."""
     from gpmpc_ros.io.report import load_run
 
-    out.mkdir(parents=True, exist_ok=True)
+    if not duration_s > 0:
+        raise ValueError(f'duration_s: must be > 0, got {duration_s}')
+    output_directory(out)
     loop_out = out / 'two_hosts_loop'
     delete_namespaces()  # left over from a killed run
     try:
@@ -94,7 +98,7 @@ def run_two_hosts(*, out: Path, duration_s: float = 60.0) -> dict:
               'converged': summary.get('converged'), 'image_to_twist_ms': summary.get('image_to_twist_ms'),
               'time_to_tolerance_s': summary.get('time_to_tolerance_s'), 'nodes_died': summary.get('nodes_died'),
               'loop_dir': str(loop_out)}
-    (out / 'two_hosts.json').write_text(json.dumps(report, indent=2) + '\n')
+    write_json(out / 'two_hosts.json', report)
     return report
 
 

@@ -1,0 +1,68 @@
+"""`gpmpc paper`: bad options are one line naming the option, before any work and with no output; a run
+too short for Fig. 5's horizons still writes every file, results.json last and strict."""
+import json
+from pathlib import Path
+
+import pytest
+
+from gpmpc_ros.cli import main
+
+
+@pytest.mark.parametrize('args, error', [
+    (['--steps', '1'], '--steps: must be >= 2, got 1'),
+    (['--steps', '-5'], '--steps: must be >= 2, got -5'),
+    (['--seeds', '0'], '--seeds: must be >= 1, got 0'),
+    (['--set', 'foo=bar'], "--set: unknown controller parameter(s) ['foo']; known: ["),
+    (['--set', 'kind=tmpc'], '--set kind: not settable'),
+    (['--set', 'horizon=0'], '--set: horizon: must be an integer >= 1, got 0'),
+    (['--set', 'T=abc'], "--set T='abc': "),
+])
+def test_bad_options_are_one_line_before_the_study(tmp_path: Path, capsys, args: list[str], error: str) -> None:
+    out = tmp_path / 'paper'
+    code = main(['paper', '--out', str(out), *args])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2
+    assert len(err) == 1 and err[0].startswith(f'gpmpc paper: error: {error}'), err
+    assert not out.exists()
+
+
+def test_an_unusable_output_directory_is_refused_before_the_study(tmp_path: Path, capsys) -> None:
+    (tmp_path / 'afile').write_text('')
+    code = main(['paper', '--out', str(tmp_path / 'afile' / 'sub')])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2
+    assert err == [f'gpmpc paper: error: {tmp_path}/afile/sub: {tmp_path}/afile exists and is not a directory']
+
+
+@pytest.mark.parametrize('steps, snapshots', [(10, []), (25, [20])])
+def test_a_short_run_writes_every_file_with_the_snapshots_inside_it(tmp_path: Path, capsys, steps: int,
+                                                                     snapshots: list[int]) -> None:
+    from gpmpc_ros.analysis.paper_study import run_study
+
+    _, runs = run_study(steps=steps, progress=False)
+    assert {kind: [h.step for h in rs[0].horizons] for kind, rs in runs.items()} == \
+        {kind: snapshots for kind in runs}
+    out = tmp_path / 'paper'
+    assert main(['paper', '--steps', str(steps), '--out', str(out)]) == 0
+    names = ('results.json', 'fig4_trajectories.png', 'fig5_horizons.png', 'fig6_7_errors_inputs.png')
+    assert sorted(p.name for p in out.iterdir()) == sorted(names)
+    results = json.loads((out / 'results.json').read_text(),
+                         parse_constant=lambda name: pytest.fail(f'non-standard literal {name}'))
+    assert results['scenario']['steps'] == steps
+    assert f'wrote {out / "results.json"}' in capsys.readouterr().out
+
+
+def test_figures_that_fail_leave_no_results_json(tmp_path: Path, monkeypatch, capsys) -> None:
+    """results.json marks a complete output: written after the figures, and an earlier run's removed first."""
+    from gpmpc_ros.analysis import paper_figures
+
+    def fail(runs, out):
+        raise ValueError('figure failed')
+
+    out = tmp_path / 'paper'
+    out.mkdir()
+    (out / 'results.json').write_text('{}\n')  # an earlier run's
+    monkeypatch.setattr(paper_figures, 'write_all', fail)
+    assert main(['paper', '--steps', '2', '--out', str(out)]) == 2
+    assert capsys.readouterr().err.strip().splitlines()[-1] == 'gpmpc paper: error: figure failed'
+    assert not (out / 'results.json').exists()
