@@ -1,8 +1,18 @@
-# gpmpc_ros parameters for the simulated loop (`gpmpc loop`, or the four nodes by hand):
+# gpmpc_ros parameters for the simulated loop: `gpmpc loop` (lock-step; --real-time), or the four nodes by
+# hand, each in a shell at the repository root that first sets the Fast DDS profile `gpmpc loop` uses
+# (a 16 MB shared-memory segment: with the default 512 kB one the 921 kB frames go as UDP fragments and
+# most are lost, 72 features from 240 frames in 8 s, against 240 of 241 with it):
+#   export FASTRTPS_DEFAULT_PROFILES_FILE=$PWD/config/fastdds_loop.xml
+# Lock-step, as set below (the sim publishes /clock and waits for each command):
 #   sim_robot_node  --ros-args --params-file config/sim.yaml
 #   perception_node --ros-args --params-file config/sim.yaml -p use_sim_time:=true
-#   gyro_node       --ros-args --params-file config/sim.yaml -p use_sim_time:=true
+#   gyro_node       --ros-args --params-file config/sim.yaml -p use_sim_time:=true -p report_calibration:=true
 #   controller_node --ros-args --params-file config/sim.yaml -p use_sim_time:=true
+# Real time (no /clock, so no use_sim_time; GP refits off the control path, each feature acted on at once):
+#   sim_robot_node  --ros-args --params-file config/sim.yaml -p lockstep:=false
+#   perception_node --ros-args --params-file config/sim.yaml
+#   gyro_node       --ros-args --params-file config/sim.yaml
+#   controller_node --ros-args --params-file config/sim.yaml -p gp_refit:=background -p wait_for_stamps:=false
 # Defaults are the paper's experiment (DESIGN.md §4): o0 = [0.5, 0.07, -pi/6, 0, 0], o* = [-0.15, 0.2, 0, 0, 0].
 # Topics are the nodes' defaults (camera/color/image_raw, imu, odom, cmd_vel); no remaps needed.
 /**:

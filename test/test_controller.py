@@ -1,5 +1,6 @@
 """Controller: configuration errors, the Table 1 closed loop, and what the GP learns."""
 import contextlib
+import copy
 import os
 import signal
 import subprocess
@@ -146,6 +147,77 @@ def test_saved_gp_survives_a_restart(tmp_path):
     restored = Controller.load(tmp_path / 'gp.npz', cfg)
     assert restored.gp.n_points == ctrl.gp.n_points == 29
     np.testing.assert_allclose(restored.solve(o), Controller.load(tmp_path / 'gp.npz', cfg).solve(o))
+
+
+def _experiment_walk(controller, steps, *, at=None, jump=None):
+    """`steps` steps of the experiment's start drifting slowly (no plant: only what is learnt matters),
+    `jump` (5,) added to the state at step `at`."""
+    o0 = np.array([0.5, 0.07, -np.pi / 6, 0.0, 0.0])
+    for k in range(steps):
+        o = o0 + k * np.array([-0.002, 0.001, 0.004, 0.0, 0.0])
+        controller.step(o + (jump if k == at else 0.0))
+
+
+@pytest.mark.parametrize('jump, skipped', [
+    ([2.0, 0, 0, 0, 0], 2),       # the feature across more than the whole box (0.96 wide), and back
+    ([0, 0.5, 0, 0, 0], 2),       # ... of its height 0.26
+    ([0, 0, 2.0, 0, 0], 2),       # the heading more than a quarter turn off
+    # v, w more than twice the input range (0.4) from the command; the model's next v, w is the next
+    # command's, so the transition out of it has an ordinary residual and is learnt
+    ([0, 0, 0, 1.0, 0], 1),
+    ([0, 0, 0, 0, -1.0], 1),
+])
+def test_learn_skips_a_transition_no_model_error_of_one_sample_explains(jump, skipped):
+    """Into (and out of) one bad measurement: not learnt, nor in the visibility filter's margin."""
+    clean, jumped = (Controller(ControllerConfig.experiment(horizon=10)) for _ in range(2))
+    _experiment_walk(clean, 8)
+    _experiment_walk(jumped, 8, at=4, jump=np.array(jump, float))
+    assert (clean.stats['skipped_transitions'], jumped.stats['skipped_transitions']) == (0, skipped)
+    assert jumped.gp.n_points == clean.gp.n_points - skipped == 7 - skipped
+    residuals = jumped.gp.training_data[1]
+    assert not np.any(jumped.implausible_residuals(residuals))
+    assert np.max(jumped._model_errors) == pytest.approx(np.max(clean._model_errors), abs=0.02)
+
+
+def test_learn_skips_a_non_finite_residual():
+    """A feature at 1e300, acted on, then left: m(o) overflows to inf (gp.add used to raise on every later step)."""
+    controller = Controller(ControllerConfig.experiment(horizon=10))
+    o = np.array([0.5, 0.07, -0.5, 0.0, 0.0])
+    controller.learn(np.array([1e300, 1e300, -0.5, 0.0, 0.0]), np.array([0.2, 0.2]), o)
+    assert controller.stats['skipped_transitions'] == 1 and controller.gp.n_points == 0
+
+
+def test_learn_skips_nothing_on_table1(learned):
+    controller, _ = learned
+    assert controller.stats['skipped_transitions'] == 0 and controller.gp.n_points == 14
+
+
+def test_a_failed_step_leaves_nothing_behind_for_the_next_one():
+    """A solve without a finite plan is a ValueError, and the next step starts afresh (a NaN warm start
+    had been carried on), exactly as after a reset."""
+    controller = Controller(ControllerConfig.experiment(horizon=10))
+    _experiment_walk(controller, 3)
+    o = np.array([0.49, 0.072, -0.5, 0.0, 0.0])
+    reference = copy.deepcopy(controller)
+    controller._U[:] = np.nan     # what a NaN in the solver had left
+    with pytest.raises(ValueError, match='no finite plan'):
+        controller.step(o)
+    np.testing.assert_array_equal(controller.warm_start, 0.0)
+    reference.learn(*reference._last, o)   # the failed step learnt the transition into o first
+    reference.reset(keep_gp=True)
+    u = controller.step(o + 0.001)
+    np.testing.assert_array_equal(u, reference.step(o + 0.001))
+    assert np.isfinite(controller.stats['cost'])
+
+
+def test_load_refuses_a_gp_that_learnt_a_bad_measurement(tmp_path):
+    """A model saved before `learn` skipped such transitions kept a restarted node failing."""
+    config = ControllerConfig.experiment()
+    controller = Controller(config)
+    controller.gp.add(np.array([0.5, 0.07, -0.5, 0.0, 0.0, 0.1, 0.1]), np.full(5, 1e300))
+    controller.save(tmp_path / 'gp.npz')
+    with pytest.raises(ValueError, match=r'gp.npz: 1 of its 1 residuals are beyond one sample.*not loaded'):
+        Controller.load(tmp_path / 'gp.npz', config)
 
 
 def test_background_refit_is_adopted():

@@ -152,8 +152,10 @@ def camera_infos(draw):
         k = [fx, 0.0, cx, 0.0, fy, cy, 0.0, 0.0, 1.0]
     d = draw(st.one_of(st.just([]), st.lists(st.one_of(st.floats(-0.5, 0.5), floats), max_size=15)))
     model = draw(st.sampled_from(['plumb_bob', 'rational_polynomial', 'equidistant', '', 'fisheye']))
-    return CameraInfo(k=k, d=d, distortion_model=model, width=draw(st.integers(0, 5000)),
-                      height=draw(st.integers(0, 5000)))
+    # often the tag image's size: perception skips images of another size than their camera_info's
+    width, height = draw(st.one_of(st.just((GOOD_INFO.width, GOOD_INFO.height)),
+                                   st.tuples(st.integers(0, 5000), st.integers(0, 5000))))
+    return CameraInfo(k=k, d=d, distortion_model=model, width=width, height=height)
 
 
 def test_perception_node_survives_fuzz_then_finds_the_tag(make_node):

@@ -463,6 +463,26 @@ def test_save_replaces_the_file_whole(tmp_path):
     assert ResidualGP.load(path).n_points == 12
 
 
+@pytest.mark.parametrize('field', ['Y', 'Z', 'log_params'])
+def test_a_model_with_non_finite_values_is_neither_saved_nor_loaded(tmp_path, field):
+    path = tmp_path / 'gp.npz'
+    good = filled_gp(4)
+    good.save(path)
+    bad = filled_gp(4)
+    getattr(bad, f'_{field}').flat[0] = np.nan    # what no add or fit lets in, but a file can hold
+    with pytest.raises(ValueError, match=f'gp.npz: GP not saved: non-finite values in {field}'):
+        bad.save(path)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ['gp.npz']   # the last good model, no partial file
+    assert ResidualGP.load(path).n_points == 4
+    with np.load(path) as f:
+        fields = dict(f)
+    fields[field] = fields[field].copy()
+    fields[field].flat[0] = np.inf
+    np.savez(path, **fields)
+    with pytest.raises(ValueError, match=f'gp.npz: not a GP model.*non-finite values in {field}'):
+        ResidualGP.load(path)
+
+
 def test_load_refuses_factors_that_do_not_fit_the_budget(tmp_path):
     path = tmp_path / 'gp.npz'
     filled_gp(6, budget=5).save(path)

@@ -9,21 +9,26 @@ import time
 import numpy as np
 import pytest
 import rclpy
+import yaml
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
-from geometry_msgs.msg import PointStamped, Twist, TwistStamped, Vector3Stamped
+from geometry_msgs.msg import PointStamped, Twist, TwistStamped, Vector3, Vector3Stamped
 from nav_msgs.msg import Odometry
+from rclpy.exceptions import ParameterException
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import CameraInfo, Image, Imu
+from std_msgs.msg import Header
 
+from gpmpc_ros.commands.loop import node_executable
 from gpmpc_ros.core.controller import Controller, ControllerConfig
 from gpmpc_ros.core.plant import PlantConfig
-from gpmpc_ros.nodes.common import COMMAND_QOS, SENSOR_QOS, STATE_QOS
+from gpmpc_ros.nodes.common import COMMAND_QOS, SENSOR_QOS, STATE_QOS, own_sections
 from gpmpc_ros.nodes.controller_node import ControllerNode
 from gpmpc_ros.nodes.gyro_node import GyroNode
 from gpmpc_ros.nodes.perception_node import PerceptionNode
 from gpmpc_ros.nodes.servo import Servo
+from gpmpc_ros.nodes.sim_robot_node import SimRobotNode
 from gpmpc_ros.nodes.sim import SimRobot
 from gpmpc_ros.perception.image import array_to_image
 from rclpy_helpers import spin_until
@@ -453,3 +458,175 @@ def test_controller_node_solving_ahead_answers_a_predicted_state_by_feedback(ros
     # the visibility filter's last action on the command, and its margin (x_i, y_i)
     assert values()['visibility'] in ('inside', 'moved', 'one-step', 'mean-inside', 'outside')
     assert len(json.loads(values()['visibility_margin'])) == 2
+
+
+# --- start-up errors ------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize('node, params, args, named', [
+    # what rcl cannot parse: before, its 16-line traceback
+    ('controller_node', 'controller_node:\n  ros__parameters:\n    Q: [1, 3, 0.5, 0, 0]\n', [],
+     ['params.yaml line 3 (Q: [1, 3, 0.5, 0, 0]): a list mixes types', 'write Q: [1.0, 3.0, 0.5, 0.0, 0.0]']),
+    ('gyro_node', None, ['-p', 'Q:=[1,3,0.5,0,0]'], ['-p Q:=[1,3,0.5,0,0]: a list mixes types',
+                                                     'write Q:=[1.0, 3.0, 0.5, 0.0, 0.0]']),
+    ('gyro_node', 'perception_node:\n  ros__parameters:\n    tag_id: [[1,2],[3]]\n', [],
+     ['params.yaml line 3 (tag_id: [[1,2],[3]]): rcl cannot read this parameter']),
+    ('gyro_node', None, ['-p', 'tag_id:=[1'], ['-p tag_id:=[1: rcl cannot read this parameter']),
+    # an empty list, which rclpy hands the node as None: before, a TypeError inside it
+    ('gyro_node', None, ['-p', 'initial_heading:=[]'],
+     ['parameter initial_heading: set to [] (no value), expected a float in [-6.28319, 6.28319]']),
+    ('perception_node', None, ['-p', 'tag_id:=[]'], ['parameter tag_id', 'an integer in [-1, 586]']),
+    ('controller_node', None, ['-p', 'Q:=[]'], ['parameter Q', 'a list of floats']),
+    ('perception_node', None, ['-p', 'family:=tag99'], ["family: 'tag99' not available in pupil_apriltags"]),
+    # a node's own section under its namespace: before, not checked
+    ('gyro_node', '/robot:\n  gyro_node:\n    ros__parameters:\n      bias_durtion: 1.0\n', ['-r', '__ns:=/robot'],
+     ['unknown parameter(s) bias_durtion;']),
+    ('gyro_node', '/**/gyro_node:\n  ros__parameters:\n    bias_durtion: 1.0\n', ['-r', '__ns:=/robot'],
+     ['unknown parameter(s) bias_durtion;']),
+])
+def test_a_bad_command_line_stops_the_node_with_one_line_naming_it(tmp_path, node, params, args, named):
+    if params is not None:
+        (tmp_path / 'params.yaml').write_text(params)
+        args = [*args, '--params-file', str(tmp_path / 'params.yaml')]
+    out = subprocess.run([node_executable(node), '--ros-args', *args], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 1, out.stderr
+    lines = out.stderr.splitlines()
+    assert len(lines) == 1 and 'cannot start: ' in lines[0] and all(n in lines[0] for n in named), lines
+
+
+@pytest.mark.parametrize('make, name, expected', [
+    (GyroNode, 'initial_heading', 'a float in [-6.28319, 6.28319]'),
+    (PerceptionNode, 'tag_id', 'an integer in [-1, 586]'),
+    (ControllerNode, 'horizon', 'an integer in [1, 200]'),
+    (ControllerNode, 'R', 'a list of floats such as the default [0.003, 0.003]'),
+    (ControllerNode, 'gp_keep', 'a string'),
+    (SimRobotNode, 'plant', "one of ['experiment', 'table1', 'ideal']"),
+    (SimRobotNode, 'lockstep', 'true or false'),
+])
+def test_a_parameter_set_to_no_value_stops_the_node_naming_it(ros, make, name, expected):
+    context, _, _ = ros
+    with pytest.raises(ValueError, match=rf'^parameter {name}: set to \[\] \(no value\), expected ') as error:
+        make(context=context, parameter_overrides=[Parameter(name)])   # what rcl makes of `-p name:=[]`
+    assert str(error.value).endswith(expected)
+
+
+@pytest.mark.parametrize('name, value, allowed', [
+    ('b1', -1.0, 'Min: 0.0, Max: 1000000.0'), ('quantile', 11.0, 'Max: 10.0'), ('alpha', 0.0, 'Min: 1e-12'),
+    ('lam', -0.5, 'Min: 0.0'), ('gp_budget', 0, 'Min: 1, Max: 2000'), ('filter_error_window', -1, 'Min: 0'),
+])
+def test_the_controllers_tuning_numbers_have_ranges(ros, name, value, allowed):
+    context, _, _ = ros
+    with pytest.raises(ParameterException, match=allowed):
+        ControllerNode(context=context, parameter_overrides=[Parameter(name, value=value)])
+
+
+def test_the_sections_that_apply_to_a_node_are_matched_as_rcl_matches_them(tmp_path):
+    """For /robot/gyro_node; wildcard node names are shared sections, and other nodes' are not its own."""
+    section = {'ros__parameters': {'a': 1.0}}
+    files = {'nested.yaml': {'/robot': {'gyro_node': section}},
+             'flat.yaml': {key: section for key in ('robot/gyro_node', '/**/gyro_node', '/*/gyro_node', 'gyro_node',
+                                                    '/other/gyro_node', '/**', '/robot/*', '/robot/**', '/robot/ctl')}}
+    argv = ['gyro_node', '--ros-args']
+    for name, content in files.items():
+        (tmp_path / name).write_text(yaml.safe_dump(content))
+        argv += ['--params-file', str(tmp_path / name)]
+    assert own_sections(argv, '/robot/gyro_node') == sorted(['/robot/gyro_node', 'robot/gyro_node', '/**/gyro_node',
+                                                             '/*/gyro_node'])
+    assert own_sections(argv, '/gyro_node') == ['/**/gyro_node', 'gyro_node']
+
+
+# --- perception -----------------------------------------------------------------------------------------
+
+class Sink(list):
+    """Stands in for a publisher: keeps what is published."""
+
+    def publish(self, msg):
+        self.append(msg)
+
+
+def test_perception_skips_an_image_of_another_size_than_its_camera_info(ros):
+    context, _, _ = ros
+    node = PerceptionNode(context=context)
+    node._feature_pub = features = Sink()
+    node._corners_pub = Sink()
+    good, info = _image([0.5, 0.07, -math.pi / 6, 0.0, 0.0])
+    half = _image([0.5, 0.07, -math.pi / 6, 0.0, 0.0])[0]
+    half.height, half.width, half.step = 240, 320, 320 * 3
+    half.data = np.frombuffer(bytes(good.data), np.uint8).reshape(480, 640, 3)[::2, ::2].tobytes()
+    large = CameraInfo(**{**{f: getattr(info, f) for f in ('k', 'd', 'distortion_model')}, 'width': 1280, 'height': 720})
+    node._on_info(info)
+    node._on_image(half)          # before: feature (0.518, 0.236) for (0.500, 0.070)
+    node._on_info(large)
+    node._on_image(good)          # before: accepted silently
+    assert features == []
+    node._on_info(info)
+    node._on_image(good)
+    assert len(features) == 1 and (features[0].point.x, features[0].point.y) == pytest.approx((0.5, 0.07), abs=2e-3)
+    node.destroy_node()
+
+
+def test_perception_tag_id_cannot_be_set_at_run_time(ros):
+    """It was accepted (and read back) but detection kept following the tag it started with."""
+    context, _, _ = ros
+    node = PerceptionNode(context=context)
+    result = node.set_parameters([Parameter('tag_id', value=5)])[0]
+    assert not result.successful and node.get_parameter('tag_id').value == 0
+    node.destroy_node()
+
+
+# --- controller: faults ---------------------------------------------------------------------------------
+
+def _values(diagnostics):
+    status = diagnostics[-1].status[0]
+    return status, {kv.key: kv.value for kv in status.values}
+
+
+def test_controller_node_stops_on_an_implausible_feature_reports_it_and_servos_on(ros):
+    """One feature at 1e300: before, it was acted on and learnt, then every command was zero while the
+    diagnostics said `servoing` (OK) with cost NaN."""
+    context, _, _ = ros
+    node = ControllerNode(context=context, parameter_overrides=[Parameter('horizon', value=10)])
+    commands, diagnostics = Sink(), Sink()
+    node._cmd_pub, node._stamped_pub, node._prediction_pub, node._diag_pub = commands, Sink(), Sink(), diagnostics
+
+    def frame(k, x=0.3, y=0.1):
+        header = Header()
+        header.stamp.sec, header.stamp.nanosec = stamp(1.0 + k / 30).values()
+        node._on_heading(Vector3Stamped(header=header, vector=Vector3(z=-0.2)))
+        node._on_odom(Odometry(header=header))
+        feature = PointStamped(header=header)
+        feature.point.x, feature.point.y = x, y
+        node._on_feature(feature)
+        node._publish_diagnostics()
+        return commands[-1], _values(diagnostics)
+
+    for k in range(3):
+        frame(k)
+    command, (status, values) = frame(3, x=1e300, y=1e300)
+    assert (command.linear.x, command.angular.z) == (0.0, 0.0)
+    assert status.level == DiagnosticStatus.ERROR and values['status'].startswith('implausible state (feature x_i')
+    for k in range(4, 8):
+        command, (status, values) = frame(k)
+    assert status.level == DiagnosticStatus.OK and values['status'] == 'servoing'
+    assert command.linear.x or command.angular.z
+    assert values['gp_size'] == '4' and values['skipped_transitions'] == '0' and values['cost'] != 'nan'
+    node.destroy_node()
+
+
+def test_controller_refuses_a_gp_file_that_is_a_directory(ros, tmp_path):
+    """Before, it started and then logged an error at every save, leaving .partial files."""
+    context, _, _ = ros
+    with pytest.raises(ValueError, match='is a directory, expected a file name'):
+        ControllerNode(context=context, parameter_overrides=[Parameter('gp_file', value=str(tmp_path))])
+
+
+def test_controller_does_not_save_a_model_with_non_finite_values(ros, tmp_path):
+    context, _, _ = ros
+    gp_file = tmp_path / 'gp.npz'
+    node = ControllerNode(context=context, parameter_overrides=[
+        Parameter('horizon', value=5), Parameter('gp_file', value=str(gp_file)), Parameter('gp_save_period', value=0.0)])
+    gp = node._servo.controller.gp
+    gp.add(np.zeros(7), np.full(5, 1e-3))
+    gp._Y[0, 0] = np.nan
+    assert not node._save_gp()
+    assert list(tmp_path.iterdir()) == []
+    node.destroy_node()

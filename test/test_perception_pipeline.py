@@ -23,6 +23,19 @@ def test_perceive_follows_the_configured_tag(encoding, channels):
     assert perceive(image, tag_id=4, **kwargs) is None
 
 
+@pytest.mark.parametrize('size', [(320, 240), (1280, 720), (640, 240)])
+def test_perceive_refuses_an_image_of_another_size_than_its_camera_info(size):
+    """A K is in its calibration's pixels: a 320x240 frame with a 640x480 K gave (0.518, 0.236) for (0.500, 0.070)."""
+    rgb = TagRenderer(**PAPER_INTRINSICS).render(tag_corners(np.array([0.1, 0.05, 1.0]), size=0.16,
+                                                             facing=np.array([0.0, 0.0, -1.0]),
+                                                             up=np.array([0.0, 1.0, 0.0])))
+    image = array_to_image(rgb)
+    kwargs = dict(detector=TagDetector(), camera=CameraModel.pinhole(**PAPER_INTRINSICS))
+    assert perceive(image, image_size=(640, 480), **kwargs) is not None
+    with pytest.raises(ValueError, match=f'image is 640x480 px, its camera_info {size[0]}x{size[1]}'):
+        perceive(image, image_size=size, **kwargs)
+
+
 def test_benchmark_reports_median_and_p95():
     report = benchmark_perception(n=5)
     assert set(report) == {'median_ms', 'p95_ms', 'found'}

@@ -91,8 +91,9 @@ def test_blank_image_gives_empty_arrays():
     (dict(quad_decimate=0.5), 'quad_decimate'), (dict(quad_sigma=-1.0), 'quad_sigma'),
 ])
 def test_bad_detector_options_name_the_option(options, message):
-    with pytest.raises(ValueError, match=message):
+    with pytest.raises(ValueError, match=message) as error:
         TagDetector(**options)
+    assert '\n' not in str(error.value)   # a node prints it as its one start-up error line
 
 
 @pytest.mark.parametrize('grey', [np.zeros((4, 4, 3), np.uint8), np.zeros((4, 4), np.float32),

@@ -1,11 +1,12 @@
-"""The servo loop's start-up: what `Servo.warm_up` loads, and what it leaves alone."""
+"""The servo loop: what `Servo.warm_up` loads and leaves alone, and the states it keeps from the controller."""
 import subprocess
 import sys
 
 import numpy as np
+import pytest
 
 from gpmpc_ros.core.controller import Controller, ControllerConfig
-from gpmpc_ros.nodes.servo import Servo
+from gpmpc_ros.nodes.servo import FAULTS, Servo, status_kind
 
 # In a fresh interpreter, so that no other test has already compiled the kernel.
 LOADS_EVICTION = '''
@@ -56,3 +57,49 @@ def test_a_solve_after_a_rest_at_the_target_is_warm_and_after_a_stop_cold():
     _inputs(servo, 2.1, theta + 0.05)
     assert servo.on_feature(2.1, x, y).status == 'servoing'
     assert servo.controller.stats['cold']
+
+
+def _frames(servo: Servo, frames) -> list:
+    """Commands for each (x, y, theta, v, w) frame, one every 1/30 s; refits as the node does them."""
+    commands = []
+    for k, (x, y, theta, v, w) in enumerate(frames):
+        now = 1.0 + k / 30
+        servo.on_heading(now, theta)
+        servo.on_odom(now, v, w)
+        commands.append(servo.on_feature(now, x, y))
+        servo.after_command()
+    return commands
+
+
+GOOD = (0.3, 0.1, -0.2, 0.0, 0.0)
+
+
+@pytest.mark.parametrize('bad, named', [
+    ((1e300, 1e300, -0.2, 0.0, 0.0), 'feature x_i = 1e+300 beyond ±10'),   # every later command was zero
+    ((0.3, -50.0, -0.2, 0.0, 0.0), 'feature y_i = -50 beyond ±10'),      # commands then jumped ±0.2
+    ((0.3, 0.1, 1e12, 0.0, 0.0), 'heading = 1e+12 beyond ±62.8319 rad'),  # every later step failed
+    ((0.3, 0.1, -0.2, 1e9, -1e9), 'odometry v = 1e+09 beyond ±10 m/s'),
+    ((0.3, 0.1, -0.2, 0.0, 40.0), 'odometry w = 40 beyond ±35 rad/s'),
+])
+def test_an_implausible_state_stops_the_base_and_never_reaches_the_controller(bad, named):
+    """The same commands as for a NaN feature in its place: a zero, then a fresh solve; the GP alike."""
+    config = ControllerConfig.experiment(horizon=10)
+    faulty, reference = Servo(Controller(config)), Servo(Controller(config))
+    commands = _frames(faulty, [GOOD] * 3 + [bad] + [GOOD] * 4)
+    expected = _frames(reference, [GOOD] * 3 + [(np.nan, *GOOD[1:])] + [GOOD] * 4)
+    assert commands[3].status.startswith(f'implausible state ({named}')
+    assert status_kind(commands[3].status) in FAULTS and not np.any(commands[3].u)
+    assert [c.status for c in commands[4:]] == ['servoing'] * 4
+    for got, want in zip(commands, expected):
+        np.testing.assert_array_equal(got.u, want.u)
+    for got, want in zip(faulty.controller.gp.training_data, reference.controller.gp.training_data):
+        np.testing.assert_array_equal(got, want)
+
+
+def test_a_step_without_a_finite_plan_is_a_fault_not_servoing():
+    """A GP holding absurd data made zero inputs at cost NaN, published as `servoing`."""
+    servo = Servo(Controller(ControllerConfig.experiment(horizon=10)))
+    servo.controller.gp.add(np.array([*GOOD, 0.0, 0.0]), np.full(5, 1e300))   # as learnt before the guard
+    command = _frames(servo, [GOOD])[0]
+    assert command.status.startswith('controller failed (solve: no finite plan')
+    assert status_kind(command.status) in FAULTS and not np.any(command.u)

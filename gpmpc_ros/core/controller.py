@@ -350,6 +350,15 @@ class Controller:
         self._no_gp = ResidualGP(budget=1).kernel_arrays()
         # |x_i, y_i - model mean| of the latest transitions: the visibility filter's margin
         self._model_errors: deque[np.ndarray] = deque(maxlen=cfg.filter_error_window)
+        # |h| of one sample beyond these is a bad measurement or a reset (a moved robot), not a model error:
+        # the feature across the whole visibility box, the heading a quarter turn off, a velocity twice the
+        # input range from its command. The largest (Table 1 seed 0, experiment seeds 0 and 1): Table 1 0.03
+        # (of 1.16), 0.02 (0.38), 0.024 rad, 0.89 m/s (4), 0.49 rad/s (2); experiment 0.01 (0.96), 0.002
+        # (0.26), 0.007 rad, 0.19 (0.8), 0.2 (0.8).
+        # Learnt, one such point poisoned the GP for good: a feature at 1e300, every later command zero.
+        self._residual_limit = np.concatenate([np.subtract(cfg.box_max, cfg.box_min), [math.pi / 2],
+                                               2.0 * (self._u_max - self._u_min)])
+        self.stats.setdefault('skipped_transitions', 0)
         self.reset(keep_gp=True)
 
     def reset(self, *, keep_gp: bool = False, cold: bool = True) -> None:
@@ -371,6 +380,8 @@ class Controller:
     def learn(self, o_prev: np.ndarray, u_prev: np.ndarray, o: np.ndarray, *, background: bool = True) -> None:
         """Add the residual of one observed transition, h = o - m(o_prev, u_prev) (eq. 15), after
         keeping the model's error on it for the visibility filter's margin (T-MPC: the nominal model's).
+        A residual no model error of one sample explains (`implausible_residuals`) is neither: it is
+        counted in `stats['skipped_transitions']`.
 
         background: start or adopt a background refit here (see `step`).
         """
@@ -378,6 +389,9 @@ class Controller:
         z = np.concatenate([o_prev, u_prev])
         zl = self._lag @ z
         residual = o - nominal_step(zl[:N_STATE], zl[N_STATE:], cfg.T, cfg.y_c)
+        if self.implausible_residuals(residual):
+            self.stats['skipped_transitions'] += 1
+            return
         if cfg.visibility_filter and cfg.filter_error_window:
             learnt = np.zeros(N_STATE) if self.gp is None else self.gp.predict(z)[0]
             self._model_errors.append(np.abs(residual - learnt)[:N_BOX])   # before the GP learns this point
@@ -388,6 +402,11 @@ class Controller:
             self.stats['gp_refit'] = 'inline' if self.gp.maybe_refit() else ''
         else:
             self.stats['gp_refit'] = self.manage_refits() if background else ''
+
+    def implausible_residuals(self, residuals: np.ndarray) -> np.ndarray:
+        """Per residual h (..., 5): whether it is non-finite or beyond what one sample's model error can be
+        (a bad measurement or a reset, see `__post_init__`)."""
+        return ~np.all(np.abs(residuals) <= self._residual_limit, axis=-1)
 
     def manage_refits(self) -> str:
         """Background refits: adopt one that has finished, else start one on a snapshot when due.
@@ -532,11 +551,20 @@ class Controller:
             deadline = min(time.perf_counter() + budget, math.inf if deadline is None else deadline)
         if cold:   # exempt: the base is at rest or stopping
             deadline = None
-        result = solve(problem, initial_state(o), self._U, settings=settings, reg=self._reg,
-                       first_alpha=self._first_alpha, deadline=deadline)
-        self._reg, self._first_alpha = result.reg, result.first_alpha
-        result, kept = self._executable(problem, o, result)
-        result = self._visible(problem, o, result)
+        try:
+            result = solve(problem, initial_state(o), self._U, settings=settings, reg=self._reg,
+                           first_alpha=self._first_alpha, deadline=deadline)
+            self._reg, self._first_alpha = result.reg, result.first_alpha
+            result, kept = self._executable(problem, o, result)
+            result = self._visible(problem, o, result)
+            if not (math.isfinite(result.cost) and np.all(np.isfinite(result.U))):
+                # e.g. a GP holding absurd data: zero inputs, cost NaN, passed off as a plan
+                raise ValueError(f'solve: no finite plan from o = {o.tolist()} (cost {result.cost})')
+        except ValueError:
+            # Nothing of a failed solve carries over (its warm start or regularisation may be non-finite,
+            # and the transition into this state did not end in a command): the next one starts afresh.
+            self.reset(keep_gp=True)
+            raise
         U = result.U
         self._U = np.vstack([U[1:], U[-1:]])           # warm start of the next step: shifted
         self.prediction = Prediction(mean=result.S[:, :N_STATE].copy(),
@@ -622,6 +650,14 @@ class Controller:
 
     @classmethod
     def load(cls, path, config: ControllerConfig) -> Controller:
-        """A controller whose GP is the one saved at `path`."""
-        return cls(config=config, gp=ResidualGP.load(path))
+        """A controller whose GP is the one saved at `path`; a ValueError naming it if the GP holds
+        residuals `learn` would have skipped (a model poisoned by a bad measurement)."""
+        controller = cls(config=config, gp=ResidualGP.load(path))
+        residuals = controller.gp.training_data[1]
+        bad = int(np.count_nonzero(controller.implausible_residuals(residuals)))
+        if bad:
+            limit = np.round(controller._residual_limit, 3).tolist()
+            raise ValueError(f'{path}: {bad} of its {len(residuals)} residuals are beyond one sample\'s '
+                             f'(|h| <= {limit}): a bad measurement was learnt; not loaded')
+        return controller
 

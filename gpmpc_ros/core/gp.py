@@ -460,6 +460,13 @@ def fit_log_params(Z: np.ndarray, Y: np.ndarray, *, initial: np.ndarray, log_bou
     return fitted
 
 
+def _check_finite(**arrays: np.ndarray) -> None:
+    """A ValueError naming those of a model's `arrays` that are not all finite."""
+    bad = [name for name, array in arrays.items() if not np.all(np.isfinite(array))]
+    if bad:
+        raise ValueError(f'non-finite values in {", ".join(bad)}')
+
+
 class ResidualGP:
     """Independent SE-ARD GPs, one per residual output, on a bounded online training set.
 
@@ -755,10 +762,18 @@ class ResidualGP:
 
         Written beside `path` and renamed over it, so a process killed mid-save leaves the previous
         model, never a truncated one.
+
+        Raises:
+            ValueError: naming `path`, when the data, factors or hyperparameters are not all finite (a
+                model that cannot predict is not saved over one that can).
         """
         n = self._n
         opts = self._options()
         path = Path(path)
+        try:
+            _check_finite(Z=self._Z[:n], Y=self._Y[:n], W=self._W[:, :n, :n], log_params=self._log_params)
+        except ValueError as exc:
+            raise ValueError(f'{path}: GP not saved: {exc}') from None
         staged = path.with_name(f'.{path.name}.{os.getpid()}.partial')
         with open(staged, 'wb') as f:
             np.savez(f, Z=self._Z[:n], Y=self._Y[:n], W=self._W[:, :n, :n],
@@ -792,6 +807,7 @@ class ResidualGP:
                      noise_var=np.exp(initial[:, d + 1]))
             n = f['Z'].shape[0]
             W = f['W']
+            _check_finite(Z=f['Z'], Y=f['Y'], log_params=f['log_params'])
             diagonal = np.diagonal(W, axis1=1, axis2=2)
             if n > gp.budget or W.shape != (gp._p, n, n) or not (np.all(np.isfinite(W)) and np.all(diagonal > 0)):
                 raise ValueError(f'inconsistent factors: {n} points for a budget of {gp.budget}, W of shape '

@@ -2,22 +2,30 @@
 from __future__ import annotations
 
 import gc
+import re
 import signal
 import sys
 import threading
 from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
 
 import rclpy
+import yaml
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
 from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.impl.implementation_singleton import rclpy_implementation
+from rclpy.logging import LoggingSeverity, get_logger_level, set_logger_level
 from rclpy.node import Node
+from rclpy.parameter import Parameter
 from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
 from rclpy.signals import SignalHandlerOptions
 
-from gpmpc_ros.io.config import check_params_files, unknown_parameters
+from gpmpc_ros.io.config import check_params_files, load_params_file, unknown_parameters
 
-#: Camera images, camera_info and IMU: best effort, keep the newest (what drivers offer).
+#: Camera images as published, camera_info and IMU: best effort, depth 5 (what drivers offer); perception
+#: subscribes images at depth 1 (its `IMAGE_QOS`).
 SENSOR_QOS = qos_profile_sensor_data
 #: Velocity commands: reliable, depth 10, as kobuki_ros subscribes `commands/velocity`.
 COMMAND_QOS = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
@@ -58,11 +66,134 @@ def described(description: str, *, choices: Sequence[str] = (), read_only: bool 
                                additional_constraints=f'one of {list(choices)}' if choices else '')
 
 
+def _expected(value: Any, descriptor: ParameterDescriptor | None) -> str:
+    """What a parameter declared with default `value` and `descriptor` takes, for an error message."""
+    if descriptor is not None and descriptor.floating_point_range:
+        bounds = descriptor.floating_point_range[0]
+        return f'a float in [{bounds.from_value:g}, {bounds.to_value:g}]'
+    if descriptor is not None and descriptor.integer_range:
+        bounds = descriptor.integer_range[0]
+        return f'an integer in [{bounds.from_value}, {bounds.to_value}]'
+    if isinstance(value, bool):
+        return 'true or false'
+    if isinstance(value, str):
+        return (descriptor.additional_constraints if descriptor is not None and descriptor.additional_constraints
+                else 'a string')
+    if isinstance(value, (list, tuple)):
+        return f'a list of {type(value[0]).__name__}s such as the default {list(value)}'
+    return f'a {type(value).__name__}'
+
+
+class GpmpcNode(Node):
+    """A Node whose declared parameters always hold a value of their default's type.
+
+    rcl reads `[]` (in a file or after `-p name:=`) as "not set", and rclpy then hands the node None
+    instead of refusing it: a TypeError deep inside the node (or at its first message)
+    rather than an error naming the parameter.
+    """
+
+    def declare_parameter(self, name: str, value: Any = None, descriptor: ParameterDescriptor | None = None,
+                          ignore_override: bool = False) -> Parameter:
+        """As Node's; a ValueError naming the parameter and what it takes if it was set to no value."""
+        parameter = super().declare_parameter(name, value, descriptor, ignore_override)
+        if parameter.type_ == Parameter.Type.NOT_SET and value is not None:
+            raise ValueError(f'parameter {name}: set to [] (no value), expected {_expected(value, descriptor)}')
+        return parameter
+
+
 def check_choice(name: str, value: str, choices: Sequence[str]) -> str:
     """`value` if it is one of `choices`, else a ValueError naming the parameter and the choices."""
     if value not in choices:
         raise ValueError(f'parameter {name}={value!r} not allowed, expected one of {list(choices)}')
     return value
+
+
+#: "..., at /project/src/parse.c:391": where in rcl's C sources an error was raised.
+_RCL_SOURCE = re.compile(r', at [^,]*:\d+')
+#: rcl's line of a YAML error (1-based): "at line_num 3", "at line 3".
+_RCL_LINE = re.compile(r' at line(?:_num)? (\d+)')
+_RCL_PARSE = re.compile(r"Couldn't parse (params file|parameter override rule): '(?:--params-file )?(.*?)'\. "
+                        r"Error: (.*)", re.S)
+
+
+def _as_floats(text: str) -> str | None:
+    """`text` ('name: [1, 3, 0.5]' or 'name:=[1, 3, 0.5]') with its list's numbers written as floats, if it is one."""
+    name, sep, value = text.partition(':=') if ':=' in text else text.partition(':')
+    try:
+        items = yaml.safe_load(value)
+    except yaml.YAMLError:
+        return None
+    if not (sep and isinstance(items, list) and items
+            and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in items)):
+        return None
+    return f'{name}{sep}{" " if sep == ":" else ""}[{", ".join(str(float(v)) for v in items)}]'
+
+
+def rcl_error_text(message: str) -> str:
+    """rcl's error for a command line it cannot parse as one line: the file and line, or the -p rule, and why.
+
+    e.g. "failed to initialize rcl: Couldn't parse params file: '--params-file p.yaml'. Error: Sequence
+    should be of same type. Value type 'double' do not belong at line_num 3, at /project/src/parse.c:391"
+    -> "p.yaml line 3 (Q: [1, 3, 0.5]): a list mixes types, rcl takes one per list (Value type 'double' do not
+    belong); write Q: [1.0, 3.0, 0.5]"; other errors as "<file> line <n> (<line>): rcl cannot read this
+    parameter (<rcl's reason>)".
+    """
+    text = _RCL_SOURCE.sub('', message).removeprefix('failed to initialize rcl: ').strip()
+    match = _RCL_PARSE.match(text)
+    if match is None:
+        return text
+    kind, where, error = match.groups()
+    line = _RCL_LINE.search(error)
+    error = _RCL_LINE.sub('', error).rstrip('. ')
+    source = where.removeprefix('-p ')
+    if kind == 'params file' and line is not None:
+        try:
+            source = Path(where).read_text().splitlines()[int(line.group(1)) - 1].strip()
+        except (OSError, UnicodeDecodeError, IndexError):
+            source = ''
+        where = f'{where} line {line.group(1)}' + (f' ({source})' if source else '')
+    if not error.startswith('Sequence should be of same type'):
+        return f'{where}: rcl cannot read this parameter ({error})'
+    fix = _as_floats(source)
+    rcl_says = error.removeprefix('Sequence should be of same type. ')
+    return (f'{where}: a list mixes types, rcl takes one per list ({rcl_says}); '
+            + (f'write {fix}' if fix else 'write every number of a float list as a float (1.0, 3.0, ...)'))
+
+
+def _init(args: list[str] | None) -> None:
+    """rclpy.init without signal handlers; a command line rcl cannot parse is a ValueError (`rcl_error_text`).
+
+    rcl also logs "Failed to parse global arguments" itself: its logger is silenced for the init,
+    so that the error is the one line the node prints.
+    """
+    set_logger_level('rcl', LoggingSeverity.FATAL)
+    try:
+        rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    except rclpy_implementation.RCLError as exc:
+        raise ValueError(rcl_error_text(str(exc))) from None
+    finally:
+        if get_logger_level('rcl') == LoggingSeverity.FATAL:   # not set by the command line's --log-level
+            set_logger_level('rcl', LoggingSeverity.UNSET)
+
+
+def _section_matches(pattern: str, node: str) -> bool:
+    """Whether a parameters-file section `pattern` applies to the node of fully qualified name `node`, as rcl
+    matches them: a leading '/' implied, '*' one name token, '**' any number of them."""
+    tokens = [t for t in pattern.split('/') if t]
+    regex = ''.join('(?:/[^/]+)*' if t == '**' else '/[^/]+' if t == '*' else '/' + re.escape(t) for t in tokens)
+    return re.fullmatch(regex, node) is not None
+
+
+def own_sections(argv: Sequence[str], node: str) -> list[str]:
+    """The sections of the command line's parameters files that name the node `node` (fully qualified), bare
+    ('ctl'), with its namespace ('/robot/ctl', '/robot: ctl:') or under a namespace wildcard ('/**/ctl').
+
+    Not those whose node name is itself a wildcard ('/**', '/robot/*'): such a section is shared by
+    nodes that each declare only some of its names.
+    """
+    return sorted({key for flag, path in zip(argv, argv[1:]) if flag == '--params-file'
+                   for key in load_params_file(path)
+                   if key.rstrip('/').rpartition('/')[2] not in ('*', '**') and _section_matches(key, node)})
 
 
 def run(make_node: Callable[[], Node], args: list[str] | None = None) -> int:
@@ -76,16 +207,20 @@ def run(make_node: Callable[[], Node], args: list[str] | None = None) -> int:
     argv = sys.argv if args is None else args
     try:
         check_params_files(argv)
+        _init(args)
     except ValueError as exc:
         print(f'{getattr(make_node, "__name__", "node")}: cannot start: {exc}', file=sys.stderr)
         return 1
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
-    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     try:
         node = make_node()
-        unknown = unknown_parameters(argv, node.get_name(), node.has_parameter)
+        # Each section that applies, by rcl's matching of the fully qualified name (a `-p node:name:=` rule
+        # names the node without a namespace, so it applies only outside one).
+        fqn = node.get_fully_qualified_name()
+        unknown = sorted({name for section in {fqn, *own_sections(argv, fqn)}
+                          for name in unknown_parameters(argv, section.lstrip('/'), node.has_parameter)})
         if unknown:  # a misspelt or unsupported key would otherwise be ignored without a word
             message = (f'unknown parameter(s) {", ".join(unknown)}; {node.get_name()} declares: '
                        f'{", ".join(sorted(node.get_parameters_by_prefix("")))}')

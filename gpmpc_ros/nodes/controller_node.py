@@ -10,19 +10,24 @@ import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import PointStamped, Twist, TwistStamped, Vector3Stamped
 from nav_msgs.msg import Odometry
-from rclpy.node import Node
+from rcl_interfaces.msg import ParameterDescriptor
 from std_msgs.msg import Float64MultiArray, Header, MultiArrayDimension
 
 from gpmpc_ros.core.controller import (CURVATURES, KINDS, REFIT_MODES, TUNABLE, Controller, ControllerConfig,
                                        scenario_config, stop_background_refits)
 from gpmpc_ros.io.messages import NS_PER_S, MessageError, odom_velocity, point_xy, stamp_to_ns
-from gpmpc_ros.nodes.common import (COMMAND_QOS, LATEST_QOS, STATE_PUB_QOS, STATE_QOS, WARN_PERIOD_S, check_choice,
-                                    float_param, int_param, run, described)
-from gpmpc_ros.nodes.servo import Command, LatencyWindow, Servo, prediction_bands
+from gpmpc_ros.io.output import output_file
+from gpmpc_ros.nodes.common import (COMMAND_QOS, LATEST_QOS, STATE_PUB_QOS, STATE_QOS, WARN_PERIOD_S, GpmpcNode,
+                                    check_choice, float_param, int_param, run, described)
+from gpmpc_ros.nodes.servo import FAULTS, Command, LatencyWindow, Servo, prediction_bands, status_kind
 
 SCENARIOS = ('experiment', 'table1')
 FALLBACKS = ('tmpc', 'zero')
 DIAGNOSTICS_NAME = 'gpmpc: controller'
+#: Ranges of the numeric `TUNABLE` parameters (ControllerConfig then checks what they must satisfy together).
+#: gp_budget: each point adds O(N²) to a step and the factors hold 5 (N + 1)² floats (2000: 160 MB).
+TUNABLE_RANGES = {'b1': (0.0, 1e6), 'b2': (0.0, 1e6), 'quantile': (0.0, 10.0), 'eta': (0.0, 1e6), 'lam': (0.0, 1e6),
+                  'alpha': (1e-12, 1e6), 'gp_budget': (1, 2000), 'filter_error_window': (0, 100_000)}
 
 
 def _parameter_value(value: object) -> object:
@@ -30,13 +35,22 @@ def _parameter_value(value: object) -> object:
     return [float(v) for v in value] if isinstance(value, tuple) else value
 
 
-class ControllerNode(Node):
+def _tunable_descriptor(name: str, text: str) -> ParameterDescriptor:
+    """The descriptor of a `TUNABLE` parameter: its range from `TUNABLE_RANGES`, if it is a number."""
+    if name not in TUNABLE_RANGES:
+        return described(text)
+    low, high = TUNABLE_RANGES[name]
+    return (int_param if isinstance(low, int) else float_param)(text, low, high, read_only=True)
+
+
+class ControllerNode(GpmpcNode):
     """Subscribes `gpmpc/feature`, `gpmpc/heading`, `odom`; publishes `cmd_vel` and what the controller predicts.
 
     Also publishes `gpmpc/command` (TwistStamped: each command that answers a feature, with that
     feature's header, i.e. the image stamp; watchdog stops go to `cmd_vel` only),
     `gpmpc/prediction` (Float64MultiArray, layout band × step × state; band = mean, lower, upper of the
-    95 % interval) and `diagnostics` (DiagnosticArray; WARN while steps miss the deadline).
+    95 % interval) and `diagnostics` (DiagnosticArray; WARN while steps miss the deadline or the base is
+    stopped, ERROR while a fault (`servo.FAULTS`) stops it).
     """
 
     def __init__(self, **kwargs: Any) -> None:
@@ -130,9 +144,12 @@ class ControllerNode(Node):
             'gp_save_period', 10.0, float_param('period of saving the learned GP to gp_file, so that it survives '
                                                 'a crash or SIGKILL [s]; 0 = on shutdown only', 0.0, 3600.0,
                                                 read_only=True)).value
+        if self._gp_file:
+            output_file(self._gp_file)   # a directory, or one that cannot be made, fails now, not at every save
         preset = scenario_config(scenario, kind)
         tuning = {name: self.declare_parameter(name, _parameter_value(getattr(preset, name)),
-                                               described(text)).value for name, text in TUNABLE.items()}
+                                               _tunable_descriptor(name, text)).value
+                  for name, text in TUNABLE.items()}
         config = scenario_config(scenario, kind, y_c=y_c, horizon=horizon, iterations=iterations, gp_refit=gp_refit,
                                  gp_refit_every=refit_every, terminal_hessian=terminal_hessian,
                                  ahead_tolerance=ahead_tolerance, cold_start_iterations=cold_iterations,
@@ -227,6 +244,9 @@ class ControllerNode(Node):
             deadline = time.perf_counter() + (self._latency_budget_ns - age_ns) / NS_PER_S
         command = self._servo.on_feature(self._now(), x, y, deadline=deadline)
         age_ms = self._publish(command, msg.header)
+        if status_kind(command.status) in FAULTS:
+            self.get_logger().warning(f'feature answered by a zero Twist: {command.status}',
+                                      throttle_duration_sec=WARN_PERIOD_S)
         if self._servo.counters.steps > steps:
             self._servoing_latency.add(age_ms)
             self._step_times.add(self._servo.controller.stats['step_ms'])
@@ -277,6 +297,8 @@ class ControllerNode(Node):
         if new_misses:
             level = DiagnosticStatus.WARN
             message = f'{new_misses} step(s) missed the {1e3 * servo.deadline_s:.0f} ms deadline'
+        elif status_kind(counters.last_status) in FAULTS:
+            level = DiagnosticStatus.ERROR
         elif counters.last_status not in ('servoing', 'reached'):
             level = DiagnosticStatus.WARN
         values = {
@@ -285,6 +307,7 @@ class ControllerNode(Node):
             'step_ms': f'{stats.get("step_ms", float("nan")):.3f}',
             'step_ms_max': f'{counters.step_ms_max:.3f}',
             'gp_size': str(stats.get('gp_size', 0)),
+            'skipped_transitions': str(stats.get('skipped_transitions', 0)),
             'iterations': str(stats.get('iterations', 0)),
             'cost': f'{stats.get("cost", float("nan")):.6g}',
             'steps': str(counters.steps),
@@ -310,8 +333,8 @@ class ControllerNode(Node):
         self._diag_pub.publish(array)
 
     def destroy_node(self) -> None:
-        """Send a last zero command (unless Ctrl-C already shut the context down), save the GP if asked
-        to, and end the refit worker (exit would wait for its refit)."""
+        """Send a last zero command (unless the context is already shut down), save the GP if asked to,
+        and end the refit worker (exit would wait for its refit)."""
         if self.context.ok():
             self._publish(Command(u=np.zeros(2), status='shutdown'))
         if self._gp_file and self._servo.controller.gp is not None and self._save_gp():
@@ -323,7 +346,7 @@ class ControllerNode(Node):
         # On the executor thread, between steps, so the saved model is one the controller has used.
         try:
             self._servo.controller.save(self._gp_file)
-        except OSError as exc:
+        except (OSError, ValueError) as exc:   # ValueError: a model with non-finite data is not saved
             self.get_logger().error(f'cannot save the learned GP to {self._gp_file}: {exc}',
                                     throttle_duration_sec=WARN_PERIOD_S)
             return False

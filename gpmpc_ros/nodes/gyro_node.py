@@ -6,16 +6,15 @@ from typing import Any
 import math
 
 from geometry_msgs.msg import Vector3Stamped
-from rclpy.node import Node
 from sensor_msgs.msg import Imu
 from std_srvs.srv import Trigger
 
 from gpmpc_ros.io.messages import MessageError, header_time, imu_yaw_rate
-from gpmpc_ros.nodes.common import SENSOR_QOS, STATE_PUB_QOS, WARN_PERIOD_S, described, float_param, run
+from gpmpc_ros.nodes.common import SENSOR_QOS, STATE_PUB_QOS, WARN_PERIOD_S, GpmpcNode, described, float_param, run
 from gpmpc_ros.nodes.heading import HeadingIntegrator
 
 
-class GyroNode(Node):
+class GyroNode(GpmpcNode):
     """Subscribes `imu` (sensor_msgs/Imu); publishes `gpmpc/heading` (Vector3Stamped, z = θ [rad])."""
 
     def __init__(self, **kwargs: Any) -> None:

@@ -4,11 +4,11 @@ from __future__ import annotations
 from typing import Any
 
 from geometry_msgs.msg import Point32, PointStamped, PolygonStamped
-from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import CameraInfo, Image
 
-from gpmpc_ros.nodes.common import SENSOR_QOS, STATE_PUB_QOS, WARN_PERIOD_S, described, float_param, int_param, run
+from gpmpc_ros.nodes.common import (SENSOR_QOS, STATE_PUB_QOS, WARN_PERIOD_S, GpmpcNode, described, float_param,
+                                    int_param, run)
 from gpmpc_ros.perception.camera_model import CameraModel
 from gpmpc_ros.perception.image import message_fields
 from gpmpc_ros.perception.pipeline import perceive
@@ -19,7 +19,7 @@ from gpmpc_ros.perception.tags import TagDetector, finder
 IMAGE_QOS = QoSProfile(depth=1, reliability=ReliabilityPolicy.BEST_EFFORT)
 
 
-class PerceptionNode(Node):
+class PerceptionNode(GpmpcNode):
     """Subscribes `camera/color/image_raw`, `camera/color/camera_info`; publishes `gpmpc/feature`, `gpmpc/corners`.
 
     The feature (PointStamped: x = x_i, y = y_i, x left and y up, DESIGN.md §2) carries the image's
@@ -31,7 +31,8 @@ class PerceptionNode(Node):
         super().__init__('perception_node', **kwargs)
         d = self.declare_parameter
         family = d('family', 'tag36h11', described('AprilTag family (pupil-apriltags)')).value
-        self._tag_id = d('tag_id', 0, int_param('tag id to follow; -1 follows the largest tag', -1, 586)).value
+        self._tag_id = d('tag_id', 0, int_param('tag id to follow; -1 follows the largest tag', -1, 586,
+                                                read_only=True)).value
         decimate = d('quad_decimate', 2.0, float_param(
             'detector input decimation, 1 = full resolution (slower, finds smaller tags)', 1.0, 8.0,
             read_only=True)).value
@@ -43,6 +44,7 @@ class PerceptionNode(Node):
         self._detector = finder(TagDetector(family=family, nthreads=threads, quad_decimate=decimate),
                                 tag_id=self._tag_id, roi_margin=margin)
         self._camera: CameraModel | None = None
+        self._image_size: tuple[int, int] | None = None   # (width, height) [px] of the camera_info
         self._info_key: tuple | None = None
         self._feature_pub = self.create_publisher(PointStamped, 'gpmpc/feature', STATE_PUB_QOS)
         self._corners_pub = self.create_publisher(PolygonStamped, 'gpmpc/corners', STATE_PUB_QOS)
@@ -50,7 +52,7 @@ class PerceptionNode(Node):
         self.create_subscription(Image, 'camera/color/image_raw', self._on_image, IMAGE_QOS)
 
     def _on_info(self, msg: CameraInfo) -> None:
-        key = (tuple(msg.k), tuple(msg.d), msg.distortion_model)
+        key = (tuple(msg.k), tuple(msg.d), msg.distortion_model, msg.width, msg.height)
         if key == self._info_key:
             return
         try:
@@ -58,6 +60,7 @@ class PerceptionNode(Node):
         except ValueError as exc:
             self.get_logger().warning(f'camera_info skipped: {exc}', throttle_duration_sec=WARN_PERIOD_S)
             return
+        self._image_size = (msg.width, msg.height)
         self._info_key = key
 
     def _on_image(self, msg: Image) -> None:
@@ -66,7 +69,7 @@ class PerceptionNode(Node):
             return
         try:
             found = perceive(message_fields(msg), detector=self._detector, camera=self._camera,
-                             tag_id=self._tag_id)
+                             tag_id=self._tag_id, image_size=self._image_size)
         except ValueError as exc:
             self.get_logger().warning(f'image skipped: {exc}', throttle_duration_sec=WARN_PERIOD_S)
             return

@@ -13,11 +13,26 @@ import numpy as np
 
 from gpmpc_ros.core.controller import Controller
 from gpmpc_ros.io.messages import clock_jumped
+from gpmpc_ros.nodes.heading import MAX_RATE
 
 WARM_UP_STEPS = 4   # a two-point GP evicts at the fourth step (it learns from the second on)
 
 #: Half-width of the published band: 95 % of a Gaussian lies within 1.96 standard deviations.
 BAND_Z = 1.96
+
+#: Largest |x_i|, |y_i| of a feature: tan 84°, the edge of a 168° field of view, wider than any camera
+#: the pinhole model fits (a D435's colour camera: |x_i| <= 0.54, |y_i| <= 0.40). Beyond it the feature
+#: is a bad message: one at 1e300, acted on and learnt, left every later command zero.
+MAX_IMAGE_COORDINATE = 10.0
+#: Largest |θ| [rad]: ten turns. The gyro starts within ±2π (`initial_heading`) and servoing keeps the
+#: tag in view, so a heading this far out is a gyro fault or a bad message (one of 1e12 left the
+#: controller failing on every later frame).
+MAX_HEADING = 20.0 * math.pi
+#: Largest |v| [m/s] of odometry: far beyond any base this controller drives (TurtleBot2: 0.7 m/s).
+#: |w| is bounded by the gyro's `MAX_RATE`.
+MAX_SPEED = 10.0
+#: Statuses of a zero command that answers a fault (a bad input, a failed step), not the loop's state.
+FAULTS = frozenset({'non-finite state', 'implausible state', 'controller failed', 'non-finite command'})
 
 
 @dataclass(frozen=True)
@@ -46,11 +61,29 @@ class ServoCounters:
 ZERO = np.zeros(2)
 
 
+def status_kind(status: str) -> str:
+    """A status without its details: 'deadline fallback (31.2 ms)' -> 'deadline fallback'."""
+    return status.split(' (')[0]
+
+
+def implausible(o: np.ndarray) -> str | None:
+    """Why the finite o = [x_i, y_i, θ, v, w] cannot be a measurement (a bound exceeded), or None."""
+    limits = (('feature x_i', MAX_IMAGE_COORDINATE, ' (tan 84°: no camera sees that far out)'),
+              ('feature y_i', MAX_IMAGE_COORDINATE, ' (tan 84°: no camera sees that far out)'),
+              ('heading', MAX_HEADING, ' rad (ten turns)'), ('odometry v', MAX_SPEED, ' m/s'),
+              ('odometry w', MAX_RATE, ' rad/s'))
+    for value, (name, limit, suffix) in zip(o, limits):
+        if abs(value) > limit:
+            return f'{name} = {value:.6g} beyond ±{limit:g}{suffix}'
+    return None
+
+
 class Servo:
     """Latest feature, heading and odometry → o_k = [x, y, θ, v, w] → controller → command.
 
-    Safety: no feature, heading or odometry for longer than `timeout_s`, or a non-finite value,
-    gives a zero command; so does the target within the controller's goal tolerance. A step slower
+    Safety: no feature, heading or odometry for longer than `timeout_s`, a non-finite value, or one
+    no measurement can have (`implausible`), gives a zero command, and the state never reaches the
+    controller; so does the target within the controller's goal tolerance. A step slower
     than `deadline_s` (the controller's own `step_ms`) publishes the `fallback` controller's
     command for that state instead, or zero without one. After any command that is not the
     controller's own, the controller forgets its last transition (it did not happen as planned) and
@@ -166,6 +199,9 @@ class Servo:
         o = np.array([x, y, self._heading[1], self._odom[1], self._odom[2]])
         if not np.all(np.isfinite(o)):
             return self._command(ZERO, 'non-finite state')
+        reason = implausible(o)
+        if reason is not None:
+            return self._command(ZERO, f'implausible state ({reason})')
         self.last_state = o
         if self.controller.config.goal_reached(o):
             return self._command(ZERO, 'reached')
@@ -219,7 +255,7 @@ class Servo:
             u, status = ZERO, 'non-finite command'
         c = self.counters
         c.last_status = status
-        key = status.split(' (')[0]
+        key = status_kind(status)
         c.by_status[key] = c.by_status.get(key, 0) + 1
         self._chained = status == 'servoing'
         self._fallback_chained = key == 'deadline fallback'

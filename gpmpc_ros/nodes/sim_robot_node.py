@@ -24,7 +24,6 @@ import time
 import numpy as np
 from geometry_msgs.msg import PointStamped, Twist, TwistStamped
 from nav_msgs.msg import Odometry
-from rclpy.node import Node
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import CameraInfo, Image, Imu
 from std_msgs.msg import Header
@@ -32,7 +31,7 @@ from std_msgs.msg import Header
 from gpmpc_ros.core.plant import PlantConfig
 from gpmpc_ros.io.messages import NS_PER_S, ns_to_stamp, stamp_to_ns
 from gpmpc_ros.nodes.common import (COMMAND_QOS, RECORDED_TOPIC, SENSOR_QOS, STATE_PUB_QOS, STATE_QOS, WARN_PERIOD_S,
-                                    check_choice, float_param, int_param, run, described)
+                                    GpmpcNode, check_choice, float_param, int_param, run, described)
 from gpmpc_ros.nodes.sim import SimRobot
 from gpmpc_ros.perception.image import array_to_image
 
@@ -44,7 +43,7 @@ MAX_COMMAND = 100.0
 STARTUP_SETTLE_S = 1.0  # [s wall] lock-step: from all nodes connected to frame 0 (a recorder looks every 0.2 s)
 
 
-class SimRobotNode(Node):
+class SimRobotNode(GpmpcNode):
     """Subscribes `cmd_vel`; publishes camera image and info, `imu`, `odom`, ground truth (and `/clock`)."""
 
     def __init__(self, **kwargs: Any) -> None:

@@ -55,7 +55,8 @@ class TagDetector:
                 families=family, nthreads=nthreads, quad_decimate=quad_decimate, quad_sigma=quad_sigma,
                 refine_edges=int(refine_edges), decode_sharpening=decode_sharpening)
         except Exception as exc:  # the binding raises a bare RuntimeError for an unknown family
-            raise ValueError(f'family: {family!r} not available in pupil_apriltags ({exc})') from exc
+            # its message ends in a newline: one line, as every start-up error
+            raise ValueError(f'family: {family!r} not available in pupil_apriltags ({str(exc).strip()})') from exc
         self.family, self.quad_decimate = family, quad_decimate
         self._min_side = MIN_SIDE_PER_DECIMATE * quad_decimate
 
