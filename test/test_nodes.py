@@ -23,7 +23,7 @@ from std_msgs.msg import Header
 from gpmpc_ros.commands.loop import node_executable
 from gpmpc_ros.core.controller import Controller, ControllerConfig
 from gpmpc_ros.core.plant import PlantConfig
-from gpmpc_ros.nodes.common import COMMAND_QOS, SENSOR_QOS, STATE_QOS, own_sections
+from gpmpc_ros.nodes.common import COMMAND_QOS, SENSOR_QOS, STATE_QOS
 from gpmpc_ros.nodes.controller_node import ControllerNode
 from gpmpc_ros.nodes.gyro_node import GyroNode
 from gpmpc_ros.nodes.perception_node import PerceptionNode
@@ -517,21 +517,6 @@ def test_the_controllers_tuning_numbers_have_ranges(ros, name, value, allowed):
     context, _, _ = ros
     with pytest.raises(ParameterException, match=allowed):
         ControllerNode(context=context, parameter_overrides=[Parameter(name, value=value)])
-
-
-def test_the_sections_that_apply_to_a_node_are_matched_as_rcl_matches_them(tmp_path):
-    """For /robot/gyro_node; wildcard node names are shared sections, and other nodes' are not its own."""
-    section = {'ros__parameters': {'a': 1.0}}
-    files = {'nested.yaml': {'/robot': {'gyro_node': section}},
-             'flat.yaml': {key: section for key in ('robot/gyro_node', '/**/gyro_node', '/*/gyro_node', 'gyro_node',
-                                                    '/other/gyro_node', '/**', '/robot/*', '/robot/**', '/robot/ctl')}}
-    argv = ['gyro_node', '--ros-args']
-    for name, content in files.items():
-        (tmp_path / name).write_text(yaml.safe_dump(content))
-        argv += ['--params-file', str(tmp_path / name)]
-    assert own_sections(argv, '/robot/gyro_node') == sorted(['/robot/gyro_node', 'robot/gyro_node', '/**/gyro_node',
-                                                             '/*/gyro_node'])
-    assert own_sections(argv, '/gyro_node') == ['/**/gyro_node', 'gyro_node']
 
 
 # --- perception -----------------------------------------------------------------------------------------

@@ -1,6 +1,7 @@
 """YAML configuration files: one clear error naming the file when it is missing or malformed."""
 from __future__ import annotations
 
+import re
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
@@ -54,7 +55,7 @@ def _parameter_sections(path: Path, data: dict, where: str) -> dict[str, dict[st
             params = value['ros__parameters']
             if not isinstance(params, dict):
                 raise ValueError(f'{path}: {name}.ros__parameters must be a mapping, got {params!r:.60}')
-            sections[name] = params
+            sections[name] = {**sections.get(name, {}), **params}   # '/a: b:' and '/a/b:' are one node's
         else:
             sections.update(_parameter_sections(path, value, name))
     return sections
@@ -80,20 +81,35 @@ def node_parameters(path: str | Path, node: str) -> dict[str, Any]:
     return merged
 
 
-def unknown_parameters(argv: Sequence[str], node: str, declared: Callable[[str], bool]) -> list[str]:
-    """Parameters a command line sets for `node` by name that it does not declare (rcl ignores them).
+def section_applies(section: str, node: str) -> bool:
+    """Whether a parameters-file section (or a `-p NODE:` prefix) names the node of fully qualified name `node`
+    ('/robot/ctl'), as rcl matches them: a leading '/' implied, '*' one name token, '**' any number.
 
-    Counted: the node's own sections (`node`, `/node`) of every `--params-file`, and `-p NAME:=VALUE`.
-    The '/**' section is not: it is shared by nodes that each declare only some of its names.
+    Not a section whose node name is itself a wildcard ('/**', '/robot/*'): nodes share it, each declaring
+    only some of its names.
+    """
+    tokens = [t for t in section.split('/') if t]
+    if not tokens or tokens[-1] in ('*', '**'):
+        return False
+    pattern = ''.join('(?:/[^/]+)*' if t == '**' else '/[^/]+' if t == '*' else '/' + re.escape(t) for t in tokens)
+    return re.fullmatch(pattern, node) is not None
+
+
+def unknown_parameters(argv: Sequence[str], node: str, declared: Callable[[str], bool]) -> list[str]:
+    """Parameters a command line sets for the node of fully qualified name `node` that it does not declare
+    (rcl ignores them without a word: a misspelt `horizn` ran the default horizon).
+
+    Counted: the sections of every `--params-file` that apply to the node (`section_applies`: 'ctl',
+    '/robot/ctl', '/robot: ctl:', '/**/ctl'), and `-p [NODE:]NAME:=VALUE` rules for it.
     """
     names: list[str] = []
     for flag, value in zip(argv, argv[1:]):
         if flag == '--params-file':
-            sections = load_params_file(value)
-            names += [name for key in (node, f'/{node}') for name in sections.get(key, {})]
+            names += [name for key, params in load_params_file(value).items() if section_applies(key, node)
+                      for name in params]
         elif flag in ('-p', '--param') and ':=' in value:
             target, _, name = value.split(':=', 1)[0].rpartition(':')
-            names += [name] if target in ('', node, f'/{node}') else []
+            names += [name] if not target or section_applies(target, node) else []
     return sorted({name for name in names if not declared(name)})
 
 

@@ -22,7 +22,7 @@ from rclpy.parameter import Parameter
 from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
 from rclpy.signals import SignalHandlerOptions
 
-from gpmpc_ros.io.config import check_params_files, load_params_file, unknown_parameters
+from gpmpc_ros.io.config import check_params_files, unknown_parameters
 
 #: Camera images as published, camera_info and IMU: best effort, depth 5 (what drivers offer); perception
 #: subscribes images at depth 1 (its `IMAGE_QOS`).
@@ -176,26 +176,6 @@ def _init(args: list[str] | None) -> None:
             set_logger_level('rcl', LoggingSeverity.UNSET)
 
 
-def _section_matches(pattern: str, node: str) -> bool:
-    """Whether a parameters-file section `pattern` applies to the node of fully qualified name `node`, as rcl
-    matches them: a leading '/' implied, '*' one name token, '**' any number of them."""
-    tokens = [t for t in pattern.split('/') if t]
-    regex = ''.join('(?:/[^/]+)*' if t == '**' else '/[^/]+' if t == '*' else '/' + re.escape(t) for t in tokens)
-    return re.fullmatch(regex, node) is not None
-
-
-def own_sections(argv: Sequence[str], node: str) -> list[str]:
-    """The sections of the command line's parameters files that name the node `node` (fully qualified), bare
-    ('ctl'), with its namespace ('/robot/ctl', '/robot: ctl:') or under a namespace wildcard ('/**/ctl').
-
-    Not those whose node name is itself a wildcard ('/**', '/robot/*'): such a section is shared by
-    nodes that each declare only some of its names.
-    """
-    return sorted({key for flag, path in zip(argv, argv[1:]) if flag == '--params-file'
-                   for key in load_params_file(path)
-                   if key.rstrip('/').rpartition('/')[2] not in ('*', '**') and _section_matches(key, node)})
-
-
 def run(make_node: Callable[[], Node], args: list[str] | None = None) -> int:
     """Init rclpy, build the node, spin until SIGINT/SIGTERM or shutdown, destroy it; 1 if it could not start.
 
@@ -216,11 +196,7 @@ def run(make_node: Callable[[], Node], args: list[str] | None = None) -> int:
         signal.signal(sig, lambda *_: stop.set())
     try:
         node = make_node()
-        # Each section that applies, by rcl's matching of the fully qualified name (a `-p node:name:=` rule
-        # names the node without a namespace, so it applies only outside one).
-        fqn = node.get_fully_qualified_name()
-        unknown = sorted({name for section in {fqn, *own_sections(argv, fqn)}
-                          for name in unknown_parameters(argv, section.lstrip('/'), node.has_parameter)})
+        unknown = unknown_parameters(argv, node.get_fully_qualified_name(), node.has_parameter)
         if unknown:  # a misspelt or unsupported key would otherwise be ignored without a word
             message = (f'unknown parameter(s) {", ".join(unknown)}; {node.get_name()} declares: '
                        f'{", ".join(sorted(node.get_parameters_by_prefix("")))}')

@@ -1,0 +1,69 @@
+"""Parameters files (`gpmpc_ros.io.config`): sections matched as rcl matches them, unknown names, file errors."""
+from __future__ import annotations
+
+import pytest
+import yaml
+
+from gpmpc_ros.io.config import load_params_file, naming, section_applies, unknown_parameters
+
+
+@pytest.mark.parametrize('section, node, applies', [
+    ('gyro_node', '/gyro_node', True),
+    ('/gyro_node', '/gyro_node', True),
+    ('gyro_node', '/robot/gyro_node', False),        # a name without a namespace is the root's node
+    ('/robot/gyro_node', '/robot/gyro_node', True),
+    ('robot/gyro_node', '/robot/gyro_node', True),
+    ('/*/gyro_node', '/robot/gyro_node', True),
+    ('/*/gyro_node', '/gyro_node', False),
+    ('/**/gyro_node', '/gyro_node', True),
+    ('/**/gyro_node', '/a/b/gyro_node', True),
+    ('/other/gyro_node', '/robot/gyro_node', False),
+    ('/robot/ctl', '/robot/gyro_node', False),
+    ('/**', '/robot/gyro_node', False),               # shared by every node: not any one's own
+    ('/robot/*', '/robot/gyro_node', False),
+    ('/robot/**', '/robot/gyro_node', False),
+])
+def test_section_applies_as_rcl_matches_names(section, node, applies):
+    assert section_applies(section, node) is applies
+
+
+def _argv(tmp_path, content, *extra):
+    path = tmp_path / 'p.yaml'
+    path.write_text(yaml.safe_dump(content))
+    return ['ctl', '--ros-args', '--params-file', str(path), *extra]
+
+
+@pytest.mark.parametrize('content, node, unknown', [
+    ({'ctl': {'ros__parameters': {'horizon': 5, 'horizn': 5}}}, '/ctl', ['horizn']),
+    ({'/robot': {'ctl': {'ros__parameters': {'horizn': 5}}}}, '/robot/ctl', ['horizn']),
+    ({'/robot/ctl': {'ros__parameters': {'horizn': 5}}}, '/robot/ctl', ['horizn']),
+    ({'/**/ctl': {'ros__parameters': {'horizn': 5}}}, '/robot/ctl', ['horizn']),
+    ({'/**': {'ros__parameters': {'horizn': 5}}}, '/ctl', []),               # shared
+    ({'other': {'ros__parameters': {'horizn': 5}}}, '/ctl', []),
+    # one node's section written twice, nested and flat: both count (rcl merges them)
+    ({'/robot': {'ctl': {'ros__parameters': {'horizn': 5}}}, '/robot/ctl': {'ros__parameters': {'horizon': 5}}},
+     '/robot/ctl', ['horizn']),
+])
+def test_unknown_parameters_of_the_sections_that_apply(tmp_path, content, node, unknown):
+    assert unknown_parameters(_argv(tmp_path, content), node, lambda name: name == 'horizon') == unknown
+
+
+@pytest.mark.parametrize('rule, unknown', [('horizn:=5', ['horizn']), ('ctl:horizn:=5', ['horizn']),
+                                           ('/robot/ctl:horizn:=5', ['horizn']), ('other:horizn:=5', []),
+                                           ('horizon:=5', [])])
+def test_unknown_parameters_of_p_rules(tmp_path, rule, unknown):
+    argv = _argv(tmp_path, {'/**': {'ros__parameters': {}}}, '-p', rule)
+    node = '/robot/ctl' if rule.startswith('/robot') else '/ctl'
+    assert unknown_parameters(argv, node, lambda name: name == 'horizon') == unknown
+
+
+def test_load_params_file_merges_a_node_written_twice(tmp_path):
+    path = tmp_path / 'p.yaml'
+    path.write_text(yaml.safe_dump({'/a': {'b': {'ros__parameters': {'x': 1}}}, '/a/b': {'ros__parameters': {'y': 2}}}))
+    assert load_params_file(path) == {'/a/b': {'x': 1, 'y': 2}}
+
+
+def test_naming_prefixes_a_value_error_with_the_file():
+    with pytest.raises(ValueError, match=r'^p\.yaml: horizon: must be >= 1$'):
+        with naming('p.yaml'):
+            raise ValueError('horizon: must be >= 1')
