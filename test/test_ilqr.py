@@ -156,3 +156,14 @@ def test_an_accepted_later_trial_is_linearised_before_the_next_iteration():
     result = solve(problem, x0, np.zeros((10, 2)), settings=settings)
     assert result.accepted[0] == 1.0
     assert problem.trials[:5] == [(0.0, True), (10.0, True), (1.0, False), (0.0, True), (1.0, False)]
+
+
+def test_a_solve_at_an_optimum_stops_instead_of_regularising_every_iteration():
+    """From the LQ optimum no step decreases the cost: before, each of the 10 iterations searched every
+    step size and raised mu; now the first such iteration ends the solve, the plan unchanged."""
+    problem, x0 = lq_problem()
+    M, m = 8, 2
+    optimum = solve(problem, x0, np.zeros((M, m)), settings=ILQRSettings(max_iterations=50, tolerance=0.0)).U
+    result = solve(problem, x0, optimum, settings=ILQRSettings(max_iterations=10))
+    assert (result.iterations, result.accepted) == (1, [0.0])
+    np.testing.assert_array_equal(result.U, optimum)

@@ -127,7 +127,8 @@ class ILQRSettings:
     """Iteration limits and the regularisation / line-search schedule."""
 
     max_iterations: int = 2          # C of Algorithm 1 (paper: 2)
-    tolerance: float = 1e-6          # stop when the relative cost decrease falls below this
+    tolerance: float = 1e-6          # stop when the relative cost decrease (of a step taken, or expected
+                                     #     of one when no step decreased the cost) falls below this
     reg_init: float = 1e-6           # initial mu
     reg_min: float = 1e-8
     reg_max: float = 1e8
@@ -228,6 +229,8 @@ def solve(problem: Problem, s0: np.ndarray, U0: np.ndarray, *, settings: ILQRSet
                     first = max(i - 1, 0) if longer else i
                     break
         result.accepted.append(accepted)
+        if not accepted and ok and -(dV[0] + dV[1]) <= settings.tolerance * max(abs(result.cost), 1.0):
+            break   # no step decreased the cost and the model expected none: converged, not to be regularised
         if accepted:
             decrease = result.cost - cost_new
             result.S, result.U, result.cost, result.K = S_new, U_new, cost_new, K
