@@ -2,6 +2,7 @@
 import contextlib
 import copy
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -13,7 +14,7 @@ import pytest
 from gpmpc_ros.analysis.paper_study import O0_TABLE1, metrics, simulate, start
 from gpmpc_ros.core.adm import initial_state
 from gpmpc_ros.core.controller import Controller, ControllerConfig, node_config, scenario_config
-from gpmpc_ros.core.gp import posterior
+from gpmpc_ros.core.gp import ResidualGP, posterior
 from gpmpc_ros.core.nominal import nominal_step
 from gpmpc_ros.core.plant import Plant, PlantConfig
 
@@ -39,9 +40,64 @@ def test_bad_configuration_names_the_parameter(overrides, name):
         ControllerConfig.table1(**overrides)
 
 
-def test_unknown_parameter_and_round_trip():
-    with pytest.raises(ValueError, match='horizn'):
-        ControllerConfig.from_dict({'horizn': 20})
+@pytest.mark.parametrize('overrides, message', [
+    ({'T': '0.05'}, "T: must be a real number (not a bool or a string), got '0.05'"),
+    ({'eta': '1'}, 'eta: must be a real number'),
+    ({'ahead_tolerance': 'x'}, 'ahead_tolerance: must be a real number'),
+    ({'T': None}, 'T: must be a real number'),
+    ({'T': True}, 'T: must be a real number'),
+    ({'quantile': True}, 'quantile: must be a real number'),
+    ({'propagation': ['paper']}, 'propagation: must be a string'),
+    ({'terminal_hessian': [1]}, 'terminal_hessian: must be a string'),
+    ({'Q': '1,3,0.5,0,0'}, 'Q: must be a sequence of real numbers'),
+    ({'Q': (True, 3.0, 0.5, 0.0, 0.0)}, 'Q: must be a sequence of real numbers'),
+    ({'horizon': True}, 'horizon: must be an integer'),
+    ({'iterations': True}, 'iterations: must be an integer'),
+    ({'solver_threads': True}, 'solver_threads: must be an integer'),
+    ({'gp_learn_noise': 'no'}, 'gp_learn_noise: must be true or false'),
+    ({'gp_learn_noise': 0.5}, 'gp_learn_noise: must be true or false'),
+    ({'visibility_filter': 1}, 'visibility_filter: must be true or false'),
+    # values the GP would refuse in Controller(), or a budget it could not hold (10**9: 52 GiB)
+    ({'noise_var': (0.0,) * 5}, "noise_var: must be within the GP's noise_var_bounds"),
+    ({'noise_var': (2.0,) * 5}, "noise_var: must be within the GP's noise_var_bounds"),
+    ({'gp_budget': 10**9}, 'gp_budget: must be <= 2000'),
+])
+def test_a_value_of_the_wrong_type_or_beyond_the_gp_is_a_value_error_naming_the_parameter(overrides, message):
+    with pytest.raises(ValueError, match='^' + re.escape(message)):
+        ControllerConfig.table1(**overrides)
+
+
+@pytest.mark.parametrize('values', [{'visibility_filter': np.bool_(False)}, {'horizon': np.int64(5)},
+                                    {'T': np.float32(0.05)}, {'gp_budget': 2000},
+                                    {'noise_var': (1e-8, 1.0, 1e-3, 1e-3, 1e-3)}])
+def test_numpy_scalars_of_the_right_kind_and_values_at_the_limits_are_accepted(values):
+    """numpy scalars are held as Python's (plain values in to_dict)."""
+    config = ControllerConfig.table1(**values)
+    held = {k: getattr(config, k) for k in values}
+    assert held == {k: v.item() if isinstance(v, np.generic) else v for k, v in values.items()}
+    assert all(not isinstance(v, np.generic) for v in config.to_dict().values())
+
+
+@pytest.mark.parametrize('make', [
+    lambda: ControllerConfig.from_dict({'horizn': 20}),
+    lambda: ControllerConfig.experiment(horizn=5),
+    lambda: ControllerConfig.table1(foo=1),
+])
+def test_an_unknown_parameter_is_named_by_every_constructor(make):
+    with pytest.raises(ValueError, match=r"^unknown controller parameter\(s\) \['(horizn|foo)'\]"):
+        make()
+
+
+@pytest.mark.parametrize('values, message', [
+    (None, 'controller parameters: must be a mapping'),
+    ({'Q': ['1', '3', '0.5', '0', '0']}, 'Q: must be a sequence of real numbers'),
+])
+def test_from_dict_refuses_what_is_no_mapping_of_plain_values(values, message):
+    with pytest.raises(ValueError, match='^' + re.escape(message)):
+        ControllerConfig.from_dict(values)
+
+
+def test_round_trip():
     cfg = ControllerConfig.experiment('qgpmpc')
     assert ControllerConfig.from_dict(cfg.to_dict()) == cfg
 
@@ -134,6 +190,26 @@ def test_tmpc_has_no_gp_and_no_covariance():
     np.testing.assert_array_equal(ctrl.prediction.std, 0.0)
     with pytest.raises(ValueError, match='T-MPC'):
         ctrl.save('x.npz')
+
+
+@pytest.mark.parametrize('make', ['construct', 'load'])
+def test_tmpc_refuses_a_gp(tmp_path, make):
+    """T-MPC given a GP had run as GPMPC (GP plans, non-zero std) and saved it."""
+    Controller(ControllerConfig.table1('gpmpc')).save(tmp_path / 'gp.npz')
+    config = ControllerConfig.table1('tmpc')
+    if make == 'construct':
+        with pytest.raises(ValueError, match="^kind: 'tmpc' .* takes no GP"):
+            Controller(config, gp=ResidualGP.load(tmp_path / 'gp.npz'))
+    else:
+        with pytest.raises(ValueError, match="gp.npz: kind 'tmpc': the T-MPC controller has no GP to load"):
+            Controller.load(tmp_path / 'gp.npz', config)
+
+
+def test_a_gp_of_other_dimensions_is_refused_naming_them(tmp_path):
+    """Loaded, a 3-input, 2-output GP failed at the first step: 'operands could not be broadcast'."""
+    ResidualGP(n_inputs=3, n_outputs=2).save(tmp_path / 'gp.npz')
+    with pytest.raises(ValueError, match=r'^gp: 3 inputs and 2 outputs, the controller needs 7 inputs'):
+        Controller.load(tmp_path / 'gp.npz', ControllerConfig.table1('gpmpc'))
 
 
 def test_saved_gp_survives_a_restart(tmp_path):

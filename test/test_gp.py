@@ -496,3 +496,38 @@ def test_load_refuses_factors_that_do_not_fit_the_budget(tmp_path):
     np.savez(path, **fields)
     with pytest.raises(ValueError, match=f'gp.npz: not a GP model.*{n + 1} points for a budget of 5'):
         ResidualGP.load(path)
+
+
+def _edited(path, **changes):
+    """The model saved at `path` rewritten with some of its fields changed."""
+    with np.load(path) as f:
+        fields = dict(f)
+    for name, change in changes.items():
+        fields[name] = change(fields[name])
+    np.savez(path, **fields)
+
+
+@pytest.mark.parametrize('changes, reason', [
+    ({'log_params': lambda a: a + 800.0}, 'log_params must lie within'),                # exp overflows
+    ({'log_params': lambda a: a[:3]}, r'log_params must be finite with shape \(5, 9\)'),
+    ({'budget': lambda a: np.array(10 ** 6)}, 'budget must be <= 2000'),              # 36 TiB of factors
+    ({'Y': lambda a: a[:, :2]}, r'data of shapes \(4, 7\) and \(4, 2\)'),
+])
+def test_load_refuses_a_model_whose_fields_do_not_fit_together(tmp_path, changes, reason):
+    path = tmp_path / 'gp.npz'
+    filled_gp(4).save(path)
+    _edited(path, **changes)
+    with pytest.raises(ValueError, match=f'gp.npz: not a GP model.*{reason}'):
+        ResidualGP.load(path)
+
+
+def test_load_of_a_single_array_file_names_it(tmp_path):
+    path = tmp_path / 'gp.npy'
+    np.save(path, np.zeros(3))
+    with pytest.raises(ValueError, match=r'gp.npy: not a GP model.*not an .npz archive'):
+        ResidualGP.load(path)
+
+
+def test_budget_is_bounded():
+    with pytest.raises(ValueError, match='budget must be <= 2000'):
+        ResidualGP(budget=2001)

@@ -18,11 +18,13 @@ from __future__ import annotations
 
 import math
 import multiprocessing
+import numbers
 import os
 import signal
 import threading
 import time
 from collections import deque
+from collections.abc import Mapping
 from concurrent.futures import CancelledError, Future, ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import asdict, dataclass, field, fields, replace
@@ -32,7 +34,7 @@ import numpy as np
 from .adm import COMPLETE, PAPER, covariance, initial_state
 from .costs import EXACT, GAUSS_NEWTON, N_BOX, check_cost_inputs
 from .dmpc import CostWeights, DMPCProblem
-from .gp import ResidualGP
+from .gp import MAX_BUDGET, NOISE_VAR_BOUNDS, ResidualGP
 from .ilqr import ILQRResult, ILQRSettings, solve
 from .nominal import N_INPUT, N_STATE, lag_map, nominal_step
 from .visibility import filter_first_input
@@ -149,14 +151,18 @@ class ControllerConfig:
     goal_tolerance: tuple[float, float, float] = (0.01, 0.01, 0.035)   # |e_x|, |e_y|, |e_theta|
 
     def __post_init__(self):
+        for f in fields(self):
+            value = getattr(self, f.name)
+            allowed, is_kind = _FIELD_KINDS['tuple' if f.type.startswith('tuple[') else f.type]
+            _check(is_kind(value), f.name, allowed, value)
+            if isinstance(value, np.generic):   # held as Python's: plain values in to_dict, YAML and JSON
+                object.__setattr__(self, f.name, value.item())
         _check(self.kind in KINDS, 'kind', f'one of {KINDS}', self.kind)
         _check(self.propagation in PROPAGATIONS, 'propagation', f'one of {tuple(PROPAGATIONS)}',
                self.propagation)
         _check(self.gp_keep in ('informative', 'recent'), 'gp_keep', "'informative' or 'recent'", self.gp_keep)
         _check(self.terminal_hessian in CURVATURES, 'terminal_hessian', f'one of {tuple(CURVATURES)}',
                self.terminal_hessian)
-        _check(isinstance(self.visibility_filter, bool), 'visibility_filter', 'true or false',
-               self.visibility_filter)
         _check(self.gp_refit in REFIT_MODES, 'gp_refit', f'one of {REFIT_MODES}', self.gp_refit)
         for name in ('T', 'y_c', 'alpha'):
             value = getattr(self, name)
@@ -168,17 +174,21 @@ class ControllerConfig:
         for name, low in (('horizon', 1), ('iterations', 1), ('cold_start_iterations', 0), ('gp_budget', 1),
                           ('gp_refit_every', 1), ('filter_error_window', 0)):
             value = getattr(self, name)
-            _check(isinstance(value, int) and value >= low, name, f'an integer >= {low}', value)
-        _check(self.solver_threads in (1, 2) and isinstance(self.solver_threads, int), 'solver_threads', '1 or 2',
-               self.solver_threads)
+            _check(value >= low, name, f'an integer >= {low}', value)
+        _check(self.gp_budget <= MAX_BUDGET, 'gp_budget', f'<= {MAX_BUDGET}', self.gp_budget)
+        _check(self.solver_threads in (1, 2), 'solver_threads', '1 or 2', self.solver_threads)
         for name, n in (('Q', N_STATE), ('R', N_INPUT), ('o_star', N_STATE), ('noise_var', N_STATE), ('process_noise_var', N_STATE),
                         ('box_min', 2), ('box_max', 2), ('u_min', N_INPUT), ('u_max', N_INPUT),
                         ('goal_tolerance', 3)):
             value = np.asarray(getattr(self, name), dtype=float)
             _check(value.shape == (n,) and bool(np.all(np.isfinite(value))), name, f'{n} finite numbers',
                    getattr(self, name))
+        low, high = NOISE_VAR_BOUNDS
+        noise_var = np.asarray(self.noise_var)
+        _check(bool(np.all((noise_var >= low) & (noise_var <= high))), 'noise_var',
+               f"within the GP's noise_var_bounds {NOISE_VAR_BOUNDS}", self.noise_var)
         lag_map(np.asarray(self.nominal_lag_gain, float))
-        for name in ('Q', 'R', 'noise_var', 'process_noise_var', 'goal_tolerance'):
+        for name in ('Q', 'R', 'process_noise_var', 'goal_tolerance'):
             _check(bool(np.all(np.asarray(getattr(self, name)) >= 0)), name,
                    'non-negative entries (a positive semi-definite diagonal)', getattr(self, name))
         _check(bool(np.all(np.asarray(self.u_min) < np.asarray(self.u_max))), 'u_min', '< u_max', self.u_min)
@@ -188,6 +198,7 @@ class ControllerConfig:
     @classmethod
     def table1(cls, kind: str = 'gpmpc', **overrides) -> ControllerConfig:
         """The paper's simulation parameters (Table 1)."""
+        _check_names(overrides)
         return cls(kind=kind, **overrides)
 
     @classmethod
@@ -206,16 +217,16 @@ class ControllerConfig:
                       cold_start_iterations=50,
                       o_star=(-0.15, 0.2, 0.0, 0.0, 0.0), box_min=(-0.38, 0.0), box_max=(0.58, 0.26),
                       u_min=(-0.2, -0.2), u_max=(0.2, 0.2))
+        _check_names(overrides)
         params.update(overrides)
         return cls(kind=kind, **params)
 
     @classmethod
-    def from_dict(cls, values: dict) -> ControllerConfig:
+    def from_dict(cls, values: Mapping) -> ControllerConfig:
         """Build from plain values (YAML/ROS parameters); unknown keys are an error naming them."""
-        names = {f.name for f in fields(cls)}
-        unknown = sorted(set(values) - names)
-        if unknown:
-            raise ValueError(f'unknown controller parameter(s) {unknown}; known: {sorted(names)}')
+        if not isinstance(values, Mapping):
+            raise ValueError(f'controller parameters: must be a mapping of names to values, got {values!r}')
+        _check_names(values)
         return cls(**{k: tuple(v) if isinstance(v, (list, np.ndarray)) else v for k, v in values.items()})
 
     def to_dict(self) -> dict:
@@ -304,6 +315,32 @@ def _check(ok: bool, name: str, allowed: str, value) -> None:
         raise ValueError(f'{name}: must be {allowed}, got {value!r}')
 
 
+def _check_names(values: Mapping) -> None:
+    """A ValueError naming the keys of `values` that are no ControllerConfig field."""
+    names = {f.name for f in fields(ControllerConfig)}
+    unknown = sorted(set(values) - names, key=str)
+    if unknown:
+        raise ValueError(f'unknown controller parameter(s) {unknown}; known: {sorted(names)}')
+
+
+def _is_real(value) -> bool:
+    # bool is an int to Python, and np.bool_ no number at all: neither is a value of a number field
+    return isinstance(value, numbers.Real) and not isinstance(value, bool)
+
+
+#: A ControllerConfig field's declared type -> (what its value must be, whether a value is one); numpy
+#: scalars of the right kind count.
+_FIELD_KINDS = {
+    'float': ('a real number (not a bool or a string)', _is_real),
+    'int': ('an integer (not a bool)', lambda v: isinstance(v, numbers.Integral) and not isinstance(v, bool)),
+    'bool': ('true or false', lambda v: isinstance(v, (bool, np.bool_))),
+    'str': ('a string', lambda v: isinstance(v, str)),
+    'tuple': ('a sequence of real numbers (not bools or strings)',
+              lambda v: (isinstance(v, (tuple, list)) or isinstance(v, np.ndarray) and v.ndim == 1)
+              and all(map(_is_real, v))),
+}
+
+
 @dataclass
 class Prediction:
     """The last solve's predicted horizon: mean and std of o over M+1 steps, and the inputs."""
@@ -334,6 +371,13 @@ class Controller:
 
     def __post_init__(self):
         cfg = self.config
+        if self.gp is not None and cfg.kind == 'tmpc':
+            raise ValueError("kind: 'tmpc' (T-MPC) is the nominal model only and takes no GP; "
+                             "'gpmpc' or 'qgpmpc' use one")
+        if self.gp is not None and self.gp.log_params.shape != (N_STATE, N_STATE + N_INPUT + 2):
+            p, columns = self.gp.log_params.shape
+            raise ValueError(f'gp: {columns - 2} inputs and {p} outputs, the controller needs {N_STATE + N_INPUT} '
+                             f'inputs z = [o; u] and {N_STATE} outputs')
         if self.gp is None and cfg.kind != 'tmpc':
             self.gp = ResidualGP(budget=cfg.gp_budget, noise_var=np.asarray(cfg.noise_var, float),
                                  refit_every=cfg.gp_refit_every, keep=cfg.gp_keep,
@@ -651,7 +695,9 @@ class Controller:
     @classmethod
     def load(cls, path, config: ControllerConfig) -> Controller:
         """A controller whose GP is the one saved at `path`; a ValueError naming it if the GP holds
-        residuals `learn` would have skipped (a model poisoned by a bad measurement)."""
+        residuals `learn` would have skipped (a model poisoned by a bad measurement); T-MPC has none to load."""
+        if config.kind == 'tmpc':
+            raise ValueError(f"{path}: kind 'tmpc': the T-MPC controller has no GP to load")
         controller = cls(config=config, gp=ResidualGP.load(path))
         residuals = controller.gp.training_data[1]
         bad = int(np.count_nonzero(controller.implausible_residuals(residuals)))

@@ -41,6 +41,10 @@ from scipy.optimize import minimize
 from .kernels import fetch_add, njit, store_release, wait_for
 
 KEEP_RULES = ('informative', 'recent')
+#: Most training points a model holds: its factors are p (N + 1)^2 floats (5 outputs at 2000: 160 MB),
+#: and each point adds O(N^2) to a control step.
+MAX_BUDGET = 2000
+NOISE_VAR_BOUNDS = (1e-8, 1.0)   # default box of the likelihood noise variance sn2
 _LOG_2PI = math.log(2.0 * math.pi)
 # fastmath without 'reassoc' for every kernel that stores. With it LLVM vectorises loops that write
 # behind runtime alias checks, and which version runs depends on where the arrays lie: a lock-step
@@ -481,13 +485,13 @@ class ResidualGP:
                  keep: str = 'informative', learn_noise: bool = False,
                  lengthscale_bounds: tuple[float, float] = (0.05, 100.0),
                  signal_var_bounds: tuple[float, float] = (1e-8, 10.0),
-                 noise_var_bounds: tuple[float, float] = (1e-8, 1.0)) -> None:
+                 noise_var_bounds: tuple[float, float] = NOISE_VAR_BOUNDS) -> None:
         """Create an empty model.
 
         Args:
             n_inputs: dimension d of z (>= 1).
             n_outputs: number of outputs p (>= 1).
-            budget: maximum number of training points kept (>= 1).
+            budget: maximum number of training points kept (1 to `MAX_BUDGET`).
             noise_var: likelihood noise variance sn2, scalar or (p,); Table 1: 1e-3.
             signal_var: initial signal variance sf2, scalar or (p,).
             lengthscales: initial lengthscales, scalar, (d,) or (p, d).
@@ -500,6 +504,8 @@ class ResidualGP:
         for name, value in (('n_inputs', n_inputs), ('n_outputs', n_outputs), ('budget', budget),
                             ('refit_every', refit_every)):
             _check_positive_int(value, name)
+        if budget > MAX_BUDGET:
+            raise ValueError(f'budget must be <= {MAX_BUDGET}, got {budget!r}')
         if keep not in KEEP_RULES:
             raise ValueError(f'keep must be one of {KEEP_RULES}, got {keep!r}')
         self._d, self._p, self._budget = int(n_inputs), int(n_outputs), int(budget)
@@ -720,6 +726,13 @@ class ResidualGP:
 
     def set_log_params(self, log_params: np.ndarray) -> None:
         """Adopt hyperparameters (e.g. from ``optimise_log_params``); W and alpha are rebuilt from scratch."""
+        log_params = self._checked_log_params(log_params)
+        self._adds_since_fit = 0
+        self._set_log_params(log_params)
+        self._refactorise()
+
+    def _checked_log_params(self, log_params: np.ndarray) -> np.ndarray:
+        """`log_params` as floats, or a ValueError if they are not finite, of this model's shape and in its bounds."""
         log_params = np.asarray(log_params, dtype=float)
         if log_params.shape != self._log_params.shape or not np.all(np.isfinite(log_params)):
             raise ValueError(f'log_params must be finite with shape {self._log_params.shape}, '
@@ -730,9 +743,7 @@ class ResidualGP:
             raise ValueError(f'log_params must lie within the log of lengthscale_bounds, signal_var_bounds '
                              f'and noise_var_bounds (columns: {self._d} lengthscales, signal, noise), '
                              f'got {log_params.tolist()}')
-        self._adds_since_fit = 0
-        self._set_log_params(log_params)
-        self._refactorise()
+        return log_params
 
     def fit_hyperparameters(self, *, max_iter: int = 50) -> float:
         """Optimise and adopt the hyperparameters on the current training set; returns the LML."""
@@ -794,7 +805,10 @@ class ResidualGP:
 
     @classmethod
     def _read(cls, path: str | Path) -> ResidualGP:
-        with np.load(path) as f:
+        archive = np.load(path)
+        if not isinstance(archive, np.lib.npyio.NpzFile):
+            raise ValueError(f'a single {type(archive).__name__}, not an .npz archive')
+        with archive as f:
             initial = f['initial_log_params']
             d = initial.shape[1] - 2
             gp = cls(n_inputs=d, n_outputs=initial.shape[0], budget=int(f['budget']),
@@ -808,6 +822,9 @@ class ResidualGP:
             n = f['Z'].shape[0]
             W = f['W']
             _check_finite(Z=f['Z'], Y=f['Y'], log_params=f['log_params'])
+            if f['Z'].shape != (n, gp._d) or f['Y'].shape != (n, gp._p):
+                raise ValueError(f'data of shapes {f["Z"].shape} and {f["Y"].shape} for {gp._d} inputs and '
+                                 f'{gp._p} outputs')
             diagonal = np.diagonal(W, axis1=1, axis2=2)
             if n > gp.budget or W.shape != (gp._p, n, n) or not (np.all(np.isfinite(W)) and np.all(diagonal > 0)):
                 raise ValueError(f'inconsistent factors: {n} points for a budget of {gp.budget}, W of shape '
@@ -817,6 +834,6 @@ class ResidualGP:
             gp._W[:, :n, :n] = W
             gp._n = n
             gp._adds_since_fit = int(f['adds_since_fit'])
-            gp._set_log_params(f['log_params'])
+            gp._set_log_params(gp._checked_log_params(f['log_params']))
         gp._update_alpha()
         return gp

@@ -15,6 +15,7 @@ from std_msgs.msg import Float64MultiArray, Header, MultiArrayDimension
 
 from gpmpc_ros.core.controller import (CURVATURES, KINDS, REFIT_MODES, TUNABLE, Controller, ControllerConfig,
                                        scenario_config, stop_background_refits)
+from gpmpc_ros.core.gp import MAX_BUDGET
 from gpmpc_ros.io.messages import NS_PER_S, MessageError, odom_velocity, point_xy, stamp_to_ns
 from gpmpc_ros.io.output import output_file
 from gpmpc_ros.nodes.common import (COMMAND_QOS, LATEST_QOS, STATE_PUB_QOS, STATE_QOS, WARN_PERIOD_S, GpmpcNode,
@@ -25,9 +26,8 @@ SCENARIOS = ('experiment', 'table1')
 FALLBACKS = ('tmpc', 'zero')
 DIAGNOSTICS_NAME = 'gpmpc: controller'
 #: Ranges of the numeric `TUNABLE` parameters (ControllerConfig then checks what they must satisfy together).
-#: gp_budget: each point adds O(N²) to a step and the factors hold 5 (N + 1)² floats (2000: 160 MB).
 TUNABLE_RANGES = {'b1': (0.0, 1e6), 'b2': (0.0, 1e6), 'quantile': (0.0, 10.0), 'eta': (0.0, 1e6), 'lam': (0.0, 1e6),
-                  'alpha': (1e-12, 1e6), 'gp_budget': (1, 2000), 'filter_error_window': (0, 100_000)}
+                  'alpha': (1e-12, 1e6), 'gp_budget': (1, MAX_BUDGET), 'filter_error_window': (0, 100_000)}
 
 
 def _parameter_value(value: object) -> object:
