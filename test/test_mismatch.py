@@ -3,6 +3,7 @@ import numpy as np
 import pytest
 
 from gpmpc_ros.analysis.mismatch import AnalysisOptions, analyse, build_channels
+from gpmpc_ros.analysis.recording import Stream
 from gpmpc_ros.analysis.synthetic import (effect_to_noise, judge, scenario_recording, scenarios, servo_commands,
                                           simulate_recording)
 
@@ -55,7 +56,8 @@ def test_gyro_bias_is_below_the_noise_per_sample() -> None:
 
 def test_report_schema(outcomes: dict) -> None:
     report, _ = outcomes['pair', 11]
-    assert set(report) >= {'mismatch_found', 'located', 'effects', 'fit', 'corrected_sim'}
+    assert set(report) >= {'mismatch_found', 'located', 'effects', 'fit', 'corrected_sim', 'dropped_samples'}
+    assert report['dropped_samples'] == {}
     for window in report['located']:
         assert set(window) == {'channel', 't_start', 't_end', 'regime', 'statistic', 'p_value'}
         assert window['t_start'] < window['t_end'] and 0.0 <= window['p_value'] < 0.01
@@ -102,10 +104,52 @@ def test_odom_reference_needs_no_commands() -> None:
 
 
 @pytest.mark.parametrize('field, value', [('reference', 'wheels'), ('dt', 0.0), ('fit_fraction', 1.0),
-                                          ('max_effects', -1)])
+                                          ('max_effects', -1), ('max_effects', 2.5), ('max_effects', True),
+                                          ('ljung_box_lags', 2.5), ('ljung_box_lags', '20'), ('dt', True),
+                                          ('alpha', float('nan')), ('window_s', None)])
 def test_bad_options_name_the_field(field: str, value: object) -> None:
     with pytest.raises(ValueError, match=field):
         AnalysisOptions(**{field: value}).validate()
+
+
+@pytest.mark.parametrize('field, value', [('max_effects', np.int64(2)), ('ljung_box_lags', 10), ('dt', 0.02),
+                                          ('spike_sigma', 6), ('alpha', np.float64(0.05))])
+def test_good_options_pass(field: str, value: object) -> None:
+    AnalysisOptions(**{field: value}).validate()
+
+
+@pytest.mark.parametrize('stream, row, column', [('odom', 100, 0), ('odom', 300, 1), ('cmd', 50, 1),
+                                                 ('imu', 7, 'stamp')])
+def test_non_finite_samples_are_dropped_and_counted(stream: str, row: int, column: object) -> None:
+    recording = scenario_recording(SCENARIOS['first_order_lag'], 0, duration_s=20.0)
+    data = getattr(recording, stream)
+    if column == 'stamp':
+        data.t[row] = np.nan
+    else:
+        data.values[row, column] = np.nan
+    messages: list[str] = []
+    report = analyse(recording, progress=messages.append).report
+    assert [e['name'] for e in report['effects'] if e['name'] != 'bumps'] == ['first_order_lag']
+    assert report['dropped_samples'] == {stream: 1}
+    assert any(m.startswith(f'{stream}: dropped 1 of {len(data)} samples') for m in messages)
+
+
+@pytest.mark.parametrize('change, match', [
+    (lambda r: setattr(r, 'odom', Stream(r.odom.t, np.c_[r.odom.values, r.odom.values[:, 0]])),
+     r'odom stream must have .* values of shape \(n, 2\), got \(\d+,\) and \(\d+, 3\)'),
+    (lambda r: setattr(r, 'imu', Stream(r.imu.t, r.imu.values[:, 0])), r'imu stream .* \(n, 1\)'),
+    (lambda r: setattr(r, 'cmd', Stream(r.cmd.t, r.cmd.values[:, :1])), r'cmd stream .* \(n, 2\)'),
+    (lambda r: setattr(r, 'odom', Stream(r.odom.t[:, None], r.odom.values)), r'odom stream must have stamps'),
+    (lambda r: r.cmd.values.fill(np.nan), r'cmd stream has 0 samples with finite stamp and values out of'),
+    (lambda r: r.imu.t.fill(np.inf), r'imu stream has 0 samples'),
+    (lambda r: r.odom.values[2:].fill(np.nan), r'too short to analyse: linear has 0 usable samples'),
+], ids=['odom-width', 'imu-1d', 'cmd-width', 'odom-stamps-2d', 'cmd-all-nan', 'imu-all-inf', 'odom-mostly-nan'])
+def test_a_malformed_stream_is_an_error_naming_it(change, match: str) -> None:
+    recording = scenario_recording(SCENARIOS['first_order_lag'], 11, duration_s=3.0)
+    recording.source = 'bad.mcap'
+    change(recording)
+    with pytest.raises(ValueError, match='bad\\.mcap: ' + match):
+        analyse(recording)
 
 
 @pytest.mark.parametrize('duration, fit_fraction', [(0.8, 0.7), (2.0, 0.2), (1.5, 0.9)])

@@ -225,3 +225,42 @@ def test_bad_config_names_the_field(data: dict, field: str) -> None:
 def test_bad_initial_state(o0: list) -> None:
     with pytest.raises(ValueError, match='o0'):
         Plant(PlantConfig.ideal(), np.array(o0, dtype=float))
+
+
+@pytest.mark.parametrize('dt', [math.inf, -math.inf, math.nan, 1e6, 10.001, 0.0, -0.05])
+def test_bad_step_length_names_dt(dt: float) -> None:
+    plant = Plant(PlantConfig.table1(), O0)
+    with pytest.raises(ValueError, match=r'^dt must be .*\(0\.0, 10\.0\]'):
+        plant.step(np.array([0.1, 0.0]), dt=dt)
+    with pytest.raises(ValueError, match=r'^dt must be'):
+        actuator_response(np.array([0.0]), np.array([1.0]), np.array([1.0]), ActuatorConfig(), dt=dt)
+
+
+@pytest.mark.parametrize('preset', [PlantConfig.table1, PlantConfig.experiment])
+@pytest.mark.parametrize('latency', [0.0, 0.1])
+def test_feature_behind_the_camera_is_not_seen(preset, latency: float) -> None:
+    config = preset()
+    config.sensors.camera_latency_s = latency
+    plant = Plant(config, np.array([-0.3, 0.2, 0.0, 0.0, 0.0]))  # feature 1 m ahead
+    seen = [plant.step(np.array([1.0, 0.0])) for _ in range(100)]  # drives 3.5 m (saturated) to 5 m
+    assert np.all(np.isfinite(seen[10][:2]))
+    assert plant.pose[0] > 3.0
+    assert np.all(np.isnan(plant.true_observation()[:2])) and np.all(np.isnan(seen[-1][:2]))
+    assert np.all(np.isfinite(seen[-1][2:]))
+
+
+@pytest.mark.parametrize('kwargs, match', [
+    ({'linear': {'delay_s': 0.1}}, r'PlantConfig\.linear must be of type ActuatorConfig, got dict; .*from_dict'),
+    ({'linear': None}, r'PlantConfig\.linear must be of type ActuatorConfig, got NoneType'),
+    ({'sensors': {}}, r'PlantConfig\.sensors must be of type SensorConfig, got dict; .*from_dict'),
+    ({'bumps': ActuatorConfig()}, r'PlantConfig\.bumps must be of type BumpConfig, got ActuatorConfig'),
+])
+def test_config_sections_must_be_section_objects(kwargs: dict, match: str) -> None:
+    with pytest.raises(ValueError, match=match):
+        PlantConfig(**kwargs)
+
+
+@pytest.mark.parametrize('seed', [1.5, -1, True, '3'])
+def test_bad_plant_seed_names_seed(seed: object) -> None:
+    with pytest.raises(ValueError, match=r'^seed must be a non-negative integer'):
+        Plant(PlantConfig.table1(), O0, seed=seed)

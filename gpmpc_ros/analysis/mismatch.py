@@ -15,7 +15,9 @@ channels: `linear` (odometry v), `angular` (odometry w) and `gyro` (IMU yaw rate
 """
 from __future__ import annotations
 
+import dataclasses
 import math
+import numbers
 from dataclasses import dataclass, field
 from typing import Callable
 
@@ -24,11 +26,12 @@ from scipy import ndimage, optimize, stats as sps
 
 from gpmpc_ros.analysis import stats
 from gpmpc_ros.analysis.effects import Candidate, Effect, apply_effects, candidate_library, explain
-from gpmpc_ros.analysis.recording import Recording
+from gpmpc_ros.analysis.recording import Recording, Stream
 from gpmpc_ros.core.plant import ActuatorConfig, PlantConfig, actuator_response
 
 REFERENCES = ('commands', 'odom-yaw-rate')
 REGIMES = ('bump', 'accelerating', 'stopped', 'creeping', 'turning', 'cruising')
+STREAM_WIDTHS = {'cmd': 2, 'odom': 2, 'imu': 1}  # values per sample: [v, w], [v, w], [w]
 
 
 @dataclass
@@ -53,9 +56,12 @@ class AnalysisOptions:
                   'bic_threshold': (self.bic_threshold, 0.0, 1e6), 'max_effects': (self.max_effects, 0, 10),
                   'window_s': (self.window_s, 0.1, 60.0), 'alpha': (self.alpha, 1e-9, 0.5),
                   'spike_sigma': (self.spike_sigma, 3.0, 100.0), 'ljung_box_lags': (self.ljung_box_lags, 1, 200)}
+        integers = ('max_effects', 'ljung_box_lags')  # counts: a sample lag or a number of effects
         for name, (value, low, high) in checks.items():
-            if not (isinstance(value, (int, float)) and low <= value <= high):
-                raise ValueError(f'AnalysisOptions.{name} must be in [{low}, {high}], got {value!r}')
+            kind = numbers.Integral if name in integers else numbers.Real
+            if isinstance(value, bool) or not (isinstance(value, kind) and low <= value <= high):
+                what = 'an integer' if name in integers else 'a number'
+                raise ValueError(f'AnalysisOptions.{name} must be {what} in [{low}, {high}], got {value!r}')
 
 
 @dataclass
@@ -85,6 +91,34 @@ class MismatchResult:
     config_before: PlantConfig
     config_after: PlantConfig
     t_split: float
+
+
+def finite_streams(recording: Recording) -> tuple[Recording, dict[str, int]]:
+    """`recording` without the samples (stamp and values) of each stream that hold a NaN or inf, and
+    how many each stream lost (streams that lost none are left out).
+
+    Raises:
+        ValueError: naming the recording and stream, for stamps that are not (n,), values not
+            (n, STREAM_WIDTHS[stream]), or fewer than 2 finite samples.
+    """
+    kept: dict[str, Stream] = {}
+    dropped: dict[str, int] = {}
+    for name, width in STREAM_WIDTHS.items():
+        stream = getattr(recording, name)
+        if stream is None:
+            continue
+        t, values = np.asarray(stream.t, dtype=float), np.asarray(stream.values, dtype=float)
+        if t.ndim != 1 or values.shape != (len(t), width):
+            raise ValueError(f'{recording.source}: {name} stream must have stamps of shape (n,) and values of '
+                             f'shape (n, {width}), got {t.shape} and {values.shape}')
+        finite = np.isfinite(t) & np.all(np.isfinite(values), axis=1)
+        if np.count_nonzero(finite) < 2:
+            raise ValueError(f'{recording.source}: {name} stream has {np.count_nonzero(finite)} samples with finite '
+                             f'stamp and values out of {len(t)}, need at least 2')
+        kept[name] = Stream(t[finite], values[finite])
+        if not finite.all():
+            dropped[name] = int(np.count_nonzero(~finite))
+    return dataclasses.replace(recording, **kept), dropped
 
 
 def build_channels(recording: Recording, reference: str) -> list[Channel]:
@@ -339,7 +373,8 @@ def analyse(recording: Recording, *, base: PlantConfig | None = None, options: A
     """Locate, name, fit and validate the mismatch between `recording` and the simulator `base`.
 
     Args:
-        recording: the measured streams.
+        recording: the measured streams; samples holding a NaN or inf are left out (the report's
+            `dropped_samples` counts them per stream).
         base: reference simulator; default the nominal model (ideal actuators and sensors).
         options: analysis knobs.
         progress: called with one-line progress messages.
@@ -347,19 +382,25 @@ def analyse(recording: Recording, *, base: PlantConfig | None = None, options: A
     options = options or AnalysisOptions()
     options.validate()
     base = base or PlantConfig.ideal()
+    recording, dropped = finite_streams(recording)
+    for name, n in dropped.items():
+        progress(f'{name}: dropped {n} of {len(getattr(recording, name)) + n} samples with a non-finite stamp '
+                 'or value')
     channels = build_channels(recording, options.reference)
     t_split = recording.duration * options.fit_fraction
     inputs = {c.actuator: (c.t_in, c.u_in) for c in channels}
     bump_times: dict[str, list[float]] = {}
     regimes = {}
     for c in channels:
+        c.usable = c.t >= 0.5  # the first half second: the robot's state before recording is unknown
+        c.fit = c.t < t_split
+        _check_length(recording, c, t_split, options)  # before the noise floor, which needs samples too
         c.noise = stats.noise_floor(c.measured)
         spikes = detect_bumps(c, spike_sigma=options.spike_sigma)
         bump = np.zeros(len(c.t), bool)
         for offset in (-1, 0, 1):
             bump[np.clip(spikes + offset, 0, len(c.t) - 1)] = True
-        c.usable = ~bump & (c.t >= 0.5)  # the first half second: the robot's state before recording is unknown
-        c.fit = c.t < t_split
+        c.usable &= ~bump
         _check_length(recording, c, t_split, options)
         regimes[c.name] = _regimes(c, inputs, bump)
         if spikes.size:
@@ -433,7 +474,7 @@ def analyse(recording: Recording, *, base: PlantConfig | None = None, options: A
 
     report = {'mismatch_found': bool(effects) or bool(located),
               'reference': options.reference, 'source': recording.source, 'duration_s': recording.duration,
-              'split_time_s': t_split,
+              'split_time_s': t_split, 'dropped_samples': dropped,
               'located': located, 'effects': effect_reports, 'fit': fit,
               'corrected_sim': None,
               'residual_rmse': residual_rmse, 'regimes': regime_tables, 'diagnostics': diagnostics,

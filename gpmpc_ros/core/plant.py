@@ -37,6 +37,7 @@ from gpmpc_ros.core.kernels import njit
 
 # Commands issued at t and looked up at t (no delay) must be found despite float round-off.
 _STAMP_TOLERANCE = 1e-9  # [s]
+_MAX_PERIOD_S = 10.0  # [s] longest control period T, and so longest step
 
 
 def lag_time_constant(a: float, T: float) -> float:
@@ -60,6 +61,12 @@ def _check(name: str, value: Any, *, low: float | None = None, low_open: bool = 
         raise ValueError(f'{name} must be in {rng}, got {value!r}')
     if high is not None and value > high:
         raise ValueError(f'{name} must be in {rng}, got {value!r}')
+
+
+def _check_seed(name: str, value: Any) -> None:
+    """Raise a ValueError naming `name` unless `value` is a non-negative integer (not a bool)."""
+    if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+        raise ValueError(f'{name} must be a non-negative integer, got {value!r}')
 
 
 @dataclass
@@ -124,6 +131,9 @@ class BumpConfig:
         _check(f'{prefix}.pitch_decay_s', self.pitch_decay_s, low=0.0, low_open=True)
 
 
+_SECTIONS = {'linear': ActuatorConfig, 'angular': ActuatorConfig, 'sensors': SensorConfig, 'bumps': BumpConfig}
+
+
 @dataclass
 class PlantConfig:
     """Everything the plant simulates; plain types, so it round-trips through YAML and JSON."""
@@ -141,14 +151,15 @@ class PlantConfig:
 
     def validate(self) -> None:
         """Raise ValueError naming the offending field and its allowed range."""
-        _check('PlantConfig.T', self.T, low=0.0, low_open=True, high=10.0)
+        _check('PlantConfig.T', self.T, low=0.0, low_open=True, high=_MAX_PERIOD_S)
         _check('PlantConfig.y_c', self.y_c, low=0.0, low_open=True)
-        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
-            raise ValueError(f'PlantConfig.seed must be a non-negative integer, got {self.seed!r}')
-        self.linear.validate('PlantConfig.linear')
-        self.angular.validate('PlantConfig.angular')
-        self.sensors.validate('PlantConfig.sensors')
-        self.bumps.validate('PlantConfig.bumps')
+        _check_seed('PlantConfig.seed', self.seed)
+        for name, section in _SECTIONS.items():
+            value = getattr(self, name)
+            if not isinstance(value, section):
+                hint = '; build one from nested mappings with PlantConfig.from_dict' if isinstance(value, dict) else ''
+                raise ValueError(f'PlantConfig.{name} must be of type {section.__name__}, got {type(value).__name__}{hint}')
+            value.validate(f'PlantConfig.{name}')
 
     def to_dict(self) -> dict[str, Any]:
         """Nested plain dict (YAML/JSON friendly)."""
@@ -159,12 +170,10 @@ class PlantConfig:
         """Inverse of `to_dict`; missing keys take defaults, unknown keys are an error."""
         if not isinstance(data, dict):
             raise ValueError(f'PlantConfig must be a mapping, got {type(data).__name__}')
-        sections = {'linear': ActuatorConfig, 'angular': ActuatorConfig, 'sensors': SensorConfig,
-                    'bumps': BumpConfig}
         kwargs: dict[str, Any] = {}
         for key, value in data.items():
-            if key in sections:
-                kwargs[key] = _section_from_dict(sections[key], value, f'PlantConfig.{key}')
+            if key in _SECTIONS:
+                kwargs[key] = _section_from_dict(_SECTIONS[key], value, f'PlantConfig.{key}')
             elif key in {f.name for f in dataclasses.fields(cls)}:
                 kwargs[key] = value
             else:
@@ -272,8 +281,7 @@ def actuator_response(t_cmd: np.ndarray, cmd: np.ndarray, t_out: np.ndarray, cha
     t_out = np.asarray(t_out, dtype=float)
     if t_cmd.shape != cmd.shape or t_cmd.ndim != 1:
         raise ValueError(f't_cmd and cmd must be 1-D of equal length, got {t_cmd.shape} and {cmd.shape}')
-    if not dt > 0.0:
-        raise ValueError(f'dt must be > 0, got {dt}')
+    _check('dt', float(dt), low=0.0, low_open=True, high=_MAX_PERIOD_S)
     if t_out.size == 0:
         return np.empty(0)
     t0 = min(t_cmd[0], t_out[0]) if t_cmd.size else t_out[0]
@@ -296,7 +304,7 @@ class Plant:
         o0: [x0, y0, theta0, v0, w0] in the paper's convention; the feature sits at depth
             Z0 = y_c / y0 and lateral offset X0 = x0 Z0 from the robot's initial pose of yaw theta0;
             v0, w0 are the actual velocities already in effect.
-        seed: noise and bump stream; None takes `config.seed`.
+        seed: noise and bump stream, a non-negative integer; None takes `config.seed`.
     """
 
     def __init__(self, config: PlantConfig, o0: np.ndarray, seed: int | None = None) -> None:
@@ -306,6 +314,8 @@ class Plant:
             raise ValueError(f'o0 must be 5 finite numbers [x, y, theta, v, w], got {o0!r}')
         if o0[1] <= 0.0:
             raise ValueError(f'o0[1] (image y) must be > 0 so that the feature lies ahead, got {o0[1]}')
+        if seed is not None:
+            _check_seed('seed', seed)
         self.config = config
         self._rng = np.random.default_rng(config.seed if seed is None else seed)
         depth = config.y_c / o0[1]  # [m]
@@ -354,15 +364,23 @@ class Plant:
         return np.stack([left, cp * up - sp * forward, sp * up + cp * forward], axis=1)
 
     def _true_feature(self) -> np.ndarray:
-        return project(self.points_in_camera(self._feature_world)[0])
+        point = self.points_in_camera(self._feature_world)[0]
+        # Projecting a point behind the camera would give a mirrored, plausible-looking image.
+        return project(point) if point[2] > 0.0 else np.full(2, np.nan)
 
     # ---- observations ----
     def true_observation(self) -> np.ndarray:
-        """Noise-free o_k = [x, y, yaw, v_{k-1}, w_{k-1}] (actual velocities of the last step)."""
+        """Noise-free o_k = [x, y, yaw, v_{k-1}, w_{k-1}] (actual velocities of the last step).
+
+        x and y are NaN while the feature is at or behind the camera (depth <= 0): it is not seen.
+        """
         return np.concatenate([self._true_feature(), [self._pose[2]], self._actual])
 
     def observe(self) -> np.ndarray:
-        """Measured o_k: delayed noisy feature, gyro-integrated heading, odometry velocities."""
+        """Measured o_k: delayed noisy feature, gyro-integrated heading, odometry velocities.
+
+        The feature's x and y are NaN when the image they come from did not see it (depth <= 0 then).
+        """
         return np.concatenate([self._feature_measured, [self._heading_measured], self._odom])
 
     def imu_rate(self) -> float:
@@ -380,8 +398,7 @@ class Plant:
         if u.shape != (2,) or not np.all(np.isfinite(u)):
             raise ValueError(f'u must be 2 finite numbers [v_d, w_d], got {u!r}')
         dt = self.config.T if dt is None else float(dt)
-        if not dt > 0.0:
-            raise ValueError(f'dt must be > 0, got {dt}')
+        _check('dt', dt, low=0.0, low_open=True, high=_MAX_PERIOD_S)
         cfg = self.config
         actual = np.empty(2)
         for i, (name, channel) in enumerate((('linear', cfg.linear), ('angular', cfg.angular))):
