@@ -271,19 +271,25 @@ def test_controller_node_reports_deadline_fallbacks_and_skips_repeated_frames(ro
 
 def test_controller_latency_budget_counts_from_the_image_stamp(ros):
     """Features stamped 1 s after the epoch are ~56 years old on the node's wall clock: past any
-    budget, so each warm solve runs one iteration (the cold first one is exempt)."""
+    budget, so each warm solve runs one iteration (the cold first one is exempt). The timeout is long:
+    on a loaded machine a heading older than the default 0.25 s stopped the base, and the next solve
+    was cold again (50 iterations)."""
     context, executor, probe = ros
     executor.add_node(ControllerNode(context=context, parameter_overrides=[
-        Parameter('horizon', value=10), Parameter('latency_budget', value=0.02),
+        Parameter('horizon', value=10), Parameter('latency_budget', value=0.02), Parameter('timeout', value=5.0),
         Parameter('diagnostics_period', value=0.05)]))
     diagnostics = collect(probe, DiagnosticArray, 'diagnostics')
     inputs = controller_inputs(executor, probe)
     iterations = []
+
+    def values():
+        return {kv.key: kv.value for kv in diagnostics[-1].status[0].values} if diagnostics else {}
+
     for k in range(3):
         send_frame(executor, inputs, 1.0 + k / 30)
-        count = len(diagnostics)
-        assert spin_until(executor, lambda: len(diagnostics) > count + 1)
-        iterations.append(int({kv.key: kv.value for kv in diagnostics[-1].status[0].values}['iterations']))
+        # the diagnostics of this frame's step (on a loaded machine the frame can arrive after several)
+        assert spin_until(executor, lambda: int(values().get('steps', 0)) > k)
+        iterations.append(int(values()['iterations']))
     assert iterations[0] > 1 and iterations[1:] == [1, 1], iterations
 
 
