@@ -15,7 +15,7 @@ from gpmpc_ros.cli import main
     (['--set', 'foo=bar'], "--set: unknown controller parameter(s) ['foo']; known: ["),
     (['--set', 'kind=tmpc'], '--set kind: not settable'),
     (['--set', 'horizon=0'], '--set: horizon: must be an integer >= 1, got 0'),
-    (['--set', 'T=abc'], "--set T='abc': "),
+    (['--set', 'T=abc'], "--set: T: must be a real number (not a bool or a string), got 'abc'"),
 ])
 def test_bad_options_are_one_line_before_the_study(tmp_path: Path, capsys, args: list[str], error: str) -> None:
     out = tmp_path / 'paper'

@@ -65,6 +65,3 @@ def _check_overrides(overrides: dict[str, object]) -> None:
         ControllerConfig.from_dict(overrides)
     except ValueError as exc:
         raise ValueError(f'--set: {exc}') from None
-    except TypeError as exc:  # a value of the wrong type, e.g. text for a number
-        items = ', '.join(f'{name}={value!r}' for name, value in overrides.items())
-        raise ValueError(f'--set {items}: {exc}') from None
