@@ -463,7 +463,7 @@ def test_save_replaces_the_file_whole(tmp_path):
     assert ResidualGP.load(path).n_points == 12
 
 
-@pytest.mark.parametrize('field', ['Y', 'Z', 'log_params'])
+@pytest.mark.parametrize('field', ['Y', 'Z', 'W', 'log_params'])
 def test_a_model_with_non_finite_values_is_neither_saved_nor_loaded(tmp_path, field):
     path = tmp_path / 'gp.npz'
     good = filled_gp(4)

@@ -821,12 +821,12 @@ class ResidualGP:
                      noise_var=np.exp(initial[:, d + 1]))
             n = f['Z'].shape[0]
             W = f['W']
-            _check_finite(Z=f['Z'], Y=f['Y'], log_params=f['log_params'])
+            _check_finite(Z=f['Z'], Y=f['Y'], W=W, log_params=f['log_params'])
             if f['Z'].shape != (n, gp._d) or f['Y'].shape != (n, gp._p):
                 raise ValueError(f'data of shapes {f["Z"].shape} and {f["Y"].shape} for {gp._d} inputs and '
                                  f'{gp._p} outputs')
             diagonal = np.diagonal(W, axis1=1, axis2=2)
-            if n > gp.budget or W.shape != (gp._p, n, n) or not (np.all(np.isfinite(W)) and np.all(diagonal > 0)):
+            if n > gp.budget or W.shape != (gp._p, n, n) or not np.all(diagonal > 0):
                 raise ValueError(f'inconsistent factors: {n} points for a budget of {gp.budget}, W of shape '
                                  f'{W.shape}, smallest diagonal {float(diagonal.min()) if diagonal.size else 0.0}')
             gp._Z[:n] = f['Z']
