@@ -39,9 +39,15 @@ def test_a_loop_can_record_only_what_it_judges(tmp_path):
     assert result.summary['commands'] >= 30, result.summary
 
 
-def test_a_bad_record_only_pattern_is_refused_before_anything_starts(tmp_path):
-    with pytest.raises(ValueError, match=r"record_only: '\(' is not a regular expression"):
-        run_loop(duration_s=1.0, out=tmp_path / 'run', progress=False, record_only='(')
+@pytest.mark.parametrize(('pattern', 'message'), [
+    ('(', r"record_only: '\(' is not a regular expression"),
+    # Before, the loop waited 60 s for a feature it did not record and blamed the tag's visibility.
+    ('^/cmd_vel$', r'must match /gpmpc/feature, /gpmpc/heading, /gpmpc/command: the loop follows'),
+    ('feature|command', r'must match /gpmpc/heading:'),
+])
+def test_a_bad_record_only_pattern_is_refused_before_anything_starts(tmp_path, pattern, message):
+    with pytest.raises(ValueError, match=message):
+        run_loop(duration_s=1.0, out=tmp_path / 'run', progress=False, record_only=pattern)
     assert not (tmp_path / 'run').exists()
 
 
@@ -154,6 +160,9 @@ def test_a_loop_without_a_feature_gives_up_and_says_why(tmp_path, monkeypatch, c
     (['--stop-when-reached', '-1'], '--stop-when-reached: must be >= 0, got -1.0'),
     (['--domain-id', '-1'], '--domain-id: must be >= 0 and <= 232, got -1'),
     (['--domain-id', '233'], '--domain-id: must be >= 0 and <= 232, got 233'),
+    (['--record-only', '^/odom$'], "--record-only: '^/odom$' must match /gpmpc/feature, /gpmpc/heading, "
+                                   "/gpmpc/command: the loop follows and judges the run by them (e.g. "
+                                   "'^(/gpmpc/feature|/gpmpc/heading|/gpmpc/command|/diagnostics)$')"),
 ])
 def test_bad_options_are_one_line_before_anything_starts(tmp_path, capsys, args, error):
     from gpmpc_ros.cli import main

@@ -224,10 +224,7 @@ def run_loop(*, scenario: str = 'experiment', kind: str = 'gpmpc', duration_s: f
         check_option('stop_when_reached_s', stop_when_reached_s, at_least=0)
     if domain_id is not None:
         check_option('domain_id', domain_id, at_least=0, at_most=MAX_DOMAIN_ID)
-    try:
-        re.compile(record_only)
-    except re.error as exc:
-        raise ValueError(f'record_only: {record_only!r} is not a regular expression ({exc})') from None
+    check_record_only('record_only', record_only)
     if record is not None:
         if record.exists():
             raise ValueError(f'{record}: exists already; record to a new path')
@@ -299,6 +296,19 @@ def run_loop(*, scenario: str = 'experiment', kind: str = 'gpmpc', duration_s: f
              title=f'{kind} {scenario} loop')
     write_json(out / 'summary.json', summary)
     return LoopResult(summary=summary, bag=bag, died=died)
+
+
+def check_record_only(name: str, pattern: str) -> None:
+    """Raise ValueError naming `name` unless `pattern` ('' = all) is a regular expression that records
+    the topics the loop follows and judges the run by."""
+    try:
+        re.compile(pattern)
+    except re.error as exc:
+        raise ValueError(f'{name}: {pattern!r} is not a regular expression ({exc})') from None
+    missing = [topic for topic in (FEATURE, HEADING, COMMAND) if pattern and not re.search(pattern, topic)]
+    if missing:
+        raise ValueError(f'{name}: {pattern!r} must match {", ".join(missing)}: the loop follows and judges '
+                         f'the run by them (e.g. {JUDGED_TOPICS!r})')
 
 
 def _wait_for_outputs(nodes: NodeProcesses, recorder) -> None:
@@ -484,6 +494,7 @@ def run(args: argparse.Namespace) -> int:
         check_option('--stop-when-reached', args.stop_when_reached, at_least=0)
     if args.domain_id is not None:
         check_option('--domain-id', args.domain_id, at_least=0, at_most=MAX_DOMAIN_ID)
+    check_record_only('--record-only', args.record_only)
     stop_on_sigterm()
     result = run_loop(scenario=args.scenario, kind=args.kind, duration_s=args.duration, record=args.record,
                       out=args.out, real_time=args.real_time, stop_when_reached_s=args.stop_when_reached,
