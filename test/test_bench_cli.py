@@ -1,5 +1,6 @@
 """`gpmpc bench`: bad options are one line naming the option, before any work and with no output;
-the summary PNG."""
+the summary PNG; a failed section keeps the others' results."""
+import sys
 from pathlib import Path
 
 import pytest
@@ -86,3 +87,39 @@ def test_the_json_is_strict_and_the_png_written_for_the_loop_alone(tmp_path: Pat
     for text in (out.read_text(), capsys.readouterr().out):
         assert json.loads(text, **strict)['image_to_twist_ms']['step_ms_max'] is None
     assert (tmp_path / 'b.png').read_bytes()[:8] == b'\x89PNG\r\n\x1a\n'
+
+
+@pytest.mark.parametrize('failure', [RuntimeError('image_to_twist: node(s) died: perception_node'),
+                                     KeyboardInterrupt()])
+def test_a_failed_section_keeps_what_the_others_measured(tmp_path: Path, monkeypatch, capsys, failure) -> None:
+    """Before, a loop whose node died raised after the other sections, and their results were lost."""
+    import json
+
+    from gpmpc_ros.commands import loop
+    from gpmpc_ros.perception import pipeline
+
+    def fails(duration_s):
+        raise failure
+
+    monkeypatch.setattr(pipeline, 'benchmark_perception', lambda: {'median_ms': 4.0, 'p95_ms': 6.0})
+    monkeypatch.setattr(loop, 'measure_image_to_twist', fails)
+    out = tmp_path / 'b.json'
+    code = main(['bench', '--only', 'loop', '--only', 'perception', '--out', str(out)])
+    why = 'interrupted' if isinstance(failure, KeyboardInterrupt) else str(failure)
+    assert code == (130 if why == 'interrupted' else 1)
+    assert json.loads(out.read_text()) == {'perception_ms': {'median_ms': 4.0, 'p95_ms': 6.0},
+                                           'failed_sections': {'loop': why}}
+    error = capsys.readouterr().err.strip().splitlines()[-1]
+    assert error == f'gpmpc bench: error: loop: {why} (what was measured is in {out})'
+    assert (tmp_path / 'b.png').exists()
+
+
+def test_the_reference_without_casadi_is_a_failed_section_naming_the_extra(tmp_path: Path, monkeypatch) -> None:
+    import json
+
+    monkeypatch.setitem(sys.modules, 'casadi', None)  # import casadi raises ModuleNotFoundError
+    monkeypatch.delitem(sys.modules, 'gpmpc_ros.bench.reference', raising=False)
+    out = tmp_path / 'b.json'
+    assert main(['bench', '--only', 'reference', '--out', str(out)]) == 1
+    assert json.loads(out.read_text())['failed_sections'] == {
+        'reference': "the IPOPT reference needs CasADi, a bench extra: pip install -e '.[bench]'"}

@@ -2,10 +2,11 @@
 import numpy as np
 import pytest
 
-from gpmpc_ros.analysis.mismatch import AnalysisOptions, analyse, build_channels
+from gpmpc_ros.analysis.mismatch import AnalysisOptions, analyse, build_channels, split_time
 from gpmpc_ros.analysis.recording import Stream
-from gpmpc_ros.analysis.synthetic import (effect_to_noise, judge, scenario_recording, scenarios, servo_commands,
-                                          simulate_recording)
+from gpmpc_ros.analysis.synthetic import (Scenario, effect_to_noise, judge, scenario_recording, scenarios,
+                                          servo_commands, simulate_recording)
+from gpmpc_ros.core.plant import ActuatorConfig
 
 SCENARIOS = {s.name: s for s in scenarios()}
 DURATION = 40.0  # [s] shorter than the demo's 60 s, to keep the file fast
@@ -45,6 +46,8 @@ def test_bumps_reported_not_modelled(outcomes: dict) -> None:
     report, _ = outcomes['none_bumpy', 11]
     bumps = [e for e in report['effects'] if e['name'] == 'bumps']
     assert bumps and all(len(e['params']['times']) >= 3 for e in bumps)
+    # odometry's w and the gyro see the same bumps: each is listed once
+    assert all(np.all(np.diff(e['params']['times']) > 0.015) for e in bumps)
     assert report['corrected_config']['bumps']['rate_hz'] == 0.0
 
 
@@ -158,3 +161,41 @@ def test_a_recording_too_short_for_either_part_is_an_error_naming_it(duration: f
     recording.source = 'short.mcap'
     with pytest.raises(ValueError, match=r'short\.mcap: too short to analyse: .* usable samples'):
         analyse(recording, options=AnalysisOptions(fit_fraction=fit_fraction))
+
+
+def mpc_like_commands(duration_s: float, *, servo_s: float, rate: float = 30.0) -> tuple[np.ndarray, np.ndarray]:
+    """[v, w] at the camera rate: a decaying approach whose turn rate chatters ±0.1 rad/s from frame
+    to frame, as an MPC's does, then zero commands at the target until the end."""
+    t = np.arange(0.0, duration_s, 1.0 / rate)
+    approach = np.exp(-t / 4.0) * (t < servo_s)
+    chatter = 0.1 * (-1.0) ** np.arange(len(t)) * (t < servo_s)
+    return t, np.stack([0.15 * approach, 0.2 * np.sin(t) * approach + chatter], axis=1)
+
+
+def test_a_lag_under_a_chattering_command_that_ends_at_rest_is_named() -> None:
+    """Before, the lagged response to the chatter was flagged as hundreds of bumps and masked, and the
+    time split held out only zero commands: the lag of a 30 s loop bag went unnamed."""
+    lag = ActuatorConfig(time_constant_s=0.072)
+    t, cmd = mpc_like_commands(30.0, servo_s=12.0)
+    recording = simulate_recording(Scenario('lag', [], '', linear=lag, angular=lag).config(3), t, cmd)
+    report = analyse(recording).report
+    assert [e for e in report['effects'] if e['name'] == 'bumps'] == []
+    named = [e for e in report['effects'] if e['name'] != 'bumps']
+    assert [(e['name'], e['channel']) for e in named] == [('first_order_lag', 'both')]
+    assert abs(named[0]['params']['time_constant_s'] - 0.072) < 0.25 * 0.072
+    assert 0.5 < report['split_time_s'] < 12.0
+
+
+@pytest.mark.parametrize('fraction', [0.2, 0.7, 0.9])
+def test_the_split_falls_where_that_share_of_the_input_activity_is_over(fraction: float) -> None:
+    t = np.linspace(0.0, 30.0, 901)
+    busy = np.where(t < 10.0, np.sin(3.0 * t), 0.0)  # active for the first third only
+    split = split_time({'linear': (t, busy), 'angular': (t, 0.5 * busy)}, fraction=fraction, duration=30.0)
+    assert 0.0 < split < 10.0
+    change = np.abs(np.diff(busy))
+    assert abs(change[t[1:] <= split].sum() / change.sum() - fraction) < 0.01
+
+
+def test_without_input_activity_the_split_is_that_share_of_the_time() -> None:
+    t = np.linspace(0.0, 20.0, 401)
+    assert split_time({'linear': (t, np.full_like(t, 0.1))}, fraction=0.7, duration=20.0) == 14.0

@@ -68,6 +68,10 @@ class Effect:
         return {self.candidate.param: float(self.value)}
 
 
+MAX_DELAY_S = 0.5  # [s] the longest delay the library tries
+MAX_SCALE = 2.0    # the largest velocity scale it tries
+
+
 def candidate_library(*, max_command: dict[str, float], dt: float, reference_is_odometry: bool) -> list[Candidate]:
     """The candidates worth testing.
 
@@ -81,14 +85,14 @@ def candidate_library(*, max_command: dict[str, float], dt: float, reference_is_
     both = () if reference_is_odometry else ('both',)
     out: list[Candidate] = []
     for ch in channels + both:
-        out.append(Candidate('delay', ch, 'seconds', 0.0, 0.5, step=dt))
+        out.append(Candidate('delay', ch, 'seconds', 0.0, MAX_DELAY_S, step=dt))
         out.append(Candidate('first_order_lag', ch, 'time_constant_s', 0.004, 1.0, log_grid=True))
     for ch in channels:
         c = max(max_command.get(ch, 0.0), 1e-6)
         out.append(Candidate('accel_limit', ch, 'max_accel', 0.02 * c, 200.0 * c, log_grid=True))
         out.append(Candidate('deadband', ch, 'threshold', 0.0, 0.5 * c))
         out.append(Candidate('saturation', ch, 'max', 0.2 * c, c))
-        out.append(Candidate('scale', ch, 'factor', 0.1, 2.0))
+        out.append(Candidate('scale', ch, 'factor', 0.1, MAX_SCALE))
     out.append(Candidate('gyro_bias', 'gyro', 'bias', -0.1, 0.1))
     if not reference_is_odometry:
         out.append(Candidate('gyro_scale', 'gyro', 'factor', 0.5, 1.5))

@@ -8,9 +8,10 @@ channels: `linear` (odometry v), `angular` (odometry w) and `gyro` (IMU yaw rate
 1. Locate: residual per channel (open-loop replay and one-step-ahead), noise floor from the
    measurements, windows and regimes whose residual exceeds the noise floor (chi-square, p-value).
 2. Name: greedy forward selection over `effects.candidate_library`; each candidate's parameter is
-   fitted on the first `fit_fraction` of the recording, candidates compete by BIC on one common
-   sample, and one is kept only if it also lowers the held-out deviance. Delay, lag and slew
-   limit compete on the same multi-size command steps, which is what tells them apart.
+   fitted on the part before `fit_fraction` of the input activity is over (`split_time`),
+   candidates compete by BIC on one common sample, and one is kept only if it also lowers the
+   held-out deviance. Delay, lag and slew limit compete on the same multi-size command steps,
+   which is what tells them apart.
 3. Check: Ljung-Box whiteness and input cross-correlation of what remains.
 """
 from __future__ import annotations
@@ -25,7 +26,8 @@ import numpy as np
 from scipy import ndimage, optimize, stats as sps
 
 from gpmpc_ros.analysis import stats
-from gpmpc_ros.analysis.effects import Candidate, Effect, apply_effects, candidate_library, explain
+from gpmpc_ros.analysis.effects import (MAX_DELAY_S, MAX_SCALE, Candidate, Effect, apply_effects, candidate_library,
+                                        explain)
 from gpmpc_ros.analysis.recording import Recording, Stream
 from gpmpc_ros.core.plant import ActuatorConfig, PlantConfig, actuator_response
 
@@ -40,7 +42,7 @@ class AnalysisOptions:
 
     reference: str = 'commands'   # 'commands' or 'odom-yaw-rate' (no commands: odometry w drives the gyro)
     dt: float = 0.01              # [s] actuator update period of the replay
-    fit_fraction: float = 0.7     # fit on the first part, validate on the rest
+    fit_fraction: float = 0.7     # share of the input activity fitted; the rest validates
     bic_threshold: float = 10.0   # an effect must lower BIC by this much ("very strong" evidence)
     max_effects: int = 4
     window_s: float = 2.0         # [s] length of the located windows (half-overlapping)
@@ -164,10 +166,39 @@ class Replay:
         return actual
 
 
+def _spikiness(values: np.ndarray) -> np.ndarray:
+    """How far each sample stands off its 7-sample median (a step edge does not, a one-sample kick does)."""
+    return np.abs(values - ndimage.median_filter(values, size=7, mode='nearest'))
+
+
 def detect_bumps(channel: Channel, *, spike_sigma: float) -> np.ndarray:
-    """Indices of isolated spikes: samples `spike_sigma` noise stds off their 7-sample median."""
-    local = ndimage.median_filter(channel.measured, size=7, mode='nearest')
-    return np.flatnonzero(np.abs(channel.measured - local) > spike_sigma * channel.noise)
+    """Indices of isolated spikes the input does not explain: samples more than `spike_sigma` noise
+    stds further off their 7-sample median than the input, scaled by the library's largest scale,
+    stands off its own anywhere from its longest delay before to one input period after the sample.
+
+    An MPC's command chatters from frame to frame, and the actuator passes that on: measured alone,
+    the lagged response to it gave 262 angular bump times (odometry's w and the gyro) in a 30 s loop
+    bag of 909 frames, and masking them hid the lag. A terrain bump is a spike with no kick in the input.
+    """
+    measured = _spikiness(channel.measured)
+    candidates = np.flatnonzero(measured > spike_sigma * channel.noise)
+    if candidates.size == 0 or channel.u_in.size < 2:
+        return candidates
+    driving = _spikiness(channel.u_in)
+    period = float(np.median(np.diff(channel.t_in)))
+    lo = np.searchsorted(channel.t_in, channel.t[candidates] - MAX_DELAY_S - period, side='left')
+    hi = np.searchsorted(channel.t_in, channel.t[candidates] + period, side='right')
+    explained = MAX_SCALE * np.array([driving[a:b].max() if b > a else 0.0 for a, b in zip(lo, hi)])
+    return candidates[measured[candidates] - explained > spike_sigma * channel.noise]
+
+
+def _merged(times: list[float], *, gap: float) -> list[float]:
+    """`times` sorted, each run of times less than `gap` [s] apart kept as its first."""
+    merged: list[float] = []
+    for t in sorted(times):
+        if not merged or t - merged[-1] >= gap:
+            merged.append(t)
+    return merged
 
 
 def _regimes(channel: Channel, t_in_all: dict[str, tuple[np.ndarray, np.ndarray]], bump: np.ndarray) -> np.ndarray:
@@ -356,6 +387,27 @@ def _rmse(x: np.ndarray) -> float:
     return float(np.sqrt(np.mean(np.square(x)))) if len(x) else float('nan')
 
 
+def split_time(inputs: dict[str, tuple[np.ndarray, np.ndarray]], *, fraction: float, duration: float) -> float:
+    """[s] When `fraction` of the inputs' activity is over: each input's total variation, the
+    actuators weighted alike; `fraction` of `duration` when no input varies.
+
+    A servo recording ends at rest: split by time, a 30 s loop bag that reached its target at 13 s held
+    out 9 s of zero commands, where no effect can lower the deviance, and the lag it showed
+    (τ = 72 ms, 40× the noise floor) went unnamed.
+    """
+    times, weights = [], []
+    for t_in, u_in in inputs.values():
+        change = np.abs(np.diff(u_in))
+        if change.sum() > 0.0:
+            times.append(t_in[1:])
+            weights.append(change / change.sum())
+    if not times:
+        return fraction * duration
+    order = np.argsort(np.concatenate(times), kind='stable')
+    t, activity = np.concatenate(times)[order], np.cumsum(np.concatenate(weights)[order]) / len(times)
+    return float(t[np.searchsorted(activity, fraction)])
+
+
 def _check_length(recording: Recording, channel: Channel, t_split: float, options: AnalysisOptions) -> None:
     """A ValueError naming the recording when `channel` has too few usable samples on either side of the
     split: the whiteness tests correlate over ±`ljung_box_lags` samples of each part."""
@@ -387,9 +439,11 @@ def analyse(recording: Recording, *, base: PlantConfig | None = None, options: A
         progress(f'{name}: dropped {n} of {len(getattr(recording, name)) + n} samples with a non-finite stamp '
                  'or value')
     channels = build_channels(recording, options.reference)
-    t_split = recording.duration * options.fit_fraction
     inputs = {c.actuator: (c.t_in, c.u_in) for c in channels}
-    bump_times: dict[str, list[float]] = {}
+    t_split = split_time(inputs, fraction=options.fit_fraction, duration=recording.duration)
+    progress(f'split at {t_split:.2f} s of {recording.duration:.2f} s: {100 * options.fit_fraction:.0f} % of the '
+             'input activity is fitted, the rest validates')
+    bumps_seen: dict[str, tuple[list[float], list[float], list[float]]] = {}  # times, periods, p-values
     regimes = {}
     for c in channels:
         c.usable = c.t >= 0.5  # the first half second: the robot's state before recording is unknown
@@ -405,8 +459,10 @@ def analyse(recording: Recording, *, base: PlantConfig | None = None, options: A
         regimes[c.name] = _regimes(c, inputs, bump)
         if spikes.size:
             p0 = 2.0 * sps.norm.sf(options.spike_sigma)
-            bump_times.setdefault('linear' if c.name == 'linear' else 'angular', []).extend(c.t[spikes].tolist())
-            bump_times.setdefault('_p_' + c.name, []).append(float(sps.binom.sf(spikes.size - 1, len(c.t), p0)))
+            seen = bumps_seen.setdefault('linear' if c.name == 'linear' else 'angular', ([], [], []))
+            seen[0].extend(c.t[spikes].tolist())
+            seen[1].append(float(np.median(np.diff(c.t))))
+            seen[2].append(float(sps.binom.sf(spikes.size - 1, len(c.t), p0)))
     progress(f'{len(channels)} channel(s); noise floor ' + ', '.join(f'{c.name} {c.noise:.2g}' for c in channels))
 
     replay = Replay(channels, options.dt)
@@ -461,16 +517,14 @@ def analyse(recording: Recording, *, base: PlantConfig | None = None, options: A
             'evidence': {'delta_bic': float(score['delta_bic']), 'p_value': float(score['p_value']),
                          'heldout_deviance_drop': float(score['heldout_deviance_drop']),
                          'heldout_explained_fraction': fraction, 'runner_up': score.get('runner_up')}})
-    for channel in ('linear', 'angular'):
-        times = sorted(bump_times.get(channel, []))
-        if times:
-            p_values = [p for key, ps in bump_times.items() if key.startswith('_p_') for p in ps]
-            effect_reports.append({
-                'name': 'bumps', 'channel': channel, 'params': {'times': [round(t, 3) for t in times]},
-                'explanation': (f'The recording has {len(times)} impulsive {channel}-velocity disturbances '
-                                f'(terrain bumps) that the simulator does not produce; they are reported and '
-                                f'left out of the fit, not modelled.'),
-                'evidence': {'delta_bic': None, 'p_value': float(min(p_values))}})
+    for channel, (seen, periods, p_values) in bumps_seen.items():
+        times = _merged(seen, gap=max(periods))  # odometry's w and the gyro see one bump on one axis
+        effect_reports.append({
+            'name': 'bumps', 'channel': channel, 'params': {'times': [round(t, 3) for t in times]},
+            'explanation': (f'The recording has {len(times)} impulsive {channel}-velocity disturbances '
+                            f'(terrain bumps) that the simulator does not produce; they are reported and '
+                            f'left out of the fit, not modelled.'),
+            'evidence': {'delta_bic': None, 'p_value': float(min(p_values))}})
 
     report = {'mismatch_found': bool(effects) or bool(located),
               'reference': options.reference, 'source': recording.source, 'duration_s': recording.duration,

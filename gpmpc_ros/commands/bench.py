@@ -31,9 +31,12 @@ def _progress(message: str) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    """Run the selected sections and write the JSON and a PNG summary."""
-    from gpmpc_ros.analysis.benchmarks import controller_timing, gp_refit_timing
+    """Run the selected sections and write the JSON and a PNG summary.
 
+    A section that fails (a node of the loop died, CasADi missing) or is interrupted is named in
+    `failed_sections`; what the others measured is written all the same, and the exit code is 1
+    (130 after Ctrl-C).
+    """
     sections = args.only or list(SECTIONS)
     check_option('--steps', args.steps, at_least=1)
     check_option('--reference-states', args.reference_states, at_least=1)
@@ -46,46 +49,81 @@ def run(args: argparse.Namespace) -> int:
                          'name the JSON file')
     out = output_file(args.out)
     result: dict = {}
-    if 'controller' in sections:
-        step_ms, gp_ms = {}, {}
-        for kind in ('gpmpc', 'tmpc'):
-            _progress(f'{kind}: {args.steps} steps with the GP at its full budget')
-            timing = controller_timing(kind=kind, steps=args.steps)
-            step_ms[kind] = timing['solve_ms']
-            if kind == 'gpmpc':
-                gp_ms = {'add': timing['gp_add_ms'], 'gp_size': timing['gp_size']}
-        _progress('GP hyperparameter refit at 200 points')
-        gp_ms['refit'] = gp_refit_timing()
-        result['controller_step_ms'] = step_ms
-        result['gp_update_ms'] = gp_ms
-    if 'reference' in sections:
-        from gpmpc_ros.bench.reference import compare, record_transients
-
-        _progress(f'recording {args.reference_states} closed-loop states from {args.reference_starts} starts for IPOPT')
-        # The Table 1 loop is at rest by the time the GP is full (step ~200): start it again from o_0
-        # at step 210, GP kept, and take states of that second approach, where the solver has work:
-        # whatever the number of starts, each start's states span the same 5 * count steps of it.
-        states = record_transients(count=args.reference_states, starts=args.reference_starts,
-                                   restart_at=REFERENCE_RESTART, skip=REFERENCE_SKIP,
-                                   every=REFERENCE_PERIOD * args.reference_starts)
-        _progress('solving them with iLQR and with CasADi/IPOPT')
-        result['reference_solver'] = compare(states, progress=_progress)
-        ref = result['reference_solver']
-        ref['speedup_median'] = ref['step_ms']['median'] / ref['ilqr_step_ms']['median']
-    if 'perception' in sections:
-        from gpmpc_ros.perception.pipeline import benchmark_perception
-
-        _progress('perception on rendered 640x480 frames')
-        result['perception_ms'] = benchmark_perception()
-    if 'loop' in sections:
-        from gpmpc_ros.commands.loop import measure_image_to_twist
-
-        _progress(f'real-time sim loop, {args.loop_seconds:.0f} s, for image_to_twist')
-        result['image_to_twist_ms'] = measure_image_to_twist(duration_s=args.loop_seconds)
+    failed: dict[str, str] = {}
+    for name in SECTIONS:
+        if name not in sections:
+            continue
+        try:
+            result.update(_SECTION_RUNS[name](args))
+        except (RuntimeError, ImportError) as exc:  # the sections already measured are kept
+            failed[name] = str(exc)
+            _progress(f'{name}: failed: {exc}')
+        except KeyboardInterrupt:
+            failed[name] = 'interrupted'
+            break
+    if failed:
+        result['failed_sections'] = failed
     write_json(out, result)
     _plot(result, out.with_suffix('.png'))
     print(json_text(result))
+    if failed:
+        print(f'gpmpc bench: error: {"; ".join(f"{n}: {why}" for n, why in failed.items())} '
+              f'(what was measured is in {out})', file=sys.stderr)
+        return 130 if 'interrupted' in failed.values() else 1
     return 0
+
+
+def _controller(args: argparse.Namespace) -> dict:
+    from gpmpc_ros.analysis.benchmarks import controller_timing, gp_refit_timing
+
+    step_ms, gp_ms = {}, {}
+    for kind in ('gpmpc', 'tmpc'):
+        _progress(f'{kind}: {args.steps} steps with the GP at its full budget')
+        timing = controller_timing(kind=kind, steps=args.steps)
+        step_ms[kind] = timing['solve_ms']
+        if kind == 'gpmpc':
+            gp_ms = {'add': timing['gp_add_ms'], 'gp_size': timing['gp_size']}
+    _progress('GP hyperparameter refit at 200 points')
+    gp_ms['refit'] = gp_refit_timing()
+    return {'controller_step_ms': step_ms, 'gp_update_ms': gp_ms}
+
+
+def _reference(args: argparse.Namespace) -> dict:
+    try:
+        from gpmpc_ros.bench.reference import compare, record_transients
+    except ModuleNotFoundError as exc:
+        if exc.name != 'casadi':
+            raise
+        raise RuntimeError("the IPOPT reference needs CasADi, a bench extra: pip install -e '.[bench]'") from None
+
+    _progress(f'recording {args.reference_states} closed-loop states from {args.reference_starts} starts for IPOPT')
+    # The Table 1 loop is at rest by the time the GP is full (step ~200): start it again from o_0
+    # at step 210, GP kept, and take states of that second approach, where the solver has work:
+    # whatever the number of starts, each start's states span the same 5 * count steps of it.
+    states = record_transients(count=args.reference_states, starts=args.reference_starts,
+                               restart_at=REFERENCE_RESTART, skip=REFERENCE_SKIP,
+                               every=REFERENCE_PERIOD * args.reference_starts)
+    _progress('solving them with iLQR and with CasADi/IPOPT')
+    ref = compare(states, progress=_progress)
+    ref['speedup_median'] = ref['step_ms']['median'] / ref['ilqr_step_ms']['median']
+    return {'reference_solver': ref}
+
+
+def _perception(args: argparse.Namespace) -> dict:
+    from gpmpc_ros.perception.pipeline import benchmark_perception
+
+    _progress('perception on rendered 640x480 frames')
+    return {'perception_ms': benchmark_perception()}
+
+
+def _loop(args: argparse.Namespace) -> dict:
+    from gpmpc_ros.commands.loop import measure_image_to_twist
+
+    _progress(f'real-time sim loop, {args.loop_seconds:.0f} s, for image_to_twist')
+    return {'image_to_twist_ms': measure_image_to_twist(duration_s=args.loop_seconds)}
+
+
+_SECTION_RUNS = {'controller': _controller, 'reference': _reference, 'perception': _perception, 'loop': _loop}
 
 
 def _plot(result: dict, path: Path) -> None:

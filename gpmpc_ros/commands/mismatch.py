@@ -35,7 +35,8 @@ def add_parser(parser: argparse.ArgumentParser) -> None:
     defaults = AnalysisOptions()
     parser.add_argument('--dt', type=float, default=defaults.dt, help='actuator update period of the replay [s]')
     parser.add_argument('--fit-fraction', type=float, default=defaults.fit_fraction,
-                        help='fit on this first share of the recording, validate on the rest')
+                        help='fit on the part of the recording that holds this share of the input activity (total variation of the '
+                             'commands), validate on the rest')
     parser.add_argument('--bic-threshold', type=float, default=defaults.bic_threshold,
                         help='BIC drop an effect must bring to be kept')
     parser.add_argument('--max-effects', type=int, default=defaults.max_effects)
