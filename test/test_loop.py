@@ -2,7 +2,7 @@
 import pytest
 
 from gpmpc_ros.commands.loop import JUDGED_TOPICS, NodeLaunch, run_loop
-from gpmpc_ros.commands.replay import compare_commands, replay
+from gpmpc_ros.commands.replay import compare_commands, replay, replay_parts
 
 
 @pytest.mark.parametrize('sim_seed', [0, 4])   # 4: with C = 2 still 0.02-0.06 off at 40 s
@@ -58,7 +58,7 @@ def test_a_lock_step_recording_replays_to_the_same_commands(tmp_path):
     assert result.died == []
     topics = {'image': '/camera/color/image_raw', 'info': '/camera/color/camera_info', 'imu': '/imu',
               'odom': '/odom'}
-    replay(bag, tmp_path / 'replay', params=tmp_path / 'run' / 'params.yaml', topics=topics)
+    replay(bag, tmp_path / 'replay', parts=replay_parts(tmp_path / 'run' / 'params.yaml'), topics=topics)
     diff = compare_commands(tmp_path / 'replay')
     assert diff['matched'] == diff.get('recorded') >= 100, diff
     assert diff['max_abs_diff_v'] == diff['max_abs_diff_w'] == 0.0, diff

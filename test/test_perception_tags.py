@@ -6,8 +6,8 @@ import pytest
 from gpmpc_ros.core import camera
 from gpmpc_ros.perception.camera_model import CameraModel
 from gpmpc_ros.perception.render import tag_corners
-from gpmpc_ros.perception.tags import (APRILTAG_PIXEL_OFFSET, Detections, TagDetector, TagTracker, quad_area,
-                                       quad_centre, select_tag, tag_feature)
+from gpmpc_ros.perception.tags import (APRILTAG_PIXEL_OFFSET, Detections, TagDetector, TagTracker, finder,
+                                       quad_area, quad_centre, select_tag, tag_feature)
 
 UP = np.array([0.0, 1.0, 0.0])
 K = np.array([[615.0, 0.0, 320.0], [0.0, 612.0, 240.0], [0.0, 0.0, 1.0]])
@@ -136,3 +136,15 @@ def test_tracker_follows_only_its_tag_and_rejects_a_bad_margin():
     assert len(tracker.detect(_frame((0.0, 0.0, 1.0), tag_id=3))) == 1 and tracker.window is None
     with pytest.raises(ValueError, match='margin'):
         TagTracker(TagDetector(), margin=0.0)
+
+
+@pytest.mark.parametrize('options, message', [
+    ({'tag_id': -2, 'roi_margin': 0.5}, r'tag_id: must be an integer >= -1 \(-1 = the largest tag\), got -2'),
+    ({'tag_id': 1.0, 'roi_margin': 0.5}, r'tag_id: must be an integer >= -1 .*, got 1\.0'),
+    ({'tag_id': 0, 'roi_margin': -0.1}, r'roi_margin: must be >= 0 \(0 = the whole frame every time\), got -0\.1'),
+    ({'tag_id': 0, 'roi_margin': float('nan')}, r'roi_margin: must be >= 0 .*, got nan'),
+    ({'tag_id': 0, 'roi_margin': '1'}, r"roi_margin: must be >= 0 .*, got '1'"),
+])
+def test_finder_refuses_what_perception_node_refuses(options, message):
+    with pytest.raises(ValueError, match=message):
+        finder(TagDetector(family='tag36h11'), **options)

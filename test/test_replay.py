@@ -10,7 +10,7 @@ import pytest
 import yaml
 
 from gpmpc_ros.commands.loop import config_file
-from gpmpc_ros.commands.replay import PREFIX, replay
+from gpmpc_ros.commands.replay import PREFIX, replay, replay_parts
 from gpmpc_ros.core.plant import PlantConfig
 from gpmpc_ros.io.bags import TYPESTORE, BagWriter
 from gpmpc_ros.io.report import load_run
@@ -72,7 +72,7 @@ def test_replay_twice_gives_identical_commands(tmp_path, solve_ahead):
     params.write_text(yaml.safe_dump(values))
     runs = []
     for i in range(2):
-        counts = replay(bag, tmp_path / f'out{i}', params=params, topics=TOPICS)
+        counts = replay(bag, tmp_path / f'out{i}', parts=replay_parts(params), topics=TOPICS)
         assert counts['features'] == counts['images'] == 45
         runs.append(load_run(tmp_path / f'out{i}', prefix=PREFIX))
     assert runs[0].command.shape == (45, 2)
@@ -82,16 +82,16 @@ def test_replay_twice_gives_identical_commands(tmp_path, solve_ahead):
 
 def test_frames_of_another_size_than_the_camera_info_are_skipped(tmp_path):
     bag = _write_bag(tmp_path / 'in', frames=10, info_size=(320, 240))
-    counts = replay(bag, tmp_path / 'out', params=config_file('sim.yaml'), topics=TOPICS)
+    counts = replay(bag, tmp_path / 'out', parts=replay_parts(config_file('sim.yaml')), topics=TOPICS)
     assert counts == {'images': 10, 'features': 0, 'commands': 0, 'skipped': 10}
 
 
 def test_replay_acts_on_a_resent_frame_once_and_in_stamp_order(tmp_path):
     """A resent image and an IMU sample recorded after its image change nothing."""
     params = config_file('sim.yaml')
-    replay(_write_bag(tmp_path / 'clean'), tmp_path / 'out_clean', params=params, topics=TOPICS)
+    replay(_write_bag(tmp_path / 'clean'), tmp_path / 'out_clean', parts=replay_parts(params), topics=TOPICS)
     counts = replay(_write_bag(tmp_path / 'disordered', disorder=True), tmp_path / 'out_disordered',
-                    params=params, topics=TOPICS)
+                    parts=replay_parts(params), topics=TOPICS)
     assert counts['skipped'] == 1
     clean, disordered = (load_run(tmp_path / name, prefix=PREFIX) for name in ('out_clean', 'out_disordered'))
     np.testing.assert_array_equal(clean.command, disordered.command)
@@ -162,6 +162,9 @@ def test_the_cli_warns_of_an_absent_default_input_and_refuses_a_wrong_topic(tmp_
 
 @pytest.mark.parametrize('args, error', [
     (['--params', '{params}'], '{params}: horizon: must be an integer >= 1, got -3'),
+    # perception's and the gyro's values too, before any output (before, after the output was made)
+    (['--params', '{bad_gyro}'], '{bad_gyro}: bias_duration_s must be >= 0, got -1.0'),
+    (['--params', '{bad_tag}'], '{bad_tag}: tag_id: must be an integer >= -1 (-1 = the largest tag), got -5'),
     (['--publish', '--image-topic', '/x'], '--publish plays every topic of the bag as recorded: --image-topic does'),
     (['--publish', '--params', '{params}'], '--publish plays every topic of the bag as recorded: --params'),
     (['--out', '{tmp}/afile/sub'], '{tmp}/afile/sub: {tmp}/afile exists and is not a directory'),
@@ -173,14 +176,20 @@ def test_bad_options_are_one_line_naming_them_before_any_output(tmp_path, capsys
     values['controller_node']['ros__parameters']['horizon'] = -3
     params = tmp_path / 'badp.yaml'
     params.write_text(yaml.safe_dump(values))
+    fill = {'params': params, 'tmp': tmp_path}
+    for name, node, parameter, value in (('bad_gyro', 'gyro_node', 'bias_duration', -1.0),
+                                         ('bad_tag', 'perception_node', 'tag_id', -5)):
+        values = yaml.safe_load(config_file('sim.yaml').read_text())
+        values[node]['ros__parameters'][parameter] = value
+        fill[name] = tmp_path / f'{name}.yaml'
+        fill[name].write_text(yaml.safe_dump(values))
     (tmp_path / 'afile').write_text('')
     bag = _write_bag(tmp_path / 'in', frames=1)
-    fill = {'params': params, 'tmp': tmp_path}
     argv = ['replay', str(bag), *(a.format(**fill) for a in args)]
     assert main(argv if '--out' in args or '--publish' in args else [*argv, '--out', str(tmp_path / 'out')]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith('gpmpc replay: error: ' + error.format(**fill)), err
-    assert sorted(p.name for p in tmp_path.iterdir()) == ['afile', 'badp.yaml', 'in']
+    assert sorted(p.name for p in tmp_path.iterdir()) == ['afile', 'bad_gyro.yaml', 'bad_tag.yaml', 'badp.yaml', 'in']
 
 
 def test_sigterm_ends_publish_as_quietly_as_ctrl_c(tmp_path):

@@ -16,6 +16,7 @@ import shutil
 import sys
 import time
 from collections.abc import Iterable, Iterator
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -107,14 +108,26 @@ def in_stamp_order(messages: Iterable[Any], *, rank: dict[str, int],
         yield heapq.heappop(heap)[-1]
 
 
-def replay(bag: Path, out_bag: Path, *, params: Path, topics: dict[str, str]) -> dict[str, int]:
-    """Run the bag through the pipeline; write recorded and replayed /gpmpc topics to `out_bag`."""
+@dataclass
+class ReplayParts:
+    """What the three nodes would run, built from one parameters file."""
+
+    detector: Any               # perception.tags finder
+    tag_id: int
+    gyro: Any                   # nodes.heading.HeadingIntegrator
+    servo: Any                  # nodes.servo.Servo
+    config: Any                 # core.controller.ControllerConfig (target, tolerance and box to judge by)
+
+
+def replay_parts(params: Path) -> ReplayParts:
+    """Perception, gyro and controller as the nodes build them from `params`.
+
+    Raises:
+        ValueError: naming `params`, for a value the parts refuse.
+    """
     from gpmpc_ros.core.controller import Controller, node_config
     from gpmpc_ros.nodes.heading import HeadingIntegrator
     from gpmpc_ros.nodes.servo import Servo
-    from gpmpc_ros.perception.camera_model import CameraModel
-    from gpmpc_ros.perception.image import message_fields
-    from gpmpc_ros.perception.pipeline import perceive
     from gpmpc_ros.perception.tags import TagDetector, finder
 
     p, g, c = (node_parameters(params, n) for n in ('perception_node', 'gyro_node', 'controller_node'))
@@ -129,6 +142,16 @@ def replay(bag: Path, out_bag: Path, *, params: Path, topics: dict[str, str]) ->
         config = node_config(c, gp_refit='inline', solve_budget=0.0)   # reproducible: no wall-time cut
         servo = Servo(Controller(config), timeout_s=c.get('timeout', 0.25), deadline_s=0.0,  # deadlines: wall time
                       solve_ahead=c.get('solve_ahead', False))
+    return ReplayParts(detector=detector, tag_id=p.get('tag_id', 0), gyro=gyro, servo=servo, config=config)
+
+
+def replay(bag: Path, out_bag: Path, *, parts: ReplayParts, topics: dict[str, str]) -> dict[str, int]:
+    """Run the bag through `parts`; write recorded and replayed /gpmpc topics to `out_bag`."""
+    from gpmpc_ros.perception.camera_model import CameraModel
+    from gpmpc_ros.perception.image import message_fields
+    from gpmpc_ros.perception.pipeline import perceive
+
+    detector, gyro, servo = parts.detector, parts.gyro, parts.servo
     servo.warm_up()  # as the node does
     camera, image_size = None, None
     counts = {'images': 0, 'features': 0, 'commands': 0, 'skipped': 0}
@@ -158,7 +181,7 @@ def replay(bag: Path, out_bag: Path, *, params: Path, topics: dict[str, str]) ->
                 elif m.topic == topics['image'] and camera is not None:
                     counts['images'] += 1
                     found = perceive(message_fields(m.msg), detector=detector, camera=camera,
-                                     tag_id=p.get('tag_id', 0), image_size=image_size)
+                                     tag_id=parts.tag_id, image_size=image_size)
                     if found is None:
                         continue
                     if not servo.new_frame(stamp_to_ns(m.msg.header.stamp)):
@@ -253,14 +276,11 @@ def run(args: argparse.Namespace) -> int:
                              'does not apply')
         stop_on_sigterm()
         return publish(args.bag)
-    from gpmpc_ros.core.controller import node_config
-
     params = args.params or config_file('sim.yaml')
     out = args.out or Path(DEFAULT_OUT)
     # Bad parameters, bag, topics or output directory: fail before writing anything.
-    c = node_parameters(params, 'controller_node')
-    with naming(params):
-        config = node_config(c)
+    parts = replay_parts(params)
+    config = parts.config
     topics, warnings = input_topics(args.bag, topic_types(args.bag), named)
     out_bag = out / 'replay_bag'
     if out_bag.exists():
@@ -270,7 +290,7 @@ def run(args: argparse.Namespace) -> int:
     for warning in warnings:
         print(f'gpmpc replay: warning: {warning}', file=sys.stderr, flush=True)
     try:
-        counts = replay(args.bag, out_bag, params=params, topics=topics)
+        counts = replay(args.bag, out_bag, parts=parts, topics=topics)
         box = dict(target=np.asarray(config.o_star), tolerance=np.asarray(config.goal_tolerance),
                    box_min=np.asarray(config.box_min), box_max=np.asarray(config.box_max))
         replayed = load_run(out_bag, prefix=PREFIX)

@@ -1,6 +1,7 @@
 """AprilTag detection (pupil-apriltags) and the paper's image feature of the detected tag."""
 from __future__ import annotations
 
+import numbers
 from dataclasses import dataclass
 
 import numpy as np
@@ -142,7 +143,15 @@ class TagTracker:
 
 
 def finder(detector: TagDetector, *, tag_id: int, roi_margin: float) -> TagDetector | TagTracker:
-    """What perception searches with: a `TagTracker` with `roi_margin`, or the detector alone for 0."""
+    """What perception searches with: a `TagTracker` with `roi_margin`, or the detector alone for 0.
+
+    Raises:
+        ValueError: naming `tag_id` (below -1, which follows the largest tag) or `roi_margin` (negative).
+    """
+    if isinstance(tag_id, bool) or not isinstance(tag_id, int) or tag_id < -1:
+        raise ValueError(f'tag_id: must be an integer >= -1 (-1 = the largest tag), got {tag_id!r}')
+    if isinstance(roi_margin, bool) or not isinstance(roi_margin, numbers.Real) or not roi_margin >= 0.0:
+        raise ValueError(f'roi_margin: must be >= 0 (0 = the whole frame every time), got {roi_margin!r}')
     return TagTracker(detector, tag_id=tag_id, margin=roi_margin) if roi_margin > 0.0 else detector
 
 
