@@ -24,14 +24,16 @@ def check_option(option: str, value: float, *, at_least: float | None = None, ab
     """Refuse a numeric option that is not finite or is outside its range.
 
     Raises:
-        ValueError: `OPTION: must be RANGE, got VALUE`, e.g. `--steps: must be >= 2, got 0`.
+        ValueError: `OPTION: must be RANGE, got VALUE`, e.g. `--steps: must be >= 2, got 0` (`must be a
+            finite number > 0, got inf` for NaN and infinities).
     """
     bounds = {'>=': at_least, '>': above, '<=': at_most}
     ok = math.isfinite(value) and (at_least is None or value >= at_least) and (above is None or value > above) \
         and (at_most is None or value <= at_most)
     if not ok:
         allowed = ' and '.join(f'{op} {bound:g}' for op, bound in bounds.items() if bound is not None)
-        raise ValueError(f'{option}: must be {allowed}, got {value}')
+        raise ValueError(f'{option}: must be a finite number {allowed}, got {value}' if not math.isfinite(value)
+                         else f'{option}: must be {allowed}, got {value}')
 
 
 def build_parser() -> argparse.ArgumentParser:

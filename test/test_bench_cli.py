@@ -46,7 +46,7 @@ def test_the_summary_png_is_written_for_any_sections(tmp_path: Path, result: dic
     (['--reference-states', '0', '--reference-starts', '0'], '--reference-states: must be >= 1, got 0'),
     (['--only', 'loop', '--loop-seconds', '0'], '--loop-seconds: must be > 0, got 0.0'),
     (['--only', 'loop', '--loop-seconds', '-2'], '--loop-seconds: must be > 0, got -2.0'),
-    (['--only', 'loop', '--loop-seconds', 'nan'], '--loop-seconds: must be > 0, got nan'),
+    (['--only', 'loop', '--loop-seconds', 'nan'], '--loop-seconds: must be a finite number > 0, got nan'),
 ])
 def test_numeric_options_outside_their_range_are_refused(tmp_path: Path, capsys, args: list[str], error: str) -> None:
     out = tmp_path / 'bench.json'

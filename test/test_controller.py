@@ -286,6 +286,14 @@ def test_a_failed_step_leaves_nothing_behind_for_the_next_one():
     assert np.isfinite(controller.stats['cost'])
 
 
+def test_load_refuses_a_gp_of_another_budget_naming_both(tmp_path):
+    """Before, a gp_budget of 50 loaded a 200-point GP and ran with 200, without a word."""
+    Controller(ControllerConfig.experiment()).save(tmp_path / 'gp.npz')
+    with pytest.raises(ValueError, match=r'gp.npz: its GP keeps up to 200 points, gp_budget is 50: set gp_budget '
+                                         r'to 200, or name another gp_file'):
+        Controller.load(tmp_path / 'gp.npz', ControllerConfig.experiment(gp_budget=50))
+
+
 def test_load_refuses_a_gp_that_learnt_a_bad_measurement(tmp_path):
     """A model saved before `learn` skipped such transitions kept a restarted node failing."""
     config = ControllerConfig.experiment()

@@ -156,7 +156,8 @@ def test_a_loop_without_a_feature_gives_up_and_says_why(tmp_path, monkeypatch, c
 @pytest.mark.parametrize('args, error', [
     (['--duration', '-1'], '--duration: must be > 0, got -1.0'),
     (['--duration', '0'], '--duration: must be > 0, got 0.0'),
-    (['--duration', 'nan'], '--duration: must be > 0, got nan'),
+    (['--duration', 'nan'], '--duration: must be a finite number > 0, got nan'),
+    (['--duration', 'inf'], '--duration: must be a finite number > 0, got inf'),
     (['--stop-when-reached', '-1'], '--stop-when-reached: must be >= 0, got -1.0'),
     (['--domain-id', '-1'], '--domain-id: must be >= 0 and <= 232, got -1'),
     (['--domain-id', '233'], '--domain-id: must be >= 0 and <= 232, got 233'),

@@ -75,10 +75,11 @@ def send_frame(executor, inputs, t, *, x=0.5, y=0.07, settle_s=0.05):
     return feature
 
 
-def imu(t, rate):
+def imu(t, rate, *, rate_covariance=0.0):
     msg = Imu()
     msg.header.stamp.sec, msg.header.stamp.nanosec = stamp(t).values()
     msg.angular_velocity.z = rate
+    msg.angular_velocity_covariance[0] = rate_covariance
     return msg
 
 
@@ -90,7 +91,8 @@ def test_gyro_integrates_and_skips_bad_samples(ros):
     pub = probe.create_publisher(Imu, 'imu', SENSOR_QOS)
     connected(executor, pub)
     samples = [imu(1.0, 0.0), imu(1.1, 0.5), imu(1.05, 9.0),        # out of order: skipped
-               imu(1.2, math.nan), imu(1.3, 0.5)]                    # NaN: skipped, then 0.2 s at 0.5
+               imu(1.2, math.nan), imu(1.3, 0.5),                    # NaN: skipped, then 0.2 s at 0.5
+               imu(1.35, 9.0, rate_covariance=-1.0)]                 # "no angular velocity": skipped
     for msg in samples:
         pub.publish(msg)
         spin_until(executor, lambda: False, 0.05)
@@ -173,6 +175,30 @@ def test_controller_stops_on_stale_input_and_nan(ros):
     send_frame(executor, inputs, 1.0 + 10 / 30, x=math.nan, settle_s=0.0)
     assert spin_until(executor, lambda: len(commands) > n)
     assert (commands[-1].linear.x, commands[-1].angular.z) == (0.0, 0.0)
+
+
+def test_controller_on_sim_time_stops_without_clock_and_when_the_clock_stops(ros):
+    """Input ages are measured on the sim clock: before, with no /clock or a stopped one, no input ever
+    grew old and the watchdog (a timer on that clock) never fired, so the last command stayed."""
+    from builtin_interfaces.msg import Time
+    from rosgraph_msgs.msg import Clock
+
+    context, executor, probe = ros
+    executor.add_node(ControllerNode(context=context, parameter_overrides=[
+        Parameter('kind', value='tmpc'), Parameter('use_sim_time', value=True)]))
+    commands = collect(probe, Twist, 'cmd_vel', COMMAND_QOS)
+    clock_pub = probe.create_publisher(Clock, '/clock', 10)
+    inputs = controller_inputs(executor, probe)
+    send_frame(executor, inputs, 1.0, settle_s=0.05)
+    assert spin_until(executor, lambda: len(commands) == 1)
+    assert (commands[0].linear.x, commands[0].angular.z) == (0.0, 0.0)   # no /clock yet
+    for k in range(1, 8):
+        clock_pub.publish(Clock(clock=Time(**stamp(1.0 + k / 30))))
+        send_frame(executor, inputs, 1.0 + k / 30)
+        assert spin_until(executor, lambda: len(commands) > k)
+    assert abs(commands[-1].linear.x) + abs(commands[-1].angular.z) > 0, 'never servoed'
+    # The clock and every input stop: a zero within the stall limit of wall time
+    assert spin_until(executor, lambda: commands[-1].linear.x == 0.0 and commands[-1].angular.z == 0.0, 5.0)
 
 
 def _servo_inputs(servo, now):
@@ -340,6 +366,14 @@ def test_controller_saves_the_learned_gp_periodically(ros, tmp_path):
     # saved without a shutdown: what a SIGKILL leaves behind is the last period's model
     assert spin_until(executor, gp_file.is_file, 5.0)
     assert Controller.load(gp_file, ControllerConfig.experiment()).gp is not None
+
+
+def test_controller_refuses_a_gp_file_for_tmpc(ros, tmp_path):
+    """Before, the file was ignored without a word: T-MPC has no GP."""
+    context, _, _ = ros
+    with pytest.raises(ValueError, match="parameter gp_file: kind 'tmpc' .* has no GP to load or save"):
+        ControllerNode(context=context, parameter_overrides=[Parameter('kind', value='tmpc'),
+                                                             Parameter('gp_file', value=str(tmp_path / 'gp.npz'))])
 
 
 def test_controller_refuses_a_damaged_gp_file(ros, tmp_path):

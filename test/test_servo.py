@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from gpmpc_ros.core.controller import Controller, ControllerConfig
-from gpmpc_ros.nodes.servo import FAULTS, Servo, status_kind
+from gpmpc_ros.nodes.servo import FAULTS, ClockWatch, Servo, status_kind
 
 # In a fresh interpreter, so that no other test has already compiled the kernel.
 LOADS_EVICTION = '''
@@ -103,3 +103,33 @@ def test_a_step_without_a_finite_plan_is_a_fault_not_servoing():
     command = _frames(servo, [GOOD])[0]
     assert command.status.startswith('controller failed (solve: no finite plan')
     assert status_kind(command.status) in FAULTS and not np.any(command.u)
+
+
+@pytest.mark.parametrize('dead', ['feature', 'heading', 'odometry'])
+def test_an_input_received_before_the_clock_jumped_back_is_stale(dead):
+    """Before, an input received at 1004 s was 'fresh' at 904 s, until the clock caught up 100 s later."""
+    servo = Servo(Controller(ControllerConfig.experiment(horizon=10)))
+    assert _frames(servo, [GOOD] * 3)[-1].status == 'servoing'
+    now = 1.0 + 2 / 30 - 100.0   # the clock restarts 100 s earlier; `dead` stops with the restart
+    if dead != 'heading':
+        servo.on_heading(now, GOOD[2])
+    if dead != 'odometry':
+        servo.on_odom(now, 0.0, 0.0)
+    stop = servo.watchdog(now) if dead == 'feature' else servo.on_feature(now, *GOOD[:2])
+    assert stop is not None and not np.any(stop.u)
+    assert stop.status.startswith(f'{dead} received 100.0') and stop.status.endswith('(the clock jumped back)')
+
+
+def test_the_clock_watch_stops_without_clock_and_when_it_stops():
+    watch = ClockWatch(stall_s=1.0, ahead_s=0.25)
+    assert watch.stalled(0, 10.0) == 'no /clock yet (use_sim_time)'
+    assert watch.stalled(5_000_000_000, 10.0) is None
+    assert watch.stalled(5_000_000_000, 10.9) is None        # held while the sim renders or waits
+    watch.commanded(10.9)                                    # an answer: the count starts again
+    assert watch.stalled(5_000_000_000, 11.8) is None
+    assert watch.stalled(5_000_000_000, 12.0) == '/clock stopped 1.1 s ago (use_sim_time)'
+    assert watch.stalled(5_033_000_000, 12.1) is None        # it runs again
+    # features still come, stamped on past the stopped clock (the lock-step one frame ahead is fine)
+    assert watch.stalled(5_033_000_000, 12.2, stamp_ns=5_066_000_000) is None
+    assert watch.stalled(5_033_000_000, 12.2, stamp_ns=5_300_000_000) == (
+        'feature stamped 0.267 s after the clock (use_sim_time: /clock stopped?)')

@@ -203,7 +203,8 @@ def test_a_restart_that_brings_no_command_back_is_repeated_once(monkeypatch, tmp
     (['soak', '--soak-minutes', '2'], '--soak-minutes: must be > 2, got 2.0'),  # all warm-up
     (['soak', '--task-period', '-1'], '--task-period: must be > 0, got -1.0'),
     (['two-hosts', '--duration', '0'], '--duration: must be > 0, got 0.0'),
-    (['two-hosts', '--duration', 'inf'], '--duration: must be > 0, got inf'),
+    (['two-hosts', '--duration', 'inf'], '--duration: must be a finite number > 0, got inf'),
+    (['cuts', '--domain-id', '233'], '--domain-id: must be >= 0 and <= 232, got 233'),
 ])
 def test_cli_numeric_options_are_checked_before_anything_runs(tmp_path, capsys, args, error):
     from gpmpc_ros.cli import main
@@ -240,3 +241,18 @@ def test_the_cuts_json_is_strict_when_a_figure_is_nan(tmp_path, monkeypatch):
     text = (tmp_path / 'out' / 'cuts.json').read_text()
     report = json.loads(text, parse_constant=lambda name: pytest.fail(f'non-standard literal {name}'))
     assert report['first_cut'] == {'last_input_t': None, 'latency_s': 0.17}
+
+
+def test_the_cli_puts_the_loops_on_the_domain_given(tmp_path, monkeypatch, capsys):
+    """Before, every item's loop took a domain from its pid: a CI job given a domain range could not keep it."""
+    from gpmpc_ros.cli import main
+    from gpmpc_ros.stress import faults, soak
+
+    seen = {}
+    monkeypatch.setattr(faults, 'run_faults', lambda **kw: seen.setdefault(kw['item'], kw) and {
+        'meets_target': True, 'per_stream': {}, 'all': {}, 'all_resumed': True, 'converged_after_faults': True,
+        'gp_size': 0})
+    monkeypatch.setattr(soak, 'run_soak', lambda **kw: seen.setdefault('soak', kw) and {
+        'growth_ok': True, 'gp_size': {'bounded': True}, 'max_growth_mb': 0.0, 'wall_minutes': 0.0})
+    assert main(['stress', 'cuts', 'kills', 'soak', '--domain-id', '77', '--out', str(tmp_path / 'out')]) == 0
+    assert {item: kw['domain_id'] for item, kw in seen.items()} == {'cuts': 77, 'kills': 77, 'soak': 77}

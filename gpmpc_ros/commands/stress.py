@@ -37,10 +37,14 @@ def add_parser(parser: argparse.ArgumentParser) -> None:
                         help='soak: a new servo task every S simulated seconds (default 30)')
     parser.add_argument('--duration', type=float, default=90.0, metavar='S',
                         help='two-hosts: wall-time limit of the run [s] (default 90)')
+    parser.add_argument('--domain-id', type=int, default=None, metavar='N',
+                        help='ROS_DOMAIN_ID of the cuts, kills and soak loops, 0..232 (default: derived from the '
+                             'pid, as gpmpc loop; two-hosts runs in network namespaces of its own)')
 
 
 def run(args: argparse.Namespace) -> int:
     """0 when every item run met its target, 1 otherwise."""
+    from gpmpc_ros.commands.loop import MAX_DOMAIN_ID
     from gpmpc_ros.stress.faults import run_faults
     from gpmpc_ros.stress.soak import WARMUP_S, run_soak
     from gpmpc_ros.stress.two_hosts import run_two_hosts
@@ -50,17 +54,20 @@ def run(args: argparse.Namespace) -> int:
     check_option('--soak-minutes', args.soak_minutes, above=WARMUP_S / 60.0)
     check_option('--task-period', args.task_period, above=0)
     check_option('--duration', args.duration, above=0)
+    if args.domain_id is not None:
+        check_option('--domain-id', args.domain_id, at_least=0, at_most=MAX_DOMAIN_ID)
     output_directory(args.out)
     verdicts = {}
     for item in args.items or ITEMS:
         if item in ('cuts', 'kills'):
-            r = run_faults(out=args.out, item=item, cuts=args.cuts, timeout_s=args.timeout, kind=args.kind)
+            r = run_faults(out=args.out, item=item, cuts=args.cuts, timeout_s=args.timeout, kind=args.kind,
+                           domain_id=args.domain_id)
             ok = r['meets_target'] and all(s['resumed'] == s['moving_at_cut'] for s in r['per_stream'].values()) \
                 if item == 'cuts' else r['all_resumed'] and r['converged_after_faults']
             verdicts[item] = {'ok': ok, **({'all': r['all']} if item == 'cuts' else {'gp_size': r['gp_size']})}
         elif item == 'soak':
             r = run_soak(out=args.out / 'soak', sim_minutes=args.soak_minutes, task_period_s=args.task_period,
-                         kind=args.kind)
+                         kind=args.kind, domain_id=args.domain_id)
             verdicts[item] = {'ok': r['growth_ok'] and bool(r['gp_size']['bounded']),
                               'max_growth_mb': r['max_growth_mb'], 'wall_minutes': r['wall_minutes']}
         else:

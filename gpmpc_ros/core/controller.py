@@ -695,10 +695,15 @@ class Controller:
     @classmethod
     def load(cls, path, config: ControllerConfig) -> Controller:
         """A controller whose GP is the one saved at `path`; a ValueError naming it if the GP holds
-        residuals `learn` would have skipped (a model poisoned by a bad measurement); T-MPC has none to load."""
+        residuals `learn` would have skipped (a model poisoned by a bad measurement) or keeps another
+        number of points than `config.gp_budget`; T-MPC has none to load."""
         if config.kind == 'tmpc':
             raise ValueError(f"{path}: kind 'tmpc': the T-MPC controller has no GP to load")
-        controller = cls(config=config, gp=ResidualGP.load(path))
+        gp = ResidualGP.load(path)
+        if gp.budget != config.gp_budget:  # before, the file's budget won without a word
+            raise ValueError(f'{path}: its GP keeps up to {gp.budget} points, gp_budget is {config.gp_budget}: set '
+                             f'gp_budget to {gp.budget}, or name another gp_file to learn anew')
+        controller = cls(config=config, gp=gp)
         residuals = controller.gp.training_data[1]
         bad = int(np.count_nonzero(controller.implausible_residuals(residuals)))
         if bad:

@@ -48,7 +48,10 @@ def _finite(name: str, *values: float) -> None:
 
 
 def imu_yaw_rate(msg: Any) -> float:
-    """angular_velocity.z [rad/s] of a sensor_msgs/Imu."""
+    """angular_velocity.z [rad/s] of a sensor_msgs/Imu; a MessageError when the IMU says it has none
+    (angular_velocity_covariance[0] = -1, the message's own convention) or it is not finite."""
+    if float(msg.angular_velocity_covariance[0]) == -1.0:
+        raise MessageError('angular_velocity_covariance[0] is -1: the IMU provides no angular velocity')
     rate = float(msg.angular_velocity.z)
     _finite('angular_velocity.z', rate)
     return rate

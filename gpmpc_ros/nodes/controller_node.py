@@ -11,6 +11,7 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import PointStamped, Twist, TwistStamped, Vector3Stamped
 from nav_msgs.msg import Odometry
 from rcl_interfaces.msg import ParameterDescriptor
+from rclpy.clock import Clock, ClockType
 from std_msgs.msg import Float64MultiArray, Header, MultiArrayDimension
 
 from gpmpc_ros.core.controller import (CURVATURES, KINDS, REFIT_MODES, TUNABLE, Controller, ControllerConfig,
@@ -20,11 +21,17 @@ from gpmpc_ros.io.messages import NS_PER_S, MessageError, odom_velocity, point_x
 from gpmpc_ros.io.output import output_file
 from gpmpc_ros.nodes.common import (COMMAND_QOS, LATEST_QOS, STATE_PUB_QOS, STATE_QOS, WARN_PERIOD_S, GpmpcNode,
                                     check_choice, float_param, int_param, run, described)
-from gpmpc_ros.nodes.servo import FAULTS, Command, LatencyWindow, Servo, prediction_bands, status_kind
+from gpmpc_ros.nodes.servo import (FAULTS, ClockWatch, Command, LatencyWindow, Servo, prediction_bands,
+                                   status_kind)
 
 SCENARIOS = ('experiment', 'table1')
 FALLBACKS = ('tmpc', 'zero')
 DIAGNOSTICS_NAME = 'gpmpc: controller'
+#: [s wall] With use_sim_time, a /clock that has not advanced for this long since it last did or since
+#: the last command stops the base. A lock-step sim holds its clock only while it renders the next
+#: frame or waits for the recorder to acknowledge a command (milliseconds); a controller step, however
+#: long (inline refits), is in the same callback as the command that restarts the count.
+CLOCK_STALL_S = 1.0
 #: Ranges of the numeric `TUNABLE` parameters (ControllerConfig then checks what they must satisfy together).
 TUNABLE_RANGES = {'b1': (0.0, 1e6), 'b2': (0.0, 1e6), 'quantile': (0.0, 10.0), 'eta': (0.0, 1e6), 'lam': (0.0, 1e6),
                   'alpha': (1e-12, 1e6), 'gp_budget': (1, MAX_BUDGET), 'filter_error_window': (0, 100_000)}
@@ -144,6 +151,8 @@ class ControllerNode(GpmpcNode):
             'gp_save_period', 10.0, float_param('period of saving the learned GP to gp_file, so that it survives '
                                                 'a crash or SIGKILL [s]; 0 = on shutdown only', 0.0, 3600.0,
                                                 read_only=True)).value
+        if self._gp_file and kind == 'tmpc':  # before, ignored without a word
+            raise ValueError("parameter gp_file: kind 'tmpc' (T-MPC) has no GP to load or save; leave gp_file empty")
         if self._gp_file:
             output_file(self._gp_file)   # a directory, or one that cannot be made, fails now, not at every save
         preset = scenario_config(scenario, kind)
@@ -177,6 +186,10 @@ class ControllerNode(GpmpcNode):
         # odometry that are waiting beside its feature are taken first.
         self.create_subscription(PointStamped, 'gpmpc/feature', self._on_feature, LATEST_QOS)
         self.create_timer(watchdog, self._on_watchdog)
+        self._moving = False  # the last command was not zero
+        self._clock_watch = ClockWatch(stall_s=CLOCK_STALL_S, ahead_s=timeout) if self.get_parameter('use_sim_time').value else None
+        if self._clock_watch is not None:  # a timer on the sim clock stops with it
+            self.create_timer(watchdog, self._on_clock_watchdog, clock=Clock(clock_type=ClockType.STEADY_TIME))
         self.create_timer(diagnostics, self._publish_diagnostics)
         if self._gp_file and gp_save_period > 0 and self._servo.controller.gp is not None:
             self.create_timer(gp_save_period, self._save_gp)
@@ -184,7 +197,7 @@ class ControllerNode(GpmpcNode):
                                f'timeout {timeout} s, deadline {deadline} s ({fallback}), {gp_refit} GP refits')
 
     def _make_controller(self, config: ControllerConfig) -> Controller:
-        if self._gp_file and Path(self._gp_file).is_file() and config.kind != 'tmpc':
+        if self._gp_file and Path(self._gp_file).is_file():
             self.get_logger().info(f'loading the learned GP from {self._gp_file}')
             return Controller.load(self._gp_file, config)
         return Controller(config)
@@ -237,6 +250,12 @@ class ControllerNode(GpmpcNode):
             # through the Servo, so that its next step starts afresh (forgets the last transition)
             self._publish(self._servo.on_feature(self._now(), np.nan, np.nan), msg.header)
             return
+        stalled = self._clock_stalled(stamp_ns=stamp)
+        if stalled is not None:
+            self.get_logger().warning(f'feature answered by a zero Twist: {stalled}',
+                                      throttle_duration_sec=WARN_PERIOD_S)
+            self._publish(self._servo.stop(stalled), msg.header)
+            return
         steps = self._servo.counters.steps
         deadline = None
         if self._latency_budget_ns:
@@ -262,6 +281,19 @@ class ControllerNode(GpmpcNode):
             self.get_logger().warning(f'stopping the base: {command.status}', throttle_duration_sec=WARN_PERIOD_S)
             self._publish(command)
 
+    def _clock_stalled(self, *, stamp_ns: int | None = None) -> str | None:
+        """With use_sim_time: why the node's clock cannot time the inputs (of the feature stamped
+        `stamp_ns`): no /clock, or it stopped."""
+        if self._clock_watch is None:
+            return None
+        return self._clock_watch.stalled(self.get_clock().now().nanoseconds, time.monotonic(), stamp_ns=stamp_ns)
+
+    def _on_clock_watchdog(self) -> None:
+        stalled = self._clock_stalled()
+        if stalled is not None and self._moving:
+            self.get_logger().warning(f'stopping the base: {stalled}', throttle_duration_sec=WARN_PERIOD_S)
+            self._publish(self._servo.stop(stalled))
+
     def _publish(self, command: Command, header: Header | None = None) -> float | None:
         """`cmd_vel`, and `gpmpc/command` stamped with the image it answers (when it answers one).
 
@@ -270,6 +302,9 @@ class ControllerNode(GpmpcNode):
         twist = Twist()
         twist.linear.x, twist.angular.z = float(command.u[0]), float(command.u[1])
         self._cmd_pub.publish(twist)
+        self._moving = bool(np.any(command.u != 0.0))
+        if self._clock_watch is not None:
+            self._clock_watch.commanded(time.monotonic())
         if header is None:
             return None
         age_ms = 1e-6 * (self.get_clock().now().nanoseconds - stamp_to_ns(header.stamp))

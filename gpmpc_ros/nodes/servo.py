@@ -78,6 +78,46 @@ def implausible(o: np.ndarray) -> str | None:
     return None
 
 
+class ClockWatch:
+    """Whether a simulated clock (use_sim_time) runs, judged on a wall clock.
+
+    Inputs' ages are measured on the node's clock; when /clock never came or stopped, no input ever
+    grows old, and the node's watchdog timer, on that clock too, never fires: the base kept the last
+    command, and features kept being answered on a dead gyro's heading. A lock-step sim holds its clock
+    while it waits for the answer to a frame, so the stall counts from the later of the clock's last
+    advance and the last command; and a feature stamped further ahead of the clock than the inputs'
+    timeout shows a stopped clock while features still come (in lock-step a feature can be ahead of
+    the clock's update by one frame).
+    """
+
+    def __init__(self, *, stall_s: float, ahead_s: float) -> None:
+        """Args: stall_s: wall time [s] without an advance after which the clock counts as stopped;
+        ahead_s: how far [s] a feature's stamp may be ahead of the clock."""
+        self.stall_s = stall_s
+        self.ahead_s = ahead_s
+        self._last_ns: int | None = None   # [ns] the clock at its last advance
+        self._since: float | None = None   # [s wall] its last advance or the last command
+
+    def commanded(self, wall: float) -> None:
+        """A command went out at wall time `wall` [s]: the sim it answers may hold its clock till then."""
+        self._since = wall if self._since is None else max(self._since, wall)
+
+    def stalled(self, clock_ns: int, wall: float, *, stamp_ns: int | None = None) -> str | None:
+        """Why the clock, reading `clock_ns` at wall time `wall` [s], cannot time the inputs (of a
+        feature stamped `stamp_ns`), or None."""
+        if clock_ns == 0:
+            return 'no /clock yet (use_sim_time)'
+        if stamp_ns is not None and stamp_ns - clock_ns > self.ahead_s * 1e9:
+            ahead = (stamp_ns - clock_ns) * 1e-9
+            return f'feature stamped {ahead:.3f} s after the clock (use_sim_time: /clock stopped?)'
+        if clock_ns != self._last_ns or self._since is None:
+            self._last_ns, self._since = clock_ns, wall
+            return None
+        if wall - self._since > self.stall_s:
+            return f'/clock stopped {wall - self._since:.1f} s ago (use_sim_time)'
+        return None
+
+
 class Servo:
     """Latest feature, heading and odometry → o_k = [x, y, θ, v, w] → controller → command.
 
@@ -180,12 +220,18 @@ class Servo:
         return None
 
     def stale(self, now: float) -> str | None:
-        """Why the inputs cannot be trusted at `now` [s], or None if all are fresh."""
+        """Why the inputs cannot be trusted at `now` [s], or None if all are fresh.
+
+        An input received after `now` came before the clock jumped back (a restarted sim or bag): its
+        age is unknown, and taken as fresh it held the base moving until the clock caught up again.
+        """
         for name, received in (('feature', self._feature_time),
                                ('heading', None if self._heading is None else self._heading[0]),
                                ('odometry', None if self._odom is None else self._odom[0])):
             if received is None:
                 return f'no {name} yet'
+            if now < received:
+                return f'{name} received {received - now:.3f} s after now (the clock jumped back)'
             if now - received > self.timeout_s:
                 return f'{name} older than {self.timeout_s:.3f} s'
         return None
@@ -244,6 +290,10 @@ class Servo:
                 c = self.counters
                 c.prepare_ms_max = max(c.prepare_ms_max, self.controller.stats.get('prepare_ms', 0.0))
         self.controller.manage_refits()
+
+    def stop(self, reason: str) -> Command:
+        """A zero command for `reason`, as for stale inputs (the next step starts afresh)."""
+        return self._command(ZERO, reason)
 
     def watchdog(self, now: float) -> Command | None:
         """A zero command if the inputs went stale at `now` [s], else None (keep the last command)."""

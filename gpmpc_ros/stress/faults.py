@@ -187,7 +187,8 @@ class KillSchedule:
 
     def __post_init__(self) -> None:
         self._plan = [('kill', name) for name in self.kills]
-        self._plan += [('gp', str(self.gp_file)), ('gp', '')]  # survives when asked; fresh otherwise
+        if self.config.kind != 'tmpc':  # T-MPC has no GP to keep
+            self._plan += [('gp', str(self.gp_file)), ('gp', '')]  # survives when asked; fresh otherwise
 
     def __call__(self, nodes, recorder) -> bool:
         now = time.monotonic()
@@ -314,11 +315,11 @@ def judge_kills(bag: Path, events: list[dict]) -> dict:
 
 
 def run_faults(*, out: Path, item: str, cuts: int = 20, timeout_s: float = 0.15, kind: str = 'gpmpc',
-               kills: tuple[str, ...] = NODES, converge_limit_s: float = 120.0) -> dict:
+               kills: tuple[str, ...] = NODES, converge_limit_s: float = 120.0, domain_id: int | None = None) -> dict:
     """Item 'cuts' (2) or 'kills' (3) in the real-time loop; writes out/ITEM.json and returns it.
 
     cuts: per stream; timeout_s: the controller's input timeout [s] (stock: 0.25 s, which alone
-    exceeds the 0.25 s target); kills, converge_limit_s: see KillSchedule.
+    exceeds the 0.25 s target); kills, converge_limit_s: see KillSchedule; domain_id: see `run_loop`.
     """
     from gpmpc_ros.commands.loop import run_loop
     from gpmpc_ros.core.controller import ControllerConfig
@@ -339,10 +340,11 @@ def run_faults(*, out: Path, item: str, cuts: int = 20, timeout_s: float = 0.15,
         hook = KillSchedule(gp_file=out / 'gp.npz', config=ControllerConfig.experiment(kind), kills=kills,
                             converge_limit_s=converge_limit_s)
         hook.gp_file.unlink(missing_ok=True)
-        overrides = {'controller_node': {**controller, 'gp_file': str(hook.gp_file)},
+        gp_file = {} if kind == 'tmpc' else {'gp_file': str(hook.gp_file)}
+        overrides = {'controller_node': {**controller, **gp_file},
                      'sim_robot_node': {'task_period': 15.0}}  # still servoing when the controller goes
     result = run_loop(kind=kind, duration_s=1e5, out=loop_out, real_time=True, progress=False,
-                      overrides=overrides, hook=hook)
+                      overrides=overrides, hook=hook, domain_id=domain_id)
     if item == 'cuts':
         report = {'controller_timeout_s': timeout_s, **judge_cuts(result.bag, hook.events, on_s=hook.on_s)}
         plot_cuts(report['cuts'], out / 'cuts.png', timeout_s=timeout_s)

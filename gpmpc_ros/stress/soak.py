@@ -110,8 +110,9 @@ def plot_soak(samples: list[dict], path: Path, *, warmup_s: float) -> None:
 
 
 def run_soak(*, out: Path, sim_minutes: float, task_period_s: float = 20.0, warmup_s: float = WARMUP_S,
-             kind: str = 'gpmpc') -> dict:
-    """Run the soak; writes out/soak.json and out/soak.png; returns the JSON's content."""
+             kind: str = 'gpmpc', domain_id: int | None = None) -> dict:
+    """Run the soak; writes out/soak.json and out/soak.png; returns the JSON's content (domain_id: see
+    `run_loop`)."""
     from gpmpc_ros.commands.loop import run_loop
     from gpmpc_ros.core.controller import ControllerConfig
 
@@ -124,7 +125,7 @@ def run_soak(*, out: Path, sim_minutes: float, task_period_s: float = 20.0, warm
     sampler = SoakSampler(duration_s=duration_s, samples_path=out / 'soak_samples.jsonl')
     start = time.monotonic()
     result = run_loop(kind=kind, duration_s=duration_s, out=out / 'loop', progress=False, hook=sampler,
-                      overrides={'sim_robot_node': {'task_period': task_period_s}})
+                      overrides={'sim_robot_node': {'task_period': task_period_s}}, domain_id=domain_id)
     wall_s = time.monotonic() - start
     from gpmpc_ros.io.report import load_run
     run = load_run(result.bag)
