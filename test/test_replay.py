@@ -1,5 +1,5 @@
-"""gpmpc replay: a bag of rendered frames, IMU and odometry gives the same commands twice; its topics and
-options are checked before any output."""
+"""gpmpc replay: a bag of rendered frames, IMU and odometry gives the same commands twice, in stamp order
+whatever the receive order; its topics and options are checked before any output; --publish plays the inputs."""
 import json
 import math
 import re
@@ -12,7 +12,7 @@ import yaml
 from gpmpc_ros.commands.loop import config_file
 from gpmpc_ros.commands.replay import PREFIX, replay, replay_parts
 from gpmpc_ros.core.plant import PlantConfig
-from gpmpc_ros.io.bags import TYPESTORE, BagWriter
+from gpmpc_ros.io.bags import TYPESTORE, BagWriter, TopicInfo
 from gpmpc_ros.io.report import load_run
 from gpmpc_ros.nodes.sim import SimRobot
 from gpmpc_ros.perception.image import array_to_image
@@ -26,11 +26,16 @@ def _header(ns):
                                     frame_id='camera')
 
 
-def _write_bag(path, frames=45, *, disorder=False, info_size=None):
+def _write_bag(path, frames=45, *, disorder=False, info_size=None, imu_late_ns=0, info_from=0, restart=None,
+               odom=False):
     """A bag as the sim would record it, with the robot creeping forward and turning.
 
     disorder: frame 10's image recorded twice (a lock-step resend), frame 20's IMU recorded after its image.
     info_size: (width, height) the camera_info claims, if not the images'.
+    imu_late_ns: every IMU sample received that much later (a recorder behind on one topic) [ns].
+    info_from: the first frame with a camera_info.
+    restart: from this frame on, the stamps start again from frame 0's (a second run in the same bag).
+    odom: with odometry (without, every replayed command is zero).
     """
     sim = SimRobot(PlantConfig.experiment(), np.array([0.5, 0.07, -math.pi / 6, 0, 0]), tag_size=0.16, tag_id=0,
                    intrinsics=(607.5, 606.2, 325.5, 243.8))
@@ -39,22 +44,35 @@ def _write_bag(path, frames=45, *, disorder=False, info_size=None):
         info['width'], info['height'] = info_size
     with BagWriter(path) as writer:
         for k in range(frames):
-            ns = 10**9 + k * 10**9 // 30
-            h = _header(ns)
+            ns = 10**9 + k * 10**9 // 30  # received
+            h = _header(ns if restart is None or k < restart else ns - restart * 10**9 // 30)
             vec = T['geometry_msgs/msg/Vector3']
             imu = T['sensor_msgs/msg/Imu'](
                 header=h, orientation=T['geometry_msgs/msg/Quaternion'](x=0., y=0., z=0., w=1.),
                 orientation_covariance=np.zeros(9), angular_velocity=vec(x=0., y=0., z=sim.plant.imu_rate()),
                 angular_velocity_covariance=np.zeros(9), linear_acceleration=vec(x=0., y=0., z=0.),
                 linear_acceleration_covariance=np.zeros(9))
-            writer.write(TOPICS['imu'], 'sensor_msgs/msg/Imu', ns + (3 if disorder and k == 20 else 0), imu)
+            writer.write(TOPICS['imu'], 'sensor_msgs/msg/Imu', ns + imu_late_ns + (3 if disorder and k == 20 else 0),
+                         imu)
+            if odom:
+                v, w = (float(x) for x in sim.plant.odom_velocity())
+                writer.write(TOPICS['odom'], 'nav_msgs/msg/Odometry', ns, T['nav_msgs/msg/Odometry'](
+                    header=h, child_frame_id='base_footprint', pose=T['geometry_msgs/msg/PoseWithCovariance'](
+                        pose=T['geometry_msgs/msg/Pose'](position=T['geometry_msgs/msg/Point'](x=0., y=0., z=0.),
+                                                         orientation=T['geometry_msgs/msg/Quaternion'](
+                                                             x=0., y=0., z=0., w=1.)),
+                        covariance=np.zeros(36)),
+                    twist=T['geometry_msgs/msg/TwistWithCovariance'](
+                        twist=T['geometry_msgs/msg/Twist'](linear=vec(x=v, y=0., z=0.), angular=vec(x=0., y=0., z=w)),
+                        covariance=np.zeros(36))))
             fields = array_to_image(sim.image())
             fields['data'] = np.frombuffer(fields['data'], dtype=np.uint8)
-            writer.write(TOPICS['info'], 'sensor_msgs/msg/CameraInfo', ns + 1, T['sensor_msgs/msg/CameraInfo'](
-                header=h, height=info['height'], width=info['width'], distortion_model=info['distortion_model'],
-                d=np.array(info['d']), k=np.array(info['k']), r=np.array(info['r']), p=np.array(info['p']),
-                binning_x=0, binning_y=0, roi=T['sensor_msgs/msg/RegionOfInterest'](
-                    x_offset=0, y_offset=0, height=0, width=0, do_rectify=False)))
+            if k >= info_from:
+                writer.write(TOPICS['info'], 'sensor_msgs/msg/CameraInfo', ns + 1, T['sensor_msgs/msg/CameraInfo'](
+                    header=h, height=info['height'], width=info['width'], distortion_model=info['distortion_model'],
+                    d=np.array(info['d']), k=np.array(info['k']), r=np.array(info['r']), p=np.array(info['p']),
+                    binning_x=0, binning_y=0, roi=T['sensor_msgs/msg/RegionOfInterest'](
+                        x_offset=0, y_offset=0, height=0, width=0, do_rectify=False)))
             image = T['sensor_msgs/msg/Image'](header=h, **fields)
             writer.write(TOPICS['image'], 'sensor_msgs/msg/Image', ns + 2, image)
             if disorder and k == 10:
@@ -83,7 +101,8 @@ def test_replay_twice_gives_identical_commands(tmp_path, solve_ahead):
 def test_frames_of_another_size_than_the_camera_info_are_skipped(tmp_path):
     bag = _write_bag(tmp_path / 'in', frames=10, info_size=(320, 240))
     counts = replay(bag, tmp_path / 'out', parts=replay_parts(config_file('sim.yaml')), topics=TOPICS)
-    assert counts == {'images': 10, 'features': 0, 'commands': 0, 'skipped': 10}
+    assert counts == {'images': 10, 'features': 0, 'commands': 0, 'skipped': 10, 'without_camera_info': 0,
+                      'out_of_order': {}}
 
 
 def test_replay_acts_on_a_resent_frame_once_and_in_stamp_order(tmp_path):
@@ -98,8 +117,52 @@ def test_replay_acts_on_a_resent_frame_once_and_in_stamp_order(tmp_path):
     np.testing.assert_array_equal(clean.heading, disordered.heading)
 
 
-RECORDED = {'/camera/color/image_raw': 'sensor_msgs/msg/Image', '/camera/color/camera_info': 'sensor_msgs/msg/CameraInfo',
-            '/imu': 'sensor_msgs/msg/Imu', '/odom': 'nav_msgs/msg/Odometry'}
+def test_a_topic_received_far_behind_the_others_is_replayed_in_stamp_order(tmp_path):
+    """IMU received 1 s (90 messages) late: before, the 64-message look-ahead handed on most images before
+    their IMU (171 of 182 commands zero on a loop bag), without a word."""
+    params = config_file('sim.yaml')
+    replay(_write_bag(tmp_path / 'clean', odom=True), tmp_path / 'out_clean', parts=replay_parts(params),
+           topics=TOPICS)
+    counts = replay(_write_bag(tmp_path / 'late', imu_late_ns=10**9, odom=True), tmp_path / 'out_late',
+                    parts=replay_parts(params), topics=TOPICS)
+    assert counts['out_of_order'] == {}
+    clean, late = (load_run(tmp_path / name, prefix=PREFIX) for name in ('out_clean', 'out_late'))
+    assert np.count_nonzero(clean.command.any(axis=1)) >= 10  # servoing once the gyro has a heading
+    np.testing.assert_array_equal(clean.command, late.command)
+    np.testing.assert_array_equal(clean.heading, late.heading)
+
+
+def test_stamps_going_back_beyond_the_look_ahead_are_counted_and_warned(tmp_path, capsys):
+    """Two runs in one bag: the second's stamps start again, so its messages come after later-stamped ones."""
+    from gpmpc_ros.cli import main
+
+    bag = _write_bag(tmp_path / 'in', frames=45, restart=25)
+    assert main(['replay', str(bag), '--out', str(tmp_path / 'out')]) == 0
+    late = json.loads((tmp_path / 'out' / 'summary.json').read_text())['counts']['out_of_order']
+    assert sorted(late) == sorted(topic for name, topic in TOPICS.items() if name != 'odom')  # no odometry
+    for topic, entry in late.items():
+        assert entry['messages'] >= 1 and 0 < entry['max_behind_s'] <= 25 / 30, (topic, entry)
+    warnings = capsys.readouterr().err.strip().splitlines()[1:]  # after the one of no odometry
+    assert warnings == [f'gpmpc replay: warning: {bag}: {entry["messages"]} {topic} messages replayed after '
+                        f'later-stamped ones, up to {entry["max_behind_s"]:.3f} s behind: the topic is out of stamp '
+                        'order by more than the look-ahead of 16 messages' for topic, entry in late.items()], warnings
+
+
+def test_images_before_any_camera_info_are_counted_and_warned(tmp_path, capsys):
+    from gpmpc_ros.cli import main
+
+    bag = _write_bag(tmp_path / 'in', frames=10, info_from=4)
+    assert main(['replay', str(bag), '--out', str(tmp_path / 'out')]) == 0
+    counts = json.loads((tmp_path / 'out' / 'summary.json').read_text())['counts']
+    assert (counts['images'], counts['without_camera_info'], counts['features']) == (10, 4, 6)
+    assert capsys.readouterr().err.strip().splitlines()[-1] == (
+        f'gpmpc replay: warning: {bag}: 4 of the 10 images (/camera/color/image_raw) came before any camera_info '
+        '(/camera/color/camera_info) and were not perceived')
+
+
+RECORDED = {topic: TopicInfo(msgtype, 10) for topic, msgtype in (
+    ('/camera/color/image_raw', 'sensor_msgs/msg/Image'), ('/camera/color/camera_info', 'sensor_msgs/msg/CameraInfo'),
+    ('/imu', 'sensor_msgs/msg/Imu'), ('/odom', 'nav_msgs/msg/Odometry'))}
 
 
 @pytest.mark.parametrize('named, error', [
@@ -141,6 +204,56 @@ def test_an_absent_default_topic_is_an_error_or_for_imu_and_odometry_a_warning(a
         assert len(warnings) == 1 and warnings[0].startswith(outcome), warnings
 
 
+@pytest.mark.parametrize('empty, named, outcome', [
+    ('/camera/color/image_raw', {}, 'bag: --image-topic /camera/color/image_raw has no messages to replay'),
+    ('/camera/color/camera_info', {}, 'bag: --info-topic /camera/color/camera_info has no messages to replay'),
+    ('/imu', {'imu': '/imu'}, 'bag: --imu-topic /imu has no messages to replay'),
+    ('/imu', {}, 'bag: /imu (--imu-topic) has no messages: replaying without it, no heading reaches the controller'),
+    ('/odom', {}, 'bag: /odom (--odom-topic) has no messages: replaying without it, no odometry reaches the'),
+])
+def test_an_input_topic_without_messages_is_an_error_or_for_a_default_imu_or_odometry_a_warning(empty, named,
+                                                                                                  outcome):
+    from gpmpc_ros.commands.replay import input_topics
+    from gpmpc_ros.io.bags import BagError
+
+    recorded = {**RECORDED, empty: TopicInfo(RECORDED[empty].msgtype, 0)}
+    if 'replaying without it' in outcome:
+        topics, warnings = input_topics(Path('bag'), recorded, named)
+        assert topics == TOPICS
+        assert len(warnings) == 1 and warnings[0].startswith(outcome), warnings
+    else:
+        with pytest.raises(BagError, match='^' + re.escape(outcome) + '$'):
+            input_topics(Path('bag'), recorded, named)
+
+
+def _without_messages(src, dst, topic):
+    """A copy of bag `src` whose `topic` is listed but holds no messages (a recording that got none)."""
+    from rosbags.rosbag2 import StoragePlugin, Writer
+
+    from gpmpc_ros.io.bags import bag_topics, read_cdr
+
+    with Writer(dst, version=9, storage_plugin=StoragePlugin.MCAP) as writer:
+        connections = {t: writer.add_connection(t, info.msgtype, typestore=TYPESTORE)
+                       for t, info in bag_topics(src).items()}
+        for m in read_cdr(src):
+            if m.topic != topic:
+                writer.write(connections[m.topic], m.timestamp, m.msg)
+    return dst
+
+
+@pytest.mark.parametrize('empty', ['/camera/color/image_raw', '/camera/color/camera_info'])
+def test_the_cli_refuses_an_image_or_camera_info_topic_without_messages(tmp_path, capsys, empty):
+    """Before: exit 0 and a complete-looking summary of 0 images (the images without camera_info dropped)."""
+    from gpmpc_ros.cli import main
+
+    bag = _without_messages(_write_bag(tmp_path / 'full', frames=3), tmp_path / 'in', empty)
+    assert main(['replay', str(bag), '--out', str(tmp_path / 'out')]) == 2
+    option = '--image-topic' if empty.endswith('image_raw') else '--info-topic'
+    assert capsys.readouterr().err.strip().splitlines() == [
+        f'gpmpc replay: error: {bag}: {option} {empty} has no messages to replay']
+    assert not (tmp_path / 'out').exists()
+
+
 def test_the_cli_warns_of_an_absent_default_input_and_refuses_a_wrong_topic(tmp_path, capsys):
     from gpmpc_ros.cli import main
 
@@ -165,8 +278,11 @@ def test_the_cli_warns_of_an_absent_default_input_and_refuses_a_wrong_topic(tmp_
     # perception's and the gyro's values too, before any output (before, after the output was made)
     (['--params', '{bad_gyro}'], '{bad_gyro}: bias_duration_s must be >= 0, got -1.0'),
     (['--params', '{bad_tag}'], '{bad_tag}: tag_id: must be an integer >= -1 (-1 = the largest tag), got -5'),
-    (['--publish', '--image-topic', '/x'], '--publish plays every topic of the bag as recorded: --image-topic does'),
-    (['--publish', '--params', '{params}'], '--publish plays every topic of the bag as recorded: --params'),
+    (['--publish', '--image-topic', '/x'], '--publish plays the bag as recorded: --image-topic does'),
+    (['--publish', '--params', '{params}'], '--publish plays the bag as recorded: --params'),
+    (['--topics', '/imu'], '--topics applies only with --publish'),
+    (['--all-topics'], '--all-topics applies only with --publish'),
+    (['--publish', '--topics', '/imu', '/nope'], '{bag}: no /nope (--topics) to play (topics: /camera/color/camera_info'),
     (['--out', '{tmp}/afile/sub'], '{tmp}/afile/sub: {tmp}/afile exists and is not a directory'),
 ])
 def test_bad_options_are_one_line_naming_them_before_any_output(tmp_path, capsys, args, error):
@@ -176,7 +292,7 @@ def test_bad_options_are_one_line_naming_them_before_any_output(tmp_path, capsys
     values['controller_node']['ros__parameters']['horizon'] = -3
     params = tmp_path / 'badp.yaml'
     params.write_text(yaml.safe_dump(values))
-    fill = {'params': params, 'tmp': tmp_path}
+    fill = {'params': params, 'tmp': tmp_path, 'bag': tmp_path / 'in'}
     for name, node, parameter, value in (('bad_gyro', 'gyro_node', 'bias_duration', -1.0),
                                          ('bad_tag', 'perception_node', 'tag_id', -5)):
         values = yaml.safe_load(config_file('sim.yaml').read_text())
@@ -184,7 +300,7 @@ def test_bad_options_are_one_line_naming_them_before_any_output(tmp_path, capsys
         fill[name] = tmp_path / f'{name}.yaml'
         fill[name].write_text(yaml.safe_dump(values))
     (tmp_path / 'afile').write_text('')
-    bag = _write_bag(tmp_path / 'in', frames=1)
+    bag = _write_bag(fill['bag'], frames=1)
     argv = ['replay', str(bag), *(a.format(**fill) for a in args)]
     assert main(argv if '--out' in args or '--publish' in args else [*argv, '--out', str(tmp_path / 'out')]) == 2
     err = capsys.readouterr().err.strip().splitlines()
@@ -214,3 +330,67 @@ def test_sigterm_ends_publish_as_quietly_as_ctrl_c(tmp_path):
     err = ''.join(lines) + err
     assert play.returncode == 0, err
     assert 'Traceback' not in err and '[replay] interrupted' in err, err
+
+
+PLAYED = {'/clock': 'rosgraph_msgs/msg/Clock', '/imu': 'sensor_msgs/msg/Imu', '/odom': 'nav_msgs/msg/Odometry',
+          '/camera/color/image_raw': 'sensor_msgs/msg/Image', '/sim/ground_truth': 'nav_msgs/msg/Odometry'}
+NOT_PLAYED = {'/cmd_vel': 'geometry_msgs/msg/Twist', '/mobile_base/commands/velocity': 'geometry_msgs/msg/Twist',
+              '/gpmpc/command': 'geometry_msgs/msg/TwistStamped', '/gpmpc/feature': 'geometry_msgs/msg/PointStamped',
+              '/diagnostics': 'diagnostic_msgs/msg/DiagnosticArray'}
+
+
+@pytest.mark.parametrize('options, played', [
+    ({}, PLAYED),  # inputs and /clock: no recorded command drives the robot, no recorded output mixes with the live
+    ({'everything': True}, {**PLAYED, **NOT_PLAYED}),
+    ({'only': ['/imu', '/cmd_vel']}, {'/imu': PLAYED['/imu'], '/cmd_vel': NOT_PLAYED['/cmd_vel']}),
+])
+def test_publish_plays_the_inputs_and_clock_unless_told_otherwise(options, played):
+    from gpmpc_ros.commands.replay import publish_topics
+
+    recorded = {topic: TopicInfo(msgtype, 1) for topic, msgtype in {**PLAYED, **NOT_PLAYED}.items()}
+    assert publish_topics(Path('bag'), recorded, **options) == (played, sorted(set(recorded) - set(played)))
+
+
+@pytest.mark.parametrize('options', [[], ['--all-topics']])
+def test_publish_leaves_recorded_commands_out_or_ends_them_with_a_zero(tmp_path, ros, options):
+    """Before, a played bag's /cmd_vel drove the robot, and Ctrl-C left its last non-zero command in force."""
+    import signal
+    import subprocess
+    import sys
+
+    from rclpy.qos import QoSProfile
+
+    from rclpy_helpers import spin_until
+
+    bag = tmp_path / 'commands'
+    vec = T['geometry_msgs/msg/Vector3']
+    with BagWriter(bag) as writer:
+        for k in range(600):  # 60 s at 10 Hz
+            ns = 10**9 + k * 10**8
+            writer.write('/chatter', 'std_msgs/msg/String', ns, T['std_msgs/msg/String'](data='hi'))
+            writer.write('/cmd_vel', 'geometry_msgs/msg/Twist', ns + 1, T['geometry_msgs/msg/Twist'](
+                linear=vec(x=0.2, y=0.0, z=0.0), angular=vec(x=0.0, y=0.0, z=-0.05)))
+    from geometry_msgs.msg import Twist
+    from std_msgs.msg import String
+
+    _, executor, probe = ros
+    chatter, commands = [], []
+    probe.create_subscription(String, '/chatter', chatter.append, QoSProfile(depth=10))
+    probe.create_subscription(Twist, '/cmd_vel', lambda m: commands.append((m.linear.x, m.angular.z)),
+                              QoSProfile(depth=10))
+    play = subprocess.Popen([sys.executable, '-m', 'gpmpc_ros.cli', 'replay', str(bag), '--publish', *options],
+                            stderr=subprocess.PIPE, text=True)
+    try:
+        assert spin_until(executor, lambda: len(chatter) >= 5, timeout_s=30.0)
+        play.send_signal(signal.SIGINT)
+        _, err = play.communicate(timeout=30)
+    finally:
+        play.kill()
+    spin_until(executor, lambda: False, timeout_s=1.0)  # what is still on its way
+    assert play.returncode == 0, err
+    if options:
+        assert commands[:-1] and set(commands[:-1]) == {(0.2, -0.05)} and commands[-1] == (0.0, 0.0), commands
+        assert '[replay] sent a zero command on /cmd_vel' in err, err
+    else:
+        assert commands == []
+        assert '[replay] left out (--topics or --all-topics play them): /cmd_vel' in err, err

@@ -5,13 +5,14 @@ on the bag's messages in header-stamp order (IMU and odometry before the image o
 as the controller receives them in the lock-step loop), with the stamps as the clock, and with
 inline GP refits, so the same bag gives the same commands every time; a lock-step recording made
 with inline refits (config/sim.yaml) gives back its own commands. The output bag holds the recorded /gpmpc topics and the
-replayed ones under /replay; summary.json compares them. `--publish` instead plays the bag onto
-live topics at its recorded pace.
+replayed ones under /replay; summary.json compares them. `--publish` instead plays the bag's inputs
+onto live topics at its recorded pace.
 """
 from __future__ import annotations
 
 import argparse
 import heapq
+import re
 import shutil
 import sys
 import time
@@ -23,7 +24,7 @@ from typing import Any
 import numpy as np
 
 from gpmpc_ros.commands.loop import config_file, stop_on_sigterm
-from gpmpc_ros.io.bags import TYPESTORE, BagError, BagWriter, read_cdr, read_messages, topic_types
+from gpmpc_ros.io.bags import TYPESTORE, BagError, BagMessage, BagWriter, TopicInfo, bag_topics, read_cdr, read_messages
 from gpmpc_ros.io.config import naming, node_parameters
 from gpmpc_ros.io.messages import NS_PER_S, MessageError, header_time, imu_yaw_rate, odom_velocity, stamp_to_ns
 from gpmpc_ros.io.output import json_text, output_directory, write_json
@@ -31,8 +32,9 @@ from gpmpc_ros.io.report import COMMAND, FEATURE, HEADING, load_run, plot_run, s
 
 PREFIX = '/replay'
 RECORDED = (FEATURE, HEADING, COMMAND)
-#: Look-ahead of the stamp ordering [messages]: a lock-step frame is about ten (inputs and /gpmpc topics).
-REORDER_WINDOW = 64
+#: Look-ahead of the stamp ordering within one topic [messages]: a resent frame, publishers interleaving;
+#: it bounds the images held in memory (16 VGA RGB images: 15 MB).
+REORDER_WINDOW = 16
 #: Input -> (default topic, the message type it must have).
 INPUTS = {'image': ('/camera/color/image_raw', 'sensor_msgs/msg/Image'),
           'info': ('/camera/color/camera_info', 'sensor_msgs/msg/CameraInfo'),
@@ -43,6 +45,11 @@ OPTIONAL = {'imu': 'no heading reaches the controller, so every replayed command
             'odom': 'no odometry reaches the controller, so every replayed command is zero'}
 DEFAULT_OUT = 'replay_out'
 PUBLISH_PROGRESS_S = 2.0  # [s wall] between progress lines of --publish
+#: Velocity commands: `--publish` leaves them out unless asked, and ends each one it played with a zero.
+COMMAND_TYPES = ('geometry_msgs/msg/Twist', 'geometry_msgs/msg/TwistStamped')
+#: What the package's nodes publish besides commands: played, they would mix with the live nodes' outputs.
+NODE_OUTPUTS = re.compile(r'^(/gpmpc/.*|/diagnostics)$')
+ACK_TIMEOUT_S = 1.0  # [s wall] for the live subscribers to take a final zero command
 
 
 def add_parser(parser: argparse.ArgumentParser) -> None:
@@ -55,29 +62,41 @@ def add_parser(parser: argparse.ArgumentParser) -> None:
         absent = ('; absent: a warning, and ' + OPTIONAL[name]) if name in OPTIONAL else ''
         parser.add_argument(f'--{name}-topic', metavar='TOPIC',
                             help=f'{msgtype} topic (default {default}{absent}); one named here must be in the bag')
-    parser.add_argument('--publish', action='store_true', help='play the bag onto live topics instead')
+    parser.add_argument('--publish', action='store_true',
+                        help='play the bag onto live topics instead: its inputs and /clock, not the velocity '
+                             'commands (Twist, TwistStamped), /gpmpc/* or /diagnostics')
+    chosen = parser.add_mutually_exclusive_group()
+    chosen.add_argument('--topics', nargs='+', metavar='TOPIC', help='with --publish: play only these topics')
+    chosen.add_argument('--all-topics', action='store_true',
+                        help='with --publish: play every topic, recorded commands included')
 
 
-def input_topics(bag: Path, recorded: dict[str, str], named: dict[str, str | None]) -> tuple[dict[str, str], list[str]]:
+def input_topics(bag: Path, recorded: dict[str, TopicInfo],
+                 named: dict[str, str | None]) -> tuple[dict[str, str], list[str]]:
     """The topic of each input (`named` by the user, or None for the default), checked against the bag.
 
     Args:
-        recorded: topic -> message type of the bag (`topic_types`).
-    Returns: input -> topic, and a warning for each absent default topic of an optional input.
+        recorded: topic -> message type and count of the bag (`bag_topics`).
+    Returns: input -> topic, and a warning for each absent or empty default topic of an optional input.
     Raises:
-        BagError: a named or required topic is absent, or a topic has the wrong type; the message names
-            the bag, the option, the topic and the types.
+        BagError: a named or required topic is absent or has no messages, or a topic has the wrong type;
+            the message names the bag, the option, the topic and the types.
     """
     topics, warnings = {}, []
     for name, (default, msgtype) in INPUTS.items():
         topic, option = named.get(name) or default, f'--{name}-topic'
+        required = bool(named.get(name)) or name not in OPTIONAL
         if topic not in recorded:
-            if named.get(name) or name not in OPTIONAL:
+            if required:
                 raise BagError(f'{bag}: no {topic} ({option}) to replay '
                                f'(topics: {", ".join(sorted(recorded)) or "none"})')
             warnings.append(f'{bag}: no {topic} ({option}): replaying without it, {OPTIONAL[name]}')
-        elif recorded[topic] != msgtype:
-            raise BagError(f'{bag}: {option} {topic} is {recorded[topic]}, expected {msgtype}')
+        elif recorded[topic].msgtype != msgtype:
+            raise BagError(f'{bag}: {option} {topic} is {recorded[topic].msgtype}, expected {msgtype}')
+        elif recorded[topic].count == 0:
+            if required:
+                raise BagError(f'{bag}: {option} {topic} has no messages to replay')
+            warnings.append(f'{bag}: {topic} ({option}) has no messages: replaying without it, {OPTIONAL[name]}')
         topics[name] = topic
     return topics, warnings
 
@@ -92,20 +111,28 @@ def _header(stamp_ns: int) -> Any:
                 frame_id='')
 
 
-def in_stamp_order(messages: Iterable[Any], *, rank: dict[str, int],
-                   window: int = REORDER_WINDOW) -> Iterator[Any]:
-    """Bag messages by header stamp, then the `rank` of their topic, then recorded order.
+def in_stamp_order(streams: Iterable[Iterable[BagMessage]], *, rank: dict[str, int],
+                   window: int = REORDER_WINDOW) -> Iterator[BagMessage]:
+    """Messages of several streams (one per topic) by header stamp, then the `rank` of their topic, then receive time.
 
-    The recorder receives each topic on its own reader, so the IMU of a frame can land after its
-    image; the look-ahead of `window` messages bounds the images held in memory.
+    The recorder receives each topic on its own reader, so one topic can fall behind the others by any
+    time (a recorder 1 s behind on the IMU has been seen), but each topic arrives in about publish
+    order: so each topic is read on its own and the streams are merged, a look-ahead of `window`
+    messages putting one topic's own messages in order (a resent frame).
     """
-    heap: list[tuple[int, int, int, Any]] = []
-    for seq, m in enumerate(messages):
-        heapq.heappush(heap, (stamp_to_ns(m.msg.header.stamp), rank.get(m.topic, 0), seq, m))
-        if len(heap) > window:
+    def key(m: BagMessage) -> tuple[int, int, int]:
+        return stamp_to_ns(m.msg.header.stamp), rank.get(m.topic, 0), m.timestamp
+
+    def ordered(messages: Iterable[BagMessage]) -> Iterator[BagMessage]:
+        heap: list[tuple[tuple[int, int, int], int, BagMessage]] = []
+        for seq, m in enumerate(messages):
+            heapq.heappush(heap, (key(m), seq, m))
+            if len(heap) > window:
+                yield heapq.heappop(heap)[-1]
+        while heap:
             yield heapq.heappop(heap)[-1]
-    while heap:
-        yield heapq.heappop(heap)[-1]
+
+    return heapq.merge(*(ordered(stream) for stream in streams), key=key)
 
 
 @dataclass
@@ -145,8 +172,13 @@ def replay_parts(params: Path) -> ReplayParts:
     return ReplayParts(detector=detector, tag_id=p.get('tag_id', 0), gyro=gyro, servo=servo, config=config)
 
 
-def replay(bag: Path, out_bag: Path, *, parts: ReplayParts, topics: dict[str, str]) -> dict[str, int]:
-    """Run the bag through `parts`; write recorded and replayed /gpmpc topics to `out_bag`."""
+def replay(bag: Path, out_bag: Path, *, parts: ReplayParts, topics: dict[str, str]) -> dict[str, Any]:
+    """Run the bag through `parts`; write recorded and replayed /gpmpc topics to `out_bag`.
+
+    Returns: counts of images, features, commands, skipped messages, images not perceived for want of
+        an earlier camera_info (`without_camera_info`), and `out_of_order`: topic -> messages handed on
+        after a later-stamped one and how far behind the latest stamp the furthest was [s].
+    """
     from gpmpc_ros.perception.camera_model import CameraModel
     from gpmpc_ros.perception.image import message_fields
     from gpmpc_ros.perception.pipeline import perceive
@@ -154,15 +186,22 @@ def replay(bag: Path, out_bag: Path, *, parts: ReplayParts, topics: dict[str, st
     detector, gyro, servo = parts.detector, parts.gyro, parts.servo
     servo.warm_up()  # as the node does
     camera, image_size = None, None
-    counts = {'images': 0, 'features': 0, 'commands': 0, 'skipped': 0}
-    wanted = set(topics.values()) | set(RECORDED)
+    counts: dict[str, Any] = {'images': 0, 'features': 0, 'commands': 0, 'skipped': 0, 'without_camera_info': 0,
+                              'out_of_order': {}}
+    latest_ns = None  # [ns] the latest header stamp handed on
     with BagWriter(out_bag) as writer:
+        for m in read_messages(bag, topics=RECORDED):
+            writer.write(m.topic, m.msgtype, m.timestamp, m.msg)
         rank = {topics['imu']: 0, topics['odom']: 0, topics['info']: 1, topics['image']: 2}
-        for m in in_stamp_order(read_messages(bag, topics=wanted), rank=rank):
+        streams = [read_messages(bag, topics=[topic]) for topic in dict.fromkeys(topics.values())]
+        for m in in_stamp_order(streams, rank=rank):
+            stamp_ns = stamp_to_ns(m.msg.header.stamp)
+            if latest_ns is not None and stamp_ns < latest_ns:
+                late = counts['out_of_order'].setdefault(m.topic, {'messages': 0, 'max_behind_s': 0.0})
+                late['messages'] += 1
+                late['max_behind_s'] = max(late['max_behind_s'], (latest_ns - stamp_ns) / NS_PER_S)
+            latest_ns = stamp_ns if latest_ns is None else max(latest_ns, stamp_ns)
             try:
-                if m.topic in RECORDED:
-                    writer.write(m.topic, m.msgtype, m.timestamp, m.msg)
-                    continue
                 if m.topic == topics['info']:
                     camera = CameraModel.from_camera_info(k=m.msg.k, d=m.msg.d,
                                                           distortion_model=m.msg.distortion_model)
@@ -172,19 +211,22 @@ def replay(bag: Path, out_bag: Path, *, parts: ReplayParts, topics: dict[str, st
                 if m.topic == topics['imu']:
                     heading = gyro.update(now, imu_yaw_rate(m.msg))
                     if heading is not None:
-                        servo.on_heading(now, heading, stamp_ns=stamp_to_ns(m.msg.header.stamp))
+                        servo.on_heading(now, heading, stamp_ns=stamp_ns)
                         writer.write(PREFIX + HEADING, 'geometry_msgs/msg/Vector3Stamped', m.timestamp,
                                      _msg('geometry_msgs/msg/Vector3Stamped', header=m.msg.header,
                                           vector=_msg('geometry_msgs/msg/Vector3', x=0.0, y=0.0, z=heading)))
                 elif m.topic == topics['odom']:
-                    servo.on_odom(now, *odom_velocity(m.msg), stamp_ns=stamp_to_ns(m.msg.header.stamp))
-                elif m.topic == topics['image'] and camera is not None:
+                    servo.on_odom(now, *odom_velocity(m.msg), stamp_ns=stamp_ns)
+                elif m.topic == topics['image']:
                     counts['images'] += 1
+                    if camera is None:
+                        counts['without_camera_info'] += 1
+                        continue
                     found = perceive(message_fields(m.msg), detector=detector, camera=camera,
                                      tag_id=parts.tag_id, image_size=image_size)
                     if found is None:
                         continue
-                    if not servo.new_frame(stamp_to_ns(m.msg.header.stamp)):
+                    if not servo.new_frame(stamp_ns):
                         counts['skipped'] += 1  # a resent frame: the controller acts on it once
                         continue
                     counts['features'] += 1
@@ -205,6 +247,19 @@ def replay(bag: Path, out_bag: Path, *, parts: ReplayParts, topics: dict[str, st
     return counts
 
 
+def replay_warnings(bag: Path, counts: dict[str, Any], *, topics: dict[str, str]) -> list[str]:
+    """What `replay`'s `counts` show went wrong: images without a camera_info, messages out of stamp order."""
+    warnings = []
+    if counts['without_camera_info']:
+        warnings.append(f'{bag}: {counts["without_camera_info"]} of the {counts["images"]} images '
+                        f'({topics["image"]}) came before any camera_info ({topics["info"]}) and were not perceived')
+    for topic, late in counts['out_of_order'].items():
+        warnings.append(f'{bag}: {late["messages"]} {topic} messages replayed after later-stamped ones, up to '
+                        f'{late["max_behind_s"]:.3f} s behind: the topic is out of stamp order by more than '
+                        f'the look-ahead of {REORDER_WINDOW} messages')
+    return warnings
+
+
 def compare_commands(out_bag: Path) -> dict[str, Any]:
     """Recorded vs replayed commands, matched by the image stamp they answer."""
     recorded, replayed = load_run(out_bag), load_run(out_bag, prefix=PREFIX)
@@ -219,14 +274,39 @@ def compare_commands(out_bag: Path) -> dict[str, Any]:
             'mean_abs_diff_v': float(diff[:, 0].mean()), 'mean_abs_diff_w': float(diff[:, 1].mean())}
 
 
-def publish(bag: Path) -> int:
-    """Play every topic of the bag onto live topics at its recorded timing (like `ros2 bag play`).
+def publish_topics(bag: Path, recorded: dict[str, TopicInfo], *, only: list[str] | None = None,
+                   everything: bool = False) -> tuple[dict[str, str], list[str]]:
+    """The topics `--publish` plays (topic -> type) and those it leaves out.
 
-    Ctrl-C or SIGTERM (made a KeyboardInterrupt by the caller) ends it between two messages.
+    By default the inputs and /clock (what sim-time nodes run on): recorded velocity commands would
+    drive the robot, and the nodes' recorded outputs would mix with the live nodes'.
+
+    Args:
+        only: play these topics (`--topics`); everything: play every topic (`--all-topics`).
+    Raises:
+        BagError: a topic of `only` is not in the bag.
     """
-    recorded = topic_types(bag)  # a bad bag: one line, before rclpy loads
-    _progress(f'playing {bag} onto {len(recorded)} live topic(s): {", ".join(sorted(recorded))}')
+    for topic in only or ():
+        if topic not in recorded:
+            raise BagError(f'{bag}: no {topic} (--topics) to play (topics: {", ".join(sorted(recorded)) or "none"})')
+
+    def plays(topic: str, msgtype: str) -> bool:
+        if only:
+            return topic in only
+        return everything or not (msgtype in COMMAND_TYPES or NODE_OUTPUTS.match(topic))
+
+    played = {topic: info.msgtype for topic, info in recorded.items() if plays(topic, info.msgtype)}
+    return played, sorted(set(recorded) - set(played))
+
+
+def publish(bag: Path, *, topics: dict[str, str]) -> int:
+    """Play `topics` (topic -> type) of the bag onto live topics at its recorded timing (like `ros2 bag play`).
+
+    Ctrl-C or SIGTERM (made a KeyboardInterrupt by the caller) ends it between two messages. Each
+    velocity command topic played gets a zero command last, so that the robot is not left moving.
+    """
     import rclpy
+    from rclpy.duration import Duration
     from rclpy.qos import QoSProfile
     from rclpy.signals import SignalHandlerOptions
 
@@ -236,24 +316,34 @@ def publish(bag: Path) -> int:
     # Python's end the playing between two messages instead.
     rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
     node = rclpy.create_node('gpmpc_replay')
-    publishers: dict[str, Any] = {}
+    publishers = {topic: node.create_publisher(message_class(msgtype), topic, QoSProfile(depth=10))
+                  for topic, msgtype in topics.items()}
     start_wall, start_bag, count = time.monotonic(), None, 0
     last_progress = start_wall
     try:
-        for m in read_cdr(bag):
-            if m.topic not in publishers:
-                publishers[m.topic] = node.create_publisher(message_class(m.msgtype), m.topic, QoSProfile(depth=10))
-            start_bag = m.timestamp if start_bag is None else start_bag
-            delay = (m.timestamp - start_bag) / NS_PER_S - (time.monotonic() - start_wall)
-            if delay > 0:
-                time.sleep(delay)
-            publishers[m.topic].publish(m.msg)
-            count += 1
-            if time.monotonic() - last_progress >= PUBLISH_PROGRESS_S:
-                last_progress = time.monotonic()
-                _progress(f'{(m.timestamp - start_bag) / NS_PER_S:.1f} s of the bag, {count} messages')
-    except KeyboardInterrupt:
-        _progress('interrupted')
+        try:
+            for m in read_cdr(bag, topics=topics):
+                start_bag = m.timestamp if start_bag is None else start_bag
+                delay = (m.timestamp - start_bag) / NS_PER_S - (time.monotonic() - start_wall)
+                if delay > 0:
+                    time.sleep(delay)
+                publishers[m.topic].publish(m.msg)
+                count += 1
+                if time.monotonic() - last_progress >= PUBLISH_PROGRESS_S:
+                    last_progress = time.monotonic()
+                    _progress(f'{(m.timestamp - start_bag) / NS_PER_S:.1f} s of the bag, {count} messages')
+        except KeyboardInterrupt:
+            _progress('interrupted')
+        stopped = [topic for topic, msgtype in topics.items() if msgtype in COMMAND_TYPES]
+        for topic in stopped:
+            zero = message_class(topics[topic])()
+            if hasattr(zero, 'header'):
+                zero.header.stamp = node.get_clock().now().to_msg()
+            publishers[topic].publish(zero)
+        for topic in stopped:
+            publishers[topic].wait_for_all_acked(Duration(seconds=ACK_TIMEOUT_S))
+        if stopped:
+            _progress(f'sent a zero command on {", ".join(stopped)}')
     finally:
         node.destroy_node()
         rclpy.try_shutdown()
@@ -272,16 +362,25 @@ def run(args: argparse.Namespace) -> int:
         ignored = [f'--{name}-topic' for name, topic in named.items() if topic] + \
             [option for option, value in (('--params', args.params), ('--out', args.out)) if value]
         if ignored:
-            raise ValueError(f'--publish plays every topic of the bag as recorded: {", ".join(ignored)} '
-                             'does not apply')
+            raise ValueError(f'--publish plays the bag as recorded: {", ".join(ignored)} does not apply')
+        played, left_out = publish_topics(args.bag, bag_topics(args.bag), only=args.topics,  # a bad bag: one
+                                          everything=args.all_topics)                       # line, before rclpy
+        _progress(f'playing {args.bag} onto {len(played)} live topic(s): {", ".join(sorted(played)) or "none"}')
+        if '/clock' in played:
+            _progress('/clock is played: nodes with use_sim_time run on the bag\'s time')
+        if left_out:
+            _progress(f'left out (--topics or --all-topics play them): {", ".join(left_out)}')
         stop_on_sigterm()
-        return publish(args.bag)
+        return publish(args.bag, topics=played)
+    chosen = [option for option, value in (('--topics', args.topics), ('--all-topics', args.all_topics)) if value]
+    if chosen:
+        raise ValueError(f'{", ".join(chosen)} applies only with --publish')
     params = args.params or config_file('sim.yaml')
     out = args.out or Path(DEFAULT_OUT)
     # Bad parameters, bag, topics or output directory: fail before writing anything.
     parts = replay_parts(params)
     config = parts.config
-    topics, warnings = input_topics(args.bag, topic_types(args.bag), named)
+    topics, warnings = input_topics(args.bag, bag_topics(args.bag), named)
     out_bag = out / 'replay_bag'
     if out_bag.exists():
         raise ValueError(f'{out_bag}: exists already; choose another --out')
@@ -291,6 +390,8 @@ def run(args: argparse.Namespace) -> int:
         print(f'gpmpc replay: warning: {warning}', file=sys.stderr, flush=True)
     try:
         counts = replay(args.bag, out_bag, parts=parts, topics=topics)
+        for warning in replay_warnings(args.bag, counts, topics=topics):
+            print(f'gpmpc replay: warning: {warning}', file=sys.stderr, flush=True)
         box = dict(target=np.asarray(config.o_star), tolerance=np.asarray(config.goal_tolerance),
                    box_min=np.asarray(config.box_min), box_max=np.asarray(config.box_max))
         replayed = load_run(out_bag, prefix=PREFIX)

@@ -116,8 +116,16 @@ def read_cdr(path: str | Path, *, topics: Iterable[str] | None = None) -> Iterat
     return _iterate(path, topics, cdr=True)
 
 
-def topic_types(path: str | Path) -> dict[str, str]:
-    """Topic name -> message type of a bag.
+@dataclass(frozen=True)
+class TopicInfo:
+    """One topic of a bag: its message type and how many messages it holds (over all its connections)."""
+
+    msgtype: str
+    count: int
+
+
+def bag_topics(path: str | Path) -> dict[str, TopicInfo]:
+    """Topic name -> type and message count of a bag, from its index (no message is read).
 
     Raises:
         BagError: The bag cannot be opened.
@@ -125,11 +133,24 @@ def topic_types(path: str | Path) -> dict[str, str]:
     path = Path(path)
     try:
         with AnyReader(_bag_paths(path), default_typestore=TYPESTORE) as reader:
-            return {c.topic: c.msgtype for c in reader.connections}
+            topics: dict[str, TopicInfo] = {}
+            for c in reader.connections:
+                before = topics.get(c.topic)
+                topics[c.topic] = TopicInfo(c.msgtype, c.msgcount + (before.count if before else 0))
+            return topics
     except BagError:
         raise
     except Exception as exc:
         raise _read_error(path, exc) from exc
+
+
+def topic_types(path: str | Path) -> dict[str, str]:
+    """Topic name -> message type of a bag.
+
+    Raises:
+        BagError: The bag cannot be opened.
+    """
+    return {topic: info.msgtype for topic, info in bag_topics(path).items()}
 
 
 class BagWriter:
