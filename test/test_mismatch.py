@@ -1,12 +1,16 @@
 """Concealed-effect detection by gpmpc_ros.analysis.mismatch on recordings from the core plant."""
+import dataclasses
+
 import numpy as np
 import pytest
 
+from gpmpc_ros.analysis import mismatch
+from gpmpc_ros.analysis.effects import Effect, candidate_library, explain
 from gpmpc_ros.analysis.mismatch import AnalysisOptions, analyse, build_channels, split_time
-from gpmpc_ros.analysis.recording import Stream
+from gpmpc_ros.analysis.recording import Recording, Stream
 from gpmpc_ros.analysis.synthetic import (Scenario, effect_to_noise, judge, scenario_recording, scenarios,
                                           servo_commands, simulate_recording)
-from gpmpc_ros.core.plant import ActuatorConfig
+from gpmpc_ros.core.plant import ActuatorConfig, PlantConfig
 
 SCENARIOS = {s.name: s for s in scenarios()}
 DURATION = 40.0  # [s] shorter than the demo's 60 s, to keep the file fast
@@ -59,7 +63,9 @@ def test_gyro_bias_is_below_the_noise_per_sample() -> None:
 
 def test_report_schema(outcomes: dict) -> None:
     report, _ = outcomes['pair', 11]
-    assert set(report) >= {'mismatch_found', 'located', 'effects', 'fit', 'corrected_sim', 'dropped_samples'}
+    assert set(report) >= {'mismatch_found', 'located', 'effects', 'fit', 'corrected_sim', 'dropped_samples', 'topics',
+                           'warnings', 'sim', 'sim_changes'}
+    assert report['sim'] is None and report['sim_changes'] == {} and report['warnings'] == []
     assert report['dropped_samples'] == {}
     for window in report['located']:
         assert set(window) == {'channel', 't_start', 't_end', 'regime', 'statistic', 'p_value'}
@@ -67,6 +73,7 @@ def test_report_schema(outcomes: dict) -> None:
     for effect in report['effects']:
         assert set(effect) == {'name', 'channel', 'params', 'explanation', 'evidence'}
         assert effect['explanation'].startswith(('The simulator leaves out', 'The recording has'))
+        assert effect['name'] == 'bumps' or effect['evidence']['at_search_bound'] is None
     for channel in report['fit'].values():
         assert {'rmse_before', 'rmse_after', 'heldout_rmse_before', 'heldout_rmse_after'} <= set(channel)
 
@@ -199,3 +206,86 @@ def test_the_split_falls_where_that_share_of_the_input_activity_is_over(fraction
 def test_without_input_activity_the_split_is_that_share_of_the_time() -> None:
     t = np.linspace(0.0, 20.0, 401)
     assert split_time({'linear': (t, np.full_like(t, 0.1))}, fraction=0.7, duration=20.0) == 14.0
+
+
+def _wrong_axis(recording: Recording, axis: str) -> Recording:
+    """`recording` as read with --imu-axis z from an IMU whose yaw rate is on `axis` (others: gyro noise)."""
+    rates = np.random.default_rng(5).normal(0.0, 0.01, (len(recording.imu), 3))
+    rates[:, 'xyz'.index(axis[-1])] = -recording.imu.values[:, 0] if axis.startswith('-') else recording.imu.values[:, 0]
+    return dataclasses.replace(recording, imu=Stream(recording.imu.t, rates[:, 2:]),
+                               gyro_axes=Stream(recording.imu.t, rates))
+
+
+@pytest.mark.parametrize('axis, reference, named', [
+    ('y', 'commands', 'the IMU is mounted with its y axis up, use --imu-axis y'),
+    ('-z', 'commands', 'the IMU is mounted upside down, use --imu-axis -z'),
+    ('-z', 'odom-yaw-rate', 'the IMU is mounted upside down, use --imu-axis -z'),
+    ('-x', 'commands', 'the IMU is mounted with its x axis down, use --imu-axis -x'),
+])
+def test_a_gyro_on_another_axis_is_an_error_naming_the_axis_that_fits(axis: str, reference: str, named: str) -> None:
+    """Before, a y-up IMU gave four invented actuator effects and "the robot does not turn"; an upside-down
+    one a gyro scale of 0.5, the search bound."""
+    recording = _wrong_axis(scenario_recording(SCENARIOS['pair'], 11, duration_s=20.0), axis)
+    recording.source = 'imu.mcap'
+    if reference == 'odom-yaw-rate':
+        recording.cmd = None
+    with pytest.raises(ValueError, match=r'imu\.mcap: the gyro \(IMU axis z\) does not measure the yaw rate') as err:
+        analyse(recording, options=AnalysisOptions(reference=reference))
+    assert named in str(err.value)
+
+
+def test_a_sign_flip_is_named_without_the_other_axes() -> None:
+    recording = scenario_recording(SCENARIOS['pair'], 11, duration_s=20.0)
+    recording.imu.values *= -1.0
+    with pytest.raises(ValueError, match='upside down, use --imu-axis -z'):
+        analyse(recording)
+
+
+def test_a_gyro_that_follows_the_yaw_rate_loosely_is_analysed() -> None:
+    """The Jackal's skid-steer odometry reports 6 × the gyro's yaw rate (correlation 0.53): a real mismatch."""
+    recording = scenario_recording(SCENARIOS['none'], 11, duration_s=20.0)
+    rng = np.random.default_rng(0)
+    recording.imu.values[:] = 0.5 * recording.imu.values + rng.normal(0.0, 0.1, recording.imu.values.shape)
+    assert analyse(recording).report['fit']['gyro']['heldout_rmse_after'] is not None
+
+
+def test_no_correction_makes_a_channel_worse_or_explains_nothing(monkeypatch: pytest.MonkeyPatch) -> None:
+    """With the axis check off, a gyro read on the wrong axis used to be "corrected" by effects that fitted
+    it and made odometry's held-out w 2.3 times worse, each explaining 0 %."""
+    monkeypatch.setattr(mismatch, 'check_gyro_axis', lambda recording: None)
+    recording = _wrong_axis(scenario_recording(SCENARIOS['pair'], 11, duration_s=DURATION), 'y')
+    report = analyse(recording).report
+    for name, f in report['fit'].items():
+        assert f['heldout_rmse_after'] <= f['heldout_rmse_before'] * (1.0 + 1e-9), name
+    for effect in report['effects']:
+        if effect['name'] != 'bumps':
+            share = effect['evidence']['heldout_explained_fraction']
+            assert share is None or share >= mismatch.MIN_EXPLAINED, effect
+
+
+@pytest.mark.parametrize('dt', [0.001, 0.01, 0.05, 0.1])
+def test_a_dt_longer_than_the_command_period_drops_no_command(dt: float) -> None:
+    """Each command acts from its own stamp: before, a --dt of 0.05 or 0.1 s skipped 30 Hz commands."""
+    t, cmd = mpc_like_commands(12.0, servo_s=10.0)  # 30 Hz
+    report = analyse(simulate_recording(SCENARIOS['none'].config(3), t, cmd), options=AnalysisOptions(dt=dt)).report
+    assert [e for e in report['effects'] if e['name'] != 'bumps'] == []
+
+
+def test_a_sim_holding_the_effect_with_another_value_is_told_what_it_should_be() -> None:
+    scenario = SCENARIOS['first_order_lag']
+    base = PlantConfig.ideal()
+    base.linear.time_constant_s = 0.2
+    report = analyse(scenario_recording(scenario, 11, duration_s=DURATION), base=base, base_source='lag.yaml').report
+    lag = [e for e in report['effects'] if e['name'] == 'first_order_lag']
+    assert lag and lag[0]['explanation'].startswith(
+        "The simulator's first-order lag between commanded and actual linear velocity, τ = 200 ms, should be τ = ")
+    assert report['sim'] == 'lag.yaml' and report['sim_changes'] == {'linear': {'time_constant_s': 0.2}}
+
+
+@pytest.mark.parametrize('value, bound', [(0.5, 'low'), (1.5, 'high'), (1.05, None)])
+def test_a_fit_at_its_search_bound_says_so(value: float, bound: str | None) -> None:
+    library = candidate_library(max_command={'linear': 0.5, 'angular': 1.0}, dt=0.01, reference_is_odometry=False)
+    effect = Effect(next(c for c in library if c.name == 'gyro_scale'), value)
+    assert effect.at_bound == bound
+    text = explain(effect, explained_fraction=0.4, T=0.05)
+    assert (f'at the {bound} end of its search range ({value:.3f})' in text) == (bound is not None)

@@ -226,6 +226,9 @@ def test_odometry_reference_on_a_loop_bag_ignores_the_command_topic(tmp_path: Pa
     (['--demo', '--max-effects', '-1'], 'max_effects must be'),
     (['BAG', '--demo'], 'give either a BAG or --demo'),
     (['BAG', '--dt', '-0.01'], 'dt must be'),
+    (['BAG', '--seeds', '0'], '--seeds 0: only for --demo'),
+    (['BAG', '--duration', '5'], '--duration 5: only for --demo'),
+    (['BAG', '--seeds', '3', '--duration', '20'], '--seeds 3 and --duration 20: only for --demo'),
 ])
 def test_bad_arguments_are_one_line_and_no_output(lag_bag: Path, tmp_path: Path, argv: list[str], named: str,
                                                   capsys: pytest.CaptureFixture) -> None:
@@ -247,3 +250,83 @@ def test_shortest_demo_runs_and_keeps_foreign_files(tmp_path: Path) -> None:
     table = _strict_json((out / 'detection.json').read_text())
     assert len(table['rows']) == len(SCENARIOS) and table['analysis_time_s']['recording_s'] == 10.0
     assert {p.name for p in (out / 'reports' / 'none').iterdir()} == REPORT
+
+
+def _rewritten(source: Path, path: Path, change) -> Path:
+    """A copy of bag `source` with each message passed through `change(topic, receive_ns, msg)` ->
+    (receive_ns, msg)."""
+    with BagWriter(path) as bag:
+        for m in read_messages(source):
+            receive, msg = change(m.topic, m.timestamp, m.msg)
+            bag.write(m.topic, m.msgtype, receive, msg)
+    return path
+
+
+@pytest.mark.parametrize('lead_s, error', [(0.3, True), (0.05, True), (0.005, False), (-0.3, False)])
+def test_sensor_stamps_after_their_receipt_beside_unstamped_commands_are_an_error(
+        lag_bag: Path, tmp_path: Path, lead_s: float, error: bool) -> None:
+    """Before, a sensor clock 0.3 s ahead of the recorder was named a 300 ms actuation delay."""
+    def receive_early(topic: str, receive: int, msg: object) -> tuple[int, object]:
+        return (receive - int(lead_s * 1e9), msg) if topic != '/cmd_vel' else (receive, msg)
+    bag = _rewritten(lag_bag, tmp_path / 'clock', receive_early)
+    if error:
+        with pytest.raises(BagError, match=r'/odom, /imu carry header stamps [\d.]+ s \(median\) after they were '
+                                           r"received: their clock runs ahead of the recorder's"):
+            load_recording(bag)
+        return
+    warnings = load_recording(bag).warnings
+    assert any('before their receive times' in w for w in warnings) == (lead_s < -0.1), warnings
+
+
+def test_odometry_twist_in_the_odom_frame_is_a_warning(lag_bag: Path, tmp_path: Path) -> None:
+    """Before, a world-frame twist was named a wheel scale error of 0.3 with no word on the frame."""
+    heading = [0.0, None]  # [rad], last stamp [s]
+    Vector3 = TYPESTORE.types['geometry_msgs/msg/Vector3']
+
+    def to_world(topic: str, receive: int, msg: object) -> tuple[int, object]:
+        if topic == '/odom':
+            t = msg.header.stamp.sec + 1e-9 * msg.header.stamp.nanosec
+            heading[0] += msg.twist.twist.angular.z * (0.0 if heading[1] is None else t - heading[1])
+            heading[1] = t
+            v = msg.twist.twist.linear.x
+            msg.twist.twist.linear = Vector3(x=v * math.cos(heading[0]), y=v * math.sin(heading[0]), z=0.0)
+        return receive, msg
+    recording = load_recording(_rewritten(lag_bag, tmp_path / 'world', to_world))
+    assert any(w.startswith('/odom: twist.linear.y carries') and 'REP 105' in w for w in recording.warnings)
+    assert not load_recording(lag_bag).warnings
+
+
+def test_a_gyro_on_the_y_axis_is_named_and_read_with_imu_axis(lag_bag: Path, tmp_path: Path,
+                                                               capsys: pytest.CaptureFixture) -> None:
+    Vector3 = TYPESTORE.types['geometry_msgs/msg/Vector3']
+
+    def y_up(topic: str, receive: int, msg: object) -> tuple[int, object]:
+        if topic == '/imu':
+            msg.angular_velocity = Vector3(x=0.0, y=msg.angular_velocity.z, z=0.0)
+        return receive, msg
+    bag = _rewritten(lag_bag, tmp_path / 'y_up', y_up)
+    assert main(['mismatch', str(bag), '--out', str(tmp_path / 'z')]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert [line for line in err if not line.startswith('[mismatch]')] == err[-1:]  # one error line, last
+    assert 'the IMU is mounted with its y axis up, use --imu-axis y' in err[-1]
+    out = tmp_path / 'y'
+    assert main(['mismatch', str(bag), '--imu-axis', 'y', '--out', str(out)]) == 0
+    report = _strict_json((out / 'report.json').read_text())
+    assert [e['name'] for e in report['effects']] == ['first_order_lag']
+    assert report['topics'] == {'cmd': '/cmd_vel', 'odom': '/odom', 'imu': '/imu', 'imu_axis': 'y'}
+
+
+def test_the_topics_read_are_reported_and_a_fallback_is_a_warning(lag_bag: Path, tmp_path: Path,
+                                                                  capsys: pytest.CaptureFixture) -> None:
+    out = tmp_path / 'out'
+    sim = tmp_path / 'sim.yaml'
+    sim.write_text('angular:\n  delay_s: 0.02\n')
+    assert main(['mismatch', str(lag_bag), '--odom-topic', '/nope', '--sim', str(sim), '--out', str(out)]) == 0
+    report = _strict_json((out / 'report.json').read_text())
+    assert report['topics'] == {'cmd': '/cmd_vel', 'odom': '/odom', 'imu': '/imu', 'imu_axis': 'z'}
+    assert report['warnings'] == ['no odom topic /nope: read /odom, the only nav_msgs/msg/Odometry topic']
+    assert report['sim'] == str(sim) and report['sim_changes'] == {'angular': {'delay_s': 0.02}}
+    err = capsys.readouterr().err
+    assert 'topics cmd /cmd_vel, odom /odom, imu /imu (gyro axis z)' in err and 'warning: no odom topic /nope' in err
+    markdown = (out / 'report.md').read_text()
+    assert f"Reference simulator: `{sim}` (angular {{'delay_s': 0.02}})" in markdown and '## Warnings' in markdown

@@ -92,6 +92,46 @@ def test_plant_step_uses_actuator_response() -> None:
         np.testing.assert_allclose(actual[:, i], expected, atol=1e-12)
 
 
+def off_grid_commands(seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """30 Hz command stamps with 1 ms timer jitter, random commands, and 50 Hz output times [s]."""
+    rng = np.random.default_rng(seed)
+    t_cmd = np.arange(60) / 30.0 + np.abs(rng.normal(0.0, 0.001, 60))
+    return t_cmd, rng.uniform(-0.5, 0.5, 60), np.arange(1, 100) * 0.02 + 0.0038
+
+
+@pytest.mark.parametrize('dt', [0.001, 0.01, 0.05])
+@pytest.mark.parametrize('delay', [0.0, 0.043])
+def test_effect_free_channel_holds_each_command_from_its_own_stamp(dt: float, delay: float) -> None:
+    t_cmd, cmd, t_out = off_grid_commands(1)
+    k = np.searchsorted(t_cmd + delay, t_out) - 1  # the latest command in effect before t
+    expected = np.where(k >= 0, cmd[np.maximum(k, 0)], 0.0)
+    actual = actuator_response(t_cmd, cmd, t_out, ActuatorConfig(delay_s=delay), dt=dt)
+    np.testing.assert_allclose(actual, expected, rtol=0, atol=1e-15)
+
+
+@pytest.mark.parametrize('dt', [0.01, 0.05])
+@pytest.mark.parametrize('tau', [0.03, 0.1])
+def test_lag_is_exact_between_off_grid_commands(dt: float, tau: float) -> None:
+    """The continuous lag of the held command, whatever dt: r + (y(t_k) − r) exp(−(t − t_k)/τ)."""
+    t_cmd, cmd, t_out = off_grid_commands(2)
+    state = [0.0]  # lag state at each command stamp
+    for k in range(1, len(t_cmd)):
+        state.append(cmd[k - 1] + (state[-1] - cmd[k - 1]) * math.exp(-(t_cmd[k] - t_cmd[k - 1]) / tau))
+    k = np.searchsorted(t_cmd, t_out) - 1
+    expected = cmd[k] + (np.array(state)[k] - cmd[k]) * np.exp(-(t_out - t_cmd[k]) / tau)
+    actual = actuator_response(t_cmd, cmd, t_out, ActuatorConfig(time_constant_s=tau), dt=dt)
+    np.testing.assert_allclose(actual, expected, rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize('dt', [0.01, 0.05])
+@pytest.mark.parametrize('t_step', [0.1, 0.1037])
+def test_slew_limit_ramps_from_the_command_stamp(dt: float, t_step: float) -> None:
+    t_out = np.arange(1, 600) * 0.001 + 0.0004
+    actual = actuator_response(np.array([0.0, t_step]), np.array([0.0, 0.6]), t_out, ActuatorConfig(accel_limit=1.5),
+                               dt=dt)
+    np.testing.assert_allclose(actual, np.clip(1.5 * (t_out - t_step), 0.0, 0.6), rtol=0, atol=1e-12)
+
+
 @pytest.mark.parametrize('o, v, w', [((0.3, 0.1), 0.2, 0.0), ((-0.2, 0.25), 0.0, 0.3), ((0.4, 0.15), -0.1, -0.2)])
 def test_feature_motion_matches_interaction_matrix(o: tuple, v: float, w: float) -> None:
     """Finite-differenced 3-D projection against eq. (4): the error shrinks like dt."""

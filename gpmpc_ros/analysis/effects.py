@@ -28,7 +28,7 @@ class Candidate:
     low: float
     high: float
     log_grid: bool = False   # search log-spaced (for parameters spanning decades)
-    step: float | None = None  # search only multiples of this (a delay resolves to the actuator update)
+    step: float | None = None  # search only multiples of this (delays: --dt)
 
     def grid(self, n: int = 40) -> np.ndarray:
         """Values to try before refining."""
@@ -67,6 +67,14 @@ class Effect:
     def params(self) -> dict[str, float]:
         return {self.candidate.param: float(self.value)}
 
+    @property
+    def at_bound(self) -> str | None:
+        """'low' or 'high' when the fit sits at that end of the search range (the truth may lie beyond)."""
+        tolerance = 1e-3 * (self.candidate.high - self.candidate.low)
+        if self.value <= self.candidate.low + tolerance:
+            return 'low'
+        return 'high' if self.value >= self.candidate.high - tolerance else None
+
 
 MAX_DELAY_S = 0.5  # [s] the longest delay the library tries
 MAX_SCALE = 2.0    # the largest velocity scale it tries
@@ -103,6 +111,27 @@ _FIELDS = {'delay': 'delay_s', 'first_order_lag': 'time_constant_s', 'accel_limi
            'deadband': 'deadband', 'saturation': 'saturation', 'scale': 'scale'}
 
 
+def _current(config: PlantConfig, effect: Effect) -> list[float | None]:
+    """The value `config` gives the field `effect` sets, per channel it touches."""
+    if effect.name.startswith('gyro'):
+        return [getattr(config.sensors, effect.name)]
+    return [getattr(getattr(config, ch), _FIELDS[effect.name]) for ch in effect.candidate.touches]
+
+
+def config_changes(config: PlantConfig) -> dict:
+    """The sections and fields of `config` that differ from the nominal model (`PlantConfig.ideal()`)."""
+    ideal = PlantConfig.ideal().to_dict()
+    out = {}
+    for section, values in config.to_dict().items():
+        if isinstance(values, dict):
+            changed = {k: v for k, v in values.items() if v != ideal[section][k]}
+            if changed:
+                out[section] = changed
+        elif values != ideal[section]:
+            out[section] = values
+    return out
+
+
 def apply_effects(base: PlantConfig, effects: list[Effect]) -> PlantConfig:
     """A copy of `base` with each effect's field set to its fitted value (validated)."""
     config = copy.deepcopy(base)
@@ -118,8 +147,57 @@ def apply_effects(base: PlantConfig, effects: list[Effect]) -> PlantConfig:
     return config
 
 
-def explain(effect: Effect, *, explained_fraction: float | None, T: float) -> str:
-    """One plain sentence: what the simulator leaves out, its size, and how much of the residual it explains."""
+def _size(effect: Effect, v: float) -> str:
+    """The value `v` of `effect`'s parameter in words, with its unit."""
+    unit = 'm/s' if effect.channel == 'linear' else 'rad/s'
+    if effect.name == 'delay':
+        return f'{1e3 * v:.0f} ms'
+    if effect.name == 'first_order_lag':
+        return f'τ = {1e3 * v:.0f} ms'
+    if effect.name == 'accel_limit':
+        return f'{v:.3g} {unit}²'
+    if effect.name in ('deadband', 'saturation'):
+        return f'{v:.3g} {unit}'
+    if effect.name == 'gyro_bias':
+        return f'{v * 1e3:+.2f} mrad/s'
+    return f'{v:.3f}'
+
+
+_NOUNS = {'delay': 'pure delay between commanded and actual {what}',
+          'first_order_lag': 'first-order lag between commanded and actual {what}',
+          'accel_limit': 'acceleration limit on the {what}', 'deadband': 'deadband on the commanded {what}',
+          'saturation': 'saturation of the {what}', 'scale': 'scale of the {what}', 'gyro_bias': 'gyro bias',
+          'gyro_scale': 'gyro scale'}
+
+
+def explain(effect: Effect, *, explained_fraction: float | None, T: float, base: PlantConfig | None = None) -> str:
+    """One plain sentence: what the simulator leaves out (or, when `base` models it with another value,
+    what that value should be), its size, and how much of the residual it explains."""
+    what = CHANNEL_WORDS[effect.channel]
+    v = effect.value
+    ideal = _current(PlantConfig.ideal(), effect)[0]
+    had = [] if base is None else _current(base, effect)
+    if any(value != ideal for value in had):
+        was = _size(effect, had[0]) if len(set(had)) == 1 else ' and '.join(
+            f'{_size(effect, value)} ({ch})' for value, ch in zip(had, effect.candidate.touches))
+        body = f"The simulator's {_NOUNS[effect.name].format(what=what)}, {was}, should be {_size(effect, v)}"
+        if effect.name == 'first_order_lag':
+            body += f' (a = {1.0 - math.exp(-T / v):.2f} per {1e3 * T:.0f} ms step)'
+    else:
+        body = f'The simulator leaves out {_leaves_out(effect, T)}'
+    bound = effect.at_bound
+    if bound is not None:
+        limit = effect.candidate.low if bound == 'low' else effect.candidate.high
+        body += (f'; the fit sits at the {bound} end of its search range ({_size(effect, limit)}), so the true value '
+                 'may lie beyond it or the effect is another one')
+    tail = '' if explained_fraction is None else (
+        f'; it explains {100 * explained_fraction:.0f} % of the held-out {CHANNEL_WORDS.get(_main_channel(effect), what)} '
+        f'residual above the noise floor')
+    return f'{body}{tail}.'
+
+
+def _leaves_out(effect: Effect, T: float) -> str:
+    """What the simulator leaves out, with its size."""
     what = CHANNEL_WORDS[effect.channel]
     v = effect.value
     if effect.name == 'delay':
@@ -143,10 +221,7 @@ def explain(effect: Effect, *, explained_fraction: float | None, T: float) -> st
         body = f'a gyro bias of {v * 1e3:+.2f} mrad/s ({math.degrees(v) * 3600:+.0f} °/h)'
     else:
         body = f'a gyro scale error: the gyro reads {v:.3f} × the true yaw rate'
-    tail = '' if explained_fraction is None else (
-        f'; it explains {100 * explained_fraction:.0f} % of the held-out {CHANNEL_WORDS.get(_main_channel(effect), what)} '
-        f'residual above the noise floor')
-    return f'The simulator leaves out {body}{tail}.'
+    return body
 
 
 def _main_channel(effect: Effect) -> str:

@@ -27,13 +27,23 @@ from scipy import ndimage, optimize, stats as sps
 
 from gpmpc_ros.analysis import stats
 from gpmpc_ros.analysis.effects import (MAX_DELAY_S, MAX_SCALE, Candidate, Effect, apply_effects, candidate_library,
-                                        explain)
+                                        config_changes, explain)
 from gpmpc_ros.analysis.recording import Recording, Stream
 from gpmpc_ros.core.plant import ActuatorConfig, PlantConfig, actuator_response
 
 REFERENCES = ('commands', 'odom-yaw-rate')
 REGIMES = ('bump', 'accelerating', 'stopped', 'creeping', 'turning', 'cruising')
 STREAM_WIDTHS = {'cmd': 2, 'odom': 2, 'imu': 1}  # values per sample: [v, w], [v, w], [w]
+#: A gyro whose correlation with every yaw-rate reference stays below this does not measure the yaw rate
+#: (the Jackal's slipping skid-steer odometry still gives 0.53, a wrong IMU axis about 0).
+MIN_GYRO_CORRELATION = 0.3
+#: An IMU axis (or sign) correlating at least this well is suggested instead.
+GOOD_GYRO_CORRELATION = 0.5
+#: A held-out deviance rise on one channel that chance gives once in 100 (χ² with 1 dof): a channel the
+#: effect does not change (linear, held out at rest) rises about this much from the noise alone.
+MAX_HELDOUT_RISE = float(sps.chi2.ppf(0.99, 1))
+#: An effect that explains less than this share of the held-out residual above the noise floor is dropped.
+MIN_EXPLAINED = 0.01
 
 
 @dataclass
@@ -121,6 +131,54 @@ def finite_streams(recording: Recording) -> tuple[Recording, dict[str, int]]:
         if not finite.all():
             dropped[name] = int(np.count_nonzero(~finite))
     return dataclasses.replace(recording, **kept), dropped
+
+
+def _correlation(a: np.ndarray, b: np.ndarray) -> float:
+    """Pearson correlation, 0 when either is constant."""
+    a, b = a - a.mean(), b - b.mean()
+    denom = math.sqrt(float(a @ a) * float(b @ b))
+    return float(a @ b) / denom if denom > 0.0 else 0.0
+
+
+def check_gyro_axis(recording: Recording) -> None:
+    """Raise ValueError when the gyro does not follow the yaw rate that odometry (and the commands) show,
+    naming the IMU axis or sign that does.
+
+    Fitted as actuator effects, a gyro read on the wrong axis gave four invented effects and a corrected
+    simulator in which the robot does not turn. Skipped when odometry shows no turning above its noise.
+    """
+    odom, imu = recording.odom, recording.imu
+    t_odom, w_odom = odom.t, odom.values[:, 1]
+    if np.std(w_odom) <= 3.0 * stats.noise_floor(w_odom):
+        return
+    sel = (imu.t >= max(0.5, t_odom[0])) & (imu.t <= t_odom[-1])
+    references = {'odometry': np.interp(imu.t[sel], t_odom, w_odom)}
+    if recording.cmd is not None:
+        references['commanded'] = np.interp(imu.t[sel], recording.cmd.t, recording.cmd.values[:, 1])
+    axis = recording.imu_axis
+    flipped = axis[1:] if axis.startswith('-') else f'-{axis}'
+    rates = {axis: imu.values[sel, 0], flipped: -imu.values[sel, 0]}
+    if recording.gyro_axes is not None:
+        for i, name in enumerate('xyz'):
+            rates[name], rates[f'-{name}'] = recording.gyro_axes.values[sel, i], -recording.gyro_axes.values[sel, i]
+    r = {a: {ref: _correlation(g, w) for ref, w in references.items()} for a, g in rates.items()}
+    if max(r[axis].values()) >= MIN_GYRO_CORRELATION:
+        return
+    best = max(r, key=lambda a: r[a]['odometry'])
+    seen = ', '.join(f'the {ref} yaw rate {value:+.2f}' for ref, value in r[axis].items())
+    message = (f'{recording.source}: the gyro (IMU axis {axis}) does not measure the yaw rate: its correlation with '
+               f'{seen}')
+    if r[best]['odometry'] >= GOOD_GYRO_CORRELATION:
+        w = references['odometry']
+        slope = float(np.polyfit(w, rates[best], 1)[0])
+        mounting = ('upside down' if best == flipped else
+                    f'with its {best[-1]} axis {"down" if best.startswith("-") else "up"}')
+        message += (f'; IMU axis {best} follows the odometry yaw rate (correlation {r[best]["odometry"]:+.2f}, slope '
+                    f'{slope:.2f}): the IMU is mounted {mounting}, use --imu-axis {best}')
+    else:
+        message += (f'; no IMU axis follows it (best {best}, correlation {r[best]["odometry"]:+.2f}): check '
+                    '--imu-topic and the gyro')
+    raise ValueError(message)
 
 
 def build_channels(recording: Recording, reference: str) -> list[Channel]:
@@ -271,10 +329,11 @@ class Selector:
         return Effect(candidate, float(np.clip(value, candidate.low, candidate.high)))
 
     def compare(self, current: list[Effect], proposed: list[Effect], names: list[str]) -> dict[str, float]:
-        """Deviance drop on the fitting part (weighted for residual autocorrelation), ΔBIC, p, held-out drop."""
+        """Deviance drop on the fitting part (weighted for residual autocorrelation), ΔBIC, p, held-out drop
+        (in total and on the channel it drops least)."""
         cur, new = apply_effects(self.base, current), apply_effects(self.base, proposed)
         k = len(proposed) - len(current)
-        drop, held_drop, n_eff = 0.0, 0.0, 0.0
+        drop, n_eff, held_drops = 0.0, 0.0, []
         for name in names:
             r_cur, r_new = self.residual(cur, name, 'fit'), self.residual(new, name, 'fit')
             weight = stats.white_weight(r_new)
@@ -282,10 +341,24 @@ class Selector:
             n_eff += weight * len(r_new)
             h_cur, h_new = self.residual(cur, name, 'held'), self.residual(new, name, 'held')
             if len(h_new):
-                held_drop += weight * len(h_new) * (math.log(max(h_cur @ h_cur, 1e-300))
-                                                    - math.log(max(h_new @ h_new, 1e-300)))
+                held_drops.append(weight * len(h_new) * (math.log(max(h_cur @ h_cur, 1e-300))
+                                                         - math.log(max(h_new @ h_new, 1e-300))))
         return {'delta_bic': drop - k * math.log(max(n_eff, 2.0)),
-                'p_value': float(sps.chi2.sf(max(drop, 0.0), max(k, 1))), 'heldout_deviance_drop': held_drop}
+                'p_value': float(sps.chi2.sf(max(drop, 0.0), max(k, 1))), 'heldout_deviance_drop': sum(held_drops),
+                'heldout_worst_channel_drop': min(held_drops, default=0.0)}
+
+    def explained(self, effects: list[Effect], effect: Effect) -> tuple[float, float | None]:
+        """What removing `effect` from the model `effects` adds to the held-out mean square residual of its
+        channels, and that as a share of their residual above the noise floor (None when that is nil)."""
+        with_it = apply_effects(self.base, effects)
+        without = apply_effects(self.base, [e for e in effects if e is not effect])
+        gained, excess = 0.0, 0.0
+        for name in self.channels_of(effect.candidate):
+            r_without, r_with = self.residual(without, name, 'held'), self.residual(with_it, name, 'held')
+            noise = self.replay.channels[name].noise
+            gained += float(np.mean(r_without ** 2) - np.mean(r_with ** 2))
+            excess += max(float(np.mean(r_without ** 2)) - noise ** 2, 1e-300)
+        return gained, (float(np.clip(gained / excess, 0.0, 1.0)) if excess > 1e-299 else None)
 
 
 def _below_resolution(effect: Effect, dt: float, library: list[Candidate]) -> bool:
@@ -318,7 +391,10 @@ def _select(selector: Selector, library: list[Candidate], options: AnalysisOptio
             break
         trials.sort(key=lambda x: -x[0])
         delta_bic, fitted, score = trials[0]
-        if delta_bic < options.bic_threshold or score['heldout_deviance_drop'] <= 0.0:
+        # No channel it touches may fit the held-out part worse: a gyro read on the wrong axis was
+        # "corrected" by effects that fitted it and made odometry's w 2.3 times worse.
+        if (delta_bic < options.bic_threshold or score['heldout_deviance_drop'] <= 0.0
+                or score['heldout_worst_channel_drop'] < -MAX_HELDOUT_RISE):
             break
         rivals = [t for t in trials[1:] if set(selector.channels_of(t[1].candidate)) & set(selector.channels_of(fitted.candidate))]
         score['runner_up'] = ({'name': rivals[0][1].name, 'channel': rivals[0][1].channel,
@@ -329,7 +405,31 @@ def _select(selector: Selector, library: list[Candidate], options: AnalysisOptio
             for i in range(len(effects)):
                 effects[i] = selector.fit(effects, i)
         progress(f'selected {fitted.name} ({fitted.channel}) ΔBIC={delta_bic:.1f}')
-    return effects, evidence
+    return _prune(selector, effects, progress), evidence
+
+
+def _prune(selector: Selector, effects: list[Effect], progress: Callable[[str], None]) -> list[Effect]:
+    """`effects` without those the final model does not need on the held-out part (removing one does not
+    raise its residual, or by less than MIN_EXPLAINED of the excess over the noise floor), the weakest
+    dropped first and the rest refitted each time.
+
+    The greedy steps each lowered the held-out deviance, but the joint refit can make a later effect
+    take over an earlier one's part: one named at "explains 0 %" is not supported by the data.
+    """
+    effects = list(effects)
+    while effects:
+        weak = []
+        for i, effect in enumerate(effects):
+            gained, share = selector.explained(effects, effect)
+            if gained <= 0.0 or (share is not None and share < MIN_EXPLAINED):
+                weak.append((gained, i))
+        if not weak:
+            break
+        dropped = effects.pop(min(weak)[1])
+        progress(f'dropped {dropped.name} ({dropped.channel}): the held-out part does not need it in the final model')
+        for i in range(len(effects)):
+            effects[i] = selector.fit(effects, i)
+    return effects
 
 
 def _locate(channel: Channel, residual: np.ndarray, regimes: np.ndarray, options: AnalysisOptions) -> list[dict]:
@@ -420,7 +520,8 @@ def _check_length(recording: Recording, channel: Channel, t_split: float, option
                          f'{need} in each; record longer or change --fit-fraction')
 
 
-def analyse(recording: Recording, *, base: PlantConfig | None = None, options: AnalysisOptions | None = None,
+def analyse(recording: Recording, *, base: PlantConfig | None = None, base_source: str | None = None,
+            options: AnalysisOptions | None = None,
             progress: Callable[[str], None] = lambda message: None) -> MismatchResult:
     """Locate, name, fit and validate the mismatch between `recording` and the simulator `base`.
 
@@ -428,12 +529,19 @@ def analyse(recording: Recording, *, base: PlantConfig | None = None, options: A
         recording: the measured streams; samples holding a NaN or inf are left out (the report's
             `dropped_samples` counts them per stream).
         base: reference simulator; default the nominal model (ideal actuators and sensors).
+        base_source: where `base` came from (a `--sim` file), for the report.
         options: analysis knobs.
         progress: called with one-line progress messages.
+
+    Raises:
+        ValueError: naming the recording, for malformed or too short streams, a gyro that does not
+            measure the yaw rate (`check_gyro_axis`).
     """
     options = options or AnalysisOptions()
     options.validate()
     base = base or PlantConfig.ideal()
+    for warning in recording.warnings:
+        progress(f'warning: {warning}')
     recording, dropped = finite_streams(recording)
     for name, n in dropped.items():
         progress(f'{name}: dropped {n} of {len(getattr(recording, name)) + n} samples with a non-finite stamp '
@@ -464,6 +572,7 @@ def analyse(recording: Recording, *, base: PlantConfig | None = None, options: A
             seen[1].append(float(np.median(np.diff(c.t))))
             seen[2].append(float(sps.binom.sf(spikes.size - 1, len(c.t), p0)))
     progress(f'{len(channels)} channel(s); noise floor ' + ', '.join(f'{c.name} {c.noise:.2g}' for c in channels))
+    check_gyro_axis(recording)
 
     replay = Replay(channels, options.dt)
     selector = Selector(replay, base)
@@ -500,23 +609,15 @@ def analyse(recording: Recording, *, base: PlantConfig | None = None, options: A
 
     effect_reports = []
     for effect in effects:
-        names = selector.channels_of(effect.candidate)
-        others = [e for e in effects if e is not effect]
-        without = apply_effects(base, others)
-        gained, excess = 0.0, 0.0
-        for name in names:
-            r_without, r_all = selector.residual(without, name, 'held'), selector.residual(corrected, name, 'held')
-            noise = replay.channels[name].noise
-            gained += float(np.mean(r_without ** 2) - np.mean(r_all ** 2))
-            excess += max(float(np.mean(r_without ** 2)) - noise ** 2, 1e-300)
-        fraction = float(np.clip(gained / excess, 0.0, 1.0)) if excess > 1e-299 else None
+        _, fraction = selector.explained(effects, effect)
         score = evidence[id(effect.candidate)]
         effect_reports.append({
             'name': effect.name, 'channel': effect.channel, 'params': effect.params,
-            'explanation': explain(effect, explained_fraction=fraction, T=base.T),
+            'explanation': explain(effect, explained_fraction=fraction, T=base.T, base=base),
             'evidence': {'delta_bic': float(score['delta_bic']), 'p_value': float(score['p_value']),
                          'heldout_deviance_drop': float(score['heldout_deviance_drop']),
-                         'heldout_explained_fraction': fraction, 'runner_up': score.get('runner_up')}})
+                         'heldout_explained_fraction': fraction, 'runner_up': score.get('runner_up'),
+                         'at_search_bound': effect.at_bound}})
     for channel, (seen, periods, p_values) in bumps_seen.items():
         times = _merged(seen, gap=max(periods))  # odometry's w and the gyro see one bump on one axis
         effect_reports.append({
@@ -528,6 +629,8 @@ def analyse(recording: Recording, *, base: PlantConfig | None = None, options: A
 
     report = {'mismatch_found': bool(effects) or bool(located),
               'reference': options.reference, 'source': recording.source, 'duration_s': recording.duration,
+              'topics': {**recording.topics, 'imu_axis': recording.imu_axis}, 'warnings': list(recording.warnings),
+              'sim': base_source, 'sim_changes': config_changes(base),
               'split_time_s': t_split, 'dropped_samples': dropped,
               'located': located, 'effects': effect_reports, 'fit': fit,
               'corrected_sim': None,

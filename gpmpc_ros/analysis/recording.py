@@ -4,12 +4,12 @@
 `write_recording` writes one as a ROS 2 Jazzy MCAP bag (the concealed-effect test data).
 Times are seconds from the first message of any stream; header stamps are used where messages have
 them (Odometry, Imu, TwistStamped) and are non-zero, the bag's receive time otherwise. A bag whose
-streams are on two clocks (an unstamped Twist on receive time beside sim-time stamps) is an error,
-not a guess.
+streams are on two clocks (an unstamped Twist on receive time beside sim-time stamps, or beside
+sensor stamps later than their own receipt) is an error, not a guess.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -23,6 +23,13 @@ IMU_TYPE = 'sensor_msgs/msg/Imu'
 IMU_AXES = {f'{sign}{axis}' for sign in ('', '-') for axis in 'xyz'}
 #: [s] Header stamps further than this (median) from the bag's receive times are on another clock.
 MAX_CLOCK_OFFSET_S = 1.0
+#: [s] Header stamps this much after their own receive times (90 % of a topic's messages) come from a
+#: clock ahead of the recorder's: on one clock a message is received after it is stamped.
+MAX_STAMP_LEAD_S = 0.02
+#: [s] Header stamps this much before their receive times (median) are a warning: latency, or a clock behind.
+MAX_STAMP_LAG_S = 0.1
+#: Share of the odometry speed in twist.linear.y above which the twist is taken to be in the odom frame.
+MAX_SIDEWAYS_SHARE = 0.2
 
 
 @dataclass
@@ -38,12 +45,20 @@ class Stream:
 
 @dataclass
 class Recording:
-    """Commanded [v, w] (`cmd`, may be None), odometry [v, w] (`odom`), gyro [w] (`imu`)."""
+    """Commanded [v, w] (`cmd`, may be None), odometry [v, w] (`odom`), gyro [w] (`imu`).
+
+    `gyro_axes` holds the IMU-frame rates [x, y, z] at the `imu` stamps (from a bag), for checking
+    `imu_axis`; `topics` names the topic each stream was read from; `warnings` are the loader's.
+    """
 
     cmd: Stream | None
     odom: Stream
     imu: Stream
     source: str = ''
+    gyro_axes: Stream | None = None
+    imu_axis: str = 'z'   # the IMU-frame axis `imu` was read from
+    topics: dict[str, str] = field(default_factory=dict)
+    warnings: list[str] = field(default_factory=list)
 
     @property
     def duration(self) -> float:
@@ -67,13 +82,15 @@ class TopicNames:
 
 
 def _pick(types: dict[str, str], wanted: str | None, accepted: tuple[str, ...], what: str, path: Path,
-          *, required: bool) -> str | None:
+          *, required: bool, warnings: list[str]) -> str | None:
+    """The topic `wanted`, else the only one of an `accepted` type (saying so in `warnings`)."""
     if wanted is not None and wanted in types:
         if types[wanted] not in accepted:
             raise BagError(f'{path}: topic {wanted} is {types[wanted]}, expected {" or ".join(accepted)}')
         return wanted
     candidates = sorted(t for t, ty in types.items() if ty in accepted)
     if len(candidates) == 1:
+        warnings.append(f'no {what} topic {wanted}: read {candidates[0]}, the only {types[candidates[0]]} topic')
         return candidates[0]
     if not required:
         return None
@@ -91,26 +108,54 @@ def _stamp_ns(msg: object) -> int | None:
 
 
 def _check_one_clock(path: Path, types: dict[str, str], unstamped: dict[str, int],
-                     offsets: dict[str, list[int]], cmd_topic: str | None) -> None:
-    """Raise BagError if a stream timed by receive time meets header stamps on another clock.
+                     offsets: dict[str, list[int]], cmd_topic: str | None) -> list[str]:
+    """Raise BagError if a stream timed by receive time meets header stamps on another clock; return a
+    warning for header stamps well before their receive times (latency, or a clock behind).
 
     Args:
         unstamped: topic -> messages timed by the bag's receive time.
         offsets: topic -> receive time − header stamp [ns] of its stamped messages.
     """
     on_receive = [topic for topic, n in unstamped.items() if n]
-    far = {topic: 1e-9 * float(np.median(d)) for topic, d in offsets.items() if d}
-    far = {topic: d for topic, d in far.items() if abs(d) > MAX_CLOCK_OFFSET_S}
-    if not on_receive or not far:
-        return
-    message = (f'{path}: {", ".join(on_receive)} has no header stamps (timed by the bag\'s receive time), but '
-               f'{", ".join(far)} carry header stamps {float(np.median(list(far.values()))):.3g} s from their '
-               'receive times: another clock (sim time?), so the streams have no common time axis')
+    median = {topic: 1e-9 * float(np.median(d)) for topic, d in offsets.items() if d}
+    far = {topic: d for topic, d in median.items() if abs(d) > MAX_CLOCK_OFFSET_S}
+    # Received before it was stamped, nearly every message: the stamping clock runs ahead of the recorder's.
+    ahead = {topic: median[topic] for topic, d in offsets.items()
+             if d and 1e-9 * float(np.percentile(d, 90)) < -MAX_STAMP_LEAD_S and topic not in far}
+    behind = {topic: d for topic, d in median.items() if MAX_STAMP_LAG_S < d <= MAX_CLOCK_OFFSET_S}
+    if not on_receive:
+        return []
+    if not far and not ahead:
+        return [f'{", ".join(behind)} carry header stamps {max(behind.values()):.3g} s (median) before their '
+                f'receive times, while {", ".join(on_receive)} is timed by its receive time: if that is a clock '
+                'offset and not latency, a delay fitted across them is the offset; a TwistStamped command topic '
+                'avoids it'] if behind else []
+    if far:
+        message = (f'{path}: {", ".join(on_receive)} has no header stamps (timed by the bag\'s receive time), but '
+                   f'{", ".join(far)} carry header stamps {float(np.median(list(far.values()))):.3g} s from their '
+                   'receive times: another clock (sim time?), so the streams have no common time axis')
+    else:
+        message = (f'{path}: {", ".join(on_receive)} has no header stamps (timed by the bag\'s receive time), but '
+                   f'{", ".join(ahead)} carry header stamps {-float(np.median(list(ahead.values()))):.3g} s (median) '
+                   'after they were received: their clock runs ahead of the recorder\'s, so the streams have no '
+                   'common time axis (the offset would be fitted as a delay)')
     if cmd_topic in on_receive:
         stamped = sorted(t for t, ty in types.items() if ty == TWIST_STAMPED)
         message += (f'; name a stamped command topic with --cmd-topic (TwistStamped in this bag: {", ".join(stamped)})'
                     if stamped else '; this bag has no TwistStamped command topic to use instead')
     raise BagError(message)
+
+
+def _sideways_warning(topic: str, child_frame: str, values: np.ndarray) -> list[str]:
+    """A warning when twist.linear.y (column 2 of odometry [v, w, v_y]) carries a large share of the speed."""
+    speed = float(np.sqrt(np.mean(values[:, 0] ** 2 + values[:, 2] ** 2)))
+    sideways = float(np.sqrt(np.mean(values[:, 2] ** 2)))
+    if speed == 0.0 or sideways <= MAX_SIDEWAYS_SHARE * speed:
+        return []
+    return [f'{topic}: twist.linear.y carries {100 * sideways / speed:.0f} % of the speed (RMS {sideways:.3g} of '
+            f'{speed:.3g} m/s), but a wheeled robot moves along its x axis: the twist is probably in the odom '
+            f'(world) frame, not in child_frame_id {child_frame!r} as REP 105 says, and the forward speed read '
+            'from twist.linear.x is wrong wherever the robot does not head along the odom x axis']
 
 
 def _stream(rows: list[tuple[float, ...]]) -> Stream:
@@ -132,9 +177,12 @@ def load_recording(path: str | Path, topics: TopicNames | None = None, *, need_c
     path = Path(path)
     topics = topics or TopicNames()
     types = topic_types(path)
-    cmd_topic = _pick(types, topics.cmd, TWIST_TYPES, 'cmd', path, required=True) if need_cmd else None
-    odom_topic = _pick(types, topics.odom, (ODOM_TYPE,), 'odom', path, required=True)
-    imu_topic = _pick(types, topics.imu, (IMU_TYPE,), 'imu', path, required=True)
+    warnings: list[str] = []
+    cmd_topic = (_pick(types, topics.cmd, TWIST_TYPES, 'cmd', path, required=True, warnings=warnings)
+                 if need_cmd else None)
+    odom_topic = _pick(types, topics.odom, (ODOM_TYPE,), 'odom', path, required=True, warnings=warnings)
+    imu_topic = _pick(types, topics.imu, (IMU_TYPE,), 'imu', path, required=True, warnings=warnings)
+    child_frame = ''
     read = [t for t in (cmd_topic, odom_topic, imu_topic) if t]
     rows: dict[str, list[tuple[float, ...]]] = {'cmd': [], 'odom': [], 'imu': []}
     unstamped: dict[str, int] = dict.fromkeys(read, 0)
@@ -152,18 +200,25 @@ def load_recording(path: str | Path, topics: TopicNames | None = None, *, need_c
             rows['cmd'].append((t, twist.linear.x, twist.angular.z))
         elif m.topic == odom_topic:
             twist = m.msg.twist.twist
-            rows['odom'].append((t, twist.linear.x, twist.angular.z))
+            child_frame = m.msg.child_frame_id
+            rows['odom'].append((t, twist.linear.x, twist.angular.z, twist.linear.y))
         else:
-            rate = getattr(m.msg.angular_velocity, topics.imu_axis[-1])
-            rows['imu'].append((t, -rate if topics.imu_axis.startswith('-') else rate))
+            rates = m.msg.angular_velocity
+            rate = getattr(rates, topics.imu_axis[-1])
+            rows['imu'].append((t, -rate if topics.imu_axis.startswith('-') else rate, rates.x, rates.y, rates.z))
     for name, topic in (('cmd', cmd_topic), ('odom', odom_topic), ('imu', imu_topic)):
         if topic is not None and len(rows[name]) < 10:
             raise BagError(f'{path}: topic {topic} has {len(rows[name])} messages, need at least 10')
-    _check_one_clock(path, types, unstamped, offsets, cmd_topic)
+    warnings += _check_one_clock(path, types, unstamped, offsets, cmd_topic)
     t0 = min(r[0][0] for r in rows.values() if r)
     shifted = {k: [(1e-9 * (r[0] - t0), *r[1:]) for r in v] for k, v in rows.items()}
-    return Recording(cmd=_stream(shifted['cmd']) if cmd_topic else None, odom=_stream(shifted['odom']),
-                     imu=_stream(shifted['imu']), source=str(path))
+    odom, imu = _stream(shifted['odom']), _stream(shifted['imu'])
+    warnings += _sideways_warning(odom_topic, child_frame, odom.values)
+    read_from = {'cmd': cmd_topic, 'odom': odom_topic, 'imu': imu_topic}
+    return Recording(cmd=_stream(shifted['cmd']) if cmd_topic else None, odom=Stream(odom.t, odom.values[:, :2]),
+                     imu=Stream(imu.t, imu.values[:, :1]), source=str(path),
+                     gyro_axes=Stream(imu.t, imu.values[:, 1:]), imu_axis=topics.imu_axis,
+                     topics={k: v for k, v in read_from.items() if v is not None}, warnings=warnings)
 
 
 def write_recording(path: str | Path, recording: Recording, topics: TopicNames | None = None,

@@ -127,11 +127,23 @@ def _plot_residuals(result: MismatchResult, path: Path) -> None:
     plt.close(fig)
 
 
+def _sim_words(report: dict) -> str:
+    """The reference simulator: its file and what it sets apart from the nominal model."""
+    changes = '; '.join(f'{section} {values}' for section, values in report['sim_changes'].items())
+    source = f'`{report["sim"]}`' if report['sim'] else 'the nominal model'
+    return f'{source} ({changes})' if changes else source
+
+
 def _markdown(report: dict) -> str:
     lines = [f'# Mismatch report: {report["source"]}', '',
              f'Reference: `{report["reference"]}`; {report["duration_s"]:.1f} s, fitted on t < '
              f'{report["split_time_s"]:.1f} s, validated on the rest. '
-             f'Mismatch found: **{"yes" if report["mismatch_found"] else "no"}**.', '', '## Effects', '']
+             f'Mismatch found: **{"yes" if report["mismatch_found"] else "no"}**.', '',
+             'Topics: ' + ', '.join(f'{stream} `{topic}`' for stream, topic in report['topics'].items()) + '. '
+             f'Reference simulator: {_sim_words(report)}.', '']
+    if report['warnings']:
+        lines += ['## Warnings', ''] + [f'- {w}' for w in report['warnings']] + ['']
+    lines += ['## Effects', '']
     if not report['effects']:
         lines.append('No candidate effect paid for itself (BIC and held-out deviance).')
     for e in report['effects']:

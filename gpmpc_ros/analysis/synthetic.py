@@ -103,14 +103,21 @@ def simulate_recording(config: PlantConfig, t_cmd: np.ndarray, cmd: np.ndarray, 
     """
     plant = Plant(config, np.array([0.0, 0.1, 0.0, 0.0, 0.0]))
     n = int(round(t_cmd[-1] / dt)) + 1
-    t_steps = dt * np.arange(n)
-    u = np.stack([held_command(t_cmd, cmd[:, k], t_steps, initial=0.0) for k in range(2)], axis=1)
+    t_sample = dt * np.arange(1, n + 1)  # gyro stamps, the ends of the dt steps
+    # A command between two samples acts from its own stamp: a step ends there too.
+    t_cmd = np.asarray(t_cmd, float)
+    off_grid = np.abs(t_cmd - dt * np.round(t_cmd / dt)) > 1e-9
+    ends = np.union1d(t_sample, t_cmd[off_grid & (t_cmd > 0.0) & (t_cmd < t_sample[-1])])
+    starts = np.concatenate([[0.0], ends[:-1]])
+    u = np.stack([held_command(t_cmd, cmd[:, k], starts, initial=0.0) for k in range(2)], axis=1)
+    sample = np.isin(ends, t_sample)
     odom, imu = [], []
-    for k in range(n):
-        plant.step(u[k], dt=dt)
-        imu.append((plant.time, plant.imu_rate()))
-        if (k + 1) % odom_every == 0:
-            odom.append((plant.time, *plant.odom_velocity()))
+    for k in range(len(ends)):
+        plant.step(u[k], dt=ends[k] - starts[k])
+        if sample[k]:
+            imu.append((plant.time, plant.imu_rate()))
+            if len(imu) % odom_every == 0:
+                odom.append((plant.time, *plant.odom_velocity()))
     odom_a, imu_a = np.array(odom), np.array(imu)
     return Recording(cmd=Stream(np.asarray(t_cmd, float), np.asarray(cmd, float)),
                      odom=Stream(odom_a[:, 0], odom_a[:, 1:]), imu=Stream(imu_a[:, 0], imu_a[:, 1:]), source=source)

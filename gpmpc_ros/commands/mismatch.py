@@ -15,6 +15,10 @@ from gpmpc_ros.io.config import load_yaml, naming
 from gpmpc_ros.io.output import json_text
 
 
+DEMO_SEEDS = 5
+DEMO_DURATION_S = 60.0  # [s]
+
+
 def add_parser(parser: argparse.ArgumentParser) -> None:
     """Arguments of `gpmpc mismatch`."""
     parser.add_argument('bag', nargs='?', help='ROS 2 bag (directory, .mcap, .db3) or ROS 1 .bag')
@@ -42,9 +46,11 @@ def add_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--max-effects', type=int, default=defaults.max_effects)
     parser.add_argument('--demo', action='store_true',
                         help='generate concealed-effect bags with the plant, analyse them, write the detection table')
-    parser.add_argument('--seeds', type=int, default=5, help='--demo: seeds per scenario')
-    parser.add_argument('--duration', type=float, default=60.0,
-                        help=f'--demo: recording length [s], at least {MIN_DEMO_DURATION_S:g}')
+    # Defaults applied in run(): a value given with a BAG is refused, not ignored.
+    parser.add_argument('--seeds', type=int, help=f'--demo: seeds per scenario (default {DEMO_SEEDS})')
+    parser.add_argument('--duration', type=float,
+                        help=f'--demo: recording length [s], at least {MIN_DEMO_DURATION_S:g} '
+                             f'(default {DEMO_DURATION_S:g})')
 
 
 def _progress(message: str) -> None:
@@ -55,11 +61,17 @@ def run(args: argparse.Namespace) -> int:
     """Analyse one bag, or run the demo."""
     if args.demo and args.bag is not None:
         raise ValueError(f'give either a BAG or --demo, not both (got {args.bag} and --demo)')
+    demo_only = [f'--{name} {value:g}' for name, value in (('seeds', args.seeds), ('duration', args.duration))
+                 if value is not None]
+    if demo_only and not args.demo:
+        raise ValueError(f'{" and ".join(demo_only)}: only for --demo (the generated bags), not with a BAG')
     options = AnalysisOptions(reference=args.reference, dt=args.dt, fit_fraction=args.fit_fraction,
                               bic_threshold=args.bic_threshold, max_effects=args.max_effects)
     options.validate()
     if args.demo:
-        run_demo(Path(args.out), seeds=args.seeds, duration_s=args.duration, options=options, progress=_progress)
+        run_demo(Path(args.out), seeds=DEMO_SEEDS if args.seeds is None else args.seeds,
+                 duration_s=DEMO_DURATION_S if args.duration is None else args.duration, options=options,
+                 progress=_progress)
         return 0
     if args.bag is None:
         raise ValueError('give a BAG to analyse, or --demo')
@@ -73,8 +85,10 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out)
     with staged_directory(out, marker='report.json') as tmp:
         recording = load_recording(args.bag, topics, need_cmd=args.reference == 'commands')
-        _progress(f'read {args.bag}: {recording.duration:.1f} s in {time.perf_counter() - start:.2f} s')
-        result = analyse(recording, base=base, options=options, progress=_progress)
+        _progress(f'read {args.bag}: {recording.duration:.1f} s in {time.perf_counter() - start:.2f} s; topics '
+                  + ', '.join(f'{stream} {topic}' for stream, topic in recording.topics.items())
+                  + f' (gyro axis {recording.imu_axis})')
+        result = analyse(recording, base=base, base_source=args.sim, options=options, progress=_progress)
         report = write_report(result, tmp, final_dir=out)
     elapsed = time.perf_counter() - start
     _progress(f'wrote {out}/report.md in {elapsed:.2f} s total')

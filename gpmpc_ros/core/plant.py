@@ -19,9 +19,11 @@ Actuator chain per channel (`linear` for v, `angular` for w), commanded → actu
 6. `scale`: true motion = factor × lagged velocity (wheel radius / track width error);
 7. `process_noise_std`: white noise on the actual velocity.
 
-The actuator updates once per step of length dt and its output is held over that step, which is what
-eq. (64) describes. `actuator_response` runs the same chain over a whole command history (the
-mismatch analyser fits it); `Plant.step` calls the same functions one step at a time.
+`Plant.step` updates the actuator once per step of length dt and holds its output over that step,
+which is what eq. (64) describes. `actuator_response` runs the same chain over a whole command
+history (the mismatch analyser fits it) in steps that end where a command takes effect and where an
+output is asked for, so each command acts from its own stamp; each step is integrated exactly for
+its length h (lag gain 1 − exp(−h/τ), slew at most accel_limit · h).
 """
 from __future__ import annotations
 
@@ -226,35 +228,39 @@ def held_command(t_cmd: np.ndarray, cmd: np.ndarray, t_query: np.ndarray, *, ini
 
 
 @njit(cache=True)
-def _actuator_kernel(command: np.ndarray, dt: float, deadband: float, saturation: float, accel_limit: float,
-                     lag_gain: float, limited: float, lagged: float) -> tuple:
-    """Deadband → saturation → slew limit → first-order lag, one update per sample, output held.
+def _actuator_kernel(command: np.ndarray, steps: np.ndarray, deadband: float, saturation: float,
+                     accel_limit: float, time_constant: float, limited: float, lagged: float) -> tuple:
+    """Deadband → saturation → slew limit → first-order lag over steps of the given lengths [s], each
+    step's command held from its start.
 
-    Returns (lagged velocity per sample, slew-limiter state, lag state) so that runs can be chained.
+    Returns (lagged velocity at the end of each step, slew-limiter state, lag state) so that runs can
+    be chained.
     """
     out = np.empty(command.shape[0])
-    max_change = accel_limit * dt
     for i in range(command.shape[0]):
+        h = steps[i]
         c = command[i]
         if abs(c) < deadband:
             c = 0.0
         c = min(max(c, -saturation), saturation)
+        max_change = accel_limit * h
         limited += min(max(c - limited, -max_change), max_change)
-        lagged += lag_gain * (limited - lagged)  # eq. (64) when lag_gain = 0.5
+        # The exact response over h to the held input; eq. (64) when it is 0.5.
+        lag_gain = 1.0 if time_constant == 0.0 else 1.0 - math.exp(-h / time_constant)
+        lagged += lag_gain * (limited - lagged)
         out[i] = lagged
     return out, limited, lagged
 
 
-def _run_channel(channel: ActuatorConfig, delayed_command: np.ndarray, dt: float,
+def _run_channel(channel: ActuatorConfig, delayed_command: np.ndarray, steps: np.ndarray,
                  limited: float, lagged: float) -> tuple[np.ndarray, float, float]:
-    """Effects 2-6 on already delayed commands sampled every dt; returns (actual, limiter, lag state)."""
-    tau = channel.time_constant_s
-    lag_gain = 1.0 if tau == 0.0 else 1.0 - math.exp(-dt / tau)
+    """Effects 2-6 on already delayed commands, each held over its step of `steps` [s]; returns
+    (actual at the end of each step, limiter state, lag state)."""
     out, limited, lagged = _actuator_kernel(
-        np.ascontiguousarray(delayed_command, dtype=float), float(dt), float(channel.deadband),
-        math.inf if channel.saturation is None else float(channel.saturation),
+        np.ascontiguousarray(delayed_command, dtype=float), np.ascontiguousarray(steps, dtype=float),
+        float(channel.deadband), math.inf if channel.saturation is None else float(channel.saturation),
         math.inf if channel.accel_limit is None else float(channel.accel_limit),
-        lag_gain, float(limited), float(lagged))
+        float(channel.time_constant_s), float(limited), float(lagged))
     return channel.scale * out, limited, lagged
 
 
@@ -262,18 +268,22 @@ def actuator_response(t_cmd: np.ndarray, cmd: np.ndarray, t_out: np.ndarray, cha
                       dt: float, initial: float = 0.0) -> np.ndarray:
     """Actual velocity of one channel at `t_out` for commands `cmd` stamped `t_cmd` (no process noise).
 
-    The actuator updates on a grid of step `dt` starting at the first command (or first output time),
-    sampling the delayed, zero-order-held command at each grid time; each update is held over its
-    step. The value returned for t is the one in effect just before t (what odometry measured over
-    the interval ending at t). Before the first command the channel rests on the command `initial`
-    (actual velocity scale × initial).
+    From the first command (or first output time) on, the chain runs in steps that end at every
+    delayed command stamp t_cmd + delay_s and at every output time, and at least every `dt` when an
+    accel_limit feeds a lag: each command takes effect at its own stamp, an effect-free channel
+    returns the held command exactly, and a lag alone is exact in continuous time. The value
+    returned for t is the one in effect just before t (what odometry measured over the interval
+    ending at t): the state at the end of the step ending at t. Before the first command the
+    channel rests on the command `initial` (actual velocity scale × initial).
 
     Args:
         t_cmd: (n,) increasing command stamps [s].
         cmd: (n,) commanded velocities.
         t_out: (m,) increasing query stamps [s].
         channel: the effects to apply.
-        dt: actuator update period [s]; dt = T reproduces eq. (64) for a = 1 − exp(−T/τ).
+        dt: longest step [s] of an accel_limit feeding a lag (which sees the limited command as
+            held over each step); nothing else depends on it. With commands and outputs every T and
+            dt = T this is `Plant.step`, and eq. (64) for a = 1 − exp(−T/τ).
         initial: command in effect, at rest, before the first one.
     """
     t_cmd = np.asarray(t_cmd, dtype=float)
@@ -285,13 +295,17 @@ def actuator_response(t_cmd: np.ndarray, cmd: np.ndarray, t_out: np.ndarray, cha
     if t_out.size == 0:
         return np.empty(0)
     t0 = min(t_cmd[0], t_out[0]) if t_cmd.size else t_out[0]
-    n_steps = max(int(math.ceil((t_out[-1] - t0) / dt - _STAMP_TOLERANCE)), 1)
-    t_grid = t0 + dt * np.arange(n_steps)
-    delayed = held_command(t_cmd, cmd, t_grid - channel.delay_s, initial=initial)
-    actual, _, _ = _run_channel(channel, delayed, dt, initial, initial)
-    # The update at grid time t_i is in effect over (t_i, t_i + dt]: index ceil((t - t0)/dt) - 1.
-    idx = np.ceil((t_out - t0) / dt - _STAMP_TOLERANCE).astype(int) - 1
-    return np.where(idx >= 0, actual[np.clip(idx, 0, n_steps - 1)], channel.scale * initial)
+    t_effect = t_cmd + channel.delay_s
+    # Each effect alone is exact over a step of any length; a lag fed by a slew limiter's ramp is not.
+    slew_into_lag = channel.accel_limit is not None and channel.time_constant_s > 0.0
+    n_grid = max(int(math.ceil((t_out[-1] - t0) / dt - _STAMP_TOLERANCE)), 1) if slew_into_lag else 1
+    ends = np.unique(np.concatenate([t0 + dt * np.arange(n_grid),
+                                     t_effect[(t_effect > t0) & (t_effect < t_out[-1])], t_out]))
+    delayed = held_command(t_cmd, cmd, ends[:-1] - channel.delay_s, initial=initial)
+    actual, _, _ = _run_channel(channel, delayed, np.diff(ends), initial, initial)
+    # Every output time is a step end (up to the tolerance); at ends[0] the channel is still at rest.
+    at_ends = np.concatenate([[channel.scale * initial], actual])
+    return at_ends[np.searchsorted(ends, t_out - _STAMP_TOLERANCE, side='left')]
 
 
 # --- the plant ------------------------------------------------------------------------------------
@@ -408,7 +422,7 @@ class Plant:
             delayed = held_command(np.array(stamps), np.array(values), np.array([self._time - channel.delay_s]),
                                    initial=values[0])
             out, self._limited[name], self._lagged[name] = _run_channel(
-                channel, delayed, dt, self._limited[name], self._lagged[name])
+                channel, delayed, np.array([dt]), self._limited[name], self._lagged[name])
             actual[i] = out[0] + channel.process_noise_std * self._rng.standard_normal()
             self._forget_old_commands(stamps, values, self._time - channel.delay_s)
         actual += self._bump(dt)
