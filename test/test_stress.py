@@ -256,3 +256,13 @@ def test_the_cli_puts_the_loops_on_the_domain_given(tmp_path, monkeypatch, capsy
         'growth_ok': True, 'gp_size': {'bounded': True}, 'max_growth_mb': 0.0, 'wall_minutes': 0.0})
     assert main(['stress', 'cuts', 'kills', 'soak', '--domain-id', '77', '--out', str(tmp_path / 'out')]) == 0
     assert {item: kw['domain_id'] for item, kw in seen.items()} == {'cuts': 77, 'kills': 77, 'soak': 77}
+
+
+@pytest.mark.parametrize('gp_checks', [True, False])
+def test_kills_restart_the_controller_with_its_gp_file_only_when_it_has_a_gp(tmp_path, gp_checks):
+    """T-MPC (kind tmpc) has no GP: its controller refuses a gp_file, so the kills leave those restarts out."""
+    from gpmpc_ros.stress import faults
+
+    schedule = faults.KillSchedule(gp_file=tmp_path / 'gp.npz', config=None, kills=('gyro_node',), gp_checks=gp_checks)
+    gp_restarts = [step for step in schedule._plan if step[0] == 'gp']
+    assert gp_restarts == ([('gp', str(tmp_path / 'gp.npz')), ('gp', '')] if gp_checks else [])

@@ -179,6 +179,7 @@ class KillSchedule:
     dead_s: float = 2.0
     settle_s: float = 4.0
     converge_limit_s: float = 120.0  # [s wall] after the last fault for the tolerance to be met
+    gp_checks: bool = True  # restart the controller with and without gp_file (T-MPC has no GP to keep)
     events: list[dict] = field(default_factory=list)
     _plan: list[tuple] = field(default_factory=list)
     _next: float | None = None
@@ -187,7 +188,7 @@ class KillSchedule:
 
     def __post_init__(self) -> None:
         self._plan = [('kill', name) for name in self.kills]
-        if self.config.kind != 'tmpc':  # T-MPC has no GP to keep
+        if self.gp_checks:
             self._plan += [('gp', str(self.gp_file)), ('gp', '')]  # survives when asked; fresh otherwise
 
     def __call__(self, nodes, recorder) -> bool:
@@ -338,7 +339,7 @@ def run_faults(*, out: Path, item: str, cuts: int = 20, timeout_s: float = 0.15,
         overrides = {'controller_node': controller, 'sim_robot_node': {'task_period': 8.0}}  # keep it servoing
     else:
         hook = KillSchedule(gp_file=out / 'gp.npz', config=ControllerConfig.experiment(kind), kills=kills,
-                            converge_limit_s=converge_limit_s)
+                            converge_limit_s=converge_limit_s, gp_checks=kind != 'tmpc')
         hook.gp_file.unlink(missing_ok=True)
         gp_file = {} if kind == 'tmpc' else {'gp_file': str(hook.gp_file)}
         overrides = {'controller_node': {**controller, **gp_file},
