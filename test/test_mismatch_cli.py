@@ -296,6 +296,24 @@ def test_odometry_twist_in_the_odom_frame_is_a_warning(lag_bag: Path, tmp_path: 
     assert not load_recording(lag_bag).warnings
 
 
+def test_imu_samples_without_an_angular_velocity_are_left_out_and_counted(lag_bag: Path, tmp_path: Path) -> None:
+    """angular_velocity_covariance[0] = -1 says the message has no angular velocity (sensor_msgs/Imu)."""
+    marked = []
+
+    def without_rate(topic: str, receive: int, msg: object) -> tuple[int, object]:
+        if topic == '/imu' and len(marked) < 50:
+            covariance = msg.angular_velocity_covariance.copy()  # read-only as deserialised
+            covariance[0] = -1.0
+            msg.angular_velocity_covariance = covariance
+            msg.angular_velocity.z = 9.0  # what a driver may leave there
+            marked.append(receive)
+        return receive, msg
+    clean, recording = load_recording(lag_bag), load_recording(_rewritten(lag_bag, tmp_path / 'norate', without_rate))
+    assert len(recording.imu.t) == len(clean.imu.t) - 50 and np.all(recording.imu.values[:, 0] != 9.0)
+    assert ('/imu: 50 messages with angular_velocity_covariance[0] = -1 (no angular velocity) left out'
+            in recording.warnings)
+
+
 def test_a_gyro_on_the_y_axis_is_named_and_read_with_imu_axis(lag_bag: Path, tmp_path: Path,
                                                                capsys: pytest.CaptureFixture) -> None:
     Vector3 = TYPESTORE.types['geometry_msgs/msg/Vector3']

@@ -187,7 +187,11 @@ def load_recording(path: str | Path, topics: TopicNames | None = None, *, need_c
     rows: dict[str, list[tuple[float, ...]]] = {'cmd': [], 'odom': [], 'imu': []}
     unstamped: dict[str, int] = dict.fromkeys(read, 0)
     offsets: dict[str, list[int]] = {topic: [] for topic in read}
+    no_rate = 0  # IMU messages that say they hold no angular velocity
     for m in read_messages(path, topics=read):
+        if m.topic == imu_topic and float(m.msg.angular_velocity_covariance[0]) == -1.0:
+            no_rate += 1  # the message's own convention; gyro_node skips these too
+            continue
         stamp = _stamp_ns(m.msg)
         if stamp is None:
             unstamped[m.topic] += 1
@@ -209,6 +213,9 @@ def load_recording(path: str | Path, topics: TopicNames | None = None, *, need_c
     for name, topic in (('cmd', cmd_topic), ('odom', odom_topic), ('imu', imu_topic)):
         if topic is not None and len(rows[name]) < 10:
             raise BagError(f'{path}: topic {topic} has {len(rows[name])} messages, need at least 10')
+    if no_rate:
+        warnings.append(f'{imu_topic}: {no_rate} messages with angular_velocity_covariance[0] = -1 (no angular '
+                        'velocity) left out')
     warnings += _check_one_clock(path, types, unstamped, offsets, cmd_topic)
     t0 = min(r[0][0] for r in rows.values() if r)
     shifted = {k: [(1e-9 * (r[0] - t0), *r[1:]) for r in v] for k, v in rows.items()}
