@@ -294,6 +294,24 @@ def test_load_refuses_a_gp_of_another_budget_naming_both(tmp_path):
         Controller.load(tmp_path / 'gp.npz', ControllerConfig.experiment(gp_budget=50))
 
 
+def test_load_refuses_a_gp_learnt_at_another_sample_time(tmp_path):
+    """Before, a GP of the experiment's 30 Hz transitions loaded under table1's T = 0.05 s without a word."""
+    Controller(ControllerConfig.experiment()).save(tmp_path / 'gp.npz')
+    assert ResidualGP.load(tmp_path / 'gp.npz').sample_period == pytest.approx(1.0 / 30.0)
+    with pytest.raises(ValueError, match=r'gp.npz: its GP learnt transitions of T = 0.0333333 s, the controller '
+                                         r'steps at T = 0.05 s \(another scenario\?\)'):
+        Controller.load(tmp_path / 'gp.npz', ControllerConfig.table1('gpmpc'))
+
+
+def test_a_gp_saved_without_its_sample_time_still_loads(tmp_path):
+    """Files saved before the sample time was recorded hold none: they load as before."""
+    Controller(ControllerConfig.experiment()).save(tmp_path / 'new.npz')
+    with np.load(tmp_path / 'new.npz') as f:
+        np.savez(tmp_path / 'gp.npz', **{key: f[key] for key in f.files if key != 'sample_period'})
+    assert ResidualGP.load(tmp_path / 'gp.npz').sample_period is None
+    assert Controller.load(tmp_path / 'gp.npz', ControllerConfig.table1('gpmpc')).gp.n_points == 0
+
+
 def test_load_refuses_a_gp_that_learnt_a_bad_measurement(tmp_path):
     """A model saved before `learn` skipped such transitions kept a restarted node failing."""
     config = ControllerConfig.experiment()

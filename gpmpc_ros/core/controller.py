@@ -381,7 +381,7 @@ class Controller:
         if self.gp is None and cfg.kind != 'tmpc':
             self.gp = ResidualGP(budget=cfg.gp_budget, noise_var=np.asarray(cfg.noise_var, float),
                                  refit_every=cfg.gp_refit_every, keep=cfg.gp_keep,
-                                 learn_noise=cfg.gp_learn_noise)
+                                 learn_noise=cfg.gp_learn_noise, sample_period=cfg.T)
         self._refit: Future | None = None
         self._settings = ILQRSettings(max_iterations=cfg.iterations, tolerance=cfg.tolerance)
         self._cold_settings = ILQRSettings(max_iterations=cfg.cold_start_iterations or cfg.iterations,
@@ -695,14 +695,19 @@ class Controller:
     @classmethod
     def load(cls, path, config: ControllerConfig) -> Controller:
         """A controller whose GP is the one saved at `path`; a ValueError naming it if the GP holds
-        residuals `learn` would have skipped (a model poisoned by a bad measurement) or keeps another
-        number of points than `config.gp_budget`; T-MPC has none to load."""
+        residuals `learn` would have skipped (a model poisoned by a bad measurement), keeps another
+        number of points than `config.gp_budget`, or learnt transitions of another T; T-MPC has none
+        to load."""
         if config.kind == 'tmpc':
             raise ValueError(f"{path}: kind 'tmpc': the T-MPC controller has no GP to load")
         gp = ResidualGP.load(path)
         if gp.budget != config.gp_budget:  # before, the file's budget won without a word
             raise ValueError(f'{path}: its GP keeps up to {gp.budget} points, gp_budget is {config.gp_budget}: set '
                              f'gp_budget to {gp.budget}, or name another gp_file to learn anew')
+        # Its residuals are one step's: learnt at 30 Hz (experiment), they are wrong at 20 Hz (table1).
+        if gp.sample_period is not None and not math.isclose(gp.sample_period, config.T, rel_tol=1e-9):
+            raise ValueError(f'{path}: its GP learnt transitions of T = {gp.sample_period:g} s, the controller steps '
+                             f'at T = {config.T:g} s (another scenario?): name another gp_file to learn anew')
         controller = cls(config=config, gp=gp)
         residuals = controller.gp.training_data[1]
         bad = int(np.count_nonzero(controller.implausible_residuals(residuals)))

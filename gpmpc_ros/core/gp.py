@@ -28,6 +28,7 @@ sum_i sn2_i [K_i^-1]_jj = sum_i sn2_i / (leave-one-out predictive variance of y_
 from __future__ import annotations
 
 import math
+import numbers
 import os
 import zipfile
 from collections.abc import Callable
@@ -485,7 +486,8 @@ class ResidualGP:
                  keep: str = 'informative', learn_noise: bool = False,
                  lengthscale_bounds: tuple[float, float] = (0.05, 100.0),
                  signal_var_bounds: tuple[float, float] = (1e-8, 10.0),
-                 noise_var_bounds: tuple[float, float] = NOISE_VAR_BOUNDS) -> None:
+                 noise_var_bounds: tuple[float, float] = NOISE_VAR_BOUNDS,
+                 sample_period: float | None = None) -> None:
         """Create an empty model.
 
         Args:
@@ -500,6 +502,8 @@ class ResidualGP:
             learn_noise: whether ``fit_hyperparameters`` also fits sn2 (default: fixed).
             lengthscale_bounds, signal_var_bounds, noise_var_bounds: (low, high) boxes for the fit;
                 the initial values must lie inside them.
+            sample_period: [s] the step of the transitions it learns, saved with the model so that a
+                controller stepping at another one refuses it (None: not recorded).
         """
         for name, value in (('n_inputs', n_inputs), ('n_outputs', n_outputs), ('budget', budget),
                             ('refit_every', refit_every)):
@@ -508,6 +512,10 @@ class ResidualGP:
             raise ValueError(f'budget must be <= {MAX_BUDGET}, got {budget!r}')
         if keep not in KEEP_RULES:
             raise ValueError(f'keep must be one of {KEEP_RULES}, got {keep!r}')
+        if sample_period is not None and (isinstance(sample_period, bool) or not isinstance(sample_period, numbers.Real)
+                                          or not 0.0 < sample_period < math.inf):
+            raise ValueError(f'sample_period must be a finite number > 0 or None, got {sample_period!r}')
+        self.sample_period = None if sample_period is None else float(sample_period)
         self._d, self._p, self._budget = int(n_inputs), int(n_outputs), int(budget)
         self._refit_every, self._keep, self._learn_noise = int(refit_every), keep, bool(learn_noise)
         self._bounds = {
@@ -790,6 +798,7 @@ class ResidualGP:
             np.savez(f, Z=self._Z[:n], Y=self._Y[:n], W=self._W[:, :n, :n],
                      log_params=self._log_params, initial_log_params=self._initial_log_params,
                      adds_since_fit=self._adds_since_fit, keep=opts.pop('keep'),
+                     sample_period=np.nan if self.sample_period is None else self.sample_period,
                      **{name: np.asarray(value) for name, value in opts.items()})
             f.flush()
             os.fsync(f.fileno())
@@ -819,6 +828,10 @@ class ResidualGP:
                      noise_var_bounds=tuple(f['noise_var_bounds']),
                      lengthscales=np.exp(initial[:, :d]), signal_var=np.exp(initial[:, d]),
                      noise_var=np.exp(initial[:, d + 1]))
+            period = float(f['sample_period']) if 'sample_period' in f.files else math.nan  # older files: none
+            if not (math.isnan(period) or 0.0 < period < math.inf):
+                raise ValueError(f'sample_period {period}: not > 0')
+            gp.sample_period = None if math.isnan(period) else period
             n = f['Z'].shape[0]
             W = f['W']
             _check_finite(Z=f['Z'], Y=f['Y'], W=W, log_params=f['log_params'])
