@@ -182,7 +182,7 @@ def explain(effect: Effect, *, explained_fraction: float | None, T: float, base:
             f'{_size(effect, value)} ({ch})' for value, ch in zip(had, effect.candidate.touches))
         body = f"The simulator's {_NOUNS[effect.name].format(what=what)}, {was}, should be {_size(effect, v)}"
         if effect.name == 'first_order_lag':
-            body += f' (a = {1.0 - math.exp(-T / v):.2f} per {1e3 * T:.0f} ms step)'
+            body += f' {_per_step(v, T)}'
     else:
         body = f'The simulator leaves out {_leaves_out(effect, T)}'
     bound = effect.at_bound
@@ -196,32 +196,33 @@ def explain(effect: Effect, *, explained_fraction: float | None, T: float, base:
     return f'{body}{tail}.'
 
 
+def _per_step(time_constant: float, T: float) -> str:
+    """A lag's τ as the per-step gain of eq. (64)."""
+    a = 1.0 - math.exp(-T / time_constant) if time_constant > 0 else 1.0
+    return f'(a = {a:.2f} per {1e3 * T:.0f} ms step)'
+
+
 def _leaves_out(effect: Effect, T: float) -> str:
     """What the simulator leaves out, with its size."""
     what = CHANNEL_WORDS[effect.channel]
     v = effect.value
+    size = _size(effect, v)
     if effect.name == 'delay':
-        body = f'a pure delay between commanded and actual {what}: {1e3 * v:.0f} ms'
-    elif effect.name == 'first_order_lag':
-        a = 1.0 - math.exp(-T / v) if v > 0 else 1.0
-        body = (f'a first-order lag between commanded and actual {what}: τ = {1e3 * v:.0f} ms '
-                f'(a = {a:.2f} per {1e3 * T:.0f} ms step)')
-    elif effect.name == 'accel_limit':
-        unit = 'm/s²' if effect.channel == 'linear' else 'rad/s²'
-        body = f'an acceleration limit on the {what}: {v:.3g} {unit} (its ramp lengthens with the step size)'
-    elif effect.name == 'deadband':
-        unit = 'm/s' if effect.channel == 'linear' else 'rad/s'
-        body = f'a deadband on the commanded {what}: commands below {v:.3g} {unit} do not move the robot'
-    elif effect.name == 'saturation':
-        unit = 'm/s' if effect.channel == 'linear' else 'rad/s'
-        body = f'a saturation of the {what} at ±{v:.3g} {unit}'
-    elif effect.name == 'scale':
-        body = f'a scale error on the {what}: the robot moves {v:.3f} × what it reports to move ({100 * (v - 1):+.1f} %)'
-    elif effect.name == 'gyro_bias':
-        body = f'a gyro bias of {v * 1e3:+.2f} mrad/s ({math.degrees(v) * 3600:+.0f} °/h)'
-    else:
-        body = f'a gyro scale error: the gyro reads {v:.3f} × the true yaw rate'
-    return body
+        return f'a pure delay between commanded and actual {what}: {size}'
+    if effect.name == 'first_order_lag':
+        return f'a first-order lag between commanded and actual {what}: {size} {_per_step(v, T)}'
+    if effect.name == 'accel_limit':
+        return f'an acceleration limit on the {what}: {size} (its ramp lengthens with the step size)'
+    if effect.name == 'deadband':
+        return f'a deadband on the commanded {what}: commands below {size} do not move the robot'
+    if effect.name == 'saturation':
+        return f'a saturation of the {what} at ±{size}'
+    if effect.name == 'scale':
+        return (f'a scale error on the {what}: the robot moves {size} × what it reports to move '
+                f'({100 * (v - 1):+.1f} %)')
+    if effect.name == 'gyro_bias':
+        return f'a gyro bias of {size} ({math.degrees(v) * 3600:+.0f} °/h)'
+    return f'a gyro scale error: the gyro reads {size} × the true yaw rate'
 
 
 def _main_channel(effect: Effect) -> str:

@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from gpmpc_ros.io.bags import TYPESTORE, BagError, BagWriter, read_messages, topic_types
+from gpmpc_ros.io.messages import has_angular_velocity
 
 TWIST_STAMPED = 'geometry_msgs/msg/TwistStamped'
 TWIST_TYPES = ('geometry_msgs/msg/Twist', TWIST_STAMPED)
@@ -189,8 +190,8 @@ def load_recording(path: str | Path, topics: TopicNames | None = None, *, need_c
     offsets: dict[str, list[int]] = {topic: [] for topic in read}
     no_rate = 0  # IMU messages that say they hold no angular velocity
     for m in read_messages(path, topics=read):
-        if m.topic == imu_topic and float(m.msg.angular_velocity_covariance[0]) == -1.0:
-            no_rate += 1  # the message's own convention; gyro_node skips these too
+        if m.topic == imu_topic and not has_angular_velocity(m.msg):
+            no_rate += 1  # gyro_node skips these too
             continue
         stamp = _stamp_ns(m.msg)
         if stamp is None:

@@ -9,7 +9,6 @@ from pathlib import Path
 from gpmpc_ros.cli import check_option
 from gpmpc_ros.io.output import json_text, output_file, write_json
 
-SECTIONS = ('controller', 'reference', 'perception', 'loop')
 REFERENCE_RESTART = 210   # [step] the Table 1 loop starts again from o_0 here, its GP full (200 points)
 REFERENCE_SKIP = 215      # [step] first state solved by IPOPT: 0.25 s into that second approach
 REFERENCE_PERIOD = 5      # [step] between recorded states, over all starts together
@@ -124,6 +123,7 @@ def _loop(args: argparse.Namespace) -> dict:
 
 
 _SECTION_RUNS = {'controller': _controller, 'reference': _reference, 'perception': _perception, 'loop': _loop}
+SECTIONS = tuple(_SECTION_RUNS)  # in the order they run
 
 
 def _plot(result: dict, path: Path) -> None:

@@ -37,10 +37,11 @@ def add_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--imu-axis', default='z', choices=['x', 'y', 'z', '-x', '-y', '-z'],
                         help="IMU-frame axis pointing up (the gyro's yaw axis) when imu_link is not base-aligned")
     defaults = AnalysisOptions()
-    parser.add_argument('--dt', type=float, default=defaults.dt, help='actuator update period of the replay [s]')
+    parser.add_argument('--dt', type=float, default=defaults.dt,
+                        help='step of the delay search, and the longest replay step where a slew limit feeds a lag [s]')
     parser.add_argument('--fit-fraction', type=float, default=defaults.fit_fraction,
-                        help='fit on the part of the recording that holds this share of the input activity (total variation of the '
-                             'commands), validate on the rest')
+                        help='fit on the part of the recording that holds this share of the input activity '
+                             '(total variation of the commands), validate on the rest')
     parser.add_argument('--bic-threshold', type=float, default=defaults.bic_threshold,
                         help='BIC drop an effect must bring to be kept')
     parser.add_argument('--max-effects', type=int, default=defaults.max_effects)

@@ -47,10 +47,16 @@ def _finite(name: str, *values: float) -> None:
         raise MessageError(f'{name} is not finite: {values}')
 
 
+def has_angular_velocity(msg: Any) -> bool:
+    """Whether a sensor_msgs/Imu carries an angular velocity: the message's own convention for "none"
+    is angular_velocity_covariance[0] = -1."""
+    return float(msg.angular_velocity_covariance[0]) != -1.0
+
+
 def imu_yaw_rate(msg: Any) -> float:
     """angular_velocity.z [rad/s] of a sensor_msgs/Imu; a MessageError when the IMU says it has none
-    (angular_velocity_covariance[0] = -1, the message's own convention) or it is not finite."""
-    if float(msg.angular_velocity_covariance[0]) == -1.0:
+    (`has_angular_velocity`) or it is not finite."""
+    if not has_angular_velocity(msg):
         raise MessageError('angular_velocity_covariance[0] is -1: the IMU provides no angular velocity')
     rate = float(msg.angular_velocity.z)
     _finite('angular_velocity.z', rate)
