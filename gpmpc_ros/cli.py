@@ -61,6 +61,9 @@ def main(argv: list[str] | None = None) -> int:
     except (ValueError, FileNotFoundError, OSError) as exc:
         print(f'gpmpc {args.command}: error: {exc}', file=sys.stderr)
         return 2
+    except KeyboardInterrupt:  # Ctrl-C: one line and the shell's 128 + SIGINT, not a traceback
+        print(f'gpmpc {args.command}: interrupted', file=sys.stderr)
+        return 130
 
 
 if __name__ == '__main__':

@@ -179,14 +179,17 @@ def test_controller_stops_on_stale_input_and_nan(ros):
 
 def test_controller_on_sim_time_stops_without_clock_and_when_the_clock_stops(ros):
     """Input ages are measured on the sim clock: before, with no /clock or a stopped one, no input ever
-    grew old and the watchdog (a timer on that clock) never fired, so the last command stayed."""
+    grew old and the watchdog (a timer on that clock) never fired, so the last command stayed; nor did
+    the diagnostics, on that clock too."""
     from builtin_interfaces.msg import Time
     from rosgraph_msgs.msg import Clock
 
     context, executor, probe = ros
     executor.add_node(ControllerNode(context=context, parameter_overrides=[
-        Parameter('kind', value='tmpc'), Parameter('use_sim_time', value=True)]))
+        Parameter('kind', value='tmpc'), Parameter('use_sim_time', value=True),
+        Parameter('diagnostics_period', value=0.1)]))
     commands = collect(probe, Twist, 'cmd_vel', COMMAND_QOS)
+    diagnostics = collect(probe, DiagnosticArray, 'diagnostics')
     clock_pub = probe.create_publisher(Clock, '/clock', 10)
     inputs = controller_inputs(executor, probe)
     send_frame(executor, inputs, 1.0, settle_s=0.05)
@@ -199,6 +202,9 @@ def test_controller_on_sim_time_stops_without_clock_and_when_the_clock_stops(ros
     assert abs(commands[-1].linear.x) + abs(commands[-1].angular.z) > 0, 'never servoed'
     # The clock and every input stop: a zero within the stall limit of wall time
     assert spin_until(executor, lambda: commands[-1].linear.x == 0.0 and commands[-1].angular.z == 0.0, 5.0)
+    # ... and the diagnostics keep coming, saying why (the stall counts again from that zero command)
+    assert spin_until(executor, lambda: diagnostics[-1].status[0].level == DiagnosticStatus.ERROR, 3.0)
+    assert '/clock stopped' in diagnostics[-1].status[0].message
 
 
 def _servo_inputs(servo, now):

@@ -34,6 +34,16 @@ def test_an_unusable_output_directory_is_refused_before_the_study(tmp_path: Path
     assert err == [f'gpmpc paper: error: {tmp_path}/afile/sub: {tmp_path}/afile exists and is not a directory']
 
 
+def test_ctrl_c_is_one_line_and_exit_130(tmp_path: Path, capsys, monkeypatch) -> None:
+    def interrupted(**_):
+        raise KeyboardInterrupt
+    monkeypatch.setattr('gpmpc_ros.commands.paper.run_study', interrupted)
+    code = main(['paper', '--out', str(tmp_path / 'paper')])
+    assert code == 130
+    assert capsys.readouterr().err.strip().splitlines() == ['gpmpc paper: interrupted']
+    assert not (tmp_path / 'paper' / 'results.json').exists()
+
+
 @pytest.mark.parametrize('steps, snapshots', [(10, []), (25, [20])])
 def test_a_short_run_writes_every_file_with_the_snapshots_inside_it(tmp_path: Path, capsys, steps: int,
                                                                      snapshots: list[int]) -> None:

@@ -44,7 +44,7 @@ DIAGNOSTICS = '/diagnostics'
 #: What the loop's judge (`load_run`) and the latency figures (`last_diagnostics`) read.
 JUDGED_TOPICS = '^(' + '|'.join(re.escape(topic) for topic in (FEATURE, HEADING, COMMAND, DIAGNOSTICS)) + ')$'
 #: Topics of perception, gyro and controller that the recorder subscribes before the sim starts.
-NODE_OUTPUTS = {FEATURE, '/gpmpc/corners', HEADING, CMD_VEL, COMMAND, DIAGNOSTICS}
+AWAITED_OUTPUTS = {FEATURE, '/gpmpc/corners', HEADING, CMD_VEL, COMMAND, DIAGNOSTICS}
 MATCH_SETTLE_S = 0.5  # [s] after the recorder found them: for the nodes to match each other
 # [s] real time: a 33 ms frame less perception (~5 ms), the sim and DDS on the same two cores
 REAL_TIME_SOLVE_BUDGET_S = 0.010
@@ -320,7 +320,7 @@ def _wait_for_outputs(nodes: NodeProcesses, recorder) -> None:
     a frame that replay then answered: 2 of 6 runs of a 4 s record-and-replay differed.
     """
     deadline = time.monotonic() + START_UP_LIMIT_S
-    expected = {topic for topic in NODE_OUTPUTS if recorder.records(topic)}
+    expected = {topic for topic in AWAITED_OUTPUTS if recorder.records(topic)}
     while not expected <= set(recorder.counts) and time.monotonic() < deadline and not nodes.died():
         time.sleep(0.05)
     time.sleep(MATCH_SETTLE_S)

@@ -340,10 +340,13 @@ def publish(bag: Path, *, topics: dict[str, str]) -> int:
             if hasattr(zero, 'header'):
                 zero.header.stamp = node.get_clock().now().to_msg()
             publishers[topic].publish(zero)
-        for topic in stopped:
-            publishers[topic].wait_for_all_acked(Duration(seconds=ACK_TIMEOUT_S))
+        unacked = [topic for topic in stopped
+                   if not publishers[topic].wait_for_all_acked(Duration(seconds=ACK_TIMEOUT_S))]
         if stopped:
             _progress(f'sent a zero command on {", ".join(stopped)}')
+        if unacked:
+            _progress(f'warning: not every subscriber acknowledged the zero command within '
+                      f'{ACK_TIMEOUT_S:g} s on {", ".join(unacked)}: check that the robot has stopped')
     finally:
         node.destroy_node()
         rclpy.try_shutdown()

@@ -138,7 +138,7 @@ class ControllerNode(GpmpcNode):
             'watchdog_period', 0.05, float_param('period of the stale-input check [s]', 0.005, 1.0,
                                                  read_only=True)).value
         diagnostics = self.declare_parameter(
-            'diagnostics_period', 1.0, float_param('period of the diagnostics message [s]', 0.05, 60.0,
+            'diagnostics_period', 1.0, float_param('period of the diagnostics message [s, steady clock]', 0.05, 60.0,
                                                    read_only=True)).value
         self._wait_for_stamps = self.declare_parameter(
             'wait_for_stamps', False, described('lock-step: act on a feature only once the heading and odometry '
@@ -188,9 +188,10 @@ class ControllerNode(GpmpcNode):
         self.create_timer(watchdog, self._on_watchdog)
         self._moving = False  # the last command was not zero
         self._clock_watch = ClockWatch(stall_s=CLOCK_STALL_S, ahead_s=timeout) if self.get_parameter('use_sim_time').value else None
-        if self._clock_watch is not None:  # a timer on the sim clock stops with it
-            self.create_timer(watchdog, self._on_clock_watchdog, clock=Clock(clock_type=ClockType.STEADY_TIME))
-        self.create_timer(diagnostics, self._publish_diagnostics)
+        steady = Clock(clock_type=ClockType.STEADY_TIME)  # a timer on the sim clock stops with it
+        if self._clock_watch is not None:
+            self.create_timer(watchdog, self._on_clock_watchdog, clock=steady)
+        self.create_timer(diagnostics, self._publish_diagnostics, clock=steady)
         if self._gp_file and gp_save_period > 0 and self._servo.controller.gp is not None:
             self.create_timer(gp_save_period, self._save_gp)
         self.get_logger().info(f'{kind} on the {scenario} parameters, target o* = {list(config.o_star)}, '
@@ -329,7 +330,10 @@ class ControllerNode(GpmpcNode):
         self._reported_misses = counters.deadline_misses
         level = DiagnosticStatus.OK
         message = counters.last_status
-        if new_misses:
+        stalled = self._clock_stalled()
+        if stalled is not None:
+            level, message = DiagnosticStatus.ERROR, stalled
+        elif new_misses:
             level = DiagnosticStatus.WARN
             message = f'{new_misses} step(s) missed the {1e3 * servo.deadline_s:.0f} ms deadline'
         elif status_kind(counters.last_status) in FAULTS:
