@@ -424,6 +424,11 @@ def test_maybe_refit_cadence():
     ({'lengthscale_bounds': (2.0, 1.0)}, 'lengthscale_bounds'),
     ({'noise_var_bounds': (0.0, 1.0)}, 'noise_var_bounds'),
     ({'signal_var_bounds': 3.0}, 'signal_var_bounds'),
+    ({'learn_noise': 'false'}, 'learn_noise'),      # bool('false') is True: the noise was learnt
+    ({'learn_noise': 0}, 'learn_noise'),
+    ({'noise_var': '1e-3'}, 'noise_var'),           # numpy reads the string as a number
+    ({'signal_var': ['1e-2'] * P}, 'signal_var'),
+    ({'lengthscales': True}, 'lengthscales'),
 ])
 def test_bad_options_name_the_parameter(options, name):
     with pytest.raises(ValueError, match=name):
@@ -461,6 +466,29 @@ def test_save_replaces_the_file_whole(tmp_path):
     filled_gp(12).save(path)
     assert sorted(p.name for p in tmp_path.iterdir()) == ['gp.npz']  # no partial file left beside it
     assert ResidualGP.load(path).n_points == 12
+
+
+@pytest.mark.parametrize('existing', ['directory', 'none'])
+def test_a_save_onto_a_directory_is_refused_naming_it_and_leaves_no_staged_copy(tmp_path, existing):
+    """Onto a directory, the rename raised IsADirectoryError and left `.gp.PID.partial` beside it."""
+    path = tmp_path / 'gp'
+    if existing == 'directory':
+        path.mkdir()
+        with pytest.raises(ValueError, match=r'gp: GP not saved: a directory'):
+            filled_gp(3).save(path)
+    else:
+        filled_gp(3).save(path)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ['gp']
+
+
+def test_a_failed_save_leaves_no_staged_copy(tmp_path, monkeypatch):
+    def refuse(src, dst):
+        raise PermissionError(f'cannot replace {dst}')
+
+    monkeypatch.setattr('gpmpc_ros.core.gp.os.replace', refuse)
+    with pytest.raises(PermissionError):
+        filled_gp(3).save(tmp_path / 'gp.npz')
+    assert list(tmp_path.iterdir()) == []
 
 
 @pytest.mark.parametrize('field', ['Y', 'Z', 'W', 'log_params'])

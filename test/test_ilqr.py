@@ -72,13 +72,43 @@ def test_an_iteration_starts_only_if_it_ends_before_the_deadline_at_the_last_pac
     assert solve(problem, x0, np.zeros((10, 2)), settings=settings, deadline=deadline).iterations == iterations
 
 
-def test_ilqr_rejects_bad_settings():
-    with pytest.raises(ValueError, match='max_iterations'):
-        ILQRSettings(max_iterations=0)
-    with pytest.raises(ValueError, match='regularisation'):
-        ILQRSettings(regularisation='diagonal')
-    with pytest.raises(ValueError, match='longer_ratio'):
-        ILQRSettings(longer_ratio=-1.0)
+@pytest.mark.parametrize('field, value', [
+    ('max_iterations', 0), ('max_iterations', 1.5), ('max_iterations', True),
+    ('regularisation', 'diagonal'),
+    ('longer_ratio', -1.0), ('longer_ratio', float('nan')),
+    ('reg_factor', 1.0), ('reg_factor', 0.5), ('reg_factor', float('inf')),   # 1 and 0.5 hung `solve`
+    ('alphas', ()), ('alphas', (1.0, -0.5)), ('alphas', (1.0, float('nan'))), ('alphas', 0.5),
+    ('armijo', -1e-4), ('armijo', 1.0), ('tolerance', float('nan')), ('tolerance', -1.0),
+    ('reg_init', float('nan')), ('reg_max', float('inf')), ('reg_min', 0.0), ('reg_init', 1e9),
+])
+def test_ilqr_rejects_bad_settings_naming_the_field(field, value):
+    name = 'reg_init' if field.startswith('reg_') and field != 'reg_factor' else field
+    with pytest.raises(ValueError, match=f'^{name}: must be'):
+        ILQRSettings(**{field: value})
+
+
+def test_ilqr_settings_hold_python_numbers():
+    settings = ILQRSettings(max_iterations=np.int64(3), alphas=[np.float64(1.0), 0.5])
+    assert type(settings.max_iterations) is int and settings.alphas == (1.0, 0.5) and hash(settings)
+
+
+class Diverged(LinearQuadratic):
+    """The LQ problem whose dynamics' derivatives are not finite, as along a horizon that diverged."""
+
+    def rollout(self, s0, U, S_ref, k, K, alpha, linearize=False):
+        S, U_new, cost, derivs = super().rollout(s0, U, S_ref, k, K, alpha, linearize)
+        if derivs is not None:
+            derivs = (np.full_like(derivs[0], np.nan), *derivs[1:])
+        return S, U_new, cost, derivs
+
+
+def test_a_non_finite_linearisation_is_a_value_error_naming_it():
+    """numba's LinAlgError ('Array must not contain infs or NaNs') named neither the pass nor the arrays."""
+    problem, x0 = lq_problem(Diverged)
+    with pytest.raises(ValueError, match=r'^backward pass of iteration 1: non-finite F_s along the trajectory') \
+            as info:
+        solve(problem, x0, np.zeros((5, 2)))
+    assert not isinstance(info.value, np.linalg.LinAlgError)
 
 
 class Recording(LinearQuadratic):

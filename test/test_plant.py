@@ -300,7 +300,40 @@ def test_config_sections_must_be_section_objects(kwargs: dict, match: str) -> No
         PlantConfig(**kwargs)
 
 
-@pytest.mark.parametrize('seed', [1.5, -1, True, '3'])
+@pytest.mark.parametrize('t_cmd, cmd, t_out, name', [
+    ([1.0, 0.0], [2.0, 1.0], [2.0], 't_cmd'),          # gave [0, 2] for t_out [0.5, 2]
+    ([0.0, 1.0], [1.0, 2.0], [2.0, 0.5], 't_out'),     # gave [1, 1], not [2, 1]
+    ([0.0, 1.0], [np.nan, 2.0], [2.0], 'cmd'),         # every later output NaN, even after a finite command
+    ([0.0, np.inf], [1.0, 2.0], [2.0], 't_cmd'),
+    ([0.0, 1.0], [1.0, 2.0], [np.nan], 't_out'),
+])
+def test_actuator_response_refuses_unsorted_or_non_finite_inputs_naming_them(t_cmd, cmd, t_out, name) -> None:
+    with pytest.raises(ValueError, match=rf'^{name} must be'):
+        actuator_response(np.array(t_cmd), np.array(cmd), np.array(t_out), ActuatorConfig(), dt=0.05)
+
+
+def test_actuator_response_holds_the_last_of_equal_stamps() -> None:
+    out = actuator_response(np.array([0.0, 1.0, 1.0]), np.array([1.0, 2.0, 3.0]), np.array([0.5, 2.0, 2.0]),
+                            ActuatorConfig(), dt=0.05)
+    np.testing.assert_array_equal(out, [1.0, 3.0, 3.0])
+
+
+@pytest.mark.parametrize('seed', [np.int64(0), np.uint8(3)])
+def test_numpy_integers_are_seeds(seed) -> None:
+    np.testing.assert_array_equal(Plant(PlantConfig.experiment(), O0, seed=seed).observe(),
+                                  Plant(PlantConfig.experiment(), O0, seed=int(seed)).observe())
+
+
+def test_numpy_numbers_are_config_values_held_as_python_numbers() -> None:
+    config = PlantConfig.from_dict({'T': np.float32(0.05), 'seed': np.int64(2),
+                                    'linear': {'time_constant_s': np.float64(0.07)}})
+    assert config.to_dict() == PlantConfig.from_dict({'T': float(np.float32(0.05)), 'seed': 2,
+                                                      'linear': {'time_constant_s': 0.07}}).to_dict()
+    assert type(config.T) is float and type(config.seed) is int and type(config.linear.time_constant_s) is float
+    yaml.safe_dump(config.to_dict())
+
+
+@pytest.mark.parametrize('seed', [1.5, -1, True, '3', np.bool_(True)])
 def test_bad_plant_seed_names_seed(seed: object) -> None:
     with pytest.raises(ValueError, match=r'^seed must be a non-negative integer'):
         Plant(PlantConfig.table1(), O0, seed=seed)

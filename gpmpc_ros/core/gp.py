@@ -369,6 +369,9 @@ def _weighted_sq_diff_sum(Z: np.ndarray, weights: np.ndarray) -> np.ndarray:
 
 
 def _broadcast_positive(value, shape: tuple[int, ...], name: str) -> np.ndarray:
+    # numpy reads the string '1e-3' as a number, and True as 1: neither is one here
+    if np.asarray(value).dtype.kind not in 'iuf':
+        raise ValueError(f'{name} must be a number or an array of numbers, got {value!r}')
     arr = np.asarray(value, dtype=float)
     try:
         arr = np.broadcast_to(arr, shape).copy()
@@ -512,6 +515,8 @@ class ResidualGP:
             raise ValueError(f'budget must be <= {MAX_BUDGET}, got {budget!r}')
         if keep not in KEEP_RULES:
             raise ValueError(f'keep must be one of {KEEP_RULES}, got {keep!r}')
+        if not isinstance(learn_noise, (bool, np.bool_)):   # bool('false') is True: the noise was learnt
+            raise ValueError(f'learn_noise must be true or false, got {learn_noise!r}')
         if sample_period is not None and (isinstance(sample_period, bool) or not isinstance(sample_period, numbers.Real)
                                           or not 0.0 < sample_period < math.inf):
             raise ValueError(f'sample_period must be a finite number > 0 or None, got {sample_period!r}')
@@ -784,7 +789,7 @@ class ResidualGP:
 
         Raises:
             ValueError: naming `path`, when the data, factors or hyperparameters are not all finite (a
-                model that cannot predict is not saved over one that can).
+                model that cannot predict is not saved over one that can), or `path` is a directory.
         """
         n = self._n
         opts = self._options()
@@ -793,16 +798,22 @@ class ResidualGP:
             _check_finite(Z=self._Z[:n], Y=self._Y[:n], W=self._W[:, :n, :n], log_params=self._log_params)
         except ValueError as exc:
             raise ValueError(f'{path}: GP not saved: {exc}') from None
+        if path.is_dir():   # else found only by the rename, after a full copy was staged beside it
+            raise ValueError(f'{path}: GP not saved: a directory, not a file')
         staged = path.with_name(f'.{path.name}.{os.getpid()}.partial')
-        with open(staged, 'wb') as f:
-            np.savez(f, Z=self._Z[:n], Y=self._Y[:n], W=self._W[:, :n, :n],
-                     log_params=self._log_params, initial_log_params=self._initial_log_params,
-                     adds_since_fit=self._adds_since_fit, keep=opts.pop('keep'),
-                     sample_period=np.nan if self.sample_period is None else self.sample_period,
-                     **{name: np.asarray(value) for name, value in opts.items()})
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(staged, path)
+        try:
+            with open(staged, 'wb') as f:
+                np.savez(f, Z=self._Z[:n], Y=self._Y[:n], W=self._W[:, :n, :n],
+                         log_params=self._log_params, initial_log_params=self._initial_log_params,
+                         adds_since_fit=self._adds_since_fit, keep=opts.pop('keep'),
+                         sample_period=np.nan if self.sample_period is None else self.sample_period,
+                         **{name: np.asarray(value) for name, value in opts.items()})
+                f.flush()
+                os.fsync(f.fileno())
+            os.replace(staged, path)
+        except BaseException:   # a full disk, a rename refused, Ctrl-C: no staged copy is left behind
+            staged.unlink(missing_ok=True)
+            raise
 
     @classmethod
     def load(cls, path: str | Path) -> ResidualGP:

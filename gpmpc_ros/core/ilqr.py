@@ -14,6 +14,8 @@ never does.
 """
 from __future__ import annotations
 
+import math
+import numbers
 import time
 from dataclasses import dataclass, field
 from typing import Protocol
@@ -21,6 +23,10 @@ from typing import Protocol
 import numpy as np
 
 from .kernels import njit
+
+
+#: The names of a linearisation's arrays, in `Problem.rollout`'s order.
+DERIVATIVES = ('F_s', 'F_u', 'l_s', 'l_u', 'l_ss', 'l_uu', 'l_us', 'lf_s', 'lf_ss')
 
 
 class Problem(Protocol):
@@ -139,14 +145,42 @@ class ILQRSettings:
     regularisation: str = 'state'    # state: V_ss + mu I | control: Q_uu + mu I
 
     def __post_init__(self):
-        if self.max_iterations < 1:
-            raise ValueError(f'max_iterations: must be >= 1, got {self.max_iterations}')
-        if self.regularisation not in ('state', 'control'):
-            raise ValueError(f"regularisation: must be 'state' or 'control', got {self.regularisation!r}")
-        if not self.longer_ratio >= 0.0:
-            raise ValueError(f'longer_ratio: must be >= 0, got {self.longer_ratio}')
-        if not 0.0 < self.reg_min <= self.reg_init <= self.reg_max:
-            raise ValueError('reg_init: need 0 < reg_min <= reg_init <= reg_max')
+        _check(is_integer(self.max_iterations) and self.max_iterations >= 1, 'max_iterations', 'an integer >= 1',
+               self.max_iterations)
+        _check(is_real(self.tolerance) and 0.0 <= self.tolerance < math.inf, 'tolerance', 'finite and >= 0',
+               self.tolerance)
+        _check(all(is_real(v) and 0.0 < v < math.inf for v in (self.reg_min, self.reg_init, self.reg_max))
+               and self.reg_min <= self.reg_init <= self.reg_max, 'reg_init',
+               'finite, with 0 < reg_min <= reg_init <= reg_max', (self.reg_min, self.reg_init, self.reg_max))
+        # mu must grow when multiplied: at <= 1 the regularisation loop of `solve` never ends
+        _check(is_real(self.reg_factor) and 1.0 < self.reg_factor < math.inf, 'reg_factor', 'finite and > 1',
+               self.reg_factor)
+        _check(isinstance(self.alphas, (tuple, list)) and len(self.alphas) > 0
+               and all(is_real(a) and 0.0 < a < math.inf for a in self.alphas), 'alphas',
+               'a non-empty sequence of finite step sizes > 0', self.alphas)
+        _check(is_real(self.armijo) and 0.0 <= self.armijo < 1.0, 'armijo', 'in [0, 1)', self.armijo)
+        _check(is_real(self.longer_ratio) and self.longer_ratio >= 0.0, 'longer_ratio', '>= 0 (inf: never longer)',
+               self.longer_ratio)
+        _check(self.regularisation in ('state', 'control'), 'regularisation', "'state' or 'control'",
+               self.regularisation)
+        # held as Python numbers: `range` takes no float, and a list given for alphas would stay mutable
+        object.__setattr__(self, 'max_iterations', int(self.max_iterations))
+        object.__setattr__(self, 'alphas', tuple(float(a) for a in self.alphas))
+
+
+def is_real(value) -> bool:
+    """Whether `value` is a real number, numpy's included; bool is an int to Python, but no number here."""
+    return isinstance(value, numbers.Real) and not isinstance(value, bool)
+
+
+def is_integer(value) -> bool:
+    """Whether `value` is an integer, numpy's included, and not a bool."""
+    return isinstance(value, numbers.Integral) and not isinstance(value, bool)
+
+
+def _check(ok: bool, name: str, allowed: str, value) -> None:
+    if not ok:
+        raise ValueError(f'{name}: must be {allowed}, got {value!r}')
 
 
 @dataclass
@@ -203,7 +237,13 @@ def solve(problem: Problem, s0: np.ndarray, U0: np.ndarray, *, settings: ILQRSet
         if derivs is None:      # the accepted trial was not the linearised one
             derivs = problem.rollout(s0, result.U, result.S, zero_k, zero_K, 0.0, linearize=True)[3]
         while True:
-            k, K, dV, ok = backward_pass(*derivs, reg, settings.regularisation == 'state', free)
+            try:
+                k, K, dV, ok = backward_pass(*derivs, reg, settings.regularisation == 'state', free)
+            except np.linalg.LinAlgError as exc:   # numba's: a non-finite Q_uu, whatever made it so
+                bad = [name for name, d in zip(DERIVATIVES, derivs) if not np.all(np.isfinite(d))]
+                raise ValueError(f'backward pass of iteration {iteration + 1}: '
+                                 + (f'non-finite {", ".join(bad)} along the trajectory (it diverged)' if bad
+                                    else str(exc))) from exc
             if ok or reg >= settings.reg_max:
                 break
             reg = min(reg * settings.reg_factor, settings.reg_max)

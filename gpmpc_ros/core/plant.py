@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import numbers
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -39,7 +40,7 @@ from gpmpc_ros.core.kernels import njit
 
 # Commands issued at t and looked up at t (no delay) must be found despite float round-off.
 _STAMP_TOLERANCE = 1e-9  # [s]
-_MAX_PERIOD_S = 10.0  # [s] longest control period T, and so longest step
+MAX_PERIOD_S = 10.0  # [s] longest control period T, and so longest step
 
 
 def lag_time_constant(a: float, T: float) -> float:
@@ -57,7 +58,7 @@ def _check(name: str, value: Any, *, low: float | None = None, low_open: bool = 
     rng = f'{"(" if low_open else "["}{low if low is not None else "-inf"}, {high if high is not None else "inf"}]'
     if allow_none:
         rng += ' or null (no limit)'
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+    if isinstance(value, bool) or not isinstance(value, numbers.Real) or not math.isfinite(value):
         raise ValueError(f'{name} must be a finite number in {rng}, got {value!r}')
     if low is not None and (value < low or (low_open and value == low)):
         raise ValueError(f'{name} must be in {rng}, got {value!r}')
@@ -67,7 +68,7 @@ def _check(name: str, value: Any, *, low: float | None = None, low_open: bool = 
 
 def _check_seed(name: str, value: Any) -> None:
     """Raise a ValueError naming `name` unless `value` is a non-negative integer (not a bool)."""
-    if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < 0:
         raise ValueError(f'{name} must be a non-negative integer, got {value!r}')
 
 
@@ -150,10 +151,16 @@ class PlantConfig:
 
     def __post_init__(self) -> None:
         self.validate()
+        # numpy scalars held as Python's: to_dict then gives plain YAML and JSON values
+        for config in (self, *(getattr(self, name) for name in _SECTIONS)):
+            for f in dataclasses.fields(config):
+                value = getattr(config, f.name)
+                if isinstance(value, np.generic):
+                    setattr(config, f.name, value.item())
 
     def validate(self) -> None:
         """Raise ValueError naming the offending field and its allowed range."""
-        _check('PlantConfig.T', self.T, low=0.0, low_open=True, high=_MAX_PERIOD_S)
+        _check('PlantConfig.T', self.T, low=0.0, low_open=True, high=MAX_PERIOD_S)
         _check('PlantConfig.y_c', self.y_c, low=0.0, low_open=True)
         _check_seed('PlantConfig.seed', self.seed)
         for name, section in _SECTIONS.items():
@@ -277,21 +284,31 @@ def actuator_response(t_cmd: np.ndarray, cmd: np.ndarray, t_out: np.ndarray, cha
     channel rests on the command `initial` (actual velocity scale × initial).
 
     Args:
-        t_cmd: (n,) increasing command stamps [s].
-        cmd: (n,) commanded velocities.
-        t_out: (m,) increasing query stamps [s].
+        t_cmd: (n,) non-decreasing command stamps [s] (of equal stamps the last command holds).
+        cmd: (n,) commanded velocities, finite.
+        t_out: (m,) non-decreasing query stamps [s].
         channel: the effects to apply.
         dt: longest step [s] of an accel_limit feeding a lag (which sees the limited command as
             held over each step); nothing else depends on it. With commands and outputs every T and
             dt = T this is `Plant.step`, and eq. (64) for a = 1 − exp(−T/τ).
         initial: command in effect, at rest, before the first one.
+
+    Raises:
+        ValueError: naming the argument, for a non-finite value or decreasing stamps.
     """
     t_cmd = np.asarray(t_cmd, dtype=float)
     cmd = np.asarray(cmd, dtype=float)
     t_out = np.asarray(t_out, dtype=float)
     if t_cmd.shape != cmd.shape or t_cmd.ndim != 1:
         raise ValueError(f't_cmd and cmd must be 1-D of equal length, got {t_cmd.shape} and {cmd.shape}')
-    _check('dt', float(dt), low=0.0, low_open=True, high=_MAX_PERIOD_S)
+    # Unsorted stamps gave wrong values without a word, and one NaN command every later output NaN.
+    for name, values in (('t_cmd', t_cmd), ('cmd', cmd), ('t_out', t_out), ('initial', np.asarray(initial, float))):
+        if not np.all(np.isfinite(values)):
+            raise ValueError(f'{name} must be finite, got {np.asarray(values).tolist()}')
+    for name, stamps in (('t_cmd', t_cmd), ('t_out', t_out)):
+        if stamps.ndim != 1 or np.any(np.diff(stamps) < 0.0):
+            raise ValueError(f'{name} must be 1-D and non-decreasing [s]')
+    _check('dt', float(dt), low=0.0, low_open=True, high=MAX_PERIOD_S)
     if t_out.size == 0:
         return np.empty(0)
     t0 = min(t_cmd[0], t_out[0]) if t_cmd.size else t_out[0]
@@ -412,7 +429,7 @@ class Plant:
         if u.shape != (2,) or not np.all(np.isfinite(u)):
             raise ValueError(f'u must be 2 finite numbers [v_d, w_d], got {u!r}')
         dt = self.config.T if dt is None else float(dt)
-        _check('dt', dt, low=0.0, low_open=True, high=_MAX_PERIOD_S)
+        _check('dt', dt, low=0.0, low_open=True, high=MAX_PERIOD_S)
         cfg = self.config
         actual = np.empty(2)
         for i, (name, channel) in enumerate((('linear', cfg.linear), ('angular', cfg.angular))):
