@@ -1,6 +1,7 @@
 """Controller: configuration errors, the Table 1 closed loop, and what the GP learns."""
 import contextlib
 import copy
+import json
 import os
 import re
 import signal
@@ -61,6 +62,15 @@ def test_bad_configuration_names_the_parameter(overrides, name):
     ({'noise_var': (0.0,) * 5}, "noise_var: must be within the GP's noise_var_bounds"),
     ({'noise_var': (2.0,) * 5}, "noise_var: must be within the GP's noise_var_bounds"),
     ({'gp_budget': 10**9}, 'gp_budget: must be <= 2000'),
+    # targets the camera cannot hold (the robot drove to a box edge), a goal never reached, a T no plant steps
+    ({'o_star': (2.0, 0.35, 0.5, 0.0, 0.0)}, 'o_star: must be inside the visibility box'),
+    ({'o_star': (-0.5, 0.39, 0.5, 0.0, 0.0)}, 'o_star: must be inside the visibility box'),
+    ({'o_star': (-0.5, 0.0, 0.5, 0.0, 0.0)}, 'o_star: must be inside the visibility box box_min..box_max in x_i, '
+                                             'y_i, with y_i > 0'),
+    ({'o_star': (-0.5, -0.1, 0.5, 0.0, 0.0), 'box_min': (-0.58, -0.2)}, 'o_star: must be inside'),
+    ({'goal_tolerance': (0.0, 0.0, 0.0)}, 'goal_tolerance: must be positive entries'),
+    ({'goal_tolerance': (0.01, -0.01, 0.035)}, 'goal_tolerance: must be positive entries'),
+    ({'T': 1e6}, "T: must be <= 10 s (the plant's longest step)"),
 ])
 def test_a_value_of_the_wrong_type_or_beyond_the_gp_is_a_value_error_naming_the_parameter(overrides, message):
     with pytest.raises(ValueError, match='^' + re.escape(message)):
@@ -95,6 +105,18 @@ def test_an_unknown_parameter_is_named_by_every_constructor(make):
 def test_from_dict_refuses_what_is_no_mapping_of_plain_values(values, message):
     with pytest.raises(ValueError, match='^' + re.escape(message)):
         ControllerConfig.from_dict(values)
+
+
+@pytest.mark.parametrize('given', [np.array, list, tuple])
+def test_sequences_are_held_as_tuples_of_python_floats(given):
+    """An ndarray or a list was held as given: to_dict was no JSON, == and hash raised, and the validated
+    config could be changed after (cfg.Q[1] = -3 reached the controller)."""
+    Q = [np.float64(1.0), 3, np.float32(0.5), 0.0, 0.0]
+    config = ControllerConfig.table1(Q=given(Q), box_min=given([-0.58, 0.0]))
+    assert config.Q == (1.0, 3.0, float(np.float32(0.5)), 0.0, 0.0) and config.box_min == (-0.58, 0.0)
+    assert all(type(v) is float for v in config.Q + config.box_min)
+    assert config == ControllerConfig.table1(Q=(1.0, 3.0, 0.5, 0.0, 0.0)) and hash(config)
+    json.dumps(config.to_dict())
 
 
 def test_round_trip():
@@ -155,6 +177,24 @@ def test_each_executed_plan_is_saturated_predicted_and_no_dearer_than_its_warm_s
     assert kept >= 1             # and the warm start was the cheaper plan at least once
 
 
+@pytest.mark.parametrize('o0', [[0.55, 0.143, 0.0, 0.0, 0.0], [0.55, 0.332, 0.0, 0.0, 0.0]])
+def test_from_rest_a_plan_cheaper_than_standing_still_is_executed(o0):
+    """T-MPC from these starts at rest: saturating the solver's plan made it dearer than the zero warm
+    start, the zero inputs were kept, the state stayed as it was and every later step repeated it:
+    zero for all 400 steps, the error as at the start (4 of 120 grid starts, all at x_i = 0.55)."""
+    controller = Controller(ControllerConfig.table1('tmpc'))
+    plant = Plant(PlantConfig.table1(), np.array(o0))
+    o = plant.observe()
+    standing_still = controller.problem().trajectory(initial_state(o), np.zeros_like(controller.warm_start))[1]
+    u = controller.step(o)
+    assert np.any(u != 0.0)
+    assert controller.stats['cost'] < standing_still and not controller.stats['kept_warm_start']
+    for _ in range(20):
+        o = plant.step(u)
+        u = controller.step(o)
+    assert np.linalg.norm(o[:2] - np.asarray(o0[:2])) > 0.05    # it got going
+
+
 def test_quadratic_terminal_cost_leaves_a_larger_static_error(table1_runs):
     gp, q = metrics(table1_runs['gpmpc'])['static_error'], metrics(table1_runs['qgpmpc'])['static_error']
     assert q['theta'] > gp['theta']
@@ -205,11 +245,27 @@ def test_tmpc_refuses_a_gp(tmp_path, make):
             Controller.load(tmp_path / 'gp.npz', config)
 
 
-def test_a_gp_of_other_dimensions_is_refused_naming_them(tmp_path):
+@pytest.mark.parametrize('make', ['construct', 'load'])
+def test_a_gp_of_other_dimensions_is_refused_naming_them(tmp_path, make):
     """Loaded, a 3-input, 2-output GP failed at the first step: 'operands could not be broadcast'."""
     ResidualGP(n_inputs=3, n_outputs=2).save(tmp_path / 'gp.npz')
-    with pytest.raises(ValueError, match=r'^gp: 3 inputs and 2 outputs, the controller needs 7 inputs'):
-        Controller.load(tmp_path / 'gp.npz', ControllerConfig.table1('gpmpc'))
+    with pytest.raises(ValueError, match=r'^(gp|.*gp\.npz): 3 inputs and 2 outputs, the controller needs 7 inputs'):
+        if make == 'construct':
+            Controller(ControllerConfig.table1('gpmpc'), gp=ResidualGP.load(tmp_path / 'gp.npz'))
+        else:
+            Controller.load(tmp_path / 'gp.npz', ControllerConfig.table1('gpmpc'))
+
+
+@pytest.mark.parametrize('config, message', [
+    (ControllerConfig.experiment(gp_budget=50), r'^gp: its GP keeps up to 200 points, gp_budget is 50'),
+    (ControllerConfig.table1('gpmpc'), r'^gp: its GP learnt transitions of T = 0.0333333 s, the controller steps '
+                                       r'at T = 0.05 s'),
+])
+def test_a_gp_given_to_the_constructor_is_checked_as_load_checks_it(tmp_path, config, message):
+    """The constructor took a GP that `load` refused: the config's gp_budget and T were then not the GP's."""
+    Controller(ControllerConfig.experiment()).save(tmp_path / 'gp.npz')
+    with pytest.raises(ValueError, match=message):
+        Controller(config, gp=ResidualGP.load(tmp_path / 'gp.npz'))
 
 
 def test_saved_gp_survives_a_restart(tmp_path):
@@ -284,6 +340,44 @@ def test_a_failed_step_leaves_nothing_behind_for_the_next_one():
     u = controller.step(o + 0.001)
     np.testing.assert_array_equal(u, reference.step(o + 0.001))
     assert np.isfinite(controller.stats['cost'])
+
+
+@pytest.mark.parametrize('kind, o', [
+    ('tmpc', np.array([0.5, 0.1, 1e200, 0.0, 0.0])),     # a heading this large: a horizon of NaN derivatives
+    ('gpmpc', np.array([0.5, 0.1, 1e160, 0.0, 0.0])),
+])
+def test_a_numerical_failure_of_a_step_is_a_value_error_naming_it_and_resets(kind, o):
+    """numba's LinAlgError 'Array must not contain infs or NaNs' had named neither the solve nor the state."""
+    controller = Controller(ControllerConfig.table1(kind))
+    sane = np.array([0.5, 0.1, 0.0, 0.0, 0.0])
+    reference = copy.deepcopy(controller)
+    reference.step(sane)
+    controller.step(sane)
+    with pytest.raises(ValueError, match=r'^solve: numerical failure from o = \[0\.5, 0\.1, 1e\+\d+, 0\.0, 0\.0\]: '
+                                         r'backward pass of iteration 1: non-finite .* along the trajectory') as info:
+        controller.step(o)
+    assert not isinstance(info.value, np.linalg.LinAlgError)   # one type, ValueError, for every failed solve
+    np.testing.assert_array_equal(controller.warm_start, 0.0)
+    reference.learn(*reference._last, o)   # the failed step learnt the transition into o first
+    reference.reset(keep_gp=True)
+    np.testing.assert_array_equal(controller.step(sane), reference.step(sane))
+
+
+def test_background_refits_do_not_run_a_script_without_a_main_guard_anew(tmp_path):
+    """Spawned, the refit worker imported the script as its __main__: an unguarded body ran again in it
+    (its marker written twice), then died starting a worker of its own, and the refit 'failed'."""
+    marker = tmp_path / 'ran.txt'
+    script = tmp_path / 'study.py'
+    script.write_text('import os\n'
+                      'from gpmpc_ros.core import controller\n'
+                      f'with open({str(marker)!r}, "a") as f:\n'
+                      '    f.write(f"{os.getpid()}\\n")\n'
+                      'print(controller._refit_pool().submit(os.getpid).result(), flush=True)\n'
+                      'controller.stop_background_refits()\n')
+    run = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=120)
+    assert run.returncode == 0, run.stderr
+    ran_in = marker.read_text().split()
+    assert len(ran_in) == 1 and ran_in != run.stdout.split()   # once, in the script's process, not the worker's
 
 
 def test_load_refuses_a_gp_of_another_budget_naming_both(tmp_path):

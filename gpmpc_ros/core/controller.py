@@ -18,11 +18,12 @@ from __future__ import annotations
 
 import math
 import multiprocessing
-import numbers
 import os
 import signal
+import sys
 import threading
 import time
+import types
 from collections import deque
 from collections.abc import Mapping
 from concurrent.futures import CancelledError, Future, ProcessPoolExecutor
@@ -35,8 +36,9 @@ from .adm import COMPLETE, PAPER, covariance, initial_state
 from .costs import EXACT, GAUSS_NEWTON, N_BOX, check_cost_inputs
 from .dmpc import CostWeights, DMPCProblem
 from .gp import MAX_BUDGET, NOISE_VAR_BOUNDS, ResidualGP
-from .ilqr import ILQRResult, ILQRSettings, solve
+from .ilqr import ILQRResult, ILQRSettings, is_integer, is_real, solve
 from .nominal import N_INPUT, N_STATE, lag_map, nominal_step
+from .plant import MAX_PERIOD_S
 from .visibility import filter_first_input
 
 KINDS = ('gpmpc', 'tmpc', 'qgpmpc')
@@ -60,6 +62,15 @@ def _refit_pool() -> ProcessPoolExecutor:
     if _REFIT_POOL is None:
         _REFIT_POOL = ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context('spawn'),
                                           initializer=_init_refit_worker)
+        # The worker starts in the first submit. Spawned, it imports the parent's __main__ first: a script
+        # without an `if __name__ == '__main__':` guard ran anew in it (its files written again), and died
+        # when it started a worker of its own, the refit 'failed'. A refit needs nothing of __main__.
+        main = sys.modules['__main__']
+        sys.modules['__main__'] = types.ModuleType('__main__')
+        try:
+            _REFIT_POOL.submit(int)
+        finally:
+            sys.modules['__main__'] = main
     return _REFIT_POOL
 
 
@@ -103,6 +114,10 @@ def stop_background_refits() -> None:
     pool.shutdown(wait=True, cancel_futures=True)
 
 
+#: Fractions of the solver's plan tried, saturated, when the warm start it would keep is zero inputs (`_executable`).
+REST_STEP_FRACTIONS = (0.5, 0.25, 0.125, 0.0625, 0.03125)
+
+
 @dataclass(frozen=True)
 class ControllerConfig:
     """Every parameter of the controller; units SI, angles in rad. Validated on construction."""
@@ -144,6 +159,7 @@ class ControllerConfig:
     ahead_tolerance: float = 0.05                         # act: largest |o_k - predicted o_k| answered by feedback
     solve_budget: float = 0.0                             # [s wall] no iLQR iteration after the first that would
                                                           #     end later into a warm solve; 0 = none (reproducible)
+    cold_solve_budget: float = 0.0                        # [s wall] the same for a cold solve (cold_start_iterations)
     solver_threads: int = 2                               # 1: a solve runs on the calling thread; 2: its forward
                                                           #     passes share each stage's GP outputs with a second, which
                                                           #     also computes a linearising pass's derivatives a stage
@@ -155,8 +171,12 @@ class ControllerConfig:
             value = getattr(self, f.name)
             allowed, is_kind = _FIELD_KINDS['tuple' if f.type.startswith('tuple[') else f.type]
             _check(is_kind(value), f.name, allowed, value)
-            if isinstance(value, np.generic):   # held as Python's: plain values in to_dict, YAML and JSON
+            # held as Python's, sequences as tuples of floats: plain values in to_dict, YAML and JSON, and
+            # a validated config that nothing can change (an array or a list given would stay mutable)
+            if isinstance(value, np.generic):
                 object.__setattr__(self, f.name, value.item())
+            elif f.type.startswith('tuple['):
+                object.__setattr__(self, f.name, tuple(float(v) for v in value))
         _check(self.kind in KINDS, 'kind', f'one of {KINDS}', self.kind)
         _check(self.propagation in PROPAGATIONS, 'propagation', f'one of {tuple(PROPAGATIONS)}',
                self.propagation)
@@ -167,8 +187,9 @@ class ControllerConfig:
         for name in ('T', 'y_c', 'alpha'):
             value = getattr(self, name)
             _check(math.isfinite(value) and value > 0, name, '> 0', value)
+        _check(self.T <= MAX_PERIOD_S, 'T', f"<= {MAX_PERIOD_S:g} s (the plant's longest step)", self.T)
         for name in ('eta', 'lam', 'b1', 'b2', 'quantile', 'tolerance', 'ahead_tolerance', 'barrier_model_width',
-                     'solve_budget'):
+                     'solve_budget', 'cold_solve_budget'):
             value = getattr(self, name)
             _check(math.isfinite(value) and value >= 0, name, '>= 0', value)
         for name, low in (('horizon', 1), ('iterations', 1), ('cold_start_iterations', 0), ('gp_budget', 1),
@@ -188,12 +209,20 @@ class ControllerConfig:
         _check(bool(np.all((noise_var >= low) & (noise_var <= high))), 'noise_var',
                f"within the GP's noise_var_bounds {NOISE_VAR_BOUNDS}", self.noise_var)
         lag_map(np.asarray(self.nominal_lag_gain, float))
-        for name in ('Q', 'R', 'process_noise_var', 'goal_tolerance'):
+        for name in ('Q', 'R', 'process_noise_var'):
             _check(bool(np.all(np.asarray(getattr(self, name)) >= 0)), name,
                    'non-negative entries (a positive semi-definite diagonal)', getattr(self, name))
+        _check(bool(np.all(np.asarray(self.goal_tolerance) > 0)), 'goal_tolerance',
+               'positive entries (at 0 the goal is never reached)', self.goal_tolerance)
         _check(bool(np.all(np.asarray(self.u_min) < np.asarray(self.u_max))), 'u_min', '< u_max', self.u_min)
         check_cost_inputs(Q=np.diag(self.Q), R=np.diag(self.R), o_star=np.asarray(self.o_star, float),
                           box_lo=np.asarray(self.box_min, float), box_hi=np.asarray(self.box_max, float))
+        # A target outside the box, or with the feature on or below the optical axis, is one the camera
+        # cannot hold: the robot drove to the box's edge instead.
+        x_star, y_star = self.o_star[:2]
+        _check(self.box_min[0] <= x_star <= self.box_max[0] and self.box_min[1] <= y_star <= self.box_max[1]
+               and y_star > 0.0, 'o_star', 'inside the visibility box box_min..box_max in x_i, y_i, with y_i > 0',
+               self.o_star)
 
     @classmethod
     def table1(cls, kind: str = 'gpmpc', **overrides) -> ControllerConfig:
@@ -300,7 +329,7 @@ def scenario_config(scenario: str, kind: str = 'gpmpc', **values) -> ControllerC
 
 #: controller_node parameters that go into its ControllerConfig, besides scenario and kind.
 NODE_PARAMETERS = ('y_c', 'horizon', 'iterations', 'cold_start_iterations', 'terminal_hessian', 'gp_refit_every',
-                   'ahead_tolerance', 'solve_budget', 'solver_threads', *TUNABLE)
+                   'ahead_tolerance', 'solve_budget', 'cold_solve_budget', 'solver_threads', *TUNABLE)
 
 
 def node_config(parameters: dict, **values) -> ControllerConfig:
@@ -308,6 +337,23 @@ def node_config(parameters: dict, **values) -> ControllerConfig:
     take the preset's values, as the node's defaults do), with `values` on top."""
     return scenario_config(parameters.get('scenario', 'experiment'), parameters.get('kind', 'gpmpc'),
                            **{**{k: parameters[k] for k in NODE_PARAMETERS if k in parameters}, **values})
+
+
+def _check_gp(gp: ResidualGP, config: ControllerConfig, *, source) -> None:
+    """A ValueError naming `source` (the GP's file, or 'gp') if `gp` cannot serve a controller of `config`:
+    other inputs or outputs than z = [o; u] and o, another budget than gp_budget, or transitions learnt
+    at another T."""
+    if gp.log_params.shape != (N_STATE, N_STATE + N_INPUT + 2):
+        p, columns = gp.log_params.shape
+        raise ValueError(f'{source}: {columns - 2} inputs and {p} outputs, the controller needs '
+                         f'{N_STATE + N_INPUT} inputs z = [o; u] and {N_STATE} outputs')
+    if gp.budget != config.gp_budget:  # before, the GP's budget won without a word
+        raise ValueError(f'{source}: its GP keeps up to {gp.budget} points, gp_budget is {config.gp_budget}: set '
+                         f'gp_budget to {gp.budget}, or name another gp_file to learn anew')
+    # Its residuals are one step's: learnt at 30 Hz (experiment), they are wrong at 20 Hz (table1).
+    if gp.sample_period is not None and not math.isclose(gp.sample_period, config.T, rel_tol=1e-9):
+        raise ValueError(f'{source}: its GP learnt transitions of T = {gp.sample_period:g} s, the controller '
+                         f'steps at T = {config.T:g} s (another scenario?): name another gp_file to learn anew')
 
 
 def _check(ok: bool, name: str, allowed: str, value) -> None:
@@ -323,21 +369,16 @@ def _check_names(values: Mapping) -> None:
         raise ValueError(f'unknown controller parameter(s) {unknown}; known: {sorted(names)}')
 
 
-def _is_real(value) -> bool:
-    # bool is an int to Python, and np.bool_ no number at all: neither is a value of a number field
-    return isinstance(value, numbers.Real) and not isinstance(value, bool)
-
-
 #: A ControllerConfig field's declared type -> (what its value must be, whether a value is one); numpy
 #: scalars of the right kind count.
 _FIELD_KINDS = {
-    'float': ('a real number (not a bool or a string)', _is_real),
-    'int': ('an integer (not a bool)', lambda v: isinstance(v, numbers.Integral) and not isinstance(v, bool)),
+    'float': ('a real number (not a bool or a string)', is_real),
+    'int': ('an integer (not a bool)', is_integer),
     'bool': ('true or false', lambda v: isinstance(v, (bool, np.bool_))),
     'str': ('a string', lambda v: isinstance(v, str)),
     'tuple': ('a sequence of real numbers (not bools or strings)',
               lambda v: (isinstance(v, (tuple, list)) or isinstance(v, np.ndarray) and v.ndim == 1)
-              and all(map(_is_real, v))),
+              and all(map(is_real, v))),
 }
 
 
@@ -374,10 +415,8 @@ class Controller:
         if self.gp is not None and cfg.kind == 'tmpc':
             raise ValueError("kind: 'tmpc' (T-MPC) is the nominal model only and takes no GP; "
                              "'gpmpc' or 'qgpmpc' use one")
-        if self.gp is not None and self.gp.log_params.shape != (N_STATE, N_STATE + N_INPUT + 2):
-            p, columns = self.gp.log_params.shape
-            raise ValueError(f'gp: {columns - 2} inputs and {p} outputs, the controller needs {N_STATE + N_INPUT} '
-                             f'inputs z = [o; u] and {N_STATE} outputs')
+        if self.gp is not None:
+            _check_gp(self.gp, cfg, source='gp')
         if self.gp is None and cfg.kind != 'tmpc':
             self.gp = ResidualGP(budget=cfg.gp_budget, noise_var=np.asarray(cfg.noise_var, float),
                                  refit_every=cfg.gp_refit_every, keep=cfg.gp_keep,
@@ -488,12 +527,18 @@ class Controller:
 
         deadline: a `time.perf_counter()` value by which the iLQR iterations after the first end (as
         `ilqr.solve` takes it; with `solve_budget`, the earlier of the two counts; a cold solve is exempt
-        from both), e.g. a latency budget counted from the image's stamp; None = only `solve_budget`.
+        from both, and only `cold_solve_budget` cuts it), e.g. a latency budget counted from the image's
+        stamp; None = only `solve_budget`.
 
         background: start or adopt background refits in the step (an adoption rebuilds the factors,
         ~6-12 ms at 200 points). False: the caller does, with `manage_refits`, once the command is out.
         Measured in a 30 fps experiment loop (900 steps): step p99 27.3 -> 12.3 ms, GP-update p99
         18.3 -> 2.9 ms; adoptions had been the slowest 6 % of steps.
+
+        Raises:
+            ValueError: naming o, for a state that is not 5 finite numbers; or starting 'solve:', when the
+                solve found no finite plan or failed numerically (a horizon that diverged): the controller is
+                then reset as by `reset(keep_gp=True)`, and the next step solves afresh.
         """
         o = _checked_state(o)
         self._learn_acted(background=background)
@@ -590,17 +635,23 @@ class Controller:
     def _solve(self, problem: DMPCProblem, o: np.ndarray, *, deadline: float | None = None) -> ILQRResult:
         cold, self._cold = self._cold, False
         settings = self._cold_settings if cold else self._settings
-        budget = self.config.solve_budget
+        if cold:   # exempt from the step's: the base is at rest or stopping; but not from its own budget
+            budget, deadline = self.config.cold_solve_budget, None
+        else:
+            budget = self.config.solve_budget
         if budget:
             deadline = min(time.perf_counter() + budget, math.inf if deadline is None else deadline)
-        if cold:   # exempt: the base is at rest or stopping
-            deadline = None
         try:
-            result = solve(problem, initial_state(o), self._U, settings=settings, reg=self._reg,
-                           first_alpha=self._first_alpha, deadline=deadline)
-            self._reg, self._first_alpha = result.reg, result.first_alpha
-            result, kept = self._executable(problem, o, result)
-            result = self._visible(problem, o, result)
+            try:
+                result = solve(problem, initial_state(o), self._U, settings=settings, reg=self._reg,
+                               first_alpha=self._first_alpha, deadline=deadline)
+                self._reg, self._first_alpha = result.reg, result.first_alpha
+                result, kept = self._executable(problem, o, result)
+                result = self._visible(problem, o, result)
+            except (ValueError, ArithmeticError) as exc:   # numpy's LinAlgError is a ValueError
+                # e.g. a horizon that diverged (a huge heading, the feature passed): numba's or numpy's
+                # own words alone named neither the controller nor the state
+                raise ValueError(f'solve: numerical failure from o = {o.tolist()}: {exc}') from exc
             if not (math.isfinite(result.cost) and np.all(np.isfinite(result.U))):
                 # e.g. a GP holding absurd data: zero inputs, cost NaN, passed off as a plan
                 raise ValueError(f'solve: no finite plan from o = {o.tolist()} (cost {result.cost})')
@@ -631,9 +682,19 @@ class Controller:
         U = np.clip(result.U, self._u_min, self._u_max)
         if np.array_equal(U, result.U):
             return result, False
-        S, cost = problem.trajectory(initial_state(o), U)
+        s0 = initial_state(o)
+        S, cost = problem.trajectory(s0, U)
         if cost <= result.start_cost:
             return replace(result, U=U, S=S, cost=cost), False
+        if not np.any(self._U):
+            # Zero inputs kept from rest leave the state as it is, so every later solve would repeat this
+            # one and keep them too: T-MPC held zero for all 400 steps from Table 1 starts at rest at
+            # x_i = 0.55. A shorter step towards the plan, saturated, that is cheaper than standing still.
+            for fraction in REST_STEP_FRACTIONS:
+                U = np.clip(fraction * result.U, self._u_min, self._u_max)
+                S, cost = problem.trajectory(s0, U)
+                if cost < result.start_cost:
+                    return replace(result, U=U, S=S, cost=cost, K=None), False
         return replace(result, U=self._U.copy(), S=result.start_S, cost=result.start_cost, K=None), True
 
     def _visible(self, problem: DMPCProblem, o: np.ndarray, result: ILQRResult) -> ILQRResult:
@@ -701,13 +762,7 @@ class Controller:
         if config.kind == 'tmpc':
             raise ValueError(f"{path}: kind 'tmpc': the T-MPC controller has no GP to load")
         gp = ResidualGP.load(path)
-        if gp.budget != config.gp_budget:  # before, the file's budget won without a word
-            raise ValueError(f'{path}: its GP keeps up to {gp.budget} points, gp_budget is {config.gp_budget}: set '
-                             f'gp_budget to {gp.budget}, or name another gp_file to learn anew')
-        # Its residuals are one step's: learnt at 30 Hz (experiment), they are wrong at 20 Hz (table1).
-        if gp.sample_period is not None and not math.isclose(gp.sample_period, config.T, rel_tol=1e-9):
-            raise ValueError(f'{path}: its GP learnt transitions of T = {gp.sample_period:g} s, the controller steps '
-                             f'at T = {config.T:g} s (another scenario?): name another gp_file to learn anew')
+        _check_gp(gp, config, source=path)
         controller = cls(config=config, gp=gp)
         residuals = controller.gp.training_data[1]
         bad = int(np.count_nonzero(controller.implausible_residuals(residuals)))
