@@ -55,14 +55,18 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the `gpmpc` console script."""
-    args = build_parser().parse_args(argv)
+    argv = sys.argv[1:] if argv is None else argv
+    # Named before the parser exists: Ctrl-C often comes while build_parser imports the commands (~1.5 s).
+    prog = f'gpmpc {argv[0]}' if argv and argv[0] in COMMANDS else 'gpmpc'
     try:
-        return int(args._run(args) or 0)
-    except (ValueError, FileNotFoundError, OSError) as exc:
-        print(f'gpmpc {args.command}: error: {exc}', file=sys.stderr)
-        return 2
+        args = build_parser().parse_args(argv)
+        try:
+            return int(args._run(args) or 0)
+        except (ValueError, FileNotFoundError, OSError) as exc:
+            print(f'{prog}: error: {exc}', file=sys.stderr)
+            return 2
     except KeyboardInterrupt:  # Ctrl-C: one line and the shell's 128 + SIGINT, not a traceback
-        print(f'gpmpc {args.command}: interrupted', file=sys.stderr)
+        print(f'{prog}: interrupted', file=sys.stderr)
         return 130
 
 

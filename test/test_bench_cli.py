@@ -123,3 +123,16 @@ def test_the_reference_without_casadi_is_a_failed_section_naming_the_extra(tmp_p
     assert main(['bench', '--only', 'reference', '--out', str(out)]) == 1
     assert json.loads(out.read_text())['failed_sections'] == {
         'reference': "the IPOPT reference needs CasADi, a bench extra: pip install -e '.[bench]'"}
+
+
+def test_the_progress_says_tmpc_has_no_gp(tmp_path: Path, monkeypatch, capsys) -> None:
+    """Before, T-MPC's line read `300 steps with the GP at its full budget`."""
+    from gpmpc_ros.analysis import benchmarks
+
+    timing = {'solve_ms': TIMING, 'gp_add_ms': TIMING, 'gp_size': 200}
+    monkeypatch.setattr(benchmarks, 'controller_timing', lambda kind, steps: timing)
+    monkeypatch.setattr(benchmarks, 'gp_refit_timing', lambda: TIMING)
+    assert main(['bench', '--only', 'controller', '--steps', '3', '--out', str(tmp_path / 'b.json')]) == 0
+    progress = [line for line in capsys.readouterr().err.splitlines() if line.startswith('[bench] ')]
+    assert progress[:2] == ['[bench] gpmpc: 3 steps with the GP at its full budget',
+                            '[bench] tmpc: 3 steps (nominal model, no GP)']

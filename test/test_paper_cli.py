@@ -76,3 +76,40 @@ def test_figures_that_fail_leave_no_results_json(tmp_path: Path, monkeypatch, ca
     assert main(['paper', '--steps', '2', '--out', str(out)]) == 2
     assert capsys.readouterr().err.strip().splitlines()[-1] == 'gpmpc paper: error: figure failed'
     assert not (out / 'results.json').exists()
+
+
+@pytest.mark.parametrize('args, error', [
+    (['--set', 'T=0.1'], "controller T = 0.1 s differs from the plant's T = 0.05 s: give both one T"),
+    (['--plant', '{tmp}/plant.yaml'], "controller T = 0.05 s differs from the plant's T = 0.1 s: give both one T"),
+], ids=['--set T', '--plant T'])
+def test_a_controller_T_other_than_the_plants_is_refused_before_the_study(tmp_path: Path, capsys, args: list[str],
+                                                                          error: str) -> None:
+    """Before, `--set T=0.1` ran the controller's model at 0.1 s on a plant stepping at 0.05 s."""
+    (tmp_path / 'plant.yaml').write_text('T: 0.1\n')
+    out = tmp_path / 'paper'
+    code = main(['paper', '--out', str(out), *(a.format(tmp=tmp_path) for a in args)])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2
+    assert len(err) == 1 and err[0].startswith(f'gpmpc paper: error: {error}'), err
+    assert not out.exists()
+
+
+def test_a_failed_step_is_one_line_naming_it_and_exit_1(tmp_path: Path, capsys, monkeypatch) -> None:
+    """Before, a numpy LinAlgError inside the study was `error: Array must not contain infs or NaNs.`, exit 2."""
+    import numpy as np
+
+    from gpmpc_ros.core.controller import Controller
+
+    def fails(self, o, *args, **kwargs):
+        raise np.linalg.LinAlgError('Array must not contain infs or NaNs')
+
+    monkeypatch.setattr(Controller, 'step', fails)
+    out = tmp_path / 'paper'
+    out.mkdir()
+    (out / 'results.json').write_text('{}\n')  # an earlier run's: kept, as after Ctrl-C
+    code = main(['paper', '--steps', '2', '--out', str(out)])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 1
+    assert err[-1] == ('gpmpc paper: error: gpmpc, seed 0: step 0 failed at o = [0.5, 0.1, 0.0, 0.0, 0.0]: '
+                       'LinAlgError: Array must not contain infs or NaNs'), err
+    assert sorted(p.name for p in out.iterdir()) == ['results.json']

@@ -53,20 +53,52 @@ class Run:
     inputs: np.ndarray                       # (K, 2) applied u_k
     poses: np.ndarray                        # (K+1, 3) world X, Y, yaw
     step_s: np.ndarray                       # (K,) wall time of each controller step [s]
+    T: float                                 # [s] the plant's sample period: the runs' time per step
     horizons: list[HorizonSnapshot] = field(default_factory=list)
 
 
+class RunFailed(RuntimeError):
+    """A closed-loop run stopped at a step the controller could not take (a failed run, not a bad argument)."""
+
+
+def check_sample_time(config: ControllerConfig, plant_config: PlantConfig) -> None:
+    """Refuse a controller whose sample time is not the plant's: its model would predict another period.
+
+    Raises:
+        ValueError: naming both T and how to set the plant's.
+    """
+    if config.T != plant_config.T:
+        raise ValueError(f"controller T = {config.T:g} s differs from the plant's T = {plant_config.T:g} s: give "
+                         f"both one T (gpmpc paper: --set T=VALUE and, for the plant, a --plant YAML with T: VALUE)")
+
+
 def simulate(config: ControllerConfig, plant_config: PlantConfig, *, steps: int, o0: np.ndarray = O0_TABLE1,
-             seed: int = 0, snapshot_steps: tuple[int, ...] = (), progress: bool = False) -> Run:
-    """Close the loop for `steps` samples."""
+             seed: int | None = None, snapshot_steps: tuple[int, ...] = (), progress: bool = False) -> Run:
+    """Close the loop for `steps` samples; `seed` is the plant's (None: `plant_config.seed`).
+
+    Raises:
+        ValueError: a controller T other than the plant's (`check_sample_time`).
+        RunFailed: a controller step failed (a non-finite observation, a diverged horizon), naming the
+            controller, seed, step and cause.
+    """
     if steps < 1:
         raise ValueError(f'steps: must be >= 1, got {steps}')
+    check_sample_time(config, plant_config)
+    seed = plant_config.seed if seed is None else seed
     controller = Controller(config)
     plant = Plant(plant_config, o0, seed=seed)
     obs, inputs, poses, times, horizons = [plant.observe()], [], [plant.pose], [], []
     for k in range(steps):
         t0 = time.perf_counter()
-        u = controller.step(obs[-1])
+        try:
+            u = controller.step(obs[-1])
+        # What Controller.step raises today for a numerical failure; the study is lost either way, so
+        # say where, as a failed run rather than a bad argument.
+        except (ValueError, np.linalg.LinAlgError, FloatingPointError) as exc:
+            cause = ("the feature is not seen (the plant's x_i, y_i are NaN: it is at or behind the camera)"
+                     if not np.all(np.isfinite(obs[-1][:2])) else f'{type(exc).__name__}: {exc}')
+            raise RunFailed(f'{config.kind}, seed {seed}: step {k} failed at o = {np.round(obs[-1], 4).tolist()}: '
+                            f'{cause}') from exc
         times.append(time.perf_counter() - t0)
         if k in snapshot_steps:
             horizons.append(_snapshot(k, controller, plant))
@@ -76,7 +108,7 @@ def simulate(config: ControllerConfig, plant_config: PlantConfig, *, steps: int,
         if progress and (k + 1) % 100 == 0:
             print(f'  {config.kind}: step {k + 1}/{steps}', file=sys.stderr, flush=True)
     return Run(kind=config.kind, config=config, observations=np.array(obs), inputs=np.array(inputs),
-               poses=np.array(poses), step_s=np.array(times), horizons=horizons)
+               poses=np.array(poses), step_s=np.array(times), T=plant_config.T, horizons=horizons)
 
 
 def _snapshot(step: int, controller: Controller, plant: Plant) -> HorizonSnapshot:
@@ -110,7 +142,7 @@ def metrics(run: Run) -> dict:
     cfg = run.config
     o = run.observations
     err = o[:, :3] - np.asarray(cfg.o_star[:3])
-    window = max(1, int(round(STATIC_WINDOW_S / cfg.T)))
+    window = max(1, int(round(STATIC_WINDOW_S / run.T)))
     static = np.mean(np.abs(err[-window:]), axis=0)
     violation = box_violation(o[:, :2], cfg.box_min, cfg.box_max)
     return {
@@ -139,7 +171,13 @@ def run_study(*, steps: int = 400, seeds: int = 1, plant_config: PlantConfig | N
               progress: bool = True) -> tuple[dict, dict[str, list[Run]]]:
     """Run every controller `seeds` times; returns (results.json content, the runs).
 
-    Horizons are snapshot at those of `snapshot_steps` that lie inside the run (none when `steps` <= 20).
+    The runs are seeds s, s + 1, ..., s + seeds - 1 from s = `plant_config.seed`: seed j is the plant's
+    noise seed and starts `start(j)`. Horizons are snapshot at those of `snapshot_steps` that lie inside
+    the run (none when `steps` <= 20).
+
+    Raises:
+        ValueError: bad steps or seeds, or a controller T other than the plant's.
+        RunFailed: a run's controller step failed (see `simulate`).
     """
     if steps < MIN_STEPS:
         raise ValueError(f'steps: must be >= {MIN_STEPS}, got {steps}')
@@ -147,15 +185,16 @@ def run_study(*, steps: int = 400, seeds: int = 1, plant_config: PlantConfig | N
         raise ValueError(f'seeds: must be >= 1, got {seeds}')
     snapshot_steps = tuple(k for k in snapshot_steps if 0 <= k < steps)
     plant_config = PlantConfig.table1() if plant_config is None else plant_config
+    run_seeds = [plant_config.seed + k for k in range(seeds)]
     runs: dict[str, list[Run]] = {}
     for kind in ('gpmpc', 'tmpc', 'qgpmpc'):
         config = ControllerConfig.table1(kind, **(overrides or {}))
         if progress:
             print(f'{kind}: {seeds} run(s) of {steps} steps', file=sys.stderr, flush=True)
         runs[kind] = [simulate(config, plant_config, steps=steps, o0=start(seed), seed=seed,
-                               snapshot_steps=snapshot_steps, progress=progress) for seed in range(seeds)]
+                               snapshot_steps=snapshot_steps, progress=progress) for seed in run_seeds]
     results = {'scenario': {'o0': O0_TABLE1.tolist(), 'start_spread': START_SPREAD, 'steps': steps, 'seeds': seeds,
-                            'T': plant_config.T, 'plant': plant_config.to_dict()},
+                            'run_seeds': run_seeds, 'T': plant_config.T, 'plant': plant_config.to_dict()},
                'paper': PAPER_RESULTS,
                'controllers': {kind: _aggregate([metrics(r) for r in rs]) for kind, rs in runs.items()}}
     return results, runs
@@ -178,9 +217,19 @@ def _aggregate(per_seed: list[dict]) -> dict:
 
 
 def format_table(results: dict) -> str:
-    """The study's table beside the paper's numbers, as plain text."""
-    lines = [f'{"controller":<9} {"e_theta":>9} {"e_x":>8} {"e_y":>8} {"viol":>5} {"max_viol":>9} '
-             f'{"settle":>7} {"period ms":>10} {"p95 ms":>7} | paper: e_theta e_x e_y, period']
+    """The study's table beside the paper's numbers, as plain text.
+
+    Over several seeds a first header line says what each column is of the runs (README's Table 1):
+    the mean of the errors and periods, the range of the samples outside the box, the largest
+    distance outside and the latest settle step.
+    """
+    widths = {'e_theta': 9, 'e_x': 8, 'e_y': 8, 'outside': 7, 'max_out': 9, 'settle': 7, 'period ms': 10,
+              'p95 ms': 7}
+    over_seeds = ('mean', 'mean', 'mean', 'range', 'max', 'latest', 'mean', 'mean')
+    header = f'{"controller":<10} ' + ' '.join(f'{name:>{w}}' for name, w in widths.items())
+    lines = [header + ' | paper: e_theta e_x e_y, period']
+    if results['scenario']['seeds'] > 1:
+        lines.insert(0, f'{"":<10} ' + ' '.join(f'{stat:>{w}}' for stat, w in zip(over_seeds, widths.values())))
     for kind, m in results['controllers'].items():
         se, cp = m['static_error'], m['control_period_s']
         paper = PAPER_RESULTS[kind]
@@ -189,7 +238,9 @@ def format_table(results: dict) -> str:
         paper_txt += f', {1e3 * paper["control_period_s"]:.0f} ms' if paper['control_period_s'] else ''
         paper_txt += f' ({paper["visibility"]})' if paper['visibility'] else ''
         settle = '-' if m['settle_step'] is None else str(m['settle_step'])
-        lines.append(f'{kind:<9} {se["theta"]:9.4f} {se["x"]:8.4f} {se["y"]:8.4f} {m["visibility_violations"]:5d} '
+        outside = sorted({r['visibility_violations'] for r in m.get('per_seed', [m])})
+        outside_txt = str(outside[0]) if len(outside) == 1 else f'{outside[0]}-{outside[-1]}'
+        lines.append(f'{kind:<10} {se["theta"]:9.4f} {se["x"]:8.4f} {se["y"]:8.4f} {outside_txt:>7} '
                      f'{m["max_violation"]:9.4f} {settle:>7} {1e3 * cp["mean"]:10.2f} {1e3 * cp["p95"]:7.2f} | '
                      f'{paper_txt}')
     return '\n'.join(lines)

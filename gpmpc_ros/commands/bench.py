@@ -77,7 +77,8 @@ def _controller(args: argparse.Namespace) -> dict:
 
     step_ms, gp_ms = {}, {}
     for kind in ('gpmpc', 'tmpc'):
-        _progress(f'{kind}: {args.steps} steps with the GP at its full budget')
+        gp = 'with the GP at its full budget' if kind == 'gpmpc' else '(nominal model, no GP)'
+        _progress(f'{kind}: {args.steps} steps {gp}')
         timing = controller_timing(kind=kind, steps=args.steps)
         step_ms[kind] = timing['solve_ms']
         if kind == 'gpmpc':

@@ -2,9 +2,10 @@
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
-from gpmpc_ros.analysis.paper_study import MIN_STEPS, format_table, run_study
+from gpmpc_ros.analysis.paper_study import MIN_STEPS, RunFailed, check_sample_time, format_table, run_study
 from gpmpc_ros.cli import check_option
 from gpmpc_ros.core.controller import ControllerConfig
 from gpmpc_ros.core.plant import PlantConfig
@@ -15,17 +16,25 @@ from gpmpc_ros.io.output import output_directory, write_json
 def add_parser(parser: argparse.ArgumentParser) -> None:
     """Options of `gpmpc paper`."""
     parser.add_argument('--out', type=Path, default=Path('results/paper'), help='output directory')
-    parser.add_argument('--seeds', type=int, default=1, help='runs per controller: plant seed k, started 1e-6·k from o_0 in x_i (the spread of a chaotic loop)')
+    parser.add_argument('--seeds', type=int, default=1,
+                        help="runs per controller: seeds s, s+1, ... from the plant's seed s (Table 1: 0); seed k "
+                             'is the plant seed k, started 1e-6·k from o_0 in x_i (the spread of a chaotic loop)')
     parser.add_argument('--steps', type=int, default=400,
-                        help=f'samples per run (T = 0.05 s), at least {MIN_STEPS}; Fig. 5 shows the horizons at '
-                             'steps 20, 60 and 102 that lie inside the run')
-    parser.add_argument('--plant', type=Path, help='plant configuration YAML instead of Table 1 (eq. 64)')
+                        help=f"samples per run (of the plant's T, Table 1: 0.05 s), at least {MIN_STEPS}; Fig. 5 "
+                             'shows the horizons at steps 20, 60 and 102 that lie inside the run')
+    parser.add_argument('--plant', type=Path,
+                        help="plant configuration YAML instead of Table 1 (eq. 64); its T must be the controller's "
+                             '(--set T), its seed is the first run\'s')
     parser.add_argument('--set', action='append', default=[], metavar='NAME=VALUE',
                         help='override a controller parameter (YAML value), e.g. --set propagation=complete')
 
 
 def run(args: argparse.Namespace) -> int:
-    """Run the study, print the table, write the figures and results.json."""
+    """Run the study, print the table, write the figures and results.json.
+
+    A run whose controller step fails is one line naming the controller, seed, step and cause, and
+    exit 1; nothing of the study is written.
+    """
     from gpmpc_ros.analysis.paper_figures import write_all
 
     check_option('--seeds', args.seeds, at_least=1)
@@ -37,8 +46,13 @@ def run(args: argparse.Namespace) -> int:
             plant = PlantConfig.from_dict(values)
     overrides = dict(_parse_override(item) for item in args.set)
     _check_overrides(overrides)
+    check_sample_time(ControllerConfig.table1(**overrides), plant)  # T is every kind's
     out = output_directory(args.out)
-    results, runs = run_study(steps=args.steps, seeds=args.seeds, plant_config=plant, overrides=overrides)
+    try:
+        results, runs = run_study(steps=args.steps, seeds=args.seeds, plant_config=plant, overrides=overrides)
+    except RunFailed as exc:
+        print(f'gpmpc paper: error: {exc}', file=sys.stderr)
+        return 1
     results['overrides'] = overrides
     (out / 'results.json').unlink(missing_ok=True)  # an earlier run's would pass for this one's until the end
     figures = write_all({kind: rs[0] for kind, rs in runs.items()}, out)
