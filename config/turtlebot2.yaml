@@ -69,6 +69,9 @@ controller_node:
     ahead_tolerance: 0.05         # solve_ahead: a state further than this from its prediction is solved in full
     solve_budget: 0.010           # [s] no iLQR iteration after the first ends later into a warm solve:
                                   #     C = 10 is ~14 ms uncontended, and the frame is 33 ms with perception in it
+    cold_solve_budget: 0.1        # [s] the same for a cold solve (cold_start_iterations, exempt from deadline):
+                                  #     with a 200-point GP from gp_file, 50 cold iterations took 0.4-0.8 s,
+                                  #     longer than timeout (each command then answered inputs too old)
     solver_threads: 1             # 1: a solve on the executor's thread only; 2: its forward passes share each
                                   #     stage's GP outputs with a second thread (the same commands, sooner). 2 only
                                   #     with a core to spare beside the camera driver and perception: on 2 shared

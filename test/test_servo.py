@@ -120,6 +120,34 @@ def test_an_input_received_before_the_clock_jumped_back_is_stale(dead):
     assert stop.status.startswith(f'{dead} received 100.0') and stop.status.endswith('(the clock jumped back)')
 
 
+def _stamped(servo: Servo, now: float, offsets: tuple) -> str:
+    """The status of a frame received at `now` [s] whose feature, heading and odometry are stamped
+    `offsets` [s] from it (None: unstamped, 0)."""
+    feature_ns, heading_ns, odometry_ns = (0 if d is None else round(1e9 * (now + d)) for d in offsets)
+    servo.on_heading(now, GOOD[2], stamp_ns=heading_ns)
+    servo.on_odom(now, 0.0, 0.0, stamp_ns=odometry_ns)
+    assert servo.new_frame(feature_ns)
+    return servo.on_feature(now, *GOOD[:2]).status
+
+
+@pytest.mark.parametrize('offsets, status', [
+    # a controller stalled 1.6 s with the gyro dead: its queued headings, received now, servoed on
+    ((0.0, -1.5, 0.0), 'heading stamped more than 0.250 s before the feature (1.500 s)'),
+    ((0.0, 0.0, -0.3), 'odometry stamped more than 0.250 s before the feature (0.300 s)'),
+    ((-2.0, 0.0, 0.0), 'feature stamped more than 0.250 s before the heading (2.000 s)'),  # frames stamped 2 s late
+    # within the timeout; kobuki stamps on receipt, ahead of the camera's exposure stamps
+    ((0.0, -0.2, 0.04), 'servoing'),
+    ((0.0, None, None), 'servoing'),   # unstamped: judged by receipt only
+])
+def test_inputs_whose_stamps_lie_further_apart_than_the_timeout_are_stale(offsets, status):
+    """All received now, so fresh by receipt; before, each was servoed on."""
+    servo = Servo(Controller(ControllerConfig.experiment(horizon=10)))
+    statuses = [_stamped(servo, 10.0 + k / 30, (0.0, 0.0, 0.0)) for k in range(2)]
+    statuses += [_stamped(servo, 10.0 + k / 30, offsets) for k in (2, 3)]
+    statuses.append(_stamped(servo, 10.0 + 4 / 30, (0.0, 0.0, 0.0)))
+    assert statuses == ['no heading yet', 'servoing', status, status, 'servoing']
+
+
 def test_the_clock_watch_stops_without_clock_and_when_it_stops():
     watch = ClockWatch(stall_s=1.0, ahead_s=0.25)
     assert watch.stalled(0, 10.0) == 'no /clock yet (use_sim_time)'

@@ -166,7 +166,7 @@ def replay_parts(params: Path) -> ReplayParts:
                                  bias_duration_s=g.get('bias_duration', 1.0))
         # The controller parameters the node passes on (absent ones: the preset's, as the node's defaults);
         # inline refits whatever the node used: background refits land at a wall-clock-dependent step.
-        config = node_config(c, gp_refit='inline', solve_budget=0.0)   # reproducible: no wall-time cut
+        config = node_config(c, gp_refit='inline', solve_budget=0.0, cold_solve_budget=0.0)  # reproducible: no wall-time cut
         servo = Servo(Controller(config), timeout_s=c.get('timeout', 0.25), deadline_s=0.0,  # deadlines: wall time
                       solve_ahead=c.get('solve_ahead', False))
     return ReplayParts(detector=detector, tag_id=p.get('tag_id', 0), gyro=gyro, servo=servo, config=config)

@@ -10,8 +10,9 @@ import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import PointStamped, Twist, TwistStamped, Vector3Stamped
 from nav_msgs.msg import Odometry
-from rcl_interfaces.msg import ParameterDescriptor
+from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
 from rclpy.clock import Clock, ClockType
+from rclpy.parameter import Parameter
 from std_msgs.msg import Float64MultiArray, Header, MultiArrayDimension
 
 from gpmpc_ros.core.controller import (CURVATURES, KINDS, REFIT_MODES, TUNABLE, Controller, ControllerConfig,
@@ -114,6 +115,13 @@ class ControllerNode(GpmpcNode):
                 'if, at the pace of the one before, it ends in time (real time: the iterations the frame '
                 'leaves room for) [s]; 0 = always C, reproducibly (lock-step, replay)',
                 0.0, 1.0, read_only=True)).value
+        cold_solve_budget = self.declare_parameter(
+            'cold_solve_budget', ControllerConfig.cold_solve_budget, float_param(
+                'the same for a cold solve (cold_start_iterations: the first, and the first after a stop), which '
+                'the deadline exempts: a 200-point GP loaded from gp_file made 50 cold iterations 0.4-0.8 s, '
+                'longer than timeout, so each command was zeroed as it went out and the next solve was cold '
+                'again [s]; 0 = all cold_start_iterations (lock-step, replay)',
+                0.0, 1.0, read_only=True)).value
         solver_threads = self.declare_parameter(
             'solver_threads', ControllerConfig.solver_threads, int_param(
                 'threads of a solve: 1 = this node\'s executor thread only; 2 = its forward passes share each '
@@ -162,7 +170,8 @@ class ControllerNode(GpmpcNode):
         config = scenario_config(scenario, kind, y_c=y_c, horizon=horizon, iterations=iterations, gp_refit=gp_refit,
                                  gp_refit_every=refit_every, terminal_hessian=terminal_hessian,
                                  ahead_tolerance=ahead_tolerance, cold_start_iterations=cold_iterations,
-                                 solve_budget=solve_budget, solver_threads=solver_threads, **tuning)
+                                 solve_budget=solve_budget, cold_solve_budget=cold_solve_budget,
+                                 solver_threads=solver_threads, **tuning)
         # The fallback answers within the deadline even from cold: C iterations only.
         backup = (Controller(dataclasses.replace(config, kind='tmpc', cold_start_iterations=config.iterations))
                   if deadline and fallback == 'tmpc' else None)
@@ -188,6 +197,7 @@ class ControllerNode(GpmpcNode):
         self.create_timer(watchdog, self._on_watchdog)
         self._moving = False  # the last command was not zero
         self._clock_watch = ClockWatch(stall_s=CLOCK_STALL_S, ahead_s=timeout) if self.get_parameter('use_sim_time').value else None
+        self.add_on_set_parameters_callback(self._on_set_parameters)
         steady = Clock(clock_type=ClockType.STEADY_TIME)  # a timer on the sim clock stops with it
         if self._clock_watch is not None:
             self.create_timer(watchdog, self._on_clock_watchdog, clock=steady)
@@ -196,6 +206,20 @@ class ControllerNode(GpmpcNode):
             self.create_timer(gp_save_period, self._save_gp)
         self.get_logger().info(f'{kind} on the {scenario} parameters, target o* = {list(config.o_star)}, '
                                f'timeout {timeout} s, deadline {deadline} s ({fallback}), {gp_refit} GP refits')
+
+    def _on_set_parameters(self, params: list[Parameter]) -> SetParametersResult:
+        """Refuses use_sim_time: the /clock watch and the watchdog's clock are chosen for it at start.
+
+        rclpy's own callback (after this one) switched the clock and nothing else: on a robot without
+        /clock, ROS time froze at 0, every input was 0 s old, the watchdog timer never fired, and the
+        base was servoed on a dead gyro and never stopped when the camera died.
+        """
+        for param in params:
+            if param.name == 'use_sim_time':
+                return SetParametersResult(successful=False, reason=(
+                    'parameter use_sim_time cannot be set at run time: the stale-input checks are built for '
+                    f'the clock chosen at start; restart controller_node with -p use_sim_time:={str(param.value).lower()}'))
+        return SetParametersResult(successful=True)
 
     def _make_controller(self, config: ControllerConfig) -> Controller:
         if self._gp_file and Path(self._gp_file).is_file():
@@ -263,6 +287,11 @@ class ControllerNode(GpmpcNode):
             age_ns = self.get_clock().now().nanoseconds - stamp
             deadline = time.perf_counter() + (self._latency_budget_ns - age_ns) / NS_PER_S
         command = self._servo.on_feature(self._now(), x, y, deadline=deadline)
+        late = self._servo.stale(self._now())
+        if late is not None and np.any(command.u):
+            # The step outlasted the inputs' timeout: its command answers a state too old to act on
+            # (50 cold iterations with a loaded 200-point GP took 0.4-0.8 s on a busy robot).
+            command = self._servo.stop(f'step ended with its {late}')
         age_ms = self._publish(command, msg.header)
         if status_kind(command.status) in FAULTS:
             self.get_logger().warning(f'feature answered by a zero Twist: {command.status}',

@@ -1,7 +1,8 @@
 """The controller node's logic without ROS: assemble o_k, run the controller, apply the safety rules.
 
 `controller_node` and `gpmpc replay` both drive a `Servo`, so a recording replays through exactly
-what ran on the robot. Times are the receiving clock's [s] (sim time in the lock-step loop).
+what ran on the robot. Times are the receiving clock's [s] (sim time in the lock-step loop); header
+stamps [ns] are the robot's, compared only with each other.
 """
 from __future__ import annotations
 
@@ -12,7 +13,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from gpmpc_ros.core.controller import Controller
-from gpmpc_ros.io.messages import clock_jumped
+from gpmpc_ros.io.messages import NS_PER_S, clock_jumped
 from gpmpc_ros.nodes.heading import MAX_RATE
 
 WARM_UP_STEPS = 4   # a two-point GP evicts at the fourth step (it learns from the second on)
@@ -121,9 +122,9 @@ class ClockWatch:
 class Servo:
     """Latest feature, heading and odometry → o_k = [x, y, θ, v, w] → controller → command.
 
-    Safety: no feature, heading or odometry for longer than `timeout_s`, a non-finite value, or one
-    no measurement can have (`implausible`), gives a zero command, and the state never reaches the
-    controller; so does the target within the controller's goal tolerance. A step slower
+    Safety: no feature, heading or odometry for longer than `timeout_s`, inputs whose header stamps
+    lie further apart than that (`stamps_apart`), a non-finite value, or one no measurement can have
+    (`implausible`), gives a zero command, and the state never reaches the controller; so does the target within the controller's goal tolerance. A step slower
     than `deadline_s` (the controller's own `step_ms`) publishes the `fallback` controller's
     command for that state instead, or zero without one. After any command that is not the
     controller's own, the controller forgets its last transition (it did not happen as planned) and
@@ -156,6 +157,7 @@ class Servo:
         self._heading: tuple[float, float] | None = None   # (receive time [s], θ [rad])
         self._odom: tuple[float, float, float] | None = None  # (receive time [s], v, w)
         self._first_stamps: dict[str, int | None] = {}  # [ns] stamp of each input stream's first message
+        self._stamps: dict[str, int | None] = {}  # [ns] stamp of each input stream's latest message
         self._feature_time: float | None = None
         self._feature_stamp = -1  # [ns] of the last frame acted on
         self._chained = False           # the last command was the controller's own
@@ -201,11 +203,13 @@ class Servo:
         if math.isfinite(theta):
             self._first_stamps.setdefault('heading', stamp_ns)
         self._heading = (now, theta)
+        self._stamps['heading'] = stamp_ns
 
     def on_odom(self, now: float, v: float, w: float, *, stamp_ns: int | None = None) -> None:
         """Latest actual velocities [m/s, rad/s] received at `now` [s], stamped `stamp_ns`."""
         self._first_stamps.setdefault('odometry', stamp_ns)
         self._odom = (now, v, w)
+        self._stamps['odometry'] = stamp_ns
 
     def _starting(self) -> str | None:
         """Why the frame being acted on cannot use a stream yet: its first message is of this very frame.
@@ -236,10 +240,36 @@ class Servo:
                 return f'{name} older than {self.timeout_s:.3f} s'
         return None
 
+    def stamps_apart(self) -> str | None:
+        """Why the frame being acted on (`new_frame`) and the latest heading and odometry are not of one
+        moment by their header stamps (more than `timeout_s` apart), or None.
+
+        A receive time misses how long a message waited in a queue: after a 1.6 s stall of the controller
+        with the gyro dead, the queued headings, received "now", were 1.5-1.8 s older than the frames
+        they were servoed on; and frames stamped 2 s late were servoed on. Stamps of the robot's streams
+        are compared with each other, never with this host's clock (the controller may run on another
+        host). Stamped on receipt (kobuki's odometry and IMU), heading and odometry lead the camera's
+        exposure stamps by the image's transfer, tens of ms. A stream without stamps (0 or None) is
+        judged by its receive time only.
+        """
+        frame = self._feature_stamp
+        if frame <= 0:
+            return None
+        for name in ('heading', 'odometry'):
+            stamp = self._stamps.get(name)
+            if stamp is None or stamp <= 0:
+                continue
+            older, newer = (name, 'feature') if stamp < frame else ('feature', name)
+            apart_s = abs(frame - stamp) / NS_PER_S
+            if apart_s > self.timeout_s:
+                return f'{older} stamped more than {self.timeout_s:.3f} s before the {newer} ({apart_s:.3f} s)'
+        return None
+
     def on_feature(self, now: float, x: float, y: float, *, deadline: float | None = None) -> Command:
-        """One control step for the feature (x, y) received at `now` [s]; `deadline` as for `Controller.step`."""
+        """One control step for the feature (x, y) received at `now` [s], of the frame last passed to
+        `new_frame`; `deadline` as for `Controller.step`."""
         self._feature_time = now
-        reason = self.stale(now) or self._starting()
+        reason = self.stale(now) or self.stamps_apart() or self._starting()
         if reason is not None:
             return self._command(ZERO, reason)
         o = np.array([x, y, self._heading[1], self._odom[1], self._odom[2]])

@@ -8,6 +8,27 @@ from gpmpc_ros.core.plant import Plant, PlantConfig
 from gpmpc_ros.perception.render import TagRenderer, tag_corners
 
 
+def check_in_image(name: str, points: np.ndarray, *, intrinsics: tuple[float, float, float, float],
+                   width: int, height: int) -> None:
+    """A ValueError naming `name` unless each normalised point [x_i, y_i] of `points` (N, 2) images inside
+    the width × height [px] image of the pinhole `intrinsics` (fx, fy, cx, cy) [px], ahead of the camera.
+
+    A start outside it (x_i = 5 was taken) leaves the robot at rest for good: no feature, no command.
+    y_i > 0 is the feature ahead (it stands y_c above the optical axis).
+    """
+    fx, fy, cx, cy = intrinsics
+    x_range = ((cx - (width - 1)) / fx, cx / fx)   # x_i is left, u right
+    y_range = (max((cy - (height - 1)) / fy, 0.0), cy / fy)
+    xy = np.asarray(points, dtype=float).reshape(-1, 2)
+    inside = ((xy[:, 0] >= x_range[0]) & (xy[:, 0] <= x_range[1]) & (xy[:, 1] > 0.0)
+              & (xy[:, 1] >= y_range[0]) & (xy[:, 1] <= y_range[1]))   # also NaN
+    if not np.all(inside):
+        raise ValueError(f'parameter {name}: point(s) {xy[~inside].tolist()} outside the {width}x{height} image, '
+                         f'expected x_i in [{x_range[0]:.4g}, {x_range[1]:.4g}] and y_i in '
+                         f'{"(" if y_range[0] == 0.0 else "["}{y_range[0]:.4g}, {y_range[1]:.4g}] '
+                         '(ahead of the camera)')
+
+
 class SimRobot:
     """A `Plant` whose feature point is the centre of an upright tag, imaged by a pinhole camera.
 

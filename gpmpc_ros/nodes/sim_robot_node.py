@@ -32,7 +32,7 @@ from gpmpc_ros.core.plant import PlantConfig
 from gpmpc_ros.io.messages import NS_PER_S, ns_to_stamp, stamp_to_ns
 from gpmpc_ros.nodes.common import (COMMAND_QOS, RECORDED_TOPIC, SENSOR_QOS, STATE_PUB_QOS, STATE_QOS, WARN_PERIOD_S,
                                     GpmpcNode, check_choice, float_param, int_param, run, described)
-from gpmpc_ros.nodes.sim import SimRobot
+from gpmpc_ros.nodes.sim import SimRobot, check_in_image
 from gpmpc_ros.perception.image import array_to_image
 
 PLANTS = ('experiment', 'table1', 'ideal')
@@ -41,6 +41,9 @@ START_NS = NS_PER_S  # sim time of frame 0: 1 s, as zero stamps read as "unset"
 #: [m/s, rad/s] larger commands are bad messages (no base follows them; the pose would overflow)
 MAX_COMMAND = 100.0
 STARTUP_SETTLE_S = 1.0  # [s wall] lock-step: from all nodes connected to frame 0 (a recorder looks every 0.2 s)
+#: At start and at run time: on sim time its real-time frames, timed by its own clock, stopped without a word.
+USE_SIM_TIME_FALSE = ('parameter use_sim_time must be false for sim_robot_node (at start, and it cannot be set at '
+                      'run time): it is the clock')
 
 
 class SimRobotNode(GpmpcNode):
@@ -50,7 +53,7 @@ class SimRobotNode(GpmpcNode):
         """kwargs: rclpy Node options (context, parameter_overrides), for tests."""
         super().__init__('sim_robot_node', **kwargs)
         if self.get_parameter('use_sim_time').value:
-            raise ValueError('parameter use_sim_time must be false for sim_robot_node: it is the clock')
+            raise ValueError(USE_SIM_TIME_FALSE)
         d = self.declare_parameter
         plant = check_choice('plant', d('plant', 'experiment', described(
             'plant preset of core.plant.PlantConfig', choices=PLANTS)).value, PLANTS)
@@ -98,8 +101,10 @@ class SimRobotNode(GpmpcNode):
         self.add_on_set_parameters_callback(self._on_set_parameters)
         if o0.shape != (5,):
             raise ValueError(f'parameter initial_state must have 5 entries, got {o0.tolist()}')
-        if starts.size % 2 or np.any(starts[1::2] <= 0.0):
-            raise ValueError(f'parameter task_starts must be [x, y] pairs with y > 0, got {starts.tolist()}')
+        if starts.size % 2:
+            raise ValueError(f'parameter task_starts must be [x, y] pairs, got {starts.tolist()}')
+        for name, points in (('initial_state', o0[:2]), ('task_starts', starts)):
+            check_in_image(name, points, intrinsics=intrinsics, width=width, height=height)
         self._task_starts = starts.reshape(-1, 2)
         self._tasks = 0
         config = PlantConfig.from_dict({**getattr(PlantConfig, plant)().to_dict(), 'y_c': y_c})
@@ -140,6 +145,9 @@ class SimRobotNode(GpmpcNode):
                                f'{"lock-step on /clock" if self._lockstep else "real time"}')
 
     def _on_set_parameters(self, params: list) -> SetParametersResult:
+        # Before rclpy's own callback, which switches the clock, and before anything here is applied.
+        if any(param.name == 'use_sim_time' for param in params):
+            return SetParametersResult(successful=False, reason=USE_SIM_TIME_FALSE)
         for param in params:
             if param.name == 'mute':
                 try:
