@@ -6,14 +6,17 @@
 # Lock-step, as set below (the sim publishes /clock and waits for each command):
 #   sim_robot_node  --ros-args --params-file config/sim.yaml
 #   perception_node --ros-args --params-file config/sim.yaml -p use_sim_time:=true
-#   gyro_node       --ros-args --params-file config/sim.yaml -p use_sim_time:=true -p report_calibration:=true
+#   gyro_node       --ros-args --params-file config/sim.yaml -p use_sim_time:=true -p gyro_node:report_calibration:=true
 #   controller_node --ros-args --params-file config/sim.yaml -p use_sim_time:=true
 # Real time (no /clock, so no use_sim_time; GP refits off the control path, each feature acted on at once):
-#   sim_robot_node  --ros-args --params-file config/sim.yaml -p lockstep:=false
+#   sim_robot_node  --ros-args --params-file config/sim.yaml -p sim_robot_node:lockstep:=false
 #   perception_node --ros-args --params-file config/sim.yaml
 #   gyro_node       --ros-args --params-file config/sim.yaml
-#   controller_node --ros-args --params-file config/sim.yaml -p gp_refit:=background -p wait_for_stamps:=false
+#   controller_node --ros-args --params-file config/sim.yaml -p controller_node:gp_refit:=background \
+#                   -p controller_node:wait_for_stamps:=false
 # Defaults are the paper's experiment (DESIGN.md §4): o0 = [0.5, 0.07, -pi/6, 0, 0], o* = [-0.15, 0.2, 0, 0, 0].
+# A parameter a node's section below sets takes `-p NODE:NAME:=VALUE` after the file: ROS 2 ignores a plain
+# `-p NAME:=VALUE` for it (the node refuses to start on one); use_sim_time, which no section sets, takes either.
 # Topics are the nodes' defaults (camera/color/image_raw, imu, odom, cmd_vel); no remaps needed.
 /**:
   ros__parameters:
@@ -81,6 +84,8 @@ controller_node:
     ahead_tolerance: 0.05         # solve_ahead: a state further than this from its prediction is solved in full
     solve_budget: 0.0             # [s] no iLQR iteration after the first ends later into a warm solve; 0 =
                                   #     none (lock-step: reproducible); `gpmpc loop --real-time` sets 0.010
+    cold_solve_budget: 0.0        # [s] the same for a cold solve (first step, after any stop); 0 = none;
+                                  #     `gpmpc loop --real-time` sets 0.1
     solver_threads: 1             # 1: a solve on the executor's thread only; 2: its forward passes share each
                                   #     stage's GP outputs with a second thread (the same commands, sooner). 1 here:
                                   #     beside perception and the sim on 2 cores, 2 made the latency's tail worse

@@ -4,7 +4,8 @@ from __future__ import annotations
 import pytest
 import yaml
 
-from gpmpc_ros.io.config import load_params_file, naming, section_applies, unknown_parameters
+from gpmpc_ros.io.config import (files_without_section, load_params_file, naming, section_applies, shadowed_overrides,
+                                 unknown_parameters)
 
 
 @pytest.mark.parametrize('section, node, applies', [
@@ -67,3 +68,45 @@ def test_naming_prefixes_a_value_error_with_the_file():
     with pytest.raises(ValueError, match=r'^p\.yaml: horizon: must be >= 1$'):
         with naming('p.yaml'):
             raise ValueError('horizon: must be >= 1')
+
+
+SHARED_FIRST = {'/**': {'ros__parameters': {'y_c': 0.2}}, 'ctl': {'ros__parameters': {'kind': 'gpmpc'}}}
+
+
+@pytest.mark.parametrize('node, rules, before, ignored, named', [
+    ('/ctl', ['kind:=gpmcp'], False, 1,
+     ["-p kind:=gpmcp: ROS 2 ignores it, {p}'s section ctl sets kind for /ctl and prevails; "
+      'write -p ctl:kind:=gpmcp after --params-file {p}']),
+    ('/ctl', ['kind:=gpmcp'], True, 1, ["-p kind:=gpmcp: ROS 2 ignores it, {p}'s section ctl sets kind"]),
+    ('/ctl', ['ctl:kind:=tmpc'], True, 1, ['-p ctl:kind:=tmpc: ROS 2 ignores it', 'write -p ctl:kind:=tmpc after']),
+    ('/ctl', ['ctl:kind:=tmpc'], False, 0, []),
+    ('/ctl', ['y_c:=0.3', 'horizon:=5'], False, 0, []),      # the node's section does not set them
+    ('/other', ['kind:=tmpc'], False, 0, []),
+    ('/robot/ctl', ['kind:=tmpc'], False, 0, []),           # 'ctl' is the root's node
+])
+def test_shadowed_overrides_name_the_rule_the_file_and_the_fix(tmp_path, node, rules, before, ignored, named):
+    p = [a for rule in rules for a in ('-p', rule)]
+    argv = _argv(tmp_path, SHARED_FIRST)
+    argv = [*argv[:2], *p, *argv[2:]] if before else [*argv, *p]
+    found = shadowed_overrides(argv, node)
+    assert len(found) == ignored and all(n.format(p=tmp_path / 'p.yaml') in '; '.join(found) for n in named), found
+
+
+def test_shadowed_overrides_of_a_node_in_a_namespace_point_to_a_later_file(tmp_path):
+    argv = _argv(tmp_path, {'/**': {'ros__parameters': {}}, '/robot': {'ctl': {'ros__parameters': {'kind': 'x'}}}},
+                 '-p', 'kind:=tmpc')
+    assert shadowed_overrides(argv, '/robot/ctl')[0].endswith(
+        f'set it in a /robot/ctl: section of a --params-file after {tmp_path / "p.yaml"}')
+
+
+@pytest.mark.parametrize('content, named', [
+    ({'controler_node': {'ros__parameters': {'kind': 'tmpc'}}}, True),      # misspelt: all of it dropped
+    ({'/**': {'ros__parameters': {}}, 'gyro_node': {'ros__parameters': {}}}, True),
+    ({'/**': {'ros__parameters': {'use_sim_time': True}}}, False),          # shared only
+    ({'controller_node': {'ros__parameters': {}}}, False),
+    ({'/**/controller_node': {'ros__parameters': {}}}, False),
+])
+def test_files_without_section_names_the_file_its_sections_and_the_node(tmp_path, content, named):
+    found = files_without_section(_argv(tmp_path, content), '/controller_node')
+    assert found == ([f'{tmp_path / "p.yaml"} has no section for /controller_node (its sections: '
+                      f'{", ".join(content)}): none of its parameters apply to this node'] if named else [])

@@ -59,14 +59,17 @@ def stamp(t):
     return {'sec': sec, 'nanosec': int(round((t - sec) * 1e9))}
 
 
-def send_frame(executor, inputs, t, *, x=0.5, y=0.07, settle_s=0.05):
-    """Heading and odometry, then, `settle_s` [s] of spinning later, the feature (x, y) stamped t, on
-    `controller_inputs`' publishers; returns the feature message."""
+def send_frame(executor, inputs, t, *, x=0.5, y=0.07, settle_s=0.05, input_t=None):
+    """Heading and odometry stamped `input_t` (None: unstamped), then, `settle_s` [s] of spinning later,
+    the feature (x, y) stamped t, on `controller_inputs`' publishers; returns the feature message."""
     feature_pub, heading_pub, odom_pub = inputs
-    heading = Vector3Stamped()
+    heading, odometry = Vector3Stamped(), Odometry()
     heading.vector.z = -math.pi / 6
+    if input_t is not None:
+        for msg in (heading, odometry):
+            msg.header.stamp.sec, msg.header.stamp.nanosec = stamp(input_t).values()
     heading_pub.publish(heading)
-    odom_pub.publish(Odometry())
+    odom_pub.publish(odometry)
     spin_until(executor, lambda: False, settle_s)   # so that they are in before the feature
     feature = PointStamped()
     feature.header.stamp.sec, feature.header.stamp.nanosec = stamp(t).values()
@@ -594,6 +597,51 @@ def test_perception_skips_an_image_of_another_size_than_its_camera_info(ros):
     node.destroy_node()
 
 
+def test_controller_does_not_publish_a_command_whose_step_outlasted_the_timeout(ros, monkeypatch):
+    """Cold solves with a loaded GP took 0.4-0.8 s: each command, for inputs older than the timeout,
+    went out, and the watchdog zeroed it ~10 ms later."""
+    context, _, _ = ros
+    node = ControllerNode(context=context, parameter_overrides=[Parameter('horizon', value=10),
+                                                                Parameter('kind', value='tmpc')])
+    commands, diagnostics = Sink(), Sink()
+    node._cmd_pub, node._stamped_pub, node._prediction_pub, node._diag_pub = commands, Sink(), Sink(), diagnostics
+    controller = node._servo.controller
+    solve = controller.step
+
+    def slow_step(o, **options):
+        time.sleep(0.3)     # > timeout 0.25 s
+        return solve(o, **options)
+
+    def frame(k):
+        header = Header()
+        header.stamp.sec, header.stamp.nanosec = stamp(1.0 + k / 30).values()
+        node._on_heading(Vector3Stamped(header=header, vector=Vector3(z=-0.2)))
+        node._on_odom(Odometry(header=header))
+        feature = PointStamped(header=header)
+        feature.point.x, feature.point.y = 0.3, 0.1
+        node._on_feature(feature)
+        return commands[-1]
+
+    command = [frame(k) for k in range(3)][-1]
+    assert command.linear.x or command.angular.z
+    monkeypatch.setattr(controller, 'step', slow_step)
+    command = frame(3)
+    assert (command.linear.x, command.angular.z) == (0.0, 0.0)
+    assert node._servo.counters.last_status.startswith('step ended with its feature older than')
+    node.destroy_node()
+
+
+def test_a_cold_solve_is_cut_by_its_own_budget_only():
+    """`cold_solve_budget` bounds the cold solve the deadline exempts (0: all cold_start_iterations)."""
+    config = ControllerConfig.experiment('gpmpc', horizon=10, cold_start_iterations=50)
+    o = np.array([0.5, 0.07, -math.pi / 6, 0.0, 0.0])
+    full, cut = Controller(config), Controller(dataclasses.replace(config, cold_solve_budget=1e-9))
+    full.step(o, deadline=0.0)
+    cut.step(o, deadline=0.0)
+    assert full.stats['cold'] and full.stats['iterations'] > 1
+    assert cut.stats['cold'] and cut.stats['iterations'] == 1
+
+
 def test_perception_tag_id_cannot_be_set_at_run_time(ros):
     """It was accepted (and read back) but detection kept following the tag it started with."""
     context, _, _ = ros
@@ -659,4 +707,228 @@ def test_controller_does_not_save_a_model_with_non_finite_values(ros, tmp_path):
     gp._Y[0, 0] = np.nan
     assert not node._save_gp()
     assert list(tmp_path.iterdir()) == []
+    node.destroy_node()
+
+
+# --- run-time use_sim_time, stamps, start in view --------------------------------------------------------
+
+@pytest.mark.parametrize('make, overrides, value, reason', [
+    (ControllerNode, [Parameter('kind', value='tmpc')], True, 'restart controller_node with -p use_sim_time:=true'),
+    (ControllerNode, [Parameter('kind', value='tmpc'), Parameter('use_sim_time', value=True)], False,
+     'restart controller_node with -p use_sim_time:=false'),
+    (SimRobotNode, [], True, 'it is the clock'),
+])
+def test_use_sim_time_cannot_be_set_at_run_time(ros, make, overrides, value, reason):
+    """Accepted before: the controller's stale-input stops went off (ROS time frozen at 0 without
+    /clock, its /clock watch built at start only), and the sim stopped publishing without a word."""
+    context, _, _ = ros
+    node = make(context=context, parameter_overrides=overrides)
+    was = node.get_parameter('use_sim_time').value
+    result = node.set_parameters([Parameter('use_sim_time', value=value)])[0]
+    assert not result.successful and reason in result.reason
+    assert node.get_parameter('use_sim_time').value is was and node.get_clock().ros_time_is_active is was
+    node.destroy_node()
+
+
+def test_controller_stops_on_a_heading_stamped_long_before_the_feature(ros):
+    """Received at once, a heading stamped 1.5 s before its frame (a stalled controller's queue) was servoed on."""
+    context, executor, probe = ros
+    executor.add_node(ControllerNode(context=context, parameter_overrides=[Parameter('kind', value='tmpc')]))
+    commands = collect(probe, TwistStamped, 'gpmpc/command')
+    inputs = controller_inputs(executor, probe)
+    for k, lag in enumerate([0.0, 0.0, 0.0, 1.5]):   # frame 0: the heading stream's first ('no heading yet')
+        t = 10.0 + k / 30
+        send_frame(executor, inputs, t, input_t=t - lag)
+        assert spin_until(executor, lambda: len(commands) > k)
+    assert abs(commands[2].twist.linear.x) + abs(commands[2].twist.angular.z) > 0, 'never servoed'
+    assert (commands[3].twist.linear.x, commands[3].twist.angular.z) == (0.0, 0.0)
+
+
+@pytest.mark.parametrize('name, value', [
+    ('initial_state', [5.0, 0.07, 0.0, 0.0, 0.0]),   # accepted before: no feature could ever come
+    ('initial_state', [-0.6, 0.1, 0.0, 0.0, 0.0]),
+    ('initial_state', [0.0, 0.45, 0.0, 0.0, 0.0]),
+    ('initial_state', [0.5, -0.07, 0.0, 0.0, 0.0]),   # behind the camera
+    ('task_starts', [0.3, 0.08, 0.9, 0.1]),
+])
+def test_sim_refuses_a_start_outside_the_image_naming_the_range(ros, name, value):
+    context, _, _ = ros
+    with pytest.raises(ValueError, match=rf'^parameter {name}: .* outside the 640x480 image, expected '
+                                         r'x_i in \[-0.516, 0.5358\] and y_i in \(0, 0.4022\]'):
+        SimRobotNode(context=context, parameter_overrides=[Parameter(name, value=value)])
+
+
+# --- command lines: -p rules a params file prevails over, files naming other nodes ----------------------
+
+def _node_reads(args, node, names):
+    """What rclpy hands a root node named `node` for parameters `names` under the command line `args`."""
+    from rcl_interfaces.msg import ParameterDescriptor
+
+    context = rclpy.Context()
+    rclpy.init(args=['x', '--ros-args', *args], context=context)
+    try:
+        probe = Node(node, context=context)
+        values = {n: (probe.get_parameter(n) if probe.has_parameter(n) else   # use_sim_time: rclpy's own
+                      probe.declare_parameter(n, descriptor=ParameterDescriptor(dynamic_typing=True))).value
+                  for n in names}
+        probe.destroy_node()
+    finally:
+        rclpy.try_shutdown(context=context)
+    return values
+
+
+def _rules(args):
+    """(rule, parameter, value as rcl reads it: YAML) of each `-p [NODE:]NAME:=VALUE` of `args`."""
+    import yaml
+    return [(rule, rule.split(':=', 1)[0].rpartition(':')[2], yaml.safe_load(rule.split(':=', 1)[1]))
+            for flag, rule in zip(args, args[1:]) if flag == '-p']
+
+
+def _ignored(args, node):
+    """The rules of `args` that rclpy does not apply to the root node `node`."""
+    read = _node_reads(args, node, {name for _, name, _ in _rules(args)})
+    return [rule for rule, name, value in _rules(args) if read[name] != value]
+
+
+SECTIONS = {'own.yaml': 'ctl:\n  ros__parameters:\n    a: 1\n',
+            'shared_first.yaml': '/**:\n  ros__parameters:\n    b: 1\nctl:\n  ros__parameters:\n    a: 1\n',
+            'slash.yaml': '/ctl:\n  ros__parameters:\n    a: 1\n',
+            'wildcard.yaml': '/**:\n  ros__parameters:\n    a: 1\n',
+            'any_ns.yaml': '/**/ctl:\n  ros__parameters:\n    a: 1\n',
+            'empty_shared.yaml': '/**:\n  ros__parameters: {}\nctl:\n  ros__parameters:\n    a: 1\n'}
+
+
+@pytest.mark.parametrize('node, args', [
+    # config/sim.yaml's documented lines before: report_calibration and gp_refit stayed as the file set them
+    ('gyro_node', ['--params-file', '{config}', '-p', 'use_sim_time:=true', '-p', 'report_calibration:=true']),
+    ('controller_node', ['--params-file', '{config}', '-p', 'gp_refit:=background', '-p', 'wait_for_stamps:=false']),
+    ('gyro_node', ['--params-file', '{config}', '-p', 'gyro_node:report_calibration:=true']),
+    ('gyro_node', ['-p', 'gyro_node:report_calibration:=true', '--params-file', '{config}']),   # the file's
+    ('ctl', ['--params-file', '{tmp}/shared_first.yaml', '-p', 'a:=2']),
+    ('ctl', ['-p', 'a:=2', '--params-file', '{tmp}/shared_first.yaml']),
+    ('ctl', ['--params-file', '{tmp}/shared_first.yaml', '-p', 'ctl:a:=2']),
+    ('ctl', ['-p', 'ctl:a:=2', '--params-file', '{tmp}/own.yaml']),
+    ('ctl', ['--params-file', '{tmp}/own.yaml', '-p', 'a:=2']),   # applied: '/**' named after the node's section
+    ('ctl', ['-p', 'b:=3', '--params-file', '{tmp}/own.yaml', '-p', 'a:=2']),
+    ('ctl', ['--params-file', '{tmp}/slash.yaml', '-p', 'a:=2']),
+    ('ctl', ['--params-file', '{tmp}/any_ns.yaml', '-p', 'a:=2']),
+    ('ctl', ['-p', 'a:=2', '--params-file', '{tmp}/wildcard.yaml']),
+    ('ctl', ['--params-file', '{tmp}/wildcard.yaml', '-p', 'a:=2']),
+    ('ctl', ['--params-file', '{tmp}/empty_shared.yaml', '-p', 'a:=2']),   # an empty section is named too
+])
+def test_shadowed_overrides_are_the_p_rules_rclpy_ignores(tmp_path, node, args):
+    from gpmpc_ros.commands.loop import config_file
+    from gpmpc_ros.io.config import shadowed_overrides
+
+    for name, text in SECTIONS.items():
+        (tmp_path / name).write_text(text)
+    args = [a.format(config=config_file('sim.yaml'), tmp=tmp_path) for a in args]
+    named = shadowed_overrides(['x', '--ros-args', *args], f'/{node}')
+    assert [rule for rule, _, _ in _rules(args) if any(s.startswith(f'-p {rule}: ') for s in named)] == \
+        _ignored(args, node)
+
+
+def _documented_lines():
+    """(node, --ros-args arguments) of the command lines in config/*.yaml's comments, continuations joined."""
+    import re
+    import shlex
+
+    from gpmpc_ros.commands.loop import config_file
+
+    lines = []
+    for name in ('sim.yaml', 'turtlebot2.yaml'):
+        text = re.sub(r'\\\n#\s*', ' ', config_file(name).read_text())
+        lines += [shlex.split(line.split('#', 1)[1].replace('ros2 run gpmpc_ros ', '')) for line in text.splitlines()
+                  if re.match(r'#\s+(ros2 run gpmpc_ros )?\w+_node\s+--ros-args', line)]
+    return [(line[0], line[2:]) for line in lines]
+
+
+@pytest.mark.parametrize('node, args', _documented_lines(), ids=lambda v: v if isinstance(v, str) else ' '.join(v))
+def test_the_documented_command_lines_set_what_they_say(node, args, monkeypatch):
+    from gpmpc_ros.commands.loop import config_file
+    from gpmpc_ros.io.config import files_without_section, shadowed_overrides
+
+    monkeypatch.chdir(config_file('sim.yaml').parent.parent)   # they are run at the repository root
+    argv = [node, '--ros-args', *args]
+    assert shadowed_overrides(argv, f'/{node}') == [] and files_without_section(argv, f'/{node}') == []
+    assert _ignored(args, node) == []
+
+
+def test_the_config_files_document_p_overrides():
+    assert sum('-p' in args for _, args in _documented_lines()) >= 5
+
+
+@pytest.mark.parametrize('node, config, args, named', [
+    ('gyro_node', 'sim.yaml', ['-p', 'report_calibration:=true'],
+     ["-p report_calibration:=true: ROS 2 ignores it, {config}'s section gyro_node sets report_calibration",
+      'write -p gyro_node:report_calibration:=true after --params-file {config}']),
+    ('perception_node', 'turtlebot2.yaml', ['-p', 'quad_decimate:=0.0'],    # an invalid value started before
+     ['-p quad_decimate:=0.0: ROS 2 ignores it', 'write -p perception_node:quad_decimate:=0.0 after']),
+    ('perception_node', 'turtlebot2.yaml', ['-p', 'perception_node:tag_id:=3', 'before'],
+     ['-p perception_node:tag_id:=3: ROS 2 ignores it', 'write -p perception_node:tag_id:=3 after']),
+])
+def test_a_p_rule_a_params_file_prevails_over_stops_the_node_naming_it(node, config, args, named):
+    from gpmpc_ros.commands.loop import config_file
+
+    path = str(config_file(config))
+    args = [*args[:-1], '--params-file', path] if args[-1] == 'before' else ['--params-file', path, *args]
+    try:   # before, the node started and stayed up
+        out = subprocess.run([node_executable(node), '--ros-args', *args], capture_output=True, text=True,
+                             timeout=60)
+    except subprocess.TimeoutExpired as started:
+        pytest.fail(f'the node started: {started.stderr}')
+    assert out.returncode == 1, out.stderr
+    lines = out.stderr.splitlines()
+    assert len(lines) == 1 and 'cannot start: ' in lines[0], lines
+    assert all(n.format(config=path) in lines[0] for n in named), lines
+
+
+def test_a_params_file_without_a_section_for_the_node_is_named_at_start(tmp_path):
+    params = tmp_path / 'typo.yaml'
+    params.write_text('/**:\n  ros__parameters:\n    use_sim_time: false\n'
+                      'gyro_nod:\n  ros__parameters:\n    bias_duration: 1.0\n')
+    node = subprocess.Popen([node_executable('gyro_node'), '--ros-args', '--params-file', str(params)],
+                            stderr=subprocess.PIPE, text=True)
+    import select
+
+    lines, end = [], time.monotonic() + 60.0
+    try:
+        while not any('no section' in line for line in lines) and time.monotonic() < end:
+            if select.select([node.stderr], [], [], 1.0)[0]:
+                lines.append(node.stderr.readline())
+        node.send_signal(signal.SIGINT)
+        node.communicate(timeout=30)
+    finally:
+        node.kill()
+    line = ''.join(lines)
+    assert f'{params} has no section for /gyro_node (its sections: /**, gyro_nod)' in line, line
+    assert node.returncode == 0
+
+
+# --- perception: a frame of another size ----------------------------------------------------------------
+
+def test_perception_serves_on_after_a_frame_of_another_size(ros, monkeypatch):
+    """After one 1280x720 frame every 640x480 frame was skipped ('grey: ... got shape (295, 0)') for good."""
+    from gpmpc_ros.perception.render import TagRenderer, tag_corners
+
+    context, _, _ = ros
+    node = PerceptionNode(context=context)
+    node._feature_pub = features = Sink()
+    node._corners_pub = Sink()
+    warnings = []
+    monkeypatch.setattr(node, 'get_logger', lambda: type('Logger', (), {
+        'warning': lambda self, text, **_: warnings.append(text), 'info': lambda self, text, **_: None})())
+    hd = dict(fx=910.0, fy=910.0, cx=640.0, cy=360.0, width=1280, height=720)   # a D435's 1280x720 profile
+    corners = tag_corners(np.array([-0.4, 0.03, 1.0]), size=0.16, facing=np.array([0.0, 0.0, -1.0]),
+                          up=np.array([0.0, 1.0, 0.0]))    # u ~ 1000 px: beyond a 640x480 frame
+    large = Image(**array_to_image(TagRenderer(**hd, tag_id=0).render(corners)))
+    large_info = CameraInfo(k=[hd['fx'], 0.0, hd['cx'], 0.0, hd['fy'], hd['cy'], 0.0, 0.0, 1.0], width=1280,
+                            height=720)
+    good, info = _image([0.5, 0.07, -math.pi / 6, 0.0, 0.0])
+    for image, camera_info in [(good, info), (large, large_info), (good, info), (good, info)]:
+        node._on_info(camera_info)
+        node._on_image(image)
+    assert len(features) == 4 and features[-1].point.x == pytest.approx(0.5, abs=2e-3)
+    assert warnings == [f'image size changed from {a} to {b} px: the tag search starts again on the whole frame'
+                        for a, b in (('640x480', '1280x720'), ('1280x720', '640x480'))]
     node.destroy_node()

@@ -5,7 +5,7 @@ import pytest
 
 from gpmpc_ros.core import camera
 from gpmpc_ros.perception.camera_model import CameraModel
-from gpmpc_ros.perception.render import tag_corners
+from gpmpc_ros.perception.render import PAPER_INTRINSICS, TagRenderer, tag_corners
 from gpmpc_ros.perception.tags import (APRILTAG_PIXEL_OFFSET, Detections, TagDetector, TagTracker, finder,
                                        quad_area, quad_centre, select_tag, tag_feature)
 
@@ -148,3 +148,25 @@ def test_tracker_follows_only_its_tag_and_rejects_a_bad_margin():
 def test_finder_refuses_what_perception_node_refuses(options, message):
     with pytest.raises(ValueError, match=message):
         finder(TagDetector(family='tag36h11'), **options)
+
+
+HD = dict(fx=910.0, fy=910.0, cx=640.0, cy=360.0, width=1280, height=720)   # a D435's 1280x720 profile
+QVGA = dict(fx=303.75, fy=303.1, cx=162.75, cy=121.9, width=320, height=240)
+
+
+@pytest.mark.parametrize('first, then', [(HD, dict(PAPER_INTRINSICS)), (HD, QVGA), (dict(PAPER_INTRINSICS), HD)],
+                         ids=['1280x720-640x480', '1280x720-320x240', '640x480-1280x720'])
+def test_tracker_searches_an_image_of_another_size_whole(first, then):
+    """After one 1280x720 frame its window, cut out of each 640x480 frame after it, was empty: an error each."""
+    def grey(intrinsics, centre):
+        corners = tag_corners(np.array(centre), size=0.16, facing=np.array([0.0, 0.0, -1.0]), up=UP)
+        return TagRenderer(**intrinsics, tag_id=0, noise_std=2.0).render(corners)[..., 1].copy()
+
+    tracker = TagTracker(TagDetector(), tag_id=0)
+    assert len(tracker.detect(grey(first, (-0.4, 0.03, 1.0)))) == 1   # tag on the right: u ~ 1000 px at 1280x720
+    image = grey(then, (0.05, 0.03, 0.8))
+    found = tracker.detect(image)
+    assert list(found.ids) == [0]
+    np.testing.assert_allclose(found.corners, TagDetector().detect(image).corners, atol=0.3)   # [px]
+    r0, r1, c0, c1 = tracker.window
+    assert r1 <= image.shape[0] and c1 <= image.shape[1]

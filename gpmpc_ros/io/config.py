@@ -5,7 +5,7 @@ import re
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import yaml
 
@@ -81,18 +81,53 @@ def node_parameters(path: str | Path, node: str) -> dict[str, Any]:
     return merged
 
 
-def section_applies(section: str, node: str) -> bool:
-    """Whether a parameters-file section (or a `-p NODE:` prefix) names the node of fully qualified name `node`
-    ('/robot/ctl'), as rcl matches them: a leading '/' implied, '*' one name token, '**' any number.
-
-    Not a section whose node name is itself a wildcard ('/**', '/robot/*'): nodes share it, each declaring
-    only some of its names.
-    """
+def _matches(section: str, node: str) -> bool:
+    """Whether a section (or a `-p NODE:` prefix) matches the node of fully qualified name `node`, as rclpy
+    matches them: a leading '/' implied, '*' one name token, '**' any number."""
     tokens = [t for t in section.split('/') if t]
-    if not tokens or tokens[-1] in ('*', '**'):
-        return False
     pattern = ''.join('(?:/[^/]+)*' if t == '**' else '/[^/]+' if t == '*' else '/' + re.escape(t) for t in tokens)
     return re.fullmatch(pattern, node) is not None
+
+
+def _shared(section: str) -> bool:
+    """Whether a section's node name is itself a wildcard ('/**', '/robot/*'): nodes share it."""
+    tokens = [t for t in section.split('/') if t]
+    return not tokens or tokens[-1] in ('*', '**')
+
+
+def section_applies(section: str, node: str) -> bool:
+    """Whether a parameters-file section (or a `-p NODE:` prefix) names the node of fully qualified name `node`
+    ('/robot/ctl'): `_matches`, as 'ctl', '/robot/ctl', '/robot: ctl:', '/**/ctl' do.
+
+    Not a `_shared` section: each node declares only some of its names.
+    """
+    return not _shared(section) and _matches(section, node)
+
+
+class _Assignment(NamedTuple):
+    """Parameters a ROS command line sets for one section: a `--params-file`'s (`path`) or a `-p` rule's (`rule`)."""
+
+    section: str              # the node name they are set for: a file's section, a rule's NODE, '/**' for a rule
+    names: tuple[str, ...]    # none for an empty section, which rcl still names (and so orders, see below)
+    path: str = ''
+    rule: str = ''
+
+
+def _assignments(argv: Sequence[str]) -> list[_Assignment]:
+    """Every section's parameters of a ROS command line, in its order.
+
+    Raises:
+        ValueError: from `load_params_file`, naming the first bad file.
+    """
+    found: list[_Assignment] = []
+    for flag, value in zip(argv, argv[1:]):
+        if flag == '--params-file':
+            found += [_Assignment(section, tuple(params), path=value)
+                      for section, params in load_params_file(value).items()]
+        elif flag in ('-p', '--param') and ':=' in value:
+            target, _, name = value.split(':=', 1)[0].rpartition(':')
+            found.append(_Assignment(target or '/**', (name,), rule=value))
+    return found
 
 
 def unknown_parameters(argv: Sequence[str], node: str, declared: Callable[[str], bool]) -> list[str]:
@@ -102,15 +137,55 @@ def unknown_parameters(argv: Sequence[str], node: str, declared: Callable[[str],
     Counted: the sections of every `--params-file` that apply to the node (`section_applies`: 'ctl',
     '/robot/ctl', '/robot: ctl:', '/**/ctl'), and `-p [NODE:]NAME:=VALUE` rules for it.
     """
-    names: list[str] = []
+    return sorted({name for a in _assignments(argv)
+                   if section_applies(a.section, node) or (a.rule and a.section == '/**')
+                   for name in a.names if not declared(name)})
+
+
+def shadowed_overrides(argv: Sequence[str], node: str) -> list[str]:
+    """Why each `-p` rule for the node of fully qualified name `node` that a `--params-file` overrides is
+    ignored, and what to write instead; one sentence per rule.
+
+    rclpy applies the sections that match the node in the order their names first appear on the command
+    line, each over the ones before, and within a section the last assignment (measured on Jazzy; 'ctl' and
+    '/ctl' are two sections). So a `-p NAME:=VALUE` (section '/**') loses to the node's own section of a
+    file that also names '/**' first (config/*.yaml), whatever their order, and a `-p NODE:NAME:=VALUE`
+    loses to a file after it; it prevails after the file. A node in a namespace has no such form (rcl's
+    NODE is a bare name: the root's node), only a later file.
+    """
+    assignments = _assignments(argv)
+    sections: dict[str, dict[str, _Assignment]] = {}   # in the order rclpy applies them
+    for a in assignments:
+        sections.setdefault(a.section, {}).update(dict.fromkeys(a.names, a))
+    applied: dict[str, _Assignment] = {}
+    for section, params in sections.items():
+        if _matches(section, node):
+            applied.update(params)
+    namespace, _, node_name = node.rpartition('/')
+    reasons = []
+    for rule in (a for a in assignments if a.rule and _matches(a.section, node)):
+        (name,), value = rule.names, rule.rule.split(':=', 1)[1]
+        winner = applied[name]
+        if winner.path:
+            instead = (f'write -p {node_name}:{name}:={value} after --params-file {winner.path}' if not namespace
+                       else f'set it in a {node}: section of a --params-file after {winner.path}')
+            reasons.append(f'-p {rule.rule}: ROS 2 ignores it, {winner.path}\'s section {winner.section} sets '
+                           f'{name} for {node} and prevails; {instead}')
+    return reasons
+
+
+def files_without_section(argv: Sequence[str], node: str) -> list[str]:
+    """A sentence for each `--params-file` that names nodes but not the node of fully qualified name `node`
+    (a misspelt `controler_node:` drops every parameter it sets without a word); files of only shared
+    sections ('/**') are not named."""
+    sentences = []
     for flag, value in zip(argv, argv[1:]):
         if flag == '--params-file':
-            names += [name for key, params in load_params_file(value).items() if section_applies(key, node)
-                      for name in params]
-        elif flag in ('-p', '--param') and ':=' in value:
-            target, _, name = value.split(':=', 1)[0].rpartition(':')
-            names += [name] if not target or section_applies(target, node) else []
-    return sorted({name for name in names if not declared(name)})
+            sections = list(load_params_file(value))
+            if not all(map(_shared, sections)) and not any(section_applies(s, node) for s in sections):
+                sentences.append(f'{value} has no section for {node} (its sections: {", ".join(sections)}): '
+                                 f'none of its parameters apply to this node')
+    return sentences
 
 
 def check_params_files(argv: Sequence[str]) -> None:

@@ -22,7 +22,8 @@ from rclpy.parameter import Parameter
 from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
 from rclpy.signals import SignalHandlerOptions
 
-from gpmpc_ros.io.config import check_params_files, unknown_parameters
+from gpmpc_ros.io.config import (check_params_files, files_without_section, shadowed_overrides,
+                                 unknown_parameters)
 
 #: Camera images as published, camera_info and IMU: best effort, depth 5 (what drivers offer); perception
 #: subscribes images at depth 1 (its `IMAGE_QOS`).
@@ -196,12 +197,18 @@ def run(make_node: Callable[[], Node], args: list[str] | None = None) -> int:
         signal.signal(sig, lambda *_: stop.set())
     try:
         node = make_node()
-        unknown = unknown_parameters(argv, node.get_fully_qualified_name(), node.has_parameter)
-        if unknown:  # a misspelt or unsupported key would otherwise be ignored without a word
-            message = (f'unknown parameter(s) {", ".join(unknown)}; {node.get_name()} declares: '
-                       f'{", ".join(sorted(node.get_parameters_by_prefix("")))}')
+        name = node.get_fully_qualified_name()
+        unknown = unknown_parameters(argv, name, node.has_parameter)
+        # a misspelt or unsupported key, or a -p that a file's value prevails over (even an invalid one),
+        # would otherwise be ignored without a word
+        errors = [f'unknown parameter(s) {", ".join(unknown)}; {node.get_name()} declares: '
+                  f'{", ".join(sorted(node.get_parameters_by_prefix("")))}'] if unknown else []
+        errors += shadowed_overrides(argv, name)
+        if errors:
             node.destroy_node()
-            raise ValueError(message)
+            raise ValueError('; '.join(errors))
+        for sentence in files_without_section(argv, name):
+            node.get_logger().warning(sentence)
     except (ParameterException, ValueError, OSError) as exc:
         print(f'{getattr(make_node, "__name__", "node")}: cannot start: {exc}', file=sys.stderr)
         rclpy.try_shutdown()

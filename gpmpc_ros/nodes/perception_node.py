@@ -46,6 +46,7 @@ class PerceptionNode(GpmpcNode):
         self._camera: CameraModel | None = None
         self._image_size: tuple[int, int] | None = None   # (width, height) [px] of the camera_info
         self._info_key: tuple | None = None
+        self._frame_size: tuple[int, int] | None = None   # (width, height) [px] of the last image
         self._feature_pub = self.create_publisher(PointStamped, 'gpmpc/feature', STATE_PUB_QOS)
         self._corners_pub = self.create_publisher(PolygonStamped, 'gpmpc/corners', STATE_PUB_QOS)
         self.create_subscription(CameraInfo, 'camera/color/camera_info', self._on_info, SENSOR_QOS)
@@ -64,6 +65,12 @@ class PerceptionNode(GpmpcNode):
         self._info_key = key
 
     def _on_image(self, msg: Image) -> None:
+        size = (msg.width, msg.height)
+        if self._frame_size not in (None, size):   # the tracker searches this frame whole (`TagTracker.detect`)
+            self.get_logger().warning(f'image size changed from {self._frame_size[0]}x{self._frame_size[1]} to '
+                                      f'{size[0]}x{size[1]} px: the tag search starts again on the whole frame',
+                                      throttle_duration_sec=WARN_PERIOD_S)
+        self._frame_size = size
         if self._camera is None:
             self.get_logger().warning('image skipped: no valid camera_info yet', throttle_duration_sec=WARN_PERIOD_S)
             return

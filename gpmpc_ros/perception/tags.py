@@ -109,15 +109,20 @@ class TagTracker:
         # same pixels as the whole frame would.
         self._grid = 2 * int(np.ceil(detector.quad_decimate))
         self._window: tuple[int, int, int, int] | None = None   # rows r0:r1, columns c0:c1
+        self._shape: tuple[int, ...] = ()   # (H, W) [px] of the image the window was found in
 
     @property
     def window(self) -> tuple[int, int, int, int] | None:
-        """Rows r0:r1 and columns c0:c1 searched first in the next image; None: the whole image."""
+        """Rows r0:r1 and columns c0:c1 searched first in the next image of this one's size; None: the whole image."""
         return self._window
 
     def detect(self, grey: np.ndarray) -> Detections:
-        """Tags in a grey (H, W) uint8 image: those in the window if the followed tag is among them."""
-        if self._window is not None and np.ndim(grey) == 2:
+        """Tags in a grey (H, W) uint8 image: those in the window if the followed tag is among them.
+
+        An image of another size than the last is searched whole: a 1280x720 frame's window cut out of the
+        640x480 frames after it was empty, an error each, for good.
+        """
+        if self._window is not None and np.shape(grey) == self._shape:
             r0, r1, c0, c1 = self._window
             found = _shifted(self._detector.detect(grey[r0:r1, c0:c1]), np.array([c0, r0], dtype=float))
             if self._follow(found, np.shape(grey)):
@@ -138,7 +143,7 @@ class TagTracker:
         g = self._grid
         r0, c0 = (max(0, int(v) // g * g) for v in (r0, c0))
         r1, c1 = min(shape[0], int(np.ceil(r1))), min(shape[1], int(np.ceil(c1)))
-        self._window = (r0, r1, c0, c1)
+        self._window, self._shape = (r0, r1, c0, c1), shape
         return True
 
 
