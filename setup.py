@@ -26,7 +26,6 @@ setup(
         'rosbags>=0.10',
         'matplotlib>=3.7',
         'PyYAML>=6',
-        'setuptools',
     ],
     extras_require={
         'pypi-ros': [

@@ -1,16 +1,36 @@
-"""Shared test fixtures: every test run gets its own DDS domain, localhost-only discovery."""
+"""Shared test fixtures: every test run gets its own DDS domain, localhost-only discovery, and writes its
+rcl logs and Hypothesis' files into a temporary directory."""
+import atexit
 import os
+import shutil
+import tempfile
 
 import pytest
 import rclpy
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 
-os.environ.setdefault('ROS_DOMAIN_ID', str(100 + os.getpid() % 100))
-os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+
+def run_domain(pid: int, shell_domain: str | None) -> int:
+    """The run's ROS_DOMAIN_ID, 100..199 from the pid, never the shell's (a robot's: the tests publish cmd_vel)."""
+    domain = 100 + pid % 100
+    return 100 + (pid + 1) % 100 if str(domain) == shell_domain else domain
+
+
+# Forced, not defaulted: a shell that exports a robot's domain or SUBNET discovery must not carry the tests'
+# full-speed commands to the robot (a listener on the shell's domain received 119 of them).
+os.environ['ROS_DOMAIN_ID'] = str(run_domain(os.getpid(), os.environ.get('ROS_DOMAIN_ID')))
+os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+os.environ.pop('ROS_STATIC_PEERS', None)  # rmw contacts static peers whatever the range
 os.environ.setdefault('RMW_IMPLEMENTATION', 'rmw_fastrtps_cpp')
 for _var in ('OPENBLAS_NUM_THREADS', 'OMP_NUM_THREADS', 'MKL_NUM_THREADS'):
     os.environ.setdefault(_var, '1')
+# Every node process, and this one, writes an rcl log file (~/.ros/log by default); Hypothesis writes
+# .hypothesis/ into the working directory even with database=None.
+_SCRATCH = tempfile.mkdtemp(prefix='gpmpc_test_')
+atexit.register(shutil.rmtree, _SCRATCH, ignore_errors=True)
+os.environ['ROS_LOG_DIR'] = os.path.join(_SCRATCH, 'ros_log')
+os.environ['HYPOTHESIS_STORAGE_DIRECTORY'] = os.path.join(_SCRATCH, 'hypothesis')
 
 
 def _process_running(pid: int) -> bool:

@@ -1,4 +1,6 @@
 """The four-process loop over real DDS, lock-step: from the paper's experiment start to its tolerance."""
+import re
+
 import pytest
 
 from gpmpc_ros.commands.loop import JUDGED_TOPICS, NodeLaunch, run_loop
@@ -29,14 +31,69 @@ def test_real_time_servoing_is_timed_from_the_first_feature(tmp_path):
     assert s['commands'] >= 30, s
 
 
-def test_a_loop_can_record_only_what_it_judges(tmp_path):
+def test_a_loop_can_record_only_what_it_judges(tmp_path, monkeypatch):
     from gpmpc_ros.io.bags import read_messages
 
+    monkeypatch.delenv('ROS_LOG_DIR')  # conftest's: the loop's own choice is tested here
     result = run_loop(scenario='experiment', duration_s=2.0, out=tmp_path, progress=False, record_only=JUDGED_TOPICS)
     assert result.died == []
     assert {m.topic for m in read_messages(result.bag)} == {'/gpmpc/feature', '/gpmpc/heading', '/gpmpc/command',
                                                            '/diagnostics'}
     assert result.summary['commands'] >= 30, result.summary
+    assert len(list((tmp_path / 'ros_log').glob('*.log'))) == 4  # the nodes' rcl logs, not in ~/.ros/log
+
+
+@pytest.mark.parametrize('layout', ['pip', 'colcon', 'ament index only', 'none'])
+def test_installed_config_and_node_scripts_are_found_in_each_layout(tmp_path, monkeypatch, layout):
+    """Before, pip's share/ needed AMENT_PREFIX_PATH, and colcon's lib/gpmpc_ros was never searched."""
+    import sys
+
+    import gpmpc_ros.commands.loop as loop
+
+    prefix, interpreter = tmp_path / 'prefix', tmp_path / 'venv'
+    site = prefix / 'lib' / 'python3.11' / 'site-packages'
+    script_dir = prefix / ('bin' if layout == 'pip' else 'lib/gpmpc_ros')
+    monkeypatch.setattr(loop, 'PACKAGE_ROOT', site if layout in ('pip', 'colcon') else tmp_path / 'src')
+    monkeypatch.setattr(sys, 'prefix', str(prefix if layout == 'pip' else interpreter))
+    monkeypatch.setattr(sys, 'executable', str(script_dir / 'python' if layout == 'pip' else interpreter / 'bin' / 'python'))
+    monkeypatch.setenv('PATH', str(tmp_path / 'empty'))
+    monkeypatch.delenv('AMENT_PREFIX_PATH', raising=False)
+    if layout == 'ament index only':  # e.g. a symlink install: the code elsewhere, ament_index knows the prefix
+        monkeypatch.setenv('AMENT_PREFIX_PATH', str(prefix))
+        (prefix / 'share' / 'ament_index' / 'resource_index' / 'packages').mkdir(parents=True)
+        (prefix / 'share' / 'ament_index' / 'resource_index' / 'packages' / 'gpmpc_ros').touch()
+    config, script = prefix / 'share' / 'gpmpc_ros' / 'config' / 'sim.yaml', script_dir / 'gpmpc_probe_node'
+    if layout != 'none':
+        config.parent.mkdir(parents=True)
+        config.write_text('{}')
+        script.parent.mkdir(parents=True)
+        script.write_text('#!/bin/sh\n')
+        script.chmod(0o755)
+        assert loop.config_file('sim.yaml') == config
+        assert loop.node_executable('gpmpc_probe_node') == str(script)
+    else:
+        with pytest.raises(FileNotFoundError, match=re.escape(
+                f'sim.yaml: not found in {tmp_path}/src/config, {interpreter}/share/gpmpc_ros/config;')):
+            loop.config_file('sim.yaml')
+        with pytest.raises(FileNotFoundError, match=re.escape(
+                f'gpmpc_probe_node: console script not found on PATH nor in {interpreter}/bin, '
+                f'{interpreter}/lib/gpmpc_ros;')):
+            loop.node_executable('gpmpc_probe_node')
+
+
+@pytest.mark.parametrize('chosen, log_dir', [({}, 'OUT/ros_log'), ({'ROS_LOG_DIR': '/logs'}, '/logs'),
+                                             ({'ROS_HOME': '/home/ros'}, None), ({'ROS_LOG_DIR': ''}, 'OUT/ros_log')])
+def test_node_rcl_logs_go_into_the_run_unless_the_user_chose(tmp_path, monkeypatch, chosen, log_dir):
+    """Before, every node wrote its rcl log file into ~/.ros/log."""
+    from gpmpc_ros.commands.loop import node_environment
+
+    for var in ('ROS_LOG_DIR', 'ROS_HOME'):
+        monkeypatch.delenv(var, raising=False)
+    for var, value in chosen.items():
+        monkeypatch.setenv(var, value)
+    env = node_environment(tmp_path)
+    assert env.get('ROS_LOG_DIR') == (log_dir.replace('OUT', str(tmp_path)) if log_dir else None)
+    assert env['PYTHONUNBUFFERED'] == '1'
 
 
 @pytest.mark.parametrize(('pattern', 'message'), [
@@ -147,7 +204,7 @@ def test_a_loop_without_a_feature_gives_up_and_says_why(tmp_path, monkeypatch, c
 
     monkeypatch.setattr(loop, 'START_UP_LIMIT_S', 8.0)
     result = run_loop(scenario='experiment', duration_s=5.0, out=tmp_path, progress=False,
-                      overrides={'sim_robot_node': {'initial_state': [0.57, 0.07, -0.5235987755982988, 0.0, 0.0]}})
+                      overrides={'sim_robot_node': {'initial_state': [0.53, 0.07, -0.5235987755982988, 0.0, 0.0]}})
     assert result.died == []
     assert not result.summary['converged']
     assert 'is the tag in view' in capsys.readouterr().err

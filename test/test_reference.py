@@ -2,6 +2,8 @@
 import numpy as np
 import pytest
 
+pytest.importorskip('casadi', reason='CasADi is the bench extra (pip install -e .[bench])')
+
 from gpmpc_ros.bench.reference import (
     KINK_MODEL_WIDTH, _nlp, _parameters, _step_function, compare, cost_ratio, ilqr_solve, record_states,
     record_transients, solve_reference)

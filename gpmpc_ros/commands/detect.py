@@ -12,14 +12,17 @@ from gpmpc_ros.perception.tags import Detections, TagDetector
 
 
 def add_parser(parser: argparse.ArgumentParser) -> None:
-    """Arguments of `gpmpc detect`; the defaults are the upstream reference settings."""
+    """Arguments of `gpmpc detect`; the defaults are the upstream reference settings (perception_node runs
+    with `TagDetector`'s: decimation 2, edge refinement on), to compare photographs with upstream corners."""
     parser.add_argument('images', nargs='+', metavar='IMAGE', help='image files (any format OpenCV reads)')
     parser.add_argument('--family', default='tag36h11', help='tag family (default %(default)s)')
     parser.add_argument('--quad-decimate', type=float, default=1.0,
-                        help='detect quads on an image this many times smaller (default %(default)s)')
+                        help='detect quads on an image this many times smaller, >= 1 (default %(default)s, the '
+                             'reference; perception_node: 2)')
     parser.add_argument('--refine-edges', action=argparse.BooleanOptionalAction, default=False,
-                        help='refit the quad edges on the full image (default off)')
-    parser.add_argument('--nthreads', type=int, default=1, help='detector threads (default %(default)s)')
+                        help='refit the quad edges on the full image (default off, the reference; perception_node: on)')
+    parser.add_argument('--nthreads', type=int, default=1,
+                        help='detector threads, >= 1 (default %(default)s)')
     parser.add_argument('--json', action='store_true', help='print JSON instead of a table')
 
 

@@ -48,6 +48,7 @@ AWAITED_OUTPUTS = {FEATURE, '/gpmpc/corners', HEADING, CMD_VEL, COMMAND, DIAGNOS
 MATCH_SETTLE_S = 0.5  # [s] after the recorder found them: for the nodes to match each other
 # [s] real time: a 33 ms frame less perception (~5 ms), the sim and DDS on the same two cores
 REAL_TIME_SOLVE_BUDGET_S = 0.010
+REAL_TIME_COLD_SOLVE_BUDGET_S = 0.1  # [s] a cold solve's: its command must go out before the 0.25 s input timeout
 # [s] real time, from the image's stamp: a frame that reaches the controller late gets fewer iterations
 REAL_TIME_LATENCY_BUDGET_S = 0.020
 
@@ -63,21 +64,55 @@ SCENARIOS: dict[str, dict[str, dict[str, object]]] = {
 }
 
 
+PACKAGE = 'gpmpc_ros'
+PACKAGE_ROOT = Path(__file__).resolve().parents[2]  # the source tree; site-packages when installed
+
+
+def install_prefixes() -> list[Path]:
+    """Where the package may be installed, each holding share/gpmpc_ros and lib/gpmpc_ros.
+
+    The prefix of the running code's own site-packages first, then the interpreter's (pip's
+    data_files; the PyPI ROS wheels set no AMENT_PREFIX_PATH), then ament_index's (colcon, apt).
+    """
+    prefixes = [PACKAGE_ROOT.parents[2]] if PACKAGE_ROOT.name in ('site-packages', 'dist-packages') else []
+    prefixes.append(Path(sys.prefix))
+    if os.environ.get('AMENT_PREFIX_PATH'):
+        from ament_index_python.packages import PackageNotFoundError, get_package_prefix
+        try:
+            prefixes.append(Path(get_package_prefix(PACKAGE)))
+        except PackageNotFoundError:
+            pass
+    return list(dict.fromkeys(prefixes))
+
+
 def config_file(name: str) -> Path:
-    """A YAML of the package: the source tree's config/ or the installed share directory."""
-    source = Path(__file__).resolve().parents[2] / 'config' / name
-    if source.is_file():
-        return source
-    from ament_index_python.packages import get_package_share_directory
-    return Path(get_package_share_directory('gpmpc_ros')) / 'config' / name
+    """A file of the package's config/: the source tree's, else the installed share directory's."""
+    places = [PACKAGE_ROOT / 'config', *(prefix / 'share' / PACKAGE / 'config' for prefix in install_prefixes())]
+    for place in places:
+        if (place / name).is_file():
+            return place / name
+    raise FileNotFoundError(f'{name}: not found in {", ".join(map(str, places))}; is {PACKAGE} installed '
+                            '(or AMENT_PREFIX_PATH set to its prefix)?')
 
 
 def node_executable(name: str) -> str:
-    """The console script of a node: on PATH, or beside the running interpreter (an unactivated venv)."""
-    found = shutil.which(name) or shutil.which(name, path=str(Path(sys.executable).parent))
+    """The console script of a node: on PATH, beside the running interpreter (an unactivated venv), or in
+    an install prefix's lib/gpmpc_ros (colcon's layout, setup.cfg)."""
+    places = [Path(sys.executable).parent, *(prefix / 'lib' / PACKAGE for prefix in install_prefixes())]
+    found = shutil.which(name, path=os.pathsep.join([os.environ.get('PATH', os.defpath), *map(str, places)]))
     if found is None:
-        raise FileNotFoundError(f'{name}: console script not found; is gpmpc_ros installed?')
+        raise FileNotFoundError(f'{name}: console script not found on PATH nor in '
+                                f'{", ".join(map(str, places))}; is {PACKAGE} installed?')
     return found
+
+
+def node_environment(out: Path) -> dict[str, str]:
+    """The environment of a run's node processes: this process's, unbuffered output, and rcl's log
+    files in out/ros_log unless the user chose where they go (ROS_LOG_DIR, ROS_HOME)."""
+    env = dict(os.environ, PYTHONUNBUFFERED='1')
+    if not (env.get('ROS_LOG_DIR') or env.get('ROS_HOME')):  # rcl's default is ~/.ros/log
+        env['ROS_LOG_DIR'] = str(out / 'ros_log')
+    return env
 
 
 def write_params(path: Path, *, scenario: str, kind: str, real_time: bool,
@@ -94,6 +129,7 @@ def write_params(path: Path, *, scenario: str, kind: str, real_time: bool,
                     'controller_node': {'kind': kind, 'gp_refit': 'background' if real_time else 'inline',
                                         'wait_for_stamps': not real_time,
                                         'solve_budget': REAL_TIME_SOLVE_BUDGET_S if real_time else 0.0,
+                                        'cold_solve_budget': REAL_TIME_COLD_SOLVE_BUDGET_S if real_time else 0.0,
                                         'latency_budget': REAL_TIME_LATENCY_BUDGET_S if real_time else 0.0}}
     for overrides in (SCENARIOS[scenario], run_specific, overrides or {}):
         for node, values in overrides.items():
@@ -244,7 +280,8 @@ def run_loop(*, scenario: str = 'experiment', kind: str = 'gpmpc', duration_s: f
                           overrides=overrides)
     for name in NODES:
         (out / f'{name}.log').unlink(missing_ok=True)
-    nodes = NodeProcesses(params=params, out=out, env=dict(os.environ, PYTHONUNBUFFERED='1'), launch=launch)
+    shutil.rmtree(out / 'ros_log', ignore_errors=True)  # rcl's log files of an earlier run (node_environment)
+    nodes = NodeProcesses(params=params, out=out, env=node_environment(out), launch=launch)
     config = node_config(node_parameters(params, 'controller_node'))  # the target and box it judges by
     context = rclpy.Context()
     rclpy.init(context=context, domain_id=domain)
