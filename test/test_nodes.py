@@ -717,6 +717,8 @@ def test_controller_does_not_save_a_model_with_non_finite_values(ros, tmp_path):
     (ControllerNode, [Parameter('kind', value='tmpc'), Parameter('use_sim_time', value=True)], False,
      'restart controller_node with -p use_sim_time:=false'),
     (SimRobotNode, [], True, 'it is the clock'),
+    (PerceptionNode, [], True, 'restart perception_node with -p use_sim_time:=true'),
+    (GyroNode, [], True, 'restart gyro_node with -p use_sim_time:=true'),
 ])
 def test_use_sim_time_cannot_be_set_at_run_time(ros, make, overrides, value, reason):
     """Accepted before: the controller's stale-input stops went off (ROS time frozen at 0 without

@@ -12,7 +12,7 @@ from typing import Any
 
 import rclpy
 import yaml
-from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
+from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult
 from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.impl.implementation_singleton import rclpy_implementation
@@ -86,12 +86,28 @@ def _expected(value: Any, descriptor: ParameterDescriptor | None) -> str:
 
 
 class GpmpcNode(Node):
-    """A Node whose declared parameters always hold a value of their default's type.
+    """A Node whose declared parameters always hold a value of their default's type, and whose
+    `use_sim_time` is fixed at start.
 
     rcl reads `[]` (in a file or after `-p name:=`) as "not set", and rclpy then hands the node None
     instead of refusing it: a TypeError deep inside the node (or at its first message)
-    rather than an error naming the parameter.
+    rather than an error naming the parameter. rclpy's own callback for `use_sim_time` switches the
+    node's clock and nothing else: the clocks, timers and stale-input checks chosen for it at start
+    stay as they were (on a robot without /clock, the controller's inputs were all 0 s old, its
+    watchdog never fired, and it servoed on a dead gyro).
     """
+
+    def __init__(self, node_name: str, **kwargs: Any) -> None:
+        super().__init__(node_name, **kwargs)
+        self.add_on_set_parameters_callback(self._refuse_use_sim_time)   # runs before rclpy's
+
+    def _refuse_use_sim_time(self, params: list[Parameter]) -> SetParametersResult:
+        for param in params:
+            if param.name == 'use_sim_time':
+                return SetParametersResult(successful=False, reason=(
+                    f'parameter use_sim_time cannot be set at run time: restart {self.get_name()} with '
+                    f'-p use_sim_time:={str(param.value).lower()}'))
+        return SetParametersResult(successful=True)
 
     def declare_parameter(self, name: str, value: Any = None, descriptor: ParameterDescriptor | None = None,
                           ignore_override: bool = False) -> Parameter:

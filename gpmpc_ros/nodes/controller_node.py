@@ -10,9 +10,8 @@ import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import PointStamped, Twist, TwistStamped, Vector3Stamped
 from nav_msgs.msg import Odometry
-from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
+from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.clock import Clock, ClockType
-from rclpy.parameter import Parameter
 from std_msgs.msg import Float64MultiArray, Header, MultiArrayDimension
 
 from gpmpc_ros.core.controller import (CURVATURES, KINDS, REFIT_MODES, TUNABLE, Controller, ControllerConfig,
@@ -197,7 +196,6 @@ class ControllerNode(GpmpcNode):
         self.create_timer(watchdog, self._on_watchdog)
         self._moving = False  # the last command was not zero
         self._clock_watch = ClockWatch(stall_s=CLOCK_STALL_S, ahead_s=timeout) if self.get_parameter('use_sim_time').value else None
-        self.add_on_set_parameters_callback(self._on_set_parameters)
         steady = Clock(clock_type=ClockType.STEADY_TIME)  # a timer on the sim clock stops with it
         if self._clock_watch is not None:
             self.create_timer(watchdog, self._on_clock_watchdog, clock=steady)
@@ -206,20 +204,6 @@ class ControllerNode(GpmpcNode):
             self.create_timer(gp_save_period, self._save_gp)
         self.get_logger().info(f'{kind} on the {scenario} parameters, target o* = {list(config.o_star)}, '
                                f'timeout {timeout} s, deadline {deadline} s ({fallback}), {gp_refit} GP refits')
-
-    def _on_set_parameters(self, params: list[Parameter]) -> SetParametersResult:
-        """Refuses use_sim_time: the /clock watch and the watchdog's clock are chosen for it at start.
-
-        rclpy's own callback (after this one) switched the clock and nothing else: on a robot without
-        /clock, ROS time froze at 0, every input was 0 s old, the watchdog timer never fired, and the
-        base was servoed on a dead gyro and never stopped when the camera died.
-        """
-        for param in params:
-            if param.name == 'use_sim_time':
-                return SetParametersResult(successful=False, reason=(
-                    'parameter use_sim_time cannot be set at run time: the stale-input checks are built for '
-                    f'the clock chosen at start; restart controller_node with -p use_sim_time:={str(param.value).lower()}'))
-        return SetParametersResult(successful=True)
 
     def _make_controller(self, config: ControllerConfig) -> Controller:
         if self._gp_file and Path(self._gp_file).is_file():
