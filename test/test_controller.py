@@ -397,6 +397,17 @@ def test_load_refuses_a_gp_learnt_at_another_sample_time(tmp_path):
         Controller.load(tmp_path / 'gp.npz', ControllerConfig.table1('gpmpc'))
 
 
+@pytest.mark.parametrize('rules', [dict(gp_refit_every=25), dict(gp_keep='recent'), dict(gp_learn_noise=False)])
+def test_a_loaded_gp_learns_on_under_the_configs_rules(tmp_path, rules):
+    """Before, the file's refit_every, keep and learn_noise held, and the config's went unused."""
+    Controller(ControllerConfig.experiment()).save(tmp_path / 'gp.npz')
+    config = ControllerConfig.experiment(**rules)
+    loaded = Controller.load(tmp_path / 'gp.npz', config).gp.learning_rules
+    assert loaded == {'refit_every': config.gp_refit_every, 'keep': config.gp_keep,
+                      'learn_noise': config.gp_learn_noise}
+    assert loaded != ResidualGP.load(tmp_path / 'gp.npz').learning_rules
+
+
 def test_a_gp_saved_without_its_sample_time_still_loads(tmp_path):
     """Files saved before the sample time was recorded hold none: they load as before."""
     Controller(ControllerConfig.experiment()).save(tmp_path / 'new.npz')

@@ -758,11 +758,14 @@ class Controller:
         """A controller whose GP is the one saved at `path`; a ValueError naming it if the GP holds
         residuals `learn` would have skipped (a model poisoned by a bad measurement), keeps another
         number of points than `config.gp_budget`, or learnt transitions of another T; T-MPC has none
-        to load."""
+        to load. The GP learns on under `config`'s gp_keep, gp_refit_every and gp_learn_noise (before,
+        the file's held, and the config's went unused without a word)."""
         if config.kind == 'tmpc':
             raise ValueError(f"{path}: kind 'tmpc': the T-MPC controller has no GP to load")
         gp = ResidualGP.load(path)
         _check_gp(gp, config, source=path)
+        gp.set_learning_rules(refit_every=config.gp_refit_every, keep=config.gp_keep,
+                              learn_noise=config.gp_learn_noise)
         controller = cls(config=config, gp=gp)
         residuals = controller.gp.training_data[1]
         bad = int(np.count_nonzero(controller.implausible_residuals(residuals)))

@@ -508,21 +508,16 @@ class ResidualGP:
             sample_period: [s] the step of the transitions it learns, saved with the model so that a
                 controller stepping at another one refuses it (None: not recorded).
         """
-        for name, value in (('n_inputs', n_inputs), ('n_outputs', n_outputs), ('budget', budget),
-                            ('refit_every', refit_every)):
+        for name, value in (('n_inputs', n_inputs), ('n_outputs', n_outputs), ('budget', budget)):
             _check_positive_int(value, name)
         if budget > MAX_BUDGET:
             raise ValueError(f'budget must be <= {MAX_BUDGET}, got {budget!r}')
-        if keep not in KEEP_RULES:
-            raise ValueError(f'keep must be one of {KEEP_RULES}, got {keep!r}')
-        if not isinstance(learn_noise, (bool, np.bool_)):   # bool('false') is True: the noise was learnt
-            raise ValueError(f'learn_noise must be true or false, got {learn_noise!r}')
         if sample_period is not None and (isinstance(sample_period, bool) or not isinstance(sample_period, numbers.Real)
                                           or not 0.0 < sample_period < math.inf):
             raise ValueError(f'sample_period must be a finite number > 0 or None, got {sample_period!r}')
         self.sample_period = None if sample_period is None else float(sample_period)
         self._d, self._p, self._budget = int(n_inputs), int(n_outputs), int(budget)
-        self._refit_every, self._keep, self._learn_noise = int(refit_every), keep, bool(learn_noise)
+        self.set_learning_rules(refit_every=refit_every, keep=keep, learn_noise=learn_noise)
         self._bounds = {
             'lengthscale_bounds': _check_bounds(lengthscale_bounds, 'lengthscale_bounds'),
             'signal_var_bounds': _check_bounds(signal_var_bounds, 'signal_var_bounds'),
@@ -554,6 +549,20 @@ class ResidualGP:
         self._inv_sq_ell = np.ascontiguousarray(np.exp(-2.0 * self._log_params[:, :self._d]))
         self._sf2 = np.exp(self._log_params[:, self._d])
         self._sn2 = np.exp(self._log_params[:, self._d + 1])
+
+    def set_learning_rules(self, *, refit_every: int, keep: str, learn_noise: bool) -> None:
+        """How it learns from now on (see `__init__`); its data and hyperparameters stay as they are."""
+        _check_positive_int(refit_every, 'refit_every')
+        if keep not in KEEP_RULES:
+            raise ValueError(f'keep must be one of {KEEP_RULES}, got {keep!r}')
+        if not isinstance(learn_noise, (bool, np.bool_)):   # bool('false') is True: the noise was learnt
+            raise ValueError(f'learn_noise must be true or false, got {learn_noise!r}')
+        self._refit_every, self._keep, self._learn_noise = int(refit_every), keep, bool(learn_noise)
+
+    @property
+    def learning_rules(self) -> dict:
+        """{'refit_every', 'keep', 'learn_noise'}: how it learns (`set_learning_rules`)."""
+        return {'refit_every': self._refit_every, 'keep': self._keep, 'learn_noise': self._learn_noise}
 
     @property
     def n_points(self) -> int:
