@@ -92,9 +92,9 @@ def simulate(config: ControllerConfig, plant_config: PlantConfig, *, steps: int,
         t0 = time.perf_counter()
         try:
             u = controller.step(obs[-1])
-        # What Controller.step raises today for a numerical failure; the study is lost either way, so
-        # say where, as a failed run rather than a bad argument.
-        except (ValueError, np.linalg.LinAlgError, FloatingPointError) as exc:
+        # Controller.step's failures (numpy's LinAlgError is a ValueError) and any floating-point trap: the
+        # study is lost either way, so say where, as a failed run rather than a bad argument.
+        except (ValueError, FloatingPointError) as exc:
             cause = ("the feature is not seen (the plant's x_i, y_i are NaN: it is at or behind the camera)"
                      if not np.all(np.isfinite(obs[-1][:2])) else f'{type(exc).__name__}: {exc}')
             raise RunFailed(f'{config.kind}, seed {seed}: step {k} failed at o = {np.round(obs[-1], 4).tolist()}: '

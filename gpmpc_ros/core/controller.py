@@ -36,7 +36,7 @@ from .adm import COMPLETE, PAPER, covariance, initial_state
 from .costs import EXACT, GAUSS_NEWTON, N_BOX, check_cost_inputs
 from .dmpc import CostWeights, DMPCProblem
 from .gp import MAX_BUDGET, NOISE_VAR_BOUNDS, ResidualGP
-from .ilqr import ILQRResult, ILQRSettings, is_integer, is_real, solve
+from .ilqr import ILQRResult, ILQRSettings, check_field, is_integer, is_real, solve
 from .nominal import N_INPUT, N_STATE, lag_map, nominal_step
 from .plant import MAX_PERIOD_S
 from .visibility import filter_first_input
@@ -170,57 +170,57 @@ class ControllerConfig:
         for f in fields(self):
             value = getattr(self, f.name)
             allowed, is_kind = _FIELD_KINDS['tuple' if f.type.startswith('tuple[') else f.type]
-            _check(is_kind(value), f.name, allowed, value)
+            check_field(is_kind(value), f.name, allowed, value)
             # held as Python's, sequences as tuples of floats: plain values in to_dict, YAML and JSON, and
             # a validated config that nothing can change (an array or a list given would stay mutable)
             if isinstance(value, np.generic):
                 object.__setattr__(self, f.name, value.item())
             elif f.type.startswith('tuple['):
                 object.__setattr__(self, f.name, tuple(float(v) for v in value))
-        _check(self.kind in KINDS, 'kind', f'one of {KINDS}', self.kind)
-        _check(self.propagation in PROPAGATIONS, 'propagation', f'one of {tuple(PROPAGATIONS)}',
+        check_field(self.kind in KINDS, 'kind', f'one of {KINDS}', self.kind)
+        check_field(self.propagation in PROPAGATIONS, 'propagation', f'one of {tuple(PROPAGATIONS)}',
                self.propagation)
-        _check(self.gp_keep in ('informative', 'recent'), 'gp_keep', "'informative' or 'recent'", self.gp_keep)
-        _check(self.terminal_hessian in CURVATURES, 'terminal_hessian', f'one of {tuple(CURVATURES)}',
+        check_field(self.gp_keep in ('informative', 'recent'), 'gp_keep', "'informative' or 'recent'", self.gp_keep)
+        check_field(self.terminal_hessian in CURVATURES, 'terminal_hessian', f'one of {tuple(CURVATURES)}',
                self.terminal_hessian)
-        _check(self.gp_refit in REFIT_MODES, 'gp_refit', f'one of {REFIT_MODES}', self.gp_refit)
+        check_field(self.gp_refit in REFIT_MODES, 'gp_refit', f'one of {REFIT_MODES}', self.gp_refit)
         for name in ('T', 'y_c', 'alpha'):
             value = getattr(self, name)
-            _check(math.isfinite(value) and value > 0, name, '> 0', value)
-        _check(self.T <= MAX_PERIOD_S, 'T', f"<= {MAX_PERIOD_S:g} s (the plant's longest step)", self.T)
+            check_field(math.isfinite(value) and value > 0, name, '> 0', value)
+        check_field(self.T <= MAX_PERIOD_S, 'T', f"<= {MAX_PERIOD_S:g} s (the plant's longest step)", self.T)
         for name in ('eta', 'lam', 'b1', 'b2', 'quantile', 'tolerance', 'ahead_tolerance', 'barrier_model_width',
                      'solve_budget', 'cold_solve_budget'):
             value = getattr(self, name)
-            _check(math.isfinite(value) and value >= 0, name, '>= 0', value)
+            check_field(math.isfinite(value) and value >= 0, name, '>= 0', value)
         for name, low in (('horizon', 1), ('iterations', 1), ('cold_start_iterations', 0), ('gp_budget', 1),
                           ('gp_refit_every', 1), ('filter_error_window', 0)):
             value = getattr(self, name)
-            _check(value >= low, name, f'an integer >= {low}', value)
-        _check(self.gp_budget <= MAX_BUDGET, 'gp_budget', f'<= {MAX_BUDGET}', self.gp_budget)
-        _check(self.solver_threads in (1, 2), 'solver_threads', '1 or 2', self.solver_threads)
+            check_field(value >= low, name, f'an integer >= {low}', value)
+        check_field(self.gp_budget <= MAX_BUDGET, 'gp_budget', f'<= {MAX_BUDGET}', self.gp_budget)
+        check_field(self.solver_threads in (1, 2), 'solver_threads', '1 or 2', self.solver_threads)
         for name, n in (('Q', N_STATE), ('R', N_INPUT), ('o_star', N_STATE), ('noise_var', N_STATE), ('process_noise_var', N_STATE),
                         ('box_min', 2), ('box_max', 2), ('u_min', N_INPUT), ('u_max', N_INPUT),
                         ('goal_tolerance', 3)):
             value = np.asarray(getattr(self, name), dtype=float)
-            _check(value.shape == (n,) and bool(np.all(np.isfinite(value))), name, f'{n} finite numbers',
+            check_field(value.shape == (n,) and bool(np.all(np.isfinite(value))), name, f'{n} finite numbers',
                    getattr(self, name))
         low, high = NOISE_VAR_BOUNDS
         noise_var = np.asarray(self.noise_var)
-        _check(bool(np.all((noise_var >= low) & (noise_var <= high))), 'noise_var',
+        check_field(bool(np.all((noise_var >= low) & (noise_var <= high))), 'noise_var',
                f"within the GP's noise_var_bounds {NOISE_VAR_BOUNDS}", self.noise_var)
         lag_map(np.asarray(self.nominal_lag_gain, float))
         for name in ('Q', 'R', 'process_noise_var'):
-            _check(bool(np.all(np.asarray(getattr(self, name)) >= 0)), name,
+            check_field(bool(np.all(np.asarray(getattr(self, name)) >= 0)), name,
                    'non-negative entries (a positive semi-definite diagonal)', getattr(self, name))
-        _check(bool(np.all(np.asarray(self.goal_tolerance) > 0)), 'goal_tolerance',
+        check_field(bool(np.all(np.asarray(self.goal_tolerance) > 0)), 'goal_tolerance',
                'positive entries (at 0 the goal is never reached)', self.goal_tolerance)
-        _check(bool(np.all(np.asarray(self.u_min) < np.asarray(self.u_max))), 'u_min', '< u_max', self.u_min)
+        check_field(bool(np.all(np.asarray(self.u_min) < np.asarray(self.u_max))), 'u_min', '< u_max', self.u_min)
         check_cost_inputs(Q=np.diag(self.Q), R=np.diag(self.R), o_star=np.asarray(self.o_star, float),
                           box_lo=np.asarray(self.box_min, float), box_hi=np.asarray(self.box_max, float))
         # A target outside the box, or with the feature on or below the optical axis, is one the camera
         # cannot hold: the robot drove to the box's edge instead.
         x_star, y_star = self.o_star[:2]
-        _check(self.box_min[0] <= x_star <= self.box_max[0] and self.box_min[1] <= y_star <= self.box_max[1]
+        check_field(self.box_min[0] <= x_star <= self.box_max[0] and self.box_min[1] <= y_star <= self.box_max[1]
                and y_star > 0.0, 'o_star', 'inside the visibility box box_min..box_max in x_i, y_i, with y_i > 0',
                self.o_star)
 
@@ -354,11 +354,6 @@ def _check_gp(gp: ResidualGP, config: ControllerConfig, *, source) -> None:
     if gp.sample_period is not None and not math.isclose(gp.sample_period, config.T, rel_tol=1e-9):
         raise ValueError(f'{source}: its GP learnt transitions of T = {gp.sample_period:g} s, the controller '
                          f'steps at T = {config.T:g} s (another scenario?): name another gp_file to learn anew')
-
-
-def _check(ok: bool, name: str, allowed: str, value) -> None:
-    if not ok:
-        raise ValueError(f'{name}: must be {allowed}, got {value!r}')
 
 
 def _check_names(values: Mapping) -> None:

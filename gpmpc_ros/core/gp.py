@@ -840,6 +840,7 @@ class ResidualGP:
         with archive as f:
             initial = f['initial_log_params']
             d = initial.shape[1] - 2
+            period = float(f['sample_period']) if 'sample_period' in f.files else math.nan  # older files: none
             gp = cls(n_inputs=d, n_outputs=initial.shape[0], budget=int(f['budget']),
                      refit_every=int(f['refit_every']), keep=str(f['keep']),
                      learn_noise=bool(f['learn_noise']),
@@ -847,11 +848,7 @@ class ResidualGP:
                      signal_var_bounds=tuple(f['signal_var_bounds']),
                      noise_var_bounds=tuple(f['noise_var_bounds']),
                      lengthscales=np.exp(initial[:, :d]), signal_var=np.exp(initial[:, d]),
-                     noise_var=np.exp(initial[:, d + 1]))
-            period = float(f['sample_period']) if 'sample_period' in f.files else math.nan  # older files: none
-            if not (math.isnan(period) or 0.0 < period < math.inf):
-                raise ValueError(f'sample_period {period}: not > 0')
-            gp.sample_period = None if math.isnan(period) else period
+                     noise_var=np.exp(initial[:, d + 1]), sample_period=None if math.isnan(period) else period)
             n = f['Z'].shape[0]
             W = f['W']
             _check_finite(Z=f['Z'], Y=f['Y'], W=W, log_params=f['log_params'])

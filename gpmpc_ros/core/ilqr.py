@@ -145,23 +145,23 @@ class ILQRSettings:
     regularisation: str = 'state'    # state: V_ss + mu I | control: Q_uu + mu I
 
     def __post_init__(self):
-        _check(is_integer(self.max_iterations) and self.max_iterations >= 1, 'max_iterations', 'an integer >= 1',
+        check_field(is_integer(self.max_iterations) and self.max_iterations >= 1, 'max_iterations', 'an integer >= 1',
                self.max_iterations)
-        _check(is_real(self.tolerance) and 0.0 <= self.tolerance < math.inf, 'tolerance', 'finite and >= 0',
+        check_field(is_real(self.tolerance) and 0.0 <= self.tolerance < math.inf, 'tolerance', 'finite and >= 0',
                self.tolerance)
-        _check(all(is_real(v) and 0.0 < v < math.inf for v in (self.reg_min, self.reg_init, self.reg_max))
+        check_field(all(is_real(v) and 0.0 < v < math.inf for v in (self.reg_min, self.reg_init, self.reg_max))
                and self.reg_min <= self.reg_init <= self.reg_max, 'reg_init',
                'finite, with 0 < reg_min <= reg_init <= reg_max', (self.reg_min, self.reg_init, self.reg_max))
         # mu must grow when multiplied: at <= 1 the regularisation loop of `solve` never ends
-        _check(is_real(self.reg_factor) and 1.0 < self.reg_factor < math.inf, 'reg_factor', 'finite and > 1',
+        check_field(is_real(self.reg_factor) and 1.0 < self.reg_factor < math.inf, 'reg_factor', 'finite and > 1',
                self.reg_factor)
-        _check(isinstance(self.alphas, (tuple, list)) and len(self.alphas) > 0
+        check_field(isinstance(self.alphas, (tuple, list)) and len(self.alphas) > 0
                and all(is_real(a) and 0.0 < a < math.inf for a in self.alphas), 'alphas',
                'a non-empty sequence of finite step sizes > 0', self.alphas)
-        _check(is_real(self.armijo) and 0.0 <= self.armijo < 1.0, 'armijo', 'in [0, 1)', self.armijo)
-        _check(is_real(self.longer_ratio) and self.longer_ratio >= 0.0, 'longer_ratio', '>= 0 (inf: never longer)',
+        check_field(is_real(self.armijo) and 0.0 <= self.armijo < 1.0, 'armijo', 'in [0, 1)', self.armijo)
+        check_field(is_real(self.longer_ratio) and self.longer_ratio >= 0.0, 'longer_ratio', '>= 0 (inf: never longer)',
                self.longer_ratio)
-        _check(self.regularisation in ('state', 'control'), 'regularisation', "'state' or 'control'",
+        check_field(self.regularisation in ('state', 'control'), 'regularisation', "'state' or 'control'",
                self.regularisation)
         # held as Python numbers: `range` takes no float, and a list given for alphas would stay mutable
         object.__setattr__(self, 'max_iterations', int(self.max_iterations))
@@ -178,7 +178,8 @@ def is_integer(value) -> bool:
     return isinstance(value, numbers.Integral) and not isinstance(value, bool)
 
 
-def _check(ok: bool, name: str, allowed: str, value) -> None:
+def check_field(ok: bool, name: str, allowed: str, value) -> None:
+    """A ValueError `NAME: must be ALLOWED, got VALUE` unless `ok`."""
     if not ok:
         raise ValueError(f'{name}: must be {allowed}, got {value!r}')
 

@@ -124,9 +124,10 @@ class Servo:
 
     Safety: no feature, heading or odometry for longer than `timeout_s`, inputs whose header stamps
     lie further apart than that (`stamps_apart`), a non-finite value, or one no measurement can have
-    (`implausible`), gives a zero command, and the state never reaches the controller; so does the target within the controller's goal tolerance. A step slower
-    than `deadline_s` (the controller's own `step_ms`) publishes the `fallback` controller's
-    command for that state instead, or zero without one. After any command that is not the
+    (`implausible`), gives a zero command, and the state never reaches the controller; so does the
+    target within the controller's goal tolerance. A step slower than `deadline_s` (the controller's
+    own `step_ms`) publishes the `fallback` controller's command for that state instead, or zero
+    without one. After any command that is not the
     controller's own, the controller forgets its last transition (it did not happen as planned) and
     its warm start, but keeps its GP. After a zero command (the base at rest or stopping), its next
     solve is a cold one of `cold_start_iterations`, which no deadline applies to; after a fallback

@@ -341,7 +341,7 @@ def run_faults(*, out: Path, item: str, cuts: int = 20, timeout_s: float = 0.15,
         hook = KillSchedule(gp_file=out / 'gp.npz', config=ControllerConfig.experiment(kind), kills=kills,
                             converge_limit_s=converge_limit_s, gp_checks=kind != 'tmpc')
         hook.gp_file.unlink(missing_ok=True)
-        gp_file = {} if kind == 'tmpc' else {'gp_file': str(hook.gp_file)}
+        gp_file = {'gp_file': str(hook.gp_file)} if hook.gp_checks else {}
         overrides = {'controller_node': {**controller, **gp_file},
                      'sim_robot_node': {'task_period': 15.0}}  # still servoing when the controller goes
     result = run_loop(kind=kind, duration_s=1e5, out=loop_out, real_time=True, progress=False,
