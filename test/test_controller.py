@@ -23,6 +23,8 @@ from gpmpc_ros.core.plant import Plant, PlantConfig
 @pytest.mark.parametrize('overrides, name', [
     ({'horizon': -1}, 'horizon'),
     ({'horizon': 2.5}, 'horizon'),
+    ({'horizon': 201}, 'horizon: must be <= 200'),
+    ({'horizon': 10**9}, 'horizon: must be <= 200'),
     ({'Q': (1.0, -3.0, 0.5, 0.0, 0.0)}, 'Q'),
     ({'R': (0.01,)}, 'R'),
     ({'u_min': (1.0, -0.5), 'u_max': (-1.0, 0.5)}, 'u_min'),

@@ -111,5 +111,37 @@ def test_a_failed_step_is_one_line_naming_it_and_exit_1(tmp_path: Path, capsys, 
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 1
     assert err[-1] == ('gpmpc paper: error: gpmpc, seed 0: step 0 failed at o = [0.5, 0.1, 0.0, 0.0, 0.0]: '
-                       'LinAlgError: Array must not contain infs or NaNs'), err
-    assert sorted(p.name for p in out.iterdir()) == ['results.json']
+                       f'LinAlgError: Array must not contain infs or NaNs (the runs that had ended: {out / "failed.json"})'), err
+    assert sorted(p.name for p in out.iterdir()) == ['failed.json', 'results.json']
+    assert (out / 'results.json').read_text() == '{}\n'
+
+
+def test_a_failed_run_keeps_the_runs_that_had_ended(tmp_path: Path, capsys, monkeypatch) -> None:
+    """Before, a failure in the last controller's last run lost every run of the study."""
+    import json
+
+    from gpmpc_ros.core.controller import Controller
+
+    real_step = Controller.step
+    qgpmpc_controllers = []
+
+    def second_qgpmpc_fails(self, o, *args, **kwargs):
+        if self.config.kind == 'qgpmpc' and self not in qgpmpc_controllers:
+            qgpmpc_controllers.append(self)
+        if qgpmpc_controllers[1:] == [self]:
+            raise ValueError('solve: numerical failure')
+        return real_step(self, o, *args, **kwargs)
+
+    monkeypatch.setattr(Controller, 'step', second_qgpmpc_fails)
+    out = tmp_path / 'paper'
+    assert main(['paper', '--steps', '3', '--seeds', '2', '--out', str(out)]) == 1
+    failed = json.loads((out / 'failed.json').read_text())
+    assert failed['failed'] == {'kind': 'qgpmpc', 'seed': 1, 'error': 'qgpmpc, seed 1: step 0 failed at o = '
+                                '[0.5, 0.1, 0.0, 0.0, 0.0]: ValueError: solve: numerical failure'}
+    assert {kind: [r['seed'] for r in runs] for kind, runs in failed['finished_runs'].items()} == {
+        'gpmpc': [0, 1], 'tmpc': [0, 1], 'qgpmpc': [0]}
+    assert set(failed['finished_runs']['gpmpc'][0]) >= {'static_error', 'visibility_violations', 'settle_step'}
+    assert failed['scenario']['run_seeds'] == [0, 1] and not (out / 'results.json').exists()
+    monkeypatch.undo()
+    assert main(['paper', '--steps', '3', '--out', str(out)]) == 0
+    assert (out / 'results.json').exists() and not (out / 'failed.json').exists()

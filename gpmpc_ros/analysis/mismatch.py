@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import numbers
 from dataclasses import dataclass, field
 from typing import Callable
 
@@ -29,6 +28,7 @@ from gpmpc_ros.analysis import stats
 from gpmpc_ros.analysis.effects import (MAX_DELAY_S, MAX_SCALE, Candidate, Effect, apply_effects, candidate_library,
                                         config_changes, explain)
 from gpmpc_ros.analysis.recording import Recording, Stream
+from gpmpc_ros.core.checks import is_integer, is_real
 from gpmpc_ros.core.plant import ActuatorConfig, PlantConfig, actuator_response
 
 REFERENCES = ('commands', 'odom-yaw-rate')
@@ -70,8 +70,8 @@ class AnalysisOptions:
                   'spike_sigma': (self.spike_sigma, 3.0, 100.0), 'ljung_box_lags': (self.ljung_box_lags, 1, 200)}
         integers = ('max_effects', 'ljung_box_lags')  # counts: a sample lag or a number of effects
         for name, (value, low, high) in checks.items():
-            kind = numbers.Integral if name in integers else numbers.Real
-            if isinstance(value, bool) or not (isinstance(value, kind) and low <= value <= high):
+            is_kind = is_integer if name in integers else is_real
+            if not (is_kind(value) and low <= value <= high):
                 what = 'an integer' if name in integers else 'a number'
                 raise ValueError(f'AnalysisOptions.{name} must be {what} in [{low}, {high}], got {value!r}')
 

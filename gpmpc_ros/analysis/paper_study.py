@@ -58,7 +58,13 @@ class Run:
 
 
 class RunFailed(RuntimeError):
-    """A closed-loop run stopped at a step the controller could not take (a failed run, not a bad argument)."""
+    """A closed-loop run stopped at a step the controller could not take (a failed run, not a bad argument).
+
+    `run_study` sets `finished`: the study's record so far, its scenario and the metrics of every run that
+    ended before this one, so that a long study's failure loses nothing already computed.
+    """
+
+    finished: dict | None = None
 
 
 def check_sample_time(config: ControllerConfig, plant_config: PlantConfig) -> None:
@@ -177,7 +183,8 @@ def run_study(*, steps: int = 400, seeds: int = 1, plant_config: PlantConfig | N
 
     Raises:
         ValueError: bad steps or seeds, or a controller T other than the plant's.
-        RunFailed: a run's controller step failed (see `simulate`).
+        RunFailed: a run's controller step failed (see `simulate`); its `finished` holds the scenario, the
+            failure and the metrics of the runs that had ended (`finished_runs`, per kind, each with its seed).
     """
     if steps < MIN_STEPS:
         raise ValueError(f'steps: must be >= {MIN_STEPS}, got {steps}')
@@ -186,16 +193,24 @@ def run_study(*, steps: int = 400, seeds: int = 1, plant_config: PlantConfig | N
     snapshot_steps = tuple(k for k in snapshot_steps if 0 <= k < steps)
     plant_config = PlantConfig.table1() if plant_config is None else plant_config
     run_seeds = [plant_config.seed + k for k in range(seeds)]
+    scenario = {'o0': O0_TABLE1.tolist(), 'start_spread': START_SPREAD, 'steps': steps, 'seeds': seeds,
+                'run_seeds': run_seeds, 'T': plant_config.T, 'plant': plant_config.to_dict()}
     runs: dict[str, list[Run]] = {}
     for kind in ('gpmpc', 'tmpc', 'qgpmpc'):
         config = ControllerConfig.table1(kind, **(overrides or {}))
         if progress:
             print(f'{kind}: {seeds} run(s) of {steps} steps', file=sys.stderr, flush=True)
-        runs[kind] = [simulate(config, plant_config, steps=steps, o0=start(seed), seed=seed,
-                               snapshot_steps=snapshot_steps, progress=progress) for seed in run_seeds]
-    results = {'scenario': {'o0': O0_TABLE1.tolist(), 'start_spread': START_SPREAD, 'steps': steps, 'seeds': seeds,
-                            'run_seeds': run_seeds, 'T': plant_config.T, 'plant': plant_config.to_dict()},
-               'paper': PAPER_RESULTS,
+        runs[kind] = []
+        for seed in run_seeds:
+            try:
+                runs[kind].append(simulate(config, plant_config, steps=steps, o0=start(seed), seed=seed,
+                                           snapshot_steps=snapshot_steps, progress=progress))
+            except RunFailed as exc:
+                exc.finished = {'scenario': scenario, 'failed': {'kind': kind, 'seed': seed, 'error': str(exc)},
+                                'finished_runs': {k: [{'seed': s, **metrics(r)} for s, r in zip(run_seeds, rs)]
+                                                  for k, rs in runs.items() if rs}}
+                raise
+    results = {'scenario': scenario, 'paper': PAPER_RESULTS,
                'controllers': {kind: _aggregate([metrics(r) for r in rs]) for kind, rs in runs.items()}}
     return results, runs
 

@@ -33,7 +33,8 @@ def run(args: argparse.Namespace) -> int:
     """Run the study, print the table, write the figures and results.json.
 
     A run whose controller step fails is one line naming the controller, seed, step and cause, and
-    exit 1; nothing of the study is written.
+    exit 1; results.json and the figures are not written (an earlier study's stay), and `DIR/failed.json` keeps
+    the failure and the metrics of the runs that had ended.
     """
     from gpmpc_ros.analysis.paper_figures import write_all
 
@@ -51,10 +52,13 @@ def run(args: argparse.Namespace) -> int:
     try:
         results, runs = run_study(steps=args.steps, seeds=args.seeds, plant_config=plant, overrides=overrides)
     except RunFailed as exc:
-        print(f'gpmpc paper: error: {exc}', file=sys.stderr)
+        write_json(out / 'failed.json', {**exc.finished, 'overrides': overrides})
+        print(f'gpmpc paper: error: {exc} (the runs that had ended: {out / "failed.json"})', file=sys.stderr)
         return 1
     results['overrides'] = overrides
-    (out / 'results.json').unlink(missing_ok=True)  # an earlier run's would pass for this one's until the end
+    # an earlier study's files would pass for this one's until the end
+    for name in ('results.json', 'failed.json'):
+        (out / name).unlink(missing_ok=True)
     figures = write_all({kind: rs[0] for kind, rs in runs.items()}, out)
     write_json(out / 'results.json', results)  # last: marks the output complete
     print(format_table(results))

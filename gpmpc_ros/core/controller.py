@@ -33,15 +33,18 @@ from dataclasses import asdict, dataclass, field, fields, replace
 import numpy as np
 
 from .adm import COMPLETE, PAPER, covariance, initial_state
+from .checks import check_field, is_integer, is_real
 from .costs import EXACT, GAUSS_NEWTON, N_BOX, check_cost_inputs
 from .dmpc import CostWeights, DMPCProblem
 from .gp import MAX_BUDGET, NOISE_VAR_BOUNDS, ResidualGP
-from .ilqr import ILQRResult, ILQRSettings, check_field, is_integer, is_real, solve
+from .ilqr import ILQRResult, ILQRSettings, solve
 from .nominal import N_INPUT, N_STATE, lag_map, nominal_step
 from .plant import MAX_PERIOD_S
 from .visibility import filter_first_input
 
 KINDS = ('gpmpc', 'tmpc', 'qgpmpc')
+#: Longest horizon M [steps]: the solver's arrays grow as M (30 + 2)^2, and at T = 0.05 s it looks 10 s ahead.
+MAX_HORIZON = 200
 PROPAGATIONS = {'paper': PAPER, 'complete': COMPLETE}
 REFIT_MODES = ('inline', 'background')
 CURVATURES = {'gauss-newton': GAUSS_NEWTON, 'exact': EXACT}
@@ -196,6 +199,7 @@ class ControllerConfig:
                           ('gp_refit_every', 1), ('filter_error_window', 0)):
             value = getattr(self, name)
             check_field(value >= low, name, f'an integer >= {low}', value)
+        check_field(self.horizon <= MAX_HORIZON, 'horizon', f'<= {MAX_HORIZON}', self.horizon)
         check_field(self.gp_budget <= MAX_BUDGET, 'gp_budget', f'<= {MAX_BUDGET}', self.gp_budget)
         check_field(self.solver_threads in (1, 2), 'solver_threads', '1 or 2', self.solver_threads)
         for name, n in (('Q', N_STATE), ('R', N_INPUT), ('o_star', N_STATE), ('noise_var', N_STATE), ('process_noise_var', N_STATE),

@@ -28,7 +28,6 @@ sum_i sn2_i [K_i^-1]_jj = sum_i sn2_i / (leave-one-out predictive variance of y_
 from __future__ import annotations
 
 import math
-import numbers
 import os
 import zipfile
 from collections.abc import Callable
@@ -39,6 +38,7 @@ import numpy as np
 from scipy.linalg import lapack, solve_triangular
 from scipy.optimize import minimize
 
+from .checks import is_integer, is_real
 from .kernels import fetch_add, njit, store_release, wait_for
 
 KEEP_RULES = ('informative', 'recent')
@@ -400,7 +400,7 @@ def _check_within(values: np.ndarray, bounds: tuple[float, float], name: str,
 
 
 def _check_positive_int(value, name: str) -> None:
-    if not isinstance(value, (int, np.integer)) or isinstance(value, bool) or value < 1:
+    if not is_integer(value) or value < 1:
         raise ValueError(f'{name} must be an integer >= 1, got {value!r}')
 
 
@@ -512,8 +512,7 @@ class ResidualGP:
             _check_positive_int(value, name)
         if budget > MAX_BUDGET:
             raise ValueError(f'budget must be <= {MAX_BUDGET}, got {budget!r}')
-        if sample_period is not None and (isinstance(sample_period, bool) or not isinstance(sample_period, numbers.Real)
-                                          or not 0.0 < sample_period < math.inf):
+        if sample_period is not None and not (is_real(sample_period) and 0.0 < sample_period < math.inf):
             raise ValueError(f'sample_period must be a finite number > 0 or None, got {sample_period!r}')
         self.sample_period = None if sample_period is None else float(sample_period)
         self._d, self._p, self._budget = int(n_inputs), int(n_outputs), int(budget)

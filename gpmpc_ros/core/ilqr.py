@@ -15,13 +15,13 @@ never does.
 from __future__ import annotations
 
 import math
-import numbers
 import time
 from dataclasses import dataclass, field
 from typing import Protocol
 
 import numpy as np
 
+from .checks import check_field, is_integer, is_real
 from .kernels import njit
 
 
@@ -166,22 +166,6 @@ class ILQRSettings:
         # held as Python numbers: `range` takes no float, and a list given for alphas would stay mutable
         object.__setattr__(self, 'max_iterations', int(self.max_iterations))
         object.__setattr__(self, 'alphas', tuple(float(a) for a in self.alphas))
-
-
-def is_real(value) -> bool:
-    """Whether `value` is a real number, numpy's included; bool is an int to Python, but no number here."""
-    return isinstance(value, numbers.Real) and not isinstance(value, bool)
-
-
-def is_integer(value) -> bool:
-    """Whether `value` is an integer, numpy's included, and not a bool."""
-    return isinstance(value, numbers.Integral) and not isinstance(value, bool)
-
-
-def check_field(ok: bool, name: str, allowed: str, value) -> None:
-    """A ValueError `NAME: must be ALLOWED, got VALUE` unless `ok`."""
-    if not ok:
-        raise ValueError(f'{name}: must be {allowed}, got {value!r}')
 
 
 @dataclass

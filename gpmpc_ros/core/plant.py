@@ -29,13 +29,13 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import numbers
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
 from gpmpc_ros.core.camera import project
+from gpmpc_ros.core.checks import is_integer, is_real
 from gpmpc_ros.core.kernels import njit
 
 # Commands issued at t and looked up at t (no delay) must be found despite float round-off.
@@ -58,7 +58,7 @@ def _check(name: str, value: Any, *, low: float | None = None, low_open: bool = 
     rng = f'{"(" if low_open else "["}{low if low is not None else "-inf"}, {high if high is not None else "inf"}]'
     if allow_none:
         rng += ' or null (no limit)'
-    if isinstance(value, bool) or not isinstance(value, numbers.Real) or not math.isfinite(value):
+    if not is_real(value) or not math.isfinite(value):
         raise ValueError(f'{name} must be a finite number in {rng}, got {value!r}')
     if low is not None and (value < low or (low_open and value == low)):
         raise ValueError(f'{name} must be in {rng}, got {value!r}')
@@ -68,7 +68,7 @@ def _check(name: str, value: Any, *, low: float | None = None, low_open: bool = 
 
 def _check_seed(name: str, value: Any) -> None:
     """Raise a ValueError naming `name` unless `value` is a non-negative integer (not a bool)."""
-    if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < 0:
+    if not is_integer(value) or value < 0:
         raise ValueError(f'{name} must be a non-negative integer, got {value!r}')
 
 

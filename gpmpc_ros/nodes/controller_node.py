@@ -14,7 +14,7 @@ from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.clock import Clock, ClockType
 from std_msgs.msg import Float64MultiArray, Header, MultiArrayDimension
 
-from gpmpc_ros.core.controller import (CURVATURES, KINDS, REFIT_MODES, TUNABLE, Controller, ControllerConfig,
+from gpmpc_ros.core.controller import (CURVATURES, KINDS, MAX_HORIZON, REFIT_MODES, TUNABLE, Controller, ControllerConfig,
                                        scenario_config, stop_background_refits)
 from gpmpc_ros.core.gp import MAX_BUDGET
 from gpmpc_ros.io.messages import NS_PER_S, MessageError, odom_velocity, point_xy, stamp_to_ns
@@ -71,7 +71,7 @@ class ControllerNode(GpmpcNode):
         y_c = self.declare_parameter(
             'y_c', 0.2, float_param('feature height above the optical axis [m]', 0.01, 5.0, read_only=True)).value
         horizon = self.declare_parameter(
-            'horizon', 20, int_param('prediction horizon M [steps]', 1, 200, read_only=True)).value
+            'horizon', 20, int_param('prediction horizon M [steps]', 1, MAX_HORIZON, read_only=True)).value
         iterations = self.declare_parameter(
             'iterations', 0, int_param('iLQR iterations C per step (fewer once converged); 0 = the scenario\'s '
                                        '(experiment 10, table1 the paper\'s 2)', 0, 50, read_only=True)).value

@@ -11,6 +11,8 @@ from typing import Any
 import cv2
 import numpy as np
 
+from gpmpc_ros.core.checks import is_integer
+
 # encoding -> (channels, dtype, cv2 conversion to grey or None when already grey)
 ENCODINGS: dict[str, tuple[int, type, int | None]] = {
     'mono8': (1, np.uint8, None),
@@ -23,7 +25,7 @@ ENCODINGS: dict[str, tuple[int, type, int | None]] = {
 
 
 def _positive_int(name: str, value: Any) -> int:
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value <= 0:
+    if not is_integer(value) or value <= 0:
         raise ValueError(f'image: {name} must be a positive integer, got {value!r}')
     return int(value)
 

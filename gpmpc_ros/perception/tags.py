@@ -1,12 +1,12 @@
 """AprilTag detection (pupil-apriltags) and the paper's image feature of the detected tag."""
 from __future__ import annotations
 
-import numbers
 from dataclasses import dataclass
 
 import numpy as np
 import pupil_apriltags
 
+from gpmpc_ros.core.checks import is_integer, is_real
 from gpmpc_ros.perception.camera_model import CameraModel
 
 # The AprilTag library puts pixel centres at +0.5 (the top-left pixel spans [0, 1]); OpenCV and
@@ -153,9 +153,9 @@ def finder(detector: TagDetector, *, tag_id: int, roi_margin: float) -> TagDetec
     Raises:
         ValueError: naming `tag_id` (below -1, which follows the largest tag) or `roi_margin` (negative).
     """
-    if isinstance(tag_id, bool) or not isinstance(tag_id, int) or tag_id < -1:
+    if not is_integer(tag_id) or tag_id < -1:
         raise ValueError(f'tag_id: must be an integer >= -1 (-1 = the largest tag), got {tag_id!r}')
-    if isinstance(roi_margin, bool) or not isinstance(roi_margin, numbers.Real) or not roi_margin >= 0.0:
+    if not is_real(roi_margin) or not roi_margin >= 0.0:
         raise ValueError(f'roi_margin: must be >= 0 (0 = the whole frame every time), got {roi_margin!r}')
     return TagTracker(detector, tag_id=tag_id, margin=roi_margin) if roi_margin > 0.0 else detector
 
