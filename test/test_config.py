@@ -4,8 +4,7 @@ from __future__ import annotations
 import pytest
 import yaml
 
-from gpmpc_ros.io.config import (files_without_section, load_params_file, naming, section_applies, shadowed_overrides,
-                                 unknown_parameters)
+from gpmpc_ros.io.config import RosArguments, load_params_file, naming, section_applies
 
 
 @pytest.mark.parametrize('section, node, applies', [
@@ -46,7 +45,7 @@ def _argv(tmp_path, content, *extra):
      '/robot/ctl', ['horizn']),
 ])
 def test_unknown_parameters_of_the_sections_that_apply(tmp_path, content, node, unknown):
-    assert unknown_parameters(_argv(tmp_path, content), node, lambda name: name == 'horizon') == unknown
+    assert RosArguments(_argv(tmp_path, content)).unknown_parameters(node, lambda name: name == 'horizon') == unknown
 
 
 @pytest.mark.parametrize('rule, unknown', [('horizn:=5', ['horizn']), ('ctl:horizn:=5', ['horizn']),
@@ -55,7 +54,7 @@ def test_unknown_parameters_of_the_sections_that_apply(tmp_path, content, node, 
 def test_unknown_parameters_of_p_rules(tmp_path, rule, unknown):
     argv = _argv(tmp_path, {'/**': {'ros__parameters': {}}}, '-p', rule)
     node = '/robot/ctl' if rule.startswith('/robot') else '/ctl'
-    assert unknown_parameters(argv, node, lambda name: name == 'horizon') == unknown
+    assert RosArguments(argv).unknown_parameters(node, lambda name: name == 'horizon') == unknown
 
 
 def test_load_params_file_merges_a_node_written_twice(tmp_path):
@@ -88,14 +87,14 @@ def test_shadowed_overrides_name_the_rule_the_file_and_the_fix(tmp_path, node, r
     p = [a for rule in rules for a in ('-p', rule)]
     argv = _argv(tmp_path, SHARED_FIRST)
     argv = [*argv[:2], *p, *argv[2:]] if before else [*argv, *p]
-    found = shadowed_overrides(argv, node)
+    found = RosArguments(argv).shadowed_overrides(node)
     assert len(found) == ignored and all(n.format(p=tmp_path / 'p.yaml') in '; '.join(found) for n in named), found
 
 
 def test_shadowed_overrides_of_a_node_in_a_namespace_point_to_a_later_file(tmp_path):
     argv = _argv(tmp_path, {'/**': {'ros__parameters': {}}, '/robot': {'ctl': {'ros__parameters': {'kind': 'x'}}}},
                  '-p', 'kind:=tmpc')
-    assert shadowed_overrides(argv, '/robot/ctl')[0].endswith(
+    assert RosArguments(argv).shadowed_overrides('/robot/ctl')[0].endswith(
         f'set it in a /robot/ctl: section of a --params-file after {tmp_path / "p.yaml"}')
 
 
@@ -107,6 +106,6 @@ def test_shadowed_overrides_of_a_node_in_a_namespace_point_to_a_later_file(tmp_p
     ({'/**/controller_node': {'ros__parameters': {}}}, False),
 ])
 def test_files_without_section_names_the_file_its_sections_and_the_node(tmp_path, content, named):
-    found = files_without_section(_argv(tmp_path, content), '/controller_node')
+    found = RosArguments(_argv(tmp_path, content)).files_without_section('/controller_node')
     assert found == ([f'{tmp_path / "p.yaml"} has no section for /controller_node (its sections: '
                       f'{", ".join(content)}): none of its parameters apply to this node'] if named else [])

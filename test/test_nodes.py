@@ -820,12 +820,12 @@ SECTIONS = {'own.yaml': 'ctl:\n  ros__parameters:\n    a: 1\n',
 ])
 def test_shadowed_overrides_are_the_p_rules_rclpy_ignores(tmp_path, node, args):
     from gpmpc_ros.commands.loop import config_file
-    from gpmpc_ros.io.config import shadowed_overrides
+    from gpmpc_ros.io.config import RosArguments
 
     for name, text in SECTIONS.items():
         (tmp_path / name).write_text(text)
     args = [a.format(config=config_file('sim.yaml'), tmp=tmp_path) for a in args]
-    named = shadowed_overrides(['x', '--ros-args', *args], f'/{node}')
+    named = RosArguments(['x', '--ros-args', *args]).shadowed_overrides(f'/{node}')
     assert [rule for rule, _, _ in _rules(args) if any(s.startswith(f'-p {rule}: ') for s in named)] == \
         _ignored(args, node)
 
@@ -848,11 +848,12 @@ def _documented_lines():
 @pytest.mark.parametrize('node, args', _documented_lines(), ids=lambda v: v if isinstance(v, str) else ' '.join(v))
 def test_the_documented_command_lines_set_what_they_say(node, args, monkeypatch):
     from gpmpc_ros.commands.loop import config_file
-    from gpmpc_ros.io.config import files_without_section, shadowed_overrides
+    from gpmpc_ros.io.config import RosArguments
 
     monkeypatch.chdir(config_file('sim.yaml').parent.parent)   # they are run at the repository root
     argv = [node, '--ros-args', *args]
-    assert shadowed_overrides(argv, f'/{node}') == [] and files_without_section(argv, f'/{node}') == []
+    ros_arguments = RosArguments(argv)
+    assert ros_arguments.shadowed_overrides(f'/{node}') == [] and ros_arguments.files_without_section(f'/{node}') == []
     assert _ignored(args, node) == []
 
 

@@ -113,87 +113,75 @@ class _Assignment(NamedTuple):
     rule: str = ''
 
 
-def _assignments(argv: Sequence[str]) -> list[_Assignment]:
-    """Every section's parameters of a ROS command line, in its order.
+class RosArguments:
+    """The parameter assignments of a ROS command line (`--params-file`, `-p`), each file read once.
 
-    Raises:
-        ValueError: from `load_params_file`, naming the first bad file.
+    rcl ignores without a word what applies to no declared parameter, and a `-p` that a file prevails
+    over; the methods say which, for a node of fully qualified name `node`.
     """
-    found: list[_Assignment] = []
-    for flag, value in zip(argv, argv[1:]):
-        if flag == '--params-file':
-            found += [_Assignment(section, tuple(params), path=value)
-                      for section, params in load_params_file(value).items()]
-        elif flag in ('-p', '--param') and ':=' in value:
-            target, _, name = value.split(':=', 1)[0].rpartition(':')
-            found.append(_Assignment(target or '/**', (name,), rule=value))
-    return found
 
+    def __init__(self, argv: Sequence[str]) -> None:
+        """Read every `--params-file` of `argv`, in order.
 
-def unknown_parameters(argv: Sequence[str], node: str, declared: Callable[[str], bool]) -> list[str]:
-    """Parameters a command line sets for the node of fully qualified name `node` that it does not declare
-    (rcl ignores them without a word: a misspelt `horizn` ran the default horizon).
+        Raises:
+            ValueError: from `load_params_file`, naming the first bad file (rcl's own error is a traceback).
+        """
+        self.assignments: list[_Assignment] = []
+        self.files: dict[str, list[str]] = {}   # path -> its sections, empty ones included
+        for flag, value in zip(argv, argv[1:]):
+            if flag == '--params-file':
+                sections = load_params_file(value)
+                self.files[value] = list(sections)
+                self.assignments += [_Assignment(section, tuple(params), path=value)
+                                     for section, params in sections.items()]
+            elif flag in ('-p', '--param') and ':=' in value:
+                target, _, name = value.split(':=', 1)[0].rpartition(':')
+                self.assignments.append(_Assignment(target or '/**', (name,), rule=value))
 
-    Counted: the sections of every `--params-file` that apply to the node (`section_applies`: 'ctl',
-    '/robot/ctl', '/robot: ctl:', '/**/ctl'), and `-p [NODE:]NAME:=VALUE` rules for it.
-    """
-    return sorted({name for a in _assignments(argv)
-                   if section_applies(a.section, node) or (a.rule and a.section == '/**')
-                   for name in a.names if not declared(name)})
+    def unknown_parameters(self, node: str, declared: Callable[[str], bool]) -> list[str]:
+        """Parameters set for `node` that it does not declare (a misspelt `horizn` ran the default horizon).
 
+        Counted: the sections of every `--params-file` that apply to the node (`section_applies`: 'ctl',
+        '/robot/ctl', '/robot: ctl:', '/**/ctl'), and `-p [NODE:]NAME:=VALUE` rules for it.
+        """
+        return sorted({name for a in self.assignments
+                       if section_applies(a.section, node) or (a.rule and a.section == '/**')
+                       for name in a.names if not declared(name)})
 
-def shadowed_overrides(argv: Sequence[str], node: str) -> list[str]:
-    """Why each `-p` rule for the node of fully qualified name `node` that a `--params-file` overrides is
-    ignored, and what to write instead; one sentence per rule.
+    def shadowed_overrides(self, node: str) -> list[str]:
+        """Why each `-p` rule for `node` that a `--params-file` overrides is ignored, and what to write
+        instead; one sentence per rule.
 
-    rclpy applies the sections that match the node in the order their names first appear on the command
-    line, each over the ones before, and within a section the last assignment (measured on Jazzy; 'ctl' and
-    '/ctl' are two sections). So a `-p NAME:=VALUE` (section '/**') loses to the node's own section of a
-    file that also names '/**' first (config/*.yaml), whatever their order, and a `-p NODE:NAME:=VALUE`
-    loses to a file after it; it prevails after the file. A node in a namespace has no such form (rcl's
-    NODE is a bare name: the root's node), only a later file.
-    """
-    assignments = _assignments(argv)
-    sections: dict[str, dict[str, _Assignment]] = {}   # in the order rclpy applies them
-    for a in assignments:
-        sections.setdefault(a.section, {}).update(dict.fromkeys(a.names, a))
-    applied: dict[str, _Assignment] = {}
-    for section, params in sections.items():
-        if _matches(section, node):
-            applied.update(params)
-    namespace, _, node_name = node.rpartition('/')
-    reasons = []
-    for rule in (a for a in assignments if a.rule and _matches(a.section, node)):
-        (name,), value = rule.names, rule.rule.split(':=', 1)[1]
-        winner = applied[name]
-        if winner.path:
-            instead = (f'write -p {node_name}:{name}:={value} after --params-file {winner.path}' if not namespace
-                       else f'set it in a {node}: section of a --params-file after {winner.path}')
-            reasons.append(f'-p {rule.rule}: ROS 2 ignores it, {winner.path}\'s section {winner.section} sets '
-                           f'{name} for {node} and prevails; {instead}')
-    return reasons
+        rclpy applies the sections that match the node in the order their names first appear on the command
+        line, each over the ones before, and within a section the last assignment (measured on Jazzy; 'ctl'
+        and '/ctl' are two sections). So a `-p NAME:=VALUE` (section '/**') loses to the node's own section of
+        a file that also names '/**' first (config/*.yaml), whatever their order, and a `-p NODE:NAME:=VALUE`
+        loses to a file after it; it prevails after the file. A node in a namespace has no such form (rcl's
+        NODE is a bare name: the root's node), only a later file.
+        """
+        sections: dict[str, dict[str, _Assignment]] = {}   # in the order rclpy applies them
+        for a in self.assignments:
+            sections.setdefault(a.section, {}).update(dict.fromkeys(a.names, a))
+        applied: dict[str, _Assignment] = {}
+        for section, params in sections.items():
+            if _matches(section, node):
+                applied.update(params)
+        namespace, _, node_name = node.rpartition('/')
+        reasons = []
+        for rule in (a for a in self.assignments if a.rule and _matches(a.section, node)):
+            (name,), value = rule.names, rule.rule.split(':=', 1)[1]
+            winner = applied[name]
+            if winner.path:
+                instead = (f'write -p {node_name}:{name}:={value} after --params-file {winner.path}' if not namespace
+                           else f'set it in a {node}: section of a --params-file after {winner.path}')
+                reasons.append(f'-p {rule.rule}: ROS 2 ignores it, {winner.path}\'s section {winner.section} sets '
+                               f'{name} for {node} and prevails; {instead}')
+        return reasons
 
-
-def files_without_section(argv: Sequence[str], node: str) -> list[str]:
-    """A sentence for each `--params-file` that names nodes but not the node of fully qualified name `node`
-    (a misspelt `controler_node:` drops every parameter it sets without a word); files of only shared
-    sections ('/**') are not named."""
-    sentences = []
-    for flag, value in zip(argv, argv[1:]):
-        if flag == '--params-file':
-            sections = list(load_params_file(value))
-            if not all(map(_shared, sections)) and not any(section_applies(s, node) for s in sections):
-                sentences.append(f'{value} has no section for {node} (its sections: {", ".join(sections)}): '
-                                 f'none of its parameters apply to this node')
-    return sentences
-
-
-def check_params_files(argv: Sequence[str]) -> None:
-    """Validate every `--params-file PATH` of a ROS command line (rcl's own error is a traceback).
-
-    Raises:
-        ValueError: from `load_params_file`, naming the first bad file.
-    """
-    for flag, value in zip(argv, argv[1:]):
-        if flag == '--params-file':
-            load_params_file(value)
+    def files_without_section(self, node: str) -> list[str]:
+        """A sentence for each `--params-file` that names nodes but not `node` (a misspelt `controler_node:`
+        drops every parameter it sets without a word); files of only shared sections ('/**') are not named."""
+        return [f'{path} has no section for {node} (its sections: {", ".join(sections)}): '
+                f'none of its parameters apply to this node'
+                for path, sections in self.files.items()
+                if not all(map(_shared, sections)) and not any(section_applies(s, node) for s in sections)]

@@ -22,8 +22,7 @@ from rclpy.parameter import Parameter
 from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
 from rclpy.signals import SignalHandlerOptions
 
-from gpmpc_ros.io.config import (check_params_files, files_without_section, shadowed_overrides,
-                                 unknown_parameters)
+from gpmpc_ros.io.config import RosArguments
 
 #: Camera images as published, camera_info and IMU: best effort, depth 5 (what drivers offer); perception
 #: subscribes images at depth 1 (its `IMAGE_QOS`).
@@ -203,7 +202,7 @@ def run(make_node: Callable[[], Node], args: list[str] | None = None) -> int:
     """
     argv = sys.argv if args is None else args
     try:
-        check_params_files(argv)
+        ros_arguments = RosArguments(argv)
         _init(args)
     except ValueError as exc:
         print(f'{getattr(make_node, "__name__", "node")}: cannot start: {exc}', file=sys.stderr)
@@ -214,16 +213,16 @@ def run(make_node: Callable[[], Node], args: list[str] | None = None) -> int:
     try:
         node = make_node()
         name = node.get_fully_qualified_name()
-        unknown = unknown_parameters(argv, name, node.has_parameter)
+        unknown = ros_arguments.unknown_parameters(name, node.has_parameter)
         # a misspelt or unsupported key, or a -p that a file's value prevails over (even an invalid one),
         # would otherwise be ignored without a word
         errors = [f'unknown parameter(s) {", ".join(unknown)}; {node.get_name()} declares: '
                   f'{", ".join(sorted(node.get_parameters_by_prefix("")))}'] if unknown else []
-        errors += shadowed_overrides(argv, name)
+        errors += ros_arguments.shadowed_overrides(name)
         if errors:
             node.destroy_node()
             raise ValueError('; '.join(errors))
-        for sentence in files_without_section(argv, name):
+        for sentence in ros_arguments.files_without_section(name):
             node.get_logger().warning(sentence)
     except (ParameterException, ValueError, OSError) as exc:
         print(f'{getattr(make_node, "__name__", "node")}: cannot start: {exc}', file=sys.stderr)
