@@ -3,7 +3,7 @@ import re
 
 import pytest
 
-from gpmpc_ros.commands.loop import JUDGED_TOPICS, NodeLaunch, run_loop
+from gpmpc_ros.commands.loop import JUDGED_TOPICS, NodeLaunch, own_domain, run_loop
 from gpmpc_ros.commands.replay import compare_commands, replay, replay_parts
 
 
@@ -274,3 +274,17 @@ def test_progress_says_the_loop_waits_for_a_heading_instead_of_printing_nan(caps
                duration_s=10.0, real_time=False, stop_when_reached_s=None, progress=True, hook=hook)
     lines = capsys.readouterr().out.strip().splitlines()
     assert lines and all("θ: waiting for the gyro's first heading" in line and 'nan' not in line for line in lines), lines
+
+
+@pytest.mark.parametrize('pid', [0, 57, 99, 4321])
+@pytest.mark.parametrize('shell', [None, '', '0', 'x'])
+def test_a_loop_s_own_domain_comes_from_its_pid(pid, shell):
+    assert own_domain(pid, shell) == 120 + pid % 100
+
+
+@pytest.mark.parametrize('pid', [0, 57, 99, 4321])
+def test_a_loop_s_own_domain_is_never_the_shell_s(pid):
+    """Before, a loop whose pid gave the shell's ROS_DOMAIN_ID ran its nodes on it."""
+    shell = str(120 + pid % 100)
+    domain = own_domain(pid, shell)
+    assert domain != int(shell) and 120 <= domain <= 219

@@ -161,6 +161,16 @@ def add_parser(parser: argparse.ArgumentParser) -> None:
                              f'{JUDGED_TOPICS!r} is what the judge reads)')
 
 
+def own_domain(pid: int, shell_domain: str | None) -> int:
+    """A loop's ROS_DOMAIN_ID from its pid, in 120..219, never the shell's own (`shell_domain`).
+
+    The nodes are localhost-only, but on the shell's domain they would still meet whatever else this host runs
+    there: a robot's nodes, or a second loop started by hand.
+    """
+    domain = 120 + pid % 100
+    return 120 + (pid + 1) % 100 if shell_domain is not None and shell_domain.strip() == str(domain) else domain
+
+
 @dataclass(frozen=True)
 class NodeLaunch:
     """How one node's process starts: a command prefix (e.g. `ip netns exec NS`) and extra environment."""
@@ -269,7 +279,7 @@ def run_loop(*, scenario: str = 'experiment', kind: str = 'gpmpc', duration_s: f
     bag = record if record is not None else out / 'loop_bag'
     if record is None and bag.exists():
         shutil.rmtree(bag)
-    domain = domain_id if domain_id is not None else 120 + os.getpid() % 100
+    domain = domain_id if domain_id is not None else own_domain(os.getpid(), os.environ.get('ROS_DOMAIN_ID'))
     dds = {'ROS_DOMAIN_ID': str(domain), 'ROS_AUTOMATIC_DISCOVERY_RANGE': 'LOCALHOST',
            'FASTRTPS_DEFAULT_PROFILES_FILE': str(config_file('fastdds_loop.xml')), **(env or {})}
     os.environ.update(dds)  # the in-process recorder too
