@@ -291,7 +291,10 @@ def run_loop(*, scenario: str = 'experiment', kind: str = 'gpmpc', duration_s: f
     for name in NODES:
         (out / f'{name}.log').unlink(missing_ok=True)
     shutil.rmtree(out / 'ros_log', ignore_errors=True)  # rcl's log files of an earlier run (node_environment)
-    nodes = NodeProcesses(params=params, out=out, env=node_environment(out), launch=launch)
+    node_env = node_environment(out)
+    if 'ROS_LOG_DIR' in node_env:  # the in-process recorder's rcl log too
+        os.environ['ROS_LOG_DIR'] = node_env['ROS_LOG_DIR']
+    nodes = NodeProcesses(params=params, out=out, env=node_env, launch=launch)
     config = node_config(node_parameters(params, 'controller_node'))  # the target and box it judges by
     context = rclpy.Context()
     rclpy.init(context=context, domain_id=domain)
