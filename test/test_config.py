@@ -4,7 +4,7 @@ from __future__ import annotations
 import pytest
 import yaml
 
-from gpmpc_ros.io.config import RosArguments, load_params_file, naming, section_applies
+from gpmpc_ros.io.config import RosArguments, load_params_file, naming, node_parameters, section_applies
 
 
 @pytest.mark.parametrize('section, node, applies', [
@@ -109,3 +109,18 @@ def test_files_without_section_names_the_file_its_sections_and_the_node(tmp_path
     found = RosArguments(_argv(tmp_path, content)).files_without_section('/controller_node')
     assert found == ([f'{tmp_path / "p.yaml"} has no section for /controller_node (its sections: '
                       f'{", ".join(content)}): none of its parameters apply to this node'] if named else [])
+
+
+@pytest.mark.parametrize('content, expected', [
+    ({'/**': {'ros__parameters': {'y_c': 0.3, 'horizon': 5}}, 'ctl': {'ros__parameters': {'horizon': 7}}},
+     {'y_c': 0.3, 'horizon': 7}),
+    ({'ctl': {'ros__parameters': {'horizon': 7}}, '/**': {'ros__parameters': {'horizon': 5}}}, {'horizon': 5}),
+    ({'/**/ctl': {'ros__parameters': {'horizon': 7}}}, {'horizon': 7}),   # before: {} (replay ignored it)
+    ({'/*': {'ros__parameters': {'horizon': 7}}}, {'horizon': 7}),
+    ({'/ctl': {'ros__parameters': {'horizon': 7}}, 'other': {'ros__parameters': {'horizon': 5}}}, {'horizon': 7}),
+    ({'/robot/ctl': {'ros__parameters': {'horizon': 7}}}, {}),             # another namespace's node
+])
+def test_node_parameters_reads_the_sections_rcl_applies_in_their_order(tmp_path, content, expected):
+    path = tmp_path / 'p.yaml'
+    path.write_text(yaml.safe_dump(content, sort_keys=False))
+    assert node_parameters(path, 'ctl') == expected == node_parameters(path, '/ctl')

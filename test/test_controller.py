@@ -575,6 +575,13 @@ def test_a_solve_budget_or_a_step_deadline_cuts_warm_solves_but_not_the_cold_one
         assert controller.stats['iterations'] == 1
 
 
+@pytest.mark.parametrize('scenario', ['experimnt', 'Table1', ''])
+def test_an_unknown_scenario_is_refused_by_name(scenario):
+    """Before, any scenario other than 'experiment' ran Table 1's preset without a word (gpmpc replay)."""
+    with pytest.raises(ValueError, match=rf"^scenario: must be one of \('experiment', 'table1'\), got '{scenario}'$"):
+        node_config({'scenario': scenario})
+
+
 def test_node_config_values_override_the_yaml_section():
     config = node_config({'scenario': 'experiment', 'solve_budget': 0.01, 'horizon': 15}, solve_budget=0.0)
     assert config.solve_budget == 0.0 and config.horizon == 15

@@ -43,6 +43,8 @@ from .plant import MAX_PERIOD_S
 from .visibility import filter_first_input
 
 KINDS = ('gpmpc', 'tmpc', 'qgpmpc')
+#: The paper's parameter sets: its Section 5 experiment and its Table 1 simulation.
+SCENARIOS = ('experiment', 'table1')
 #: Longest horizon M [steps]: the solver's arrays grow as M (30 + 2)^2, and at T = 0.05 s it looks 10 s ahead.
 MAX_HORIZON = 200
 PROPAGATIONS = {'paper': PAPER, 'complete': COMPLETE}
@@ -322,7 +324,12 @@ TUNABLE = {
 def scenario_config(scenario: str, kind: str = 'gpmpc', **values) -> ControllerConfig:
     """The `scenario` preset (experiment | table1) of `kind` with parameter values on top, as the
     controller node and `gpmpc replay` take them; an `iterations` or `cold_start_iterations` of 0 keeps
-    the preset's."""
+    the preset's.
+
+    Raises:
+        ValueError: naming `scenario` when it is none of SCENARIOS, or the first bad value.
+    """
+    check_field(scenario in SCENARIOS, 'scenario', f'one of {SCENARIOS}', scenario)
     make = ControllerConfig.experiment if scenario == 'experiment' else ControllerConfig.table1
     for name in ('iterations', 'cold_start_iterations'):
         if values.get(name) == 0:

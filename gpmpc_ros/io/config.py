@@ -73,11 +73,13 @@ def load_params_file(path: str | Path) -> dict[str, dict[str, Any]]:
 
 
 def node_parameters(path: str | Path, node: str) -> dict[str, Any]:
-    """The parameters a node named `node` reads from a parameters file: '/**' overridden by its own section."""
-    sections = load_params_file(path)
+    """The parameters the node `node` ('ctl', '/ctl' or '/robot/ctl') reads from a parameters file: every
+    section that matches it as rcl matches them ('/**', '/**/ctl', 'ctl', ...), each over the ones before."""
+    name = node if node.startswith('/') else f'/{node}'
     merged: dict[str, Any] = {}
-    for key in ('/**', node, f'/{node}'):
-        merged.update(sections.get(key, {}))
+    for section, params in load_params_file(path).items():
+        if _matches(section, name):
+            merged.update(params)
     return merged
 
 

@@ -100,12 +100,15 @@ class GpmpcNode(Node):
         super().__init__(node_name, **kwargs)
         self.add_on_set_parameters_callback(self._refuse_use_sim_time)   # runs before rclpy's
 
+    def use_sim_time_refusal(self, value: Any) -> str:
+        """Why `use_sim_time` cannot become `value` at run time, and what to do instead."""
+        return (f'parameter use_sim_time cannot be set at run time: restart {self.get_name()} with '
+                f'-p use_sim_time:={str(value).lower()}')
+
     def _refuse_use_sim_time(self, params: list[Parameter]) -> SetParametersResult:
         for param in params:
             if param.name == 'use_sim_time':
-                return SetParametersResult(successful=False, reason=(
-                    f'parameter use_sim_time cannot be set at run time: restart {self.get_name()} with '
-                    f'-p use_sim_time:={str(param.value).lower()}'))
+                return SetParametersResult(successful=False, reason=self.use_sim_time_refusal(param.value))
         return SetParametersResult(successful=True)
 
     def declare_parameter(self, name: str, value: Any = None, descriptor: ParameterDescriptor | None = None,

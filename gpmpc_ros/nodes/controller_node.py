@@ -14,8 +14,8 @@ from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.clock import Clock, ClockType
 from std_msgs.msg import Float64MultiArray, Header, MultiArrayDimension
 
-from gpmpc_ros.core.controller import (CURVATURES, KINDS, MAX_HORIZON, REFIT_MODES, TUNABLE, Controller, ControllerConfig,
-                                       scenario_config, stop_background_refits)
+from gpmpc_ros.core.controller import (CURVATURES, KINDS, MAX_HORIZON, REFIT_MODES, SCENARIOS, TUNABLE, Controller,
+                                       ControllerConfig, scenario_config, stop_background_refits)
 from gpmpc_ros.core.gp import MAX_BUDGET
 from gpmpc_ros.io.messages import NS_PER_S, MessageError, odom_velocity, point_xy, stamp_to_ns
 from gpmpc_ros.io.output import output_file
@@ -24,7 +24,6 @@ from gpmpc_ros.nodes.common import (COMMAND_QOS, LATEST_QOS, STATE_PUB_QOS, STAT
 from gpmpc_ros.nodes.servo import (FAULTS, ClockWatch, Command, LatencyWindow, Servo, prediction_bands,
                                    status_kind)
 
-SCENARIOS = ('experiment', 'table1')
 FALLBACKS = ('tmpc', 'zero')
 DIAGNOSTICS_NAME = 'gpmpc: controller'
 #: [s wall] With use_sim_time, a /clock that has not advanced for this long since it last did or since

@@ -14,16 +14,15 @@ moves the robot to the next of `task_starts` every so often (heading kept, so th
 """
 from __future__ import annotations
 
-from typing import Any
-
-from rcl_interfaces.msg import SetParametersResult
-
 import math
 import time
+from typing import Any
 
 import numpy as np
 from geometry_msgs.msg import PointStamped, Twist, TwistStamped
 from nav_msgs.msg import Odometry
+from rcl_interfaces.msg import SetParametersResult
+from rclpy.parameter import Parameter
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import CameraInfo, Image, Imu
 from std_msgs.msg import Header
@@ -144,10 +143,15 @@ class SimRobotNode(GpmpcNode):
         self.get_logger().info(f'{plant} plant from o0 = {o0.tolist()}, {rate:g} fps, '
                                f'{"lock-step on /clock" if self._lockstep else "real time"}')
 
-    def _on_set_parameters(self, params: list) -> SetParametersResult:
-        # Before rclpy's own callback, which switches the clock, and before anything here is applied.
-        if any(param.name == 'use_sim_time' for param in params):
-            return SetParametersResult(successful=False, reason=USE_SIM_TIME_FALSE)
+    def use_sim_time_refusal(self, value: Any) -> str:
+        """The sim is the clock: use_sim_time stays false, at start and at run time."""
+        return USE_SIM_TIME_FALSE
+
+    def _on_set_parameters(self, params: list[Parameter]) -> SetParametersResult:
+        # rclpy runs the callback added last first: refused here before anything of the batch is applied
+        refusal = self._refuse_use_sim_time(params)
+        if not refusal.successful:
+            return refusal
         for param in params:
             if param.name == 'mute':
                 try:
