@@ -409,7 +409,15 @@ class Prepared:
 
 @dataclass
 class Controller:
-    """Stateful GPMPC / T-MPC / Q-GPMPC controller."""
+    """Stateful GPMPC / T-MPC / Q-GPMPC controller.
+
+    `stats` describes the last step: gp_update_ms, solve_ms, step_ms, step_cpu_ms [ms], gp_size, gp_refit
+    ('', 'inline' or what `manage_refits` did), skipped_transitions (a count over the run), iterations, cost
+    (54a) of the executed plan, reg (the solver's last Levenberg-Marquardt mu), step_sizes (the line
+    search's accepted alpha per iteration, 0 rejected), cold (solved without a warm start), kept_warm_start,
+    visibility and visibility_margin (the filter's action and margin), ahead and prepare_ms (`step_ahead`,
+    `prepare`).
+    """
 
     config: ControllerConfig
     gp: ResidualGP | None = None

@@ -40,11 +40,6 @@ class HeadingIntegrator:
         self._heading = self.initial_heading
         self.calibrated = self.bias_duration_s == 0.0
 
-    @property
-    def heading(self) -> float | None:
-        """θ [rad], or None while the bias is still being estimated."""
-        return self._heading if self.calibrated else None
-
     def update(self, t: float, rate: float) -> float | None:
         """Add the sample `rate` [rad/s] stamped `t` [s]; return the heading (None while calibrating).
 

@@ -24,7 +24,6 @@ CUT_TOPICS = {'camera': '/camera/color/camera_info', 'imu': '/imu', 'odom': '/od
 KILL_TOPICS = {'perception_node': '/gpmpc/feature', 'gyro_node': '/gpmpc/heading',
                'sim_robot_node': '/camera/color/camera_info'}
 STOP_TARGET_S = 0.25       # [s] last good input -> zero Twist
-KOBUKI_TIMEOUT_S = 0.6     # [s] the sim's cmd_timeout, as kobuki_ros
 STILL_V, STILL_W = 0.005, 0.01  # [m/s], [rad/s] ground-truth speeds below which the base has stopped
 RESTART_LIMIT_S = 60.0     # [s wall] for a restarted node to bring commands back
 #: [s wall] after which a restart that brought no command back is repeated, once. Fast DDS 2.14 can
