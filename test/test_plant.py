@@ -8,7 +8,7 @@ import yaml
 
 from gpmpc_ros.core.camera import interaction_matrix
 from gpmpc_ros.core.plant import (ActuatorConfig, BumpConfig, Plant, PlantConfig, SensorConfig,
-                                  actuator_response, lag_time_constant)
+                                  actuator_response, lag_gain, lag_time_constant)
 
 O0 = np.array([0.5, 0.1, 0.0, 0.0, 0.0])
 
@@ -33,7 +33,8 @@ def test_eq64_exact_at_dt_T() -> None:
 
 def test_table1_lag_gain_is_half() -> None:
     assert lag_time_constant(0.5, 0.05) == pytest.approx(0.05 / math.log(2.0))
-    assert 1.0 - math.exp(-0.05 / PlantConfig.table1().linear.time_constant_s) == pytest.approx(0.5, abs=1e-15)
+    assert lag_gain(PlantConfig.table1().linear.time_constant_s, 0.05) == pytest.approx(0.5, abs=1e-15)
+    assert lag_gain(0.0, 0.05) == 1.0 and lag_gain(lag_time_constant(0.2, 0.1), 0.1) == pytest.approx(0.2)
 
 
 @pytest.mark.parametrize('delay', [0.0, 0.05, 0.2, 0.137])

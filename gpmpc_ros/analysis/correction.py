@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from gpmpc_ros.core.nominal import nominal_step
-from gpmpc_ros.core.plant import PlantConfig
+from gpmpc_ros.core.plant import PlantConfig, lag_gain
 
 
 @dataclass(frozen=True)
@@ -35,7 +35,7 @@ def nominal_correction(config: PlantConfig, *, T: float) -> NominalCorrection:
     gains, needs = [], []
     for name in ('linear', 'angular'):
         ch = getattr(config, name)
-        gains.append(1.0 if ch.time_constant_s == 0.0 else 1.0 - math.exp(-T / ch.time_constant_s))
+        gains.append(lag_gain(ch.time_constant_s, T))
         if ch.delay_s > 0.0:
             needs.append(f'{name} delay {ch.delay_s:.3f} s: augment the state with the last '
                          f'{math.ceil(ch.delay_s / T - 1e-9)} inputs (or predict the measurement forward)')

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from gpmpc_ros.core.plant import PlantConfig
+from gpmpc_ros.core.plant import PlantConfig, lag_gain
 
 CHANNEL_WORDS = {'linear': 'linear velocity', 'angular': 'angular velocity', 'both': 'linear and angular velocity',
                  'gyro': 'gyro yaw rate'}
@@ -198,8 +198,7 @@ def explain(effect: Effect, *, explained_fraction: float | None, T: float, base:
 
 def _per_step(time_constant: float, T: float) -> str:
     """A lag's τ as the per-step gain of eq. (64)."""
-    a = 1.0 - math.exp(-T / time_constant) if time_constant > 0 else 1.0
-    return f'(a = {a:.2f} per {1e3 * T:.0f} ms step)'
+    return f'(a = {lag_gain(time_constant, T):.2f} per {1e3 * T:.0f} ms step)'
 
 
 def _leaves_out(effect: Effect, T: float) -> str:

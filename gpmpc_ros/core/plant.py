@@ -50,6 +50,13 @@ def lag_time_constant(a: float, T: float) -> float:
     return 0.0 if a == 1.0 else -T / math.log(1.0 - a)
 
 
+@njit(cache=True)
+def lag_gain(time_constant: float, h: float) -> float:
+    """Gain a of the discrete lag v <- v + a (r - v) over h [s] of a first-order lag of `time_constant` [s]
+    (0: none) to a held input, exactly: 1 - exp(-h / tau); eq. (64) when it is 0.5."""
+    return 1.0 if time_constant == 0.0 else 1.0 - math.exp(-h / time_constant)
+
+
 def _check(name: str, value: Any, *, low: float | None = None, low_open: bool = False,
            high: float | None = None, allow_none: bool = False) -> None:
     """Raise a ValueError naming `name` unless `value` is a finite number in the allowed range."""
@@ -252,9 +259,7 @@ def _actuator_kernel(command: np.ndarray, steps: np.ndarray, deadband: float, sa
         c = min(max(c, -saturation), saturation)
         max_change = accel_limit * h
         limited += min(max(c - limited, -max_change), max_change)
-        # The exact response over h to the held input; eq. (64) when it is 0.5.
-        lag_gain = 1.0 if time_constant == 0.0 else 1.0 - math.exp(-h / time_constant)
-        lagged += lag_gain * (limited - lagged)
+        lagged += lag_gain(time_constant, h) * (limited - lagged)
         out[i] = lagged
     return out, limited, lagged
 
