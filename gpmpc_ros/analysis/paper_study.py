@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from gpmpc_ros.core.controller import Controller, ControllerConfig
+from gpmpc_ros.core.controller import KINDS, Controller, ControllerConfig
 from gpmpc_ros.core.plant import Plant, PlantConfig
 
 O0_TABLE1 = np.array([0.5, 0.1, 0.0, 0.0, 0.0])     # Table 1 initial state
@@ -196,7 +196,7 @@ def run_study(*, steps: int = 400, seeds: int = 1, plant_config: PlantConfig | N
     scenario = {'o0': O0_TABLE1.tolist(), 'start_spread': START_SPREAD, 'steps': steps, 'seeds': seeds,
                 'run_seeds': run_seeds, 'T': plant_config.T, 'plant': plant_config.to_dict()}
     runs: dict[str, list[Run]] = {}
-    for kind in ('gpmpc', 'tmpc', 'qgpmpc'):
+    for kind in KINDS:
         config = ControllerConfig.table1(kind, **(overrides or {}))
         if progress:
             print(f'{kind}: {seeds} run(s) of {steps} steps', file=sys.stderr, flush=True)

@@ -36,7 +36,7 @@ from .adm import COMPLETE, PAPER, covariance, initial_state
 from .checks import check_field, is_integer, is_real
 from .costs import EXACT, GAUSS_NEWTON, N_BOX, check_cost_inputs
 from .dmpc import CostWeights, DMPCProblem
-from .gp import MAX_BUDGET, NOISE_VAR_BOUNDS, ResidualGP
+from .gp import KEEP_RULES, MAX_BUDGET, NOISE_VAR_BOUNDS, ResidualGP
 from .ilqr import ILQRResult, ILQRSettings, solve
 from .nominal import N_INPUT, N_STATE, lag_map, nominal_step
 from .plant import MAX_PERIOD_S
@@ -185,7 +185,7 @@ class ControllerConfig:
         check_field(self.kind in KINDS, 'kind', f'one of {KINDS}', self.kind)
         check_field(self.propagation in PROPAGATIONS, 'propagation', f'one of {tuple(PROPAGATIONS)}',
                self.propagation)
-        check_field(self.gp_keep in ('informative', 'recent'), 'gp_keep', "'informative' or 'recent'", self.gp_keep)
+        check_field(self.gp_keep in KEEP_RULES, 'gp_keep', f'one of {KEEP_RULES}', self.gp_keep)
         check_field(self.terminal_hessian in CURVATURES, 'terminal_hessian', f'one of {tuple(CURVATURES)}',
                self.terminal_hessian)
         check_field(self.gp_refit in REFIT_MODES, 'gp_refit', f'one of {REFIT_MODES}', self.gp_refit)
@@ -303,7 +303,8 @@ TUNABLE = {
     'box_max': 'visibility box (47), upper [x_i, y_i]',
     'b1': 'weight of the upper visibility barrier (48)',
     'b2': 'weight of the lower visibility barrier (48)',
-    'quantile': 'standard deviations by which the barriers tighten the box (41), DESIGN.md erratum 6',
+    'quantile': 'standard deviations by which the barriers tighten the box (41): mu +- quantile sqrt(Sigma_ii) '
+                '(the paper prints 2 Sigma_ii; docs/DESIGN.md erratum 6)',
     'visibility_filter': 'apply the input nearest the plan\'s first one whose predicted next image point, '
                          'tightened by quantile std, is inside the box, and from which some next input '
                          'keeps the one after inside too (a safety filter with one step of look-ahead)',

@@ -1,6 +1,7 @@
 """sim_robot_node: a simulated TurtleBot2 with a D435 looking at a tag36h11 marker.
 
-Two clocks (DESIGN.md §5a). Real time: a frame every 1/frame_rate s of wall time, stamped with it.
+Two clocks (DESIGN.md §5a). Real time: a frame every 1/frame_rate s of wall time, stamped with it, the
+plant stepped by the time since the previous frame's stamp (a late frame is warned about).
 Lock-step: the node publishes `/clock` and renders frame k+1 only once the command answering frame k
 has arrived (`gpmpc/command`, stamped with frame k's stamp) and, with `wait_for_recorder`, the
 recorder has acknowledged writing it (`RECORDED_TOPIC`), or `lockstep_timeout` of wall time has
@@ -31,14 +32,13 @@ from gpmpc_ros.core.plant import PlantConfig
 from gpmpc_ros.io.messages import NS_PER_S, ns_to_stamp, stamp_to_ns
 from gpmpc_ros.nodes.common import (COMMAND_QOS, RECORDED_TOPIC, SENSOR_QOS, STATE_PUB_QOS, STATE_QOS, WARN_PERIOD_S,
                                     GpmpcNode, check_choice, float_param, int_param, run, described)
-from gpmpc_ros.nodes.sim import SimRobot, check_in_image
+from gpmpc_ros.nodes.sim import (MAX_COMMAND, SimRobot, check_in_image, check_initial_state, check_tag_views,
+                                  real_time_step)
 from gpmpc_ros.perception.image import array_to_image
 
 PLANTS = ('experiment', 'table1', 'ideal')
 STREAMS = ('camera', 'imu', 'odom')  # what `mute` can silence
 START_NS = NS_PER_S  # sim time of frame 0: 1 s, as zero stamps read as "unset"
-#: [m/s, rad/s] larger commands are bad messages (no base follows them; the pose would overflow)
-MAX_COMMAND = 100.0
 STARTUP_SETTLE_S = 1.0  # [s wall] lock-step: from all nodes connected to frame 0 (a recorder looks every 0.2 s)
 #: At start and at run time: on sim time its real-time frames, timed by its own clock, stopped without a word.
 USE_SIM_TIME_FALSE = ('parameter use_sim_time must be false for sim_robot_node (at start, and it cannot be set at '
@@ -56,8 +56,9 @@ class SimRobotNode(GpmpcNode):
         d = self.declare_parameter
         plant = check_choice('plant', d('plant', 'experiment', described(
             'plant preset of core.plant.PlantConfig', choices=PLANTS)).value, PLANTS)
-        o0 = np.array(d('initial_state', [0.5, 0.07, -math.pi / 6, 0.0, 0.0], described(
-            'o_0 = [x, y (normalised), theta (rad), v (m/s), w (rad/s)]')).value, dtype=float)
+        o0_values = d('initial_state', [0.5, 0.07, -math.pi / 6, 0.0, 0.0], described(
+            'o_0 = [x, y (normalised), theta (rad, |theta| <= 2 pi), v (m/s), w (rad/s); |v|, |w| within the '
+            'plant\'s saturation, else 100]; the tag wholly in the image and at least 16 px across')).value
         y_c = d('y_c', 0.2, float_param('feature (tag centre) height above the optical axis [m]', 0.01, 5.0,
                                         read_only=True)).value
         rate = d('frame_rate', 30.0, float_param('camera frame rate [Hz]', 1.0, 120.0, read_only=True)).value
@@ -92,23 +93,26 @@ class SimRobotNode(GpmpcNode):
             'move the robot to the next of task_starts this often [s]; 0 = never (settable at run time)',
             0.0, 1e6)).value)
         starts = np.array(d('task_starts', [0.3, 0.08, 0.1, 0.11, -0.3, 0.09, 0.45, 0.12], described(
-            'task starts [x0, y0, x1, y1, ...] (normalised image point; heading kept, robot at rest)')).value,
+            'task starts [x0, y0, x1, y1, ...] (normalised image point; heading kept, robot at rest; from each, '
+            'at the initial heading, the tag wholly in the image and at least 16 px across)')).value,
             dtype=float)
         self._muted = _parse_mute(d('mute', '', described(
             f'comma-separated streams not published, settable at run time (of: {", ".join(STREAMS)})',
             read_only=False)).value)
         self.add_on_set_parameters_callback(self._on_set_parameters)
-        if o0.shape != (5,):
-            raise ValueError(f'parameter initial_state must have 5 entries, got {o0.tolist()}')
+        config = PlantConfig.from_dict({**getattr(PlantConfig, plant)().to_dict(), 'y_c': y_c})
+        o0 = check_initial_state('initial_state', o0_values, config)
         if starts.size % 2:
             raise ValueError(f'parameter task_starts must be [x, y] pairs, got {starts.tolist()}')
         for name, points in (('initial_state', o0[:2]), ('task_starts', starts)):
             check_in_image(name, points, intrinsics=intrinsics, width=width, height=height)
         self._task_starts = starts.reshape(-1, 2)
         self._tasks = 0
-        config = PlantConfig.from_dict({**getattr(PlantConfig, plant)().to_dict(), 'y_c': y_c})
         self._sim = SimRobot(config, o0, tag_size=tag_size, tag_id=tag_id, intrinsics=intrinsics,
                              width=width, height=height, noise_std=noise, seed=seed)
+        check_tag_views('initial_state', self._sim, o0)
+        check_tag_views('task_starts', self._sim, np.column_stack([
+            self._task_starts, np.tile([o0[2], 0.0, 0.0], (len(self._task_starts), 1))]))
         self._period_ns = int(round(NS_PER_S / rate))
         self._info = CameraInfo(**self._sim.camera_info())
         self._image_pub = self.create_publisher(Image, 'camera/color/image_raw', SENSOR_QOS)
@@ -152,16 +156,22 @@ class SimRobotNode(GpmpcNode):
         refusal = self._refuse_use_sim_time(params)
         if not refusal.successful:
             return refusal
+        # all of the request checked before any of it is applied: a refused request changes nothing
+        changes = {}
         for param in params:
             if param.name == 'mute':
                 try:
-                    self._muted = _parse_mute(param.value)
+                    changes['mute'] = _parse_mute(param.value)
                 except ValueError as exc:
                     return SetParametersResult(successful=False, reason=str(exc))
-                self.get_logger().info(f'muted: {sorted(self._muted) or "nothing"}')
             elif param.name == 'task_period':
-                self._task_period_ns = int(NS_PER_S * param.value)
-                self.get_logger().info(f'task_period: {param.value:g} s')
+                changes['task_period'] = int(NS_PER_S * param.value)
+        if 'mute' in changes:
+            self._muted = changes['mute']
+            self.get_logger().info(f'muted: {sorted(self._muted) or "nothing"}')
+        if 'task_period' in changes:
+            self._task_period_ns = changes['task_period']
+            self.get_logger().info(f'task_period: {self._task_period_ns / NS_PER_S:g} s')
         return SetParametersResult(successful=True)
 
     def _on_cmd(self, msg: Twist) -> None:
@@ -226,13 +236,24 @@ class SimRobotNode(GpmpcNode):
                     and (self._truth_pub.get_subscription_count() or not self._wait_for_recorder))
 
     def _advance(self) -> None:
-        """Apply the command over one frame period, then publish the new frame."""
-        stale = self._cmd_timeout_ns and self._sim_ns - self._cmd_ns > self._cmd_timeout_ns
-        self._sim.step(np.zeros(2) if stale else self._cmd, self._period_ns / NS_PER_S)
+        """Apply the command until the new frame's stamp, then publish the frame.
+
+        Lock-step: one frame period exactly. Real time: the time since the previous frame's stamp
+        (`real_time_step`), so that a late frame's stamp, gyro and odometry agree with the motion
+        (with a fixed 1/frame_rate step, a 120 fps sim managing 93 fps moved at 77 % of the command).
+        """
         if self._lockstep:
-            self._sim_ns += self._period_ns
+            step_ns = self._period_ns
         else:
-            self._sim_ns = self.get_clock().now().nanoseconds
+            now_ns = self.get_clock().now().nanoseconds
+            step_ns, late = real_time_step(now_ns - self._sim_ns, self._period_ns)
+            if late is not None:
+                self.get_logger().warning(late, throttle_duration_sec=WARN_PERIOD_S)
+            if not step_ns:
+                return
+        stale = self._cmd_timeout_ns and self._sim_ns - self._cmd_ns > self._cmd_timeout_ns
+        self._sim.step(np.zeros(2) if stale else self._cmd, step_ns / NS_PER_S)
+        self._sim_ns = self._sim_ns + step_ns if self._lockstep else now_ns
         if self._task_period_ns and self._sim_ns - self._task_ns >= self._task_period_ns:
             self._next_task()
         self._publish_frame()
