@@ -6,7 +6,7 @@ import math
 import pytest
 
 from gpmpc_ros.io.messages import CLOCK_JUMP_NS, NS_PER_S, MessageError
-from gpmpc_ros.nodes.heading import HeadingIntegrator
+from gpmpc_ros.nodes.heading import MAX_STILL_RATE, HeadingIntegrator, StillPeriodError
 
 DT = 0.01  # [s] a 100 Hz gyro
 JUMP_S = CLOCK_JUMP_NS / NS_PER_S
@@ -79,8 +79,36 @@ def test_reset_returns_to_the_initial_heading_and_keeps_the_bias():
     assert gyro.update(1.01 + DT, 0.01) == pytest.approx(-0.2)
 
 
+@pytest.mark.parametrize('rates, mean, spread', [
+    ([0.3], '0.3000', '0.0000'),            # turning at 0.3 rad/s all through the still period
+    ([0.2, -0.2], '0.0020', '0.2000'),      # rocked to and fro: a plausible mean, an implausible spread
+    ([-2 * MAX_STILL_RATE], '-0.1000', '0.0000'),
+])
+def test_a_still_period_that_shows_motion_is_refused_and_starts_again(rates, mean, spread):
+    """Its mean was taken as the bias: a robot then standing still turned at -0.3 rad/s in the heading, unwarned."""
+    gyro = HeadingIntegrator(initial_heading=0.1, bias_duration_s=1.0)
+    for k in range(100):
+        assert gyro.update(k * DT, rates[k % len(rates)]) is None
+    with pytest.raises(StillPeriodError, match=rf'still period refused: its samples have mean {mean} rad/s and '
+                                               rf'spread {spread} rad/s, beyond the 0.05 rad/s .* starts again'):
+        gyro.update(1.0, rates[0])
+    assert not gyro.calibrated
+    assert _feed(gyro, 1.0 + DT, 0.01, 99) is None      # the new still period, from 1.0 s: 1 s of it at 2.0 s
+    assert gyro.update(2.0, 0.01) is None and gyro.calibrated and gyro.bias == pytest.approx(0.01)
+    assert gyro.update(2.0 + DT, 0.01) == pytest.approx(0.1)    # standing still: the heading stands too
+
+
+def test_a_still_robot_s_bias_and_noise_pass():
+    gyro = HeadingIntegrator(bias_duration_s=1.0)
+    noise = 0.9 * MAX_STILL_RATE
+    _feed(gyro, 0.0, 0.0, 1)
+    for k in range(1, 101):
+        gyro.update(k * DT, 0.01 + noise * (-1) ** k)
+    assert gyro.calibrated and gyro.bias == pytest.approx(0.01, abs=noise / 100)
+
+
 @pytest.mark.parametrize('options, name', [({'bias_duration_s': -1.0}, 'bias_duration_s'),
-                                           ({'max_rate': 0.0}, 'max_rate')])
+                                           ({'max_rate': 0.0}, 'max_rate'), ({'max_still_rate': 0.0}, 'max_still_rate')])
 def test_bad_options_are_refused_by_name(options, name):
     with pytest.raises(ValueError, match=f'^{name} must be'):
         HeadingIntegrator(**options)

@@ -935,3 +935,131 @@ def test_perception_serves_on_after_a_frame_of_another_size(ros, monkeypatch):
     assert warnings == [f'image size changed from {a} to {b} px: the tag search starts again on the whole frame'
                         for a, b in (('640x480', '1280x720'), ('1280x720', '640x480'))]
     node.destroy_node()
+
+
+# --- defects of tester G: real-time steps, still periods, atomic requests, start and CameraInfo checks ------
+
+def _logged(monkeypatch, node):
+    """The node's warnings, kept (info dropped)."""
+    warnings = []
+    monkeypatch.setattr(node, 'get_logger', lambda: type('Logger', (), {
+        'warning': lambda self, text, **_: warnings.append(text), 'info': lambda self, text, **_: None})())
+    return warnings
+
+
+@pytest.mark.parametrize('periods, stepped', [(1, 1), (2, 2), (3, 3), (10, 4)])
+def test_sim_real_time_moves_the_plant_by_the_time_between_stamps(ros, monkeypatch, periods, stepped):
+    """A fixed 1/frame_rate step under wall-time stamps: at 93 of 120 fps the robot moved at 77 % of its command,
+    and the gyro's heading ran 0.65 rad ahead of the true yaw in 6 s."""
+    from types import SimpleNamespace
+
+    context, _, _ = ros
+    node = SimRobotNode(context=context, parameter_overrides=[Parameter('plant', value='ideal'),
+                                                              Parameter('lockstep', value=False)])
+    for name in ('_image_pub', '_info_pub', '_imu_pub', '_odom_pub', '_truth_pub', '_true_feature_pub'):
+        setattr(node, name, Sink())
+    warnings = _logged(monkeypatch, node)
+    start_ns, period_ns = node._sim_ns, node._period_ns
+    node._cmd, node._cmd_ns = np.array([0.0, 0.3]), start_ns
+    yaw = node._sim.plant.pose[2]
+    now_ns = start_ns + periods * period_ns
+    monkeypatch.setattr(node, 'get_clock', lambda: SimpleNamespace(now=lambda: SimpleNamespace(nanoseconds=now_ns)))
+    node._advance()
+    assert node._sim.plant.pose[2] - yaw == pytest.approx(0.3 * stepped * period_ns / 1e9, rel=1e-9)
+    imu_msg = node._imu_pub[-1]
+    assert imu_msg.header.stamp.sec * 10**9 + imu_msg.header.stamp.nanosec == now_ns
+    assert len(warnings) == (periods > 2) and all('after the previous one' in w for w in warnings)
+
+
+def test_sim_applies_nothing_of_a_parameter_request_it_refuses(ros):
+    """task_period 0.5 was applied (the robot teleported every 0.5 s) although the request was refused."""
+    context, _, _ = ros
+    node = SimRobotNode(context=context)
+    result = node.set_parameters_atomically([Parameter('task_period', value=0.5), Parameter('mute', value='bogus')])
+    assert not result.successful and 'bogus' in result.reason
+    assert node._task_period_ns == 0 and node.get_parameter('task_period').value == 0.0 and not node._muted
+    assert node.set_parameters_atomically([Parameter('task_period', value=0.5),
+                                           Parameter('mute', value='camera')]).successful
+    assert node._task_period_ns == 500_000_000 and node._muted == {'camera'}
+    node.destroy_node()
+
+
+@pytest.mark.parametrize('overrides, message', [
+    ({'initial_state': [0.53, 0.07, 0.0, 0.0, 0.0]},    # a corner out of the image
+     r'^parameter initial_state: from \[x_i, y_i\] = \[0.53, 0.07\] at theta 0 rad the tag \(tag_size 0.16 m\) is '
+     r'not wholly in the 640x480 image \(corners at .* px\), expected its corners in \[0, 639\] x \[0, 479\] px$'),
+    ({'initial_state': [0.5, 0.4, 0.0, 0.0, 0.0]}, r'^parameter initial_state: .* not wholly in the 640x480 image'),
+    ({'tag_size': 1.5}, r'^parameter initial_state: .* the tag \(tag_size 1.5 m\) is not wholly in'),
+    ({'initial_state': [0.0, 0.01, 0.0, 0.0, 0.0]},     # 20 m away
+     r'^parameter initial_state: .* the tag \(tag_size 0.16 m, 20 m away\) is 4.8 px across, expected at least 16 px'),
+    ({'initial_state': [0.5, 0.07, math.nan, 0.0, 0.0]},   # was "o0 must be 5 finite numbers ..., got array(...)"
+     r'^parameter initial_state: non-finite entries in \[0.5, 0.07, nan, 0.0, 0.0\]$'),
+    ({'initial_state': [0.5, 0.07, 1e300, 0.0, 0.0]}, r'^parameter initial_state: theta \[rad\] = 1e\+300 beyond ±6.28319$'),
+    ({'initial_state': [0.5, 0.07, 0.0, 50.0, 0.0]}, r'^parameter initial_state: v \[m/s\] = 50 beyond ±0.7$'),
+    ({'initial_state': [0.5, 0.07, 0.0, 0.0, 500.0]}, r'^parameter initial_state: w \[rad/s\] = 500 beyond ±100$'),
+    ({'task_starts': [0.3, 0.08, 0.0, 0.01]}, r'^parameter task_starts: from \[x_i, y_i\] = \[0, 0.01\] .* px across'),
+    ({'task_starts': [0.3, 0.08, 0.53, 0.07]}, r'^parameter task_starts: from \[x_i, y_i\] = \[0.53, 0.07\] .* not wholly'),
+    ({'task_starts': [0.3, math.inf]}, r'^parameter task_starts: non-finite entries in \[0.3, inf\]$'),
+])
+def test_sim_refuses_a_start_its_tag_cannot_be_detected_from_naming_it(ros, overrides, message):
+    """Each was accepted: no feature, no command, the robot at rest for good (or an internal name, `o0`)."""
+    context, _, _ = ros
+    with pytest.raises(ValueError, match=message):
+        SimRobotNode(context=context, parameter_overrides=[Parameter(k, value=v) for k, v in overrides.items()])
+
+
+@pytest.mark.parametrize('family, tag_id, last', [('tagStandard41h12', 1000, None), ('tag16h5', 29, None),
+                                                  ('tag16h5', 100, 29), ('tag36h11', 587, 586)])
+def test_perception_tag_id_range_follows_the_family(ros, family, tag_id, last):
+    """tagStandard41h12's id 1000 was refused as beyond 586; tag16h5's 100, which it never has, was taken."""
+    context, _, _ = ros
+    overrides = [Parameter('family', value=family), Parameter('tag_id', value=tag_id)]
+    if last is None:
+        PerceptionNode(context=context, parameter_overrides=overrides).destroy_node()
+        return
+    with pytest.raises(ValueError, match=rf'^parameter tag_id out of range: {family} has ids 0 to {last}, expected '
+                                         rf'an integer in \[-1, {last}\]'):
+        PerceptionNode(context=context, parameter_overrides=overrides)
+
+
+@pytest.mark.parametrize('binning, roi', [(2, (0, 0, 0, 0)), (1, (320, 160, 640, 480)), (2, (320, 160, 640, 480))])
+def test_perception_maps_a_binned_or_cropped_image_to_its_full_resolution_camera_info(ros, binning, roi):
+    """REP 104: a binning 2 CameraInfo skipped every frame ('image is 640x480 px, its camera_info 1280x960'),
+    an roi gave no feature."""
+    from sensor_msgs.msg import RegionOfInterest
+
+    context, _, _ = ros
+    node = PerceptionNode(context=context)
+    node._feature_pub = features = Sink()
+    node._corners_pub = Sink()
+    full = (1215.0, 1212.4, 651.0, 487.6)
+    sim = SimRobot(PlantConfig.ideal(), np.array([0.1, 0.15, 0.0, 0.0, 0.0]), tag_size=0.16, tag_id=0,
+                   intrinsics=full, width=1280, height=960)
+    x, y, w, h = roi if any(roi) else (0, 0, 1280, 960)
+    pixels = sim.image()[y:y + h, x:x + w].astype(float)
+    pixels = pixels.reshape(h // binning, binning, w // binning, binning, 3).mean(axis=(1, 3)).round()
+    info = CameraInfo(**sim.camera_info(), binning_x=binning, binning_y=binning,
+                      roi=RegionOfInterest(x_offset=roi[0], y_offset=roi[1], width=roi[2], height=roi[3]))
+    node._on_info(info)
+    node._on_image(Image(**array_to_image(pixels.astype(np.uint8))))
+    assert len(features) == 1
+    assert (features[0].point.x, features[0].point.y) == pytest.approx((0.1, 0.15), abs=2e-3)
+    node.destroy_node()
+
+
+@pytest.mark.parametrize('report', [False, True])
+def test_gyro_refuses_a_still_period_with_motion_and_starts_it_again(ros, monkeypatch, report):
+    """A turn during the still period became the bias: the standing robot's heading then turned, unwarned."""
+    context, _, _ = ros
+    node = GyroNode(context=context, parameter_overrides=[
+        Parameter('initial_heading', value=0.0), Parameter('bias_duration', value=0.1),
+        Parameter('report_calibration', value=report)])
+    node._pub = headings = Sink()
+    warnings = _logged(monkeypatch, node)
+    for k, rate in enumerate([0.3] * 4 + [0.0] * 4):   # turning 1.00-1.12 s (refused at 1.12), then standing
+        node._on_imu(imu(1.0 + 0.04 * k, rate))
+    z = [h.vector.z for h in headings]
+    assert len(z) == (8 if report else 1) and all(math.isnan(v) for v in z[:-1]) and z[-1] == 0.0
+    assert len(warnings) == 1 and warnings[0].startswith('gyro bias not estimated: still period refused: its '
+                                                         'samples have mean 0.3000 rad/s')
+    node.destroy_node()

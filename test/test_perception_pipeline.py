@@ -46,3 +46,23 @@ def test_benchmark_reports_median_and_p95():
 def test_benchmark_rejects_no_samples():
     with pytest.raises(ValueError, match='n'):
         benchmark_perception(n=0)
+
+
+@pytest.mark.parametrize('binning, roi', [((2, 2), (0, 0, 0, 0)), ((1, 1), (400, 300, 400, 300)),
+                                          ((2, 2), (200, 100, 800, 600))])
+def test_perceive_a_binned_or_cropped_image_by_its_full_resolution_k(binning, roi):
+    """REP 104: K in full-resolution pixels, the image binned and cropped (a binned frame was skipped as
+    '640x480 px, its camera_info 1280x960', a cropped one gave no feature)."""
+    full = dict(fx=1215.0, fy=1212.4, cx=651.0, cy=487.6, width=1280, height=960)
+    centre = np.array([0.1, 0.05, 1.0])
+    corners = tag_corners(centre, size=0.16, facing=np.array([0.0, 0.0, -1.0]), up=np.array([0.0, 1.0, 0.0]))
+    rgb = TagRenderer(**full).render(corners)
+    x, y, w, h = roi if any(roi) else (0, 0, full['width'], full['height'])
+    bx, by = binning
+    crop = rgb[y:y + h, x:x + w].astype(float)
+    binned = crop.reshape(h // by, by, w // bx, bx, 3).mean(axis=(1, 3)).round().astype(np.uint8)
+    model = CameraModel.from_camera_info(k=[full['fx'], 0.0, full['cx'], 0.0, full['fy'], full['cy'], 0.0, 0.0, 1.0],
+                                         d=[], distortion_model='plumb_bob', width=full['width'],
+                                         height=full['height'], binning_x=bx, binning_y=by, roi=roi)
+    feature = perceive(array_to_image(binned), detector=TagDetector(), camera=model, image_size=model.image_size)
+    np.testing.assert_allclose(feature.feature, camera.project(centre), atol=max(binning) / full['fx'])

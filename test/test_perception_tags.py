@@ -138,16 +138,32 @@ def test_tracker_follows_only_its_tag_and_rejects_a_bad_margin():
         TagTracker(TagDetector(), margin=0.0)
 
 
-@pytest.mark.parametrize('options, message', [
-    ({'tag_id': -2, 'roi_margin': 0.5}, r'tag_id: must be an integer >= -1 \(-1 = the largest tag\), got -2'),
-    ({'tag_id': 1.0, 'roi_margin': 0.5}, r'tag_id: must be an integer >= -1 .*, got 1\.0'),
-    ({'tag_id': 0, 'roi_margin': -0.1}, r'roi_margin: must be >= 0 \(0 = the whole frame every time\), got -0\.1'),
-    ({'tag_id': 0, 'roi_margin': float('nan')}, r'roi_margin: must be >= 0 .*, got nan'),
-    ({'tag_id': 0, 'roi_margin': '1'}, r"roi_margin: must be >= 0 .*, got '1'"),
+@pytest.mark.parametrize('family, options, message', [
+    ('tag36h11', {'tag_id': -2, 'roi_margin': 0.5},
+     r'tag_id: tag36h11 has ids 0 to 586, expected an integer in \[-1, 586\] \(-1 = the largest tag\), got -2'),
+    ('tag36h11', {'tag_id': 1.0, 'roi_margin': 0.5}, r'tag_id: .* expected an integer in \[-1, 586\] .*, got 1\.0'),
+    ('tag36h11', {'tag_id': 587, 'roi_margin': 0.5}, r'tag_id: tag36h11 has ids 0 to 586, .*, got 587'),
+    ('tag16h5', {'tag_id': 30, 'roi_margin': 0.5}, r'tag_id: tag16h5 has ids 0 to 29, .*, got 30'),  # accepted before
+    ('tag36h11', {'tag_id': 0, 'roi_margin': -0.1},
+     r'roi_margin: must be >= 0 \(0 = the whole frame every time\), got -0\.1'),
+    ('tag36h11', {'tag_id': 0, 'roi_margin': float('nan')}, r'roi_margin: must be >= 0 .*, got nan'),
+    ('tag36h11', {'tag_id': 0, 'roi_margin': '1'}, r"roi_margin: must be >= 0 .*, got '1'"),
 ])
-def test_finder_refuses_what_perception_node_refuses(options, message):
+def test_finder_refuses_what_perception_node_refuses(family, options, message):
     with pytest.raises(ValueError, match=message):
-        finder(TagDetector(family='tag36h11'), **options)
+        finder(TagDetector(family=family), **options)
+
+
+@pytest.mark.parametrize('family, ids', [('tag36h11', 587), ('tag16h5', 30), ('tag25h9', 35),
+                                         ('tagStandard41h12', 2115)])
+def test_the_tag_id_range_follows_the_family(family, ids):
+    """tag36h11's 0 to 586 held for every family: tagStandard41h12's id 1000 was refused, tag16h5's 100 taken."""
+    detector = TagDetector(family=family)
+    assert detector.id_count == ids
+    for tag_id in (-1, 0, ids - 1):
+        finder(detector, tag_id=tag_id, roi_margin=0.0)
+    with pytest.raises(ValueError, match=rf'^tag_id: {family} has ids 0 to {ids - 1}'):
+        finder(detector, tag_id=ids, roi_margin=0.0)
 
 
 HD = dict(fx=910.0, fy=910.0, cx=640.0, cy=360.0, width=1280, height=720)   # a D435's 1280x720 profile

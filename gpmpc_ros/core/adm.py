@@ -148,7 +148,7 @@ def next_state(s: np.ndarray, u: np.ndarray, T: float, y_c: float, lag: np.ndarr
 
 @njit(cache=True)
 def next_state_jacobians(s: np.ndarray, u: np.ndarray, s_next: np.ndarray, T: float, y_c: float,
-                         lag: np.ndarray, use_gp: bool, form: int, moments: tuple):
+                         lag: np.ndarray, use_gp: bool, form: int, moments: tuple) -> tuple[np.ndarray, np.ndarray]:
     """F_s (30,30) and F_u (30,2) of the step `next_state` took from s to s_next, with the GP moments
     it kept; zero if s_next is not finite.
 
@@ -219,7 +219,8 @@ def next_state_jacobians(s: np.ndarray, u: np.ndarray, s_next: np.ndarray, T: fl
 
 @njit(cache=True)
 def propagate(s: np.ndarray, u: np.ndarray, T: float, y_c: float, lag: np.ndarray, noise_var: np.ndarray,
-              gp_arrays: tuple, use_gp: bool, form: int, with_jacobians: bool):
+              gp_arrays: tuple, use_gp: bool, form: int, with_jacobians: bool
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """One ADM step F(s, u) (`next_state`); with `with_jacobians`, also F_s (30,30) and F_u (30,2), else
     zeros. A step whose Jacobians are not finite is NaN, as a diverged one."""
     Z, signal_var = gp_arrays[0], gp_arrays[4]

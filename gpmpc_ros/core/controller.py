@@ -29,6 +29,7 @@ from collections.abc import Mapping
 from concurrent.futures import CancelledError, Future, ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import asdict, dataclass, field, fields, replace
+from pathlib import Path
 
 import numpy as np
 
@@ -762,14 +763,14 @@ class Controller:
             u_min=self._u_min, u_max=self._u_max, s1=s1, u_next=u_next, s2=s2)
         return u
 
-    def save(self, path) -> None:
+    def save(self, path: str | Path) -> None:
         """Save the learned GP (npz); T-MPC has nothing to save."""
         if self.gp is None:
             raise ValueError('save: the T-MPC controller has no GP to save')
         self.gp.save(path)
 
     @classmethod
-    def load(cls, path, config: ControllerConfig) -> Controller:
+    def load(cls, path: str | Path, config: ControllerConfig) -> Controller:
         """A controller whose GP is the one saved at `path`; a ValueError naming it if the GP holds
         residuals `learn` would have skipped (a model poisoned by a bad measurement), keeps another
         number of points than `config.gp_budget`, or learnt transitions of another T; T-MPC has none

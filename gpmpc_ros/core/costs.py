@@ -41,7 +41,8 @@ def stage_cost(s: np.ndarray, u: np.ndarray, o_star: np.ndarray, Q: np.ndarray, 
 
 
 @njit(cache=True)
-def stage_cost_derivatives(s: np.ndarray, u: np.ndarray, o_star: np.ndarray, Q: np.ndarray, R: np.ndarray):
+def stage_cost_derivatives(s: np.ndarray, u: np.ndarray, o_star: np.ndarray, Q: np.ndarray,
+                           R: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Gradient and Hessian of `stage_cost`: (l_s (30,), l_u (2,), l_ss (30,30), l_uu (2,2)); l_us = 0."""
     l_s = np.zeros(N_ADM)
     l_ss = np.zeros((N_ADM, N_ADM))
@@ -85,7 +86,7 @@ GAUSS_NEWTON = 1   # its positive semi-definite part, for the solver
 
 @njit(cache=True)
 def terminal_cost_derivatives(s: np.ndarray, o_star: np.ndarray, Q: np.ndarray, eta: float, lam: float,
-                              alpha: float, curvature: int = EXACT):
+                              alpha: float, curvature: int = EXACT) -> tuple[np.ndarray, np.ndarray]:
     """Gradient (30,) and Hessian (30,30) of `terminal_cost`.
 
     The gradient is exact. With `curvature` EXACT so is the Hessian, including B's dependence on
@@ -189,7 +190,7 @@ def visibility_barrier(s: np.ndarray, box_lo: np.ndarray, box_hi: np.ndarray, b_
 
 @njit(cache=True)
 def visibility_barrier_derivatives(s: np.ndarray, box_lo: np.ndarray, box_hi: np.ndarray, b_hi: float,
-                                   b_lo: float, quantile: float, width: float):
+                                   b_lo: float, quantile: float, width: float) -> tuple[np.ndarray, np.ndarray]:
     """Gradient (30,) and Hessian (30,30) of `visibility_barrier` where it is smooth (width 0), or of
     its ramps smoothed to softplus functions of `width` (`ControllerConfig.barrier_model_width`)."""
     grad = np.zeros(N_ADM)

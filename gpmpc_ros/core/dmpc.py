@@ -231,7 +231,8 @@ class DMPCProblem:
         step is a surprise (on Table 1 transients, 229 of 235 rejected first trials were)."""
         return _crosses_kink(np.ascontiguousarray(S), D, np.ascontiguousarray(alphas, dtype=float), *self._kinks)
 
-    def rollout(self, s0, U, S_ref, k, K, alpha, linearize=False):
+    def rollout(self, s0: np.ndarray, U: np.ndarray, S_ref: np.ndarray, k: np.ndarray, K: np.ndarray,
+                alpha: float, linearize: bool = False) -> tuple[np.ndarray, np.ndarray, float, tuple | None]:
         """Forward pass (63), the cost (54a) of the new trajectory and, with `linearize`, F_s, F_u and
         the cost derivatives along it for the backward pass (else None).
 

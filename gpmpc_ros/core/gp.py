@@ -294,7 +294,8 @@ def posterior_into(z: np.ndarray, Z: np.ndarray, W: np.ndarray, alpha: np.ndarra
 
 @njit(cache=True, fastmath=FASTMATH)
 def posterior(z: np.ndarray, Z: np.ndarray, W: np.ndarray, alpha: np.ndarray,
-              inv_sq_lengthscales: np.ndarray, signal_var: np.ndarray, order: int):
+              inv_sq_lengthscales: np.ndarray, signal_var: np.ndarray, order: int
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Posterior of every output at one test input, with derivatives w.r.t. the input.
 
     Args:

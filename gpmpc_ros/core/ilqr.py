@@ -64,7 +64,9 @@ def _restrict(X: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
 
 
 @njit(cache=True, nogil=True)
-def backward_pass(F_s, F_u, l_s, l_u, l_ss, l_uu, l_us, lf_s, lf_ss, reg, state_reg, free):
+def backward_pass(F_s: np.ndarray, F_u: np.ndarray, l_s: np.ndarray, l_u: np.ndarray, l_ss: np.ndarray,
+                  l_uu: np.ndarray, l_us: np.ndarray, lf_s: np.ndarray, lf_ss: np.ndarray, reg: float,
+                  state_reg: bool, free: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, bool]:
     """Riccati-like recursion (59)-(62), regularised by `reg` I on V_ss (`state_reg`) or on Q_uu.
 
     `free` indexes the states the dynamics move: the recursion runs on those alone, since a state

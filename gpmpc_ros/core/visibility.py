@@ -21,10 +21,15 @@ only as good as the model: T-MPC's nominal model, blind to the lag, still leaves
 """
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 
 from .costs import N_BOX
 from .nominal import N_INPUT, N_STATE
+
+if TYPE_CHECKING:   # dmpc imports this module
+    from .dmpc import DMPCProblem
 
 PASSES = 5          # most answers, each from the constraints linearised at the last (one more checks the last)
 CONVERGED = 1e-3    # [m/s, rad/s] an inside answer that moved less than this from the last is taken
@@ -128,7 +133,7 @@ def _linearised_constraints(problem, s0: np.ndarray, v: np.ndarray, u_next: np.n
     return np.vstack(A), np.concatenate(b), met
 
 
-def nearest_inside(problem, s0: np.ndarray, u: np.ndarray, *, box_lo: np.ndarray, box_hi: np.ndarray,
+def nearest_inside(problem: DMPCProblem, s0: np.ndarray, u: np.ndarray, *, box_lo: np.ndarray, box_hi: np.ndarray,
                    quantile: float, u_min: np.ndarray, u_max: np.ndarray, s1: np.ndarray | None = None,
                    u_next: np.ndarray | None = None, s2: np.ndarray | None = None) -> np.ndarray | None:
     """The input within the bounds nearest to u whose s_1 is inside the box tightened by `quantile`
@@ -164,7 +169,7 @@ def nearest_inside(problem, s0: np.ndarray, u: np.ndarray, *, box_lo: np.ndarray
     return found
 
 
-def filter_first_input(problem, s0: np.ndarray, u: np.ndarray, *, box_lo: np.ndarray, box_hi: np.ndarray,
+def filter_first_input(problem: DMPCProblem, s0: np.ndarray, u: np.ndarray, *, box_lo: np.ndarray, box_hi: np.ndarray,
                        quantile: float, u_min: np.ndarray, u_max: np.ndarray, s1: np.ndarray | None = None,
                        u_next: np.ndarray | None = None, s2: np.ndarray | None = None
                        ) -> tuple[np.ndarray, str]:

@@ -4,6 +4,7 @@ from __future__ import annotations
 from typing import Any
 
 from geometry_msgs.msg import Point32, PointStamped, PolygonStamped
+from rclpy.exceptions import InvalidParameterValueException
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import CameraInfo, Image
 
@@ -31,20 +32,25 @@ class PerceptionNode(GpmpcNode):
         super().__init__('perception_node', **kwargs)
         d = self.declare_parameter
         family = d('family', 'tag36h11', described('AprilTag family (pupil-apriltags)')).value
-        self._tag_id = d('tag_id', 0, int_param('tag id to follow; -1 follows the largest tag', -1, 586,
-                                                read_only=True)).value
         decimate = d('quad_decimate', 2.0, float_param(
             'detector input decimation, 1 = full resolution (slower, finds smaller tags)', 1.0, 8.0,
             read_only=True)).value
         threads = d('nthreads', 1, int_param('detector threads', 1, 16, read_only=True)).value
+        detector = TagDetector(family=family, nthreads=threads, quad_decimate=decimate)
+        last_id = detector.id_count - 1   # the range follows the family: tag16h5 has 30 ids, tagStandard41h12 2115
+        try:
+            self._tag_id = d('tag_id', 0, int_param(f'tag id to follow, of {family}\'s 0 to {last_id}; -1 follows '
+                                                    'the largest tag', -1, last_id, read_only=True)).value
+        except InvalidParameterValueException:   # rclpy's message names neither the family nor why
+            raise ValueError(f'parameter tag_id out of range: {family} has ids 0 to {last_id}, expected an integer '
+                             f'in [-1, {last_id}] (-1 = the largest tag)') from None
         margin = d('roi_margin', 0.5, float_param(
             'search a window this many tag sizes around the last detection first, the whole frame when the '
             'tag is not there (~1 ms instead of ~6 ms at 640x480); 0 = always the whole frame', 0.0, 10.0,
             read_only=True)).value
-        self._detector = finder(TagDetector(family=family, nthreads=threads, quad_decimate=decimate),
-                                tag_id=self._tag_id, roi_margin=margin)
+        self._detector = finder(detector, tag_id=self._tag_id, roi_margin=margin)
         self._camera: CameraModel | None = None
-        self._image_size: tuple[int, int] | None = None   # (width, height) [px] of the camera_info
+        self._image_size: tuple[int, int] | None = None   # (width, height) [px] of the camera_info's images
         self._info_key: tuple | None = None
         self._frame_size: tuple[int, int] | None = None   # (width, height) [px] of the last image
         self._feature_pub = self.create_publisher(PointStamped, 'gpmpc/feature', STATE_PUB_QOS)
@@ -53,15 +59,19 @@ class PerceptionNode(GpmpcNode):
         self.create_subscription(Image, 'camera/color/image_raw', self._on_image, IMAGE_QOS)
 
     def _on_info(self, msg: CameraInfo) -> None:
-        key = (tuple(msg.k), tuple(msg.d), msg.distortion_model, msg.width, msg.height)
+        roi = (msg.roi.x_offset, msg.roi.y_offset, msg.roi.width, msg.roi.height)
+        key = (tuple(msg.k), tuple(msg.d), msg.distortion_model, msg.width, msg.height, msg.binning_x,
+               msg.binning_y, roi)
         if key == self._info_key:
             return
         try:
-            self._camera = CameraModel.from_camera_info(k=msg.k, d=msg.d, distortion_model=msg.distortion_model)
+            self._camera = CameraModel.from_camera_info(
+                k=msg.k, d=msg.d, distortion_model=msg.distortion_model, width=msg.width, height=msg.height,
+                binning_x=msg.binning_x, binning_y=msg.binning_y, roi=roi)
         except ValueError as exc:
             self.get_logger().warning(f'camera_info skipped: {exc}', throttle_duration_sec=WARN_PERIOD_S)
             return
-        self._image_size = (msg.width, msg.height)
+        self._image_size = self._camera.image_size   # the binned roi: K is in full-resolution pixels
         self._info_key = key
 
     def _on_image(self, msg: Image) -> None:

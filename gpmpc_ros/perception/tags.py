@@ -60,6 +60,9 @@ class TagDetector:
             raise ValueError(f'family: {family!r} not available in pupil_apriltags ({str(exc).strip()})') from exc
         self.family, self.quad_decimate = family, quad_decimate
         self._min_side = MIN_SIDE_PER_DECIMATE * quad_decimate
+        # ids 0 to id_count - 1 (of the largest, for several families): tag36h11 587, tag16h5 30,
+        # tagStandard41h12 2115, ...; read from the library's own family tables
+        self.id_count = max(int(f.contents.ncodes) for f in self._detector.tag_families.values())
 
     def __del__(self) -> None:
         # pupil-apriltags 1.0.4 frees the tag families before the detector that still points into
@@ -151,10 +154,12 @@ def finder(detector: TagDetector, *, tag_id: int, roi_margin: float) -> TagDetec
     """What perception searches with: a `TagTracker` with `roi_margin`, or the detector alone for 0.
 
     Raises:
-        ValueError: naming `tag_id` (below -1, which follows the largest tag) or `roi_margin` (negative).
+        ValueError: naming `tag_id` (not an id of the detector's family, nor -1, which follows the largest
+            tag) or `roi_margin` (negative).
     """
-    if not is_integer(tag_id) or tag_id < -1:
-        raise ValueError(f'tag_id: must be an integer >= -1 (-1 = the largest tag), got {tag_id!r}')
+    if not is_integer(tag_id) or not -1 <= tag_id < detector.id_count:
+        raise ValueError(f'tag_id: {detector.family} has ids 0 to {detector.id_count - 1}, expected an integer '
+                         f'in [-1, {detector.id_count - 1}] (-1 = the largest tag), got {tag_id!r}')
     if not is_real(roi_margin) or not roi_margin >= 0.0:
         raise ValueError(f'roi_margin: must be >= 0 (0 = the whole frame every time), got {roi_margin!r}')
     return TagTracker(detector, tag_id=tag_id, margin=roi_margin) if roi_margin > 0.0 else detector
