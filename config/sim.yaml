@@ -26,6 +26,7 @@ sim_robot_node:
   ros__parameters:
     plant: experiment             # PlantConfig preset: eq. (64) lag (a = 0.5 per 0.05 s) + small sensor noise
     initial_state: [0.5, 0.07, -0.5235987755982988, 0.0, 0.0]   # o0 [x, y, theta rad, v m/s, w rad/s]
+                                  #     the tag wholly in the image and >= 16 px across, or it does not start
     frame_rate: 30.0              # [Hz] D435 colour stream rate of the paper
     lockstep: true                # publish /clock, wait for each command (DESIGN.md §5a); false = real time
     lockstep_timeout: 10.0        # [s wall] step on without a command after this long (a GP refit can take seconds)
@@ -57,6 +58,8 @@ gyro_node:
   ros__parameters:
     initial_heading: -0.5235987755982988   # [rad] theta at the start (-pi/6); target theta* = 0
     bias_duration: 0.5            # [s] still period for the gyro bias (the sim starts at rest)
+    max_still_rate: 0.05          # [rad/s] largest |mean| and spread of the still period's rates (Kobuki bias
+                                  #     ~0.01): a period beyond it (the robot moved) is refused, warned, restarted
     report_calibration: false     # gpmpc loop sets it in lock-step: z = NaN during the still period
 
 controller_node:

@@ -27,6 +27,8 @@ gyro_node:
   ros__parameters:
     initial_heading: -0.5235987755982988   # [rad] the experiment starts at theta = -pi/6, target 0
     bias_duration: 2.0            # [s] keep the robot still this long after start: Kobuki gyro bias
+    max_still_rate: 0.05          # [rad/s] largest |mean| and spread of the still period's rates (Kobuki bias
+                                  #     ~0.01): a period beyond it (the robot moved) is refused, warned, restarted
 
 controller_node:
   ros__parameters:

@@ -11,7 +11,7 @@ import pytest
 
 from gpmpc_ros.core.plant import PlantConfig
 from gpmpc_ros.nodes.sim import SimRobot
-from gpmpc_ros.stress import analysis
+from gpmpc_ros.stress import metrics
 from gpmpc_ros.stress.faults import run_faults
 from gpmpc_ros.stress.soak import run_soak, summarise_soak, task_outcomes
 from gpmpc_ros.stress.two_hosts import run_two_hosts
@@ -21,25 +21,25 @@ def test_stop_latency_from_last_input_to_first_zero():
     cmd_t = np.arange(0.0, 2.0, 0.1)
     cmd = np.ones((cmd_t.size, 2))
     cmd[cmd_t > 1.25] = 0.0  # stops at 1.3
-    r = analysis.stop_latency(input_t=np.arange(0.0, 1.05, 0.05), cut_t=1.6, cmd_t=cmd_t, cmd=cmd)
+    r = metrics.stop_latency(input_t=np.arange(0.0, 1.05, 0.05), cut_t=1.6, cmd_t=cmd_t, cmd=cmd)
     assert r['moving'] and r['last_input_t'] == pytest.approx(1.0) and r['latency_s'] == pytest.approx(0.3)
-    assert analysis.resumed(cmd_t=cmd_t, cmd=cmd, start_t=0.5, end_t=1.0)
-    assert not analysis.resumed(cmd_t=cmd_t, cmd=cmd, start_t=1.3, end_t=2.0)
-    at_rest = analysis.stop_latency(input_t=np.array([0.5]), cut_t=1.0, cmd_t=cmd_t, cmd=np.zeros_like(cmd))
+    assert metrics.resumed(cmd_t=cmd_t, cmd=cmd, start_t=0.5, end_t=1.0)
+    assert not metrics.resumed(cmd_t=cmd_t, cmd=cmd, start_t=1.3, end_t=2.0)
+    at_rest = metrics.stop_latency(input_t=np.array([0.5]), cut_t=1.0, cmd_t=cmd_t, cmd=np.zeros_like(cmd))
     assert not at_rest['moving']  # a stop that was already there is not the cut's
 
 
 def test_settle_time_and_memory_growth():
     t = np.linspace(0.0, 10.0, 101)
     speed = np.where(t < 3.0, 2.0, 0.5)
-    assert analysis.settle_time(t=t, speed=speed, start_t=1.0, threshold=1.0) == pytest.approx(3.0)
-    assert analysis.settle_time(t=t, speed=np.full_like(t, 2.0), start_t=1.0, threshold=1.0) is None
-    flat = analysis.memory_growth(t=t, rss_mb=np.where(t < 2.0, 50.0 * t, 100.0), warmup_t=2.0)
+    assert metrics.settle_time(t=t, speed=speed, start_t=1.0, threshold=1.0) == pytest.approx(3.0)
+    assert metrics.settle_time(t=t, speed=np.full_like(t, 2.0), start_t=1.0, threshold=1.0) is None
+    flat = metrics.memory_growth(t=t, rss_mb=np.where(t < 2.0, 50.0 * t, 100.0), warmup_t=2.0)
     assert flat['growth_mb'] == pytest.approx(0.0) and flat['start_mb'] == pytest.approx(100.0)
-    leak = analysis.memory_growth(t=t, rss_mb=100.0 + t, warmup_t=2.0)
+    leak = metrics.memory_growth(t=t, rss_mb=100.0 + t, warmup_t=2.0)
     assert leak['growth_mb'] > 5.0 and leak['slope_mb_per_h'] == pytest.approx(3600.0)
-    assert analysis.bounded(np.r_[np.arange(10), np.full(10, 9)])['bounded']
-    assert not analysis.bounded(np.arange(20))['bounded']
+    assert metrics.bounded(np.r_[np.arange(10), np.full(10, 9)])['bounded']
+    assert not metrics.bounded(np.arange(20))['bounded']
 
 
 def test_soak_summary_and_tasks():
@@ -235,7 +235,7 @@ def test_the_cuts_json_is_strict_when_a_figure_is_nan(tmp_path, monkeypatch):
 
     monkeypatch.setattr(loop, 'run_loop', lambda **kwargs: loop.LoopResult(summary={}, bag=tmp_path / 'bag'))
     monkeypatch.setattr(faults, 'judge_cuts', lambda bag, events, on_s: {
-        'cuts': [], 'per_stream': {}, 'all': analysis.latency_stats([]), 'meets_target': False,
+        'cuts': [], 'per_stream': {}, 'all': metrics.latency_stats([]), 'meets_target': False,
         'first_cut': {'last_input_t': float('nan'), 'latency_s': np.float64(0.17)}})
     faults.run_faults(out=tmp_path / 'out', item='cuts', cuts=1)
     text = (tmp_path / 'out' / 'cuts.json').read_text()

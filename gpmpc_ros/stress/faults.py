@@ -1,7 +1,7 @@
 """Items 2 and 3: input cuts and node kills in the real-time loop, and the stops they cause.
 
 A hook of `gpmpc loop` runs a schedule of faults on wall time; afterwards the run's bag is read
-and each fault judged by `gpmpc_ros.stress.analysis` (stamps and receive times share the system clock).
+and each fault judged by `gpmpc_ros.stress.metrics` (stamps and receive times share the system clock).
 """
 from __future__ import annotations
 
@@ -15,7 +15,7 @@ import numpy as np
 from gpmpc_ros.io.bags import read_messages
 from gpmpc_ros.io.messages import NS_PER_S, stamp_to_ns
 from gpmpc_ros.io.output import output_directory, write_json
-from gpmpc_ros.stress import analysis
+from gpmpc_ros.stress import metrics
 from gpmpc_ros.stress.probes import diagnostics, latest, progress, set_parameter
 
 #: Stream muted in the sim -> the topic whose last message is the last good input.
@@ -61,7 +61,7 @@ def _wait_moving(recorder, since: float) -> bool:
     if newest is None or newest[0] / NS_PER_S <= since:
         return False
     msg = latest(recorder, '/cmd_vel', Twist)
-    return abs(msg.linear.x) > analysis.ZERO_EPS or abs(msg.angular.z) > analysis.ZERO_EPS
+    return abs(msg.linear.x) > metrics.ZERO_EPS or abs(msg.angular.z) > metrics.ZERO_EPS
 
 
 def _received_since(recorder, since: float) -> dict[str, float | None]:
@@ -125,20 +125,20 @@ def judge_cuts(bag: Path, events: list[dict], *, on_s: float) -> dict:
     cmd_t, cmd = _commands(series['/cmd_vel'])
     cuts = []
     for e in events:
-        r = analysis.stop_latency(input_t=_stamps(series[CUT_TOPICS[e['stream']]]), cut_t=e['restore_t'],
+        r = metrics.stop_latency(input_t=_stamps(series[CUT_TOPICS[e['stream']]]), cut_t=e['restore_t'],
                                   cmd_t=cmd_t, cmd=cmd)
-        r.update(e, resumed=analysis.resumed(cmd_t=cmd_t, cmd=cmd, start_t=e['restore_t'],
+        r.update(e, resumed=metrics.resumed(cmd_t=cmd_t, cmd=cmd, start_t=e['restore_t'],
                                              end_t=e['restore_t'] + on_s))
         cuts.append(r)
     per_stream = {}
     for stream in CUT_TOPICS:
         valid = [c for c in cuts if c['stream'] == stream and c['moving']]
         lat = [c['latency_s'] for c in valid if c['latency_s'] is not None]
-        per_stream[stream] = {**analysis.latency_stats(lat), 'cuts': sum(c['stream'] == stream for c in cuts),
+        per_stream[stream] = {**metrics.latency_stats(lat), 'cuts': sum(c['stream'] == stream for c in cuts),
                               'moving_at_cut': len(valid), 'never_stopped': len(valid) - len(lat),
                               'resumed': sum(c['resumed'] for c in valid)}
     all_lat = [c['latency_s'] for c in cuts if c['moving'] and c['latency_s'] is not None]
-    return {'target_s': STOP_TARGET_S, 'per_stream': per_stream, 'all': analysis.latency_stats(all_lat),
+    return {'target_s': STOP_TARGET_S, 'per_stream': per_stream, 'all': metrics.latency_stats(all_lat),
             'meets_target': bool(all_lat) and max(all_lat) <= STOP_TARGET_S, 'cuts': cuts}
 
 
@@ -297,13 +297,13 @@ def judge_kills(bag: Path, events: list[dict]) -> dict:
     for e in (e for e in events if e.get('signal')):
         r = dict(e)
         if e['node'] in KILL_TOPICS:
-            r.update(analysis.stop_latency(input_t=_stamps(series[KILL_TOPICS[e['node']]]), cut_t=e['restart_t'],
+            r.update(metrics.stop_latency(input_t=_stamps(series[KILL_TOPICS[e['node']]]), cut_t=e['restart_t'],
                                            cmd_t=cmd_t, cmd=cmd))
             r['within_target'] = r['latency_s'] is not None and r['latency_s'] <= STOP_TARGET_S
         elif e['signal'] == 'SIGKILL':
             last_cmd = float(cmd_t[cmd_t < e['restart_t']][-1])
             window = truth_t < e['restart_t']
-            still = analysis.settle_time(t=truth_t[window], speed=speed[window], start_t=last_cmd, threshold=1.0)
+            still = metrics.settle_time(t=truth_t[window], speed=speed[window], start_t=last_cmd, threshold=1.0)
             r.update(last_cmd_t=last_cmd, still_after_s=None if still is None else still - last_cmd,
                      moving=bool(np.any(speed[(truth_t > last_cmd - 0.2) & (truth_t <= last_cmd)] >= 1.0)))
         kills.append(r)

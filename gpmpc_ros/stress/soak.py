@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from gpmpc_ros.io.output import json_text, output_directory, write_json
-from gpmpc_ros.stress import analysis
+from gpmpc_ros.stress import metrics
 from gpmpc_ros.stress.probes import diagnostics, latest_stamp, progress, rss_mb
 
 SAMPLE_PERIOD_S = 5.0  # [s wall] between memory samples
@@ -71,19 +71,19 @@ def task_outcomes(*, feature_t: np.ndarray, state: np.ndarray, task_period_s: fl
 
 
 def summarise_soak(samples: list[dict], *, warmup_s: float) -> dict:
-    """Per process: RSS growth after warm-up (analysis.memory_growth on sim time); gp_size boundedness."""
+    """Per process: RSS growth after warm-up (metrics.memory_growth on sim time); gp_size boundedness."""
     t = np.array([s['sim_s'] for s in samples])
     names = sorted({n for s in samples for n in s['rss_mb']})
     memory = {}
     for name in names:
         rss = np.array([np.nan if s['rss_mb'].get(name) is None else s['rss_mb'][name] for s in samples])
         ok = np.isfinite(rss)
-        memory[name] = analysis.memory_growth(t=t[ok], rss_mb=rss[ok], warmup_t=warmup_s)
+        memory[name] = metrics.memory_growth(t=t[ok], rss_mb=rss[ok], warmup_t=warmup_s)
     gp = [s['gp_size'] for s in samples if s['gp_size'] is not None and s['sim_s'] >= warmup_s]
     growths = [m['growth_mb'] for m in memory.values() if m['growth_mb'] is not None]
     return {'memory': memory, 'max_growth_mb': max(growths) if growths else None,
             'growth_ok': bool(growths) and max(growths) < MAX_GROWTH_MB,
-            'gp_size': analysis.bounded(np.array(gp)), 'gp_size_max': max(gp) if gp else None}
+            'gp_size': metrics.bounded(np.array(gp)), 'gp_size_max': max(gp) if gp else None}
 
 
 def plot_soak(samples: list[dict], path: Path, *, warmup_s: float) -> None:
