@@ -959,6 +959,7 @@ def test_sim_real_time_moves_the_plant_by_the_time_between_stamps(ros, monkeypat
     for name in ('_image_pub', '_info_pub', '_imu_pub', '_odom_pub', '_truth_pub', '_true_feature_pub'):
         setattr(node, name, Sink())
     warnings = _logged(monkeypatch, node)
+    node._advance()                                   # frame 0: the start, at the first tick
     start_ns, period_ns = node._sim_ns, node._period_ns
     node._cmd, node._cmd_ns = np.array([0.0, 0.3]), start_ns
     yaw = node._sim.plant.pose[2]

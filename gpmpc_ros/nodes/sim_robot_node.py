@@ -246,6 +246,11 @@ class SimRobotNode(GpmpcNode):
             step_ns = self._period_ns
         else:
             now_ns = self.get_clock().now().nanoseconds
+            if self._image is None:
+                # frame 0, the start as it is, at the first tick: start-up (~0.1 s) is no late frame
+                self._sim_ns = self._task_ns = now_ns
+                self._publish_frame()
+                return
             step_ns, late = real_time_step(now_ns - self._sim_ns, self._period_ns)
             if late is not None:
                 self.get_logger().warning(late, throttle_duration_sec=WARN_PERIOD_S)
