@@ -26,6 +26,9 @@ def _header(ns):
                                     frame_id='camera')
 
 
+STILL_FRAMES = 16   # frames at rest at the start: the gyro's still period and one frame
+
+
 def _write_bag(path, frames=45, *, disorder=False, info_size=None, imu_late_ns=0, info_from=0, restart=None,
                odom=False):
     """A bag as the sim would record it, with the robot creeping forward and turning.
@@ -77,7 +80,8 @@ def _write_bag(path, frames=45, *, disorder=False, info_size=None, imu_late_ns=0
             writer.write(TOPICS['image'], 'sensor_msgs/msg/Image', ns + 2, image)
             if disorder and k == 10:
                 writer.write(TOPICS['image'], 'sensor_msgs/msg/Image', ns + 4, image)
-            sim.step(np.array([0.1, 0.1]), 1 / 30)
+            # still for the gyro's bias period (sim.yaml's 0.5 s), as a robot waiting for its heading is
+            sim.step(np.array([0.1, 0.1]) if k >= STILL_FRAMES else np.zeros(2), 1 / 30)
     return path
 
 
@@ -99,7 +103,7 @@ def test_replay_twice_gives_identical_commands(tmp_path, solve_ahead):
 
 
 def test_frames_of_another_size_than_the_camera_info_are_skipped(tmp_path):
-    bag = _write_bag(tmp_path / 'in', frames=10, info_size=(320, 240))
+    bag = _write_bag(tmp_path / 'in', frames=10, info_size=(1280, 960))   # a valid K, of other images
     counts = replay(bag, tmp_path / 'out', parts=replay_parts(config_file('sim.yaml')), topics=TOPICS)
     assert counts == {'images': 10, 'features': 0, 'commands': 0, 'skipped': 10, 'without_camera_info': 0,
                       'out_of_order': {}}
@@ -277,7 +281,7 @@ def test_the_cli_warns_of_an_absent_default_input_and_refuses_a_wrong_topic(tmp_
     (['--params', '{params}'], '{params}: horizon: must be an integer >= 1, got -3'),
     # perception's and the gyro's values too, before any output (before, after the output was made)
     (['--params', '{bad_gyro}'], '{bad_gyro}: bias_duration_s must be >= 0, got -1.0'),
-    (['--params', '{bad_tag}'], '{bad_tag}: tag_id: must be an integer >= -1 (-1 = the largest tag), got -5'),
+    (['--params', '{bad_tag}'], '{bad_tag}: tag_id: tag36h11 has ids 0 to 586, expected an integer in [-1, 586]'),
     (['--publish', '--image-topic', '/x'], '--publish plays the bag as recorded: --image-topic does'),
     (['--publish', '--params', '{params}'], '--publish plays the bag as recorded: --params'),
     (['--topics', '/imu'], '--topics applies only with --publish'),

@@ -153,7 +153,7 @@ def replay_parts(params: Path) -> ReplayParts:
         ValueError: naming `params`, for a value the parts refuse.
     """
     from gpmpc_ros.core.controller import Controller, node_config
-    from gpmpc_ros.nodes.heading import HeadingIntegrator
+    from gpmpc_ros.nodes.heading import MAX_STILL_RATE, HeadingIntegrator
     from gpmpc_ros.nodes.servo import Servo
     from gpmpc_ros.perception.tags import TagDetector, finder
 
@@ -163,7 +163,8 @@ def replay_parts(params: Path) -> ReplayParts:
                                       quad_decimate=p.get('quad_decimate', 2.0)),
                           tag_id=p.get('tag_id', 0), roi_margin=p.get('roi_margin', 0.5))
         gyro = HeadingIntegrator(initial_heading=g.get('initial_heading', 0.0),
-                                 bias_duration_s=g.get('bias_duration', 1.0))
+                                 bias_duration_s=g.get('bias_duration', 1.0),
+                                 max_still_rate=g.get('max_still_rate', MAX_STILL_RATE))
         # The controller parameters the node passes on (absent ones: the preset's, as the node's defaults);
         # inline refits whatever the node used: background refits land at a wall-clock-dependent step.
         config = node_config(c, gp_refit='inline', solve_budget=0.0, cold_solve_budget=0.0)  # reproducible: no wall-time cut
@@ -179,7 +180,7 @@ def replay(bag: Path, out_bag: Path, *, parts: ReplayParts, topics: dict[str, st
         an earlier camera_info (`without_camera_info`), and `out_of_order`: topic -> messages handed on
         after a later-stamped one and how far behind the latest stamp the furthest was [s].
     """
-    from gpmpc_ros.perception.camera_model import CameraModel
+    from gpmpc_ros.perception.camera_model import CameraModel, camera_info_fields
     from gpmpc_ros.perception.image import message_fields
     from gpmpc_ros.perception.pipeline import perceive
 
@@ -203,9 +204,8 @@ def replay(bag: Path, out_bag: Path, *, parts: ReplayParts, topics: dict[str, st
             latest_ns = stamp_ns if latest_ns is None else max(latest_ns, stamp_ns)
             try:
                 if m.topic == topics['info']:
-                    camera = CameraModel.from_camera_info(k=m.msg.k, d=m.msg.d,
-                                                          distortion_model=m.msg.distortion_model)
-                    image_size = (m.msg.width, m.msg.height)
+                    camera = CameraModel.from_camera_info(**camera_info_fields(m.msg))
+                    image_size = camera.image_size   # the binned roi: K is in full-resolution pixels
                     continue
                 now = header_time(m.msg)
                 if m.topic == topics['imu']:

@@ -10,7 +10,7 @@ from sensor_msgs.msg import CameraInfo, Image
 
 from gpmpc_ros.nodes.common import (SENSOR_QOS, STATE_PUB_QOS, WARN_PERIOD_S, GpmpcNode, described, float_param,
                                     int_param, run)
-from gpmpc_ros.perception.camera_model import CameraModel
+from gpmpc_ros.perception.camera_model import CameraModel, camera_info_fields
 from gpmpc_ros.perception.image import message_fields
 from gpmpc_ros.perception.pipeline import perceive
 from gpmpc_ros.perception.tags import TagDetector, finder
@@ -59,15 +59,12 @@ class PerceptionNode(GpmpcNode):
         self.create_subscription(Image, 'camera/color/image_raw', self._on_image, IMAGE_QOS)
 
     def _on_info(self, msg: CameraInfo) -> None:
-        roi = (msg.roi.x_offset, msg.roi.y_offset, msg.roi.width, msg.roi.height)
-        key = (tuple(msg.k), tuple(msg.d), msg.distortion_model, msg.width, msg.height, msg.binning_x,
-               msg.binning_y, roi)
+        fields = camera_info_fields(msg)
+        key = tuple(fields.values())
         if key == self._info_key:
             return
         try:
-            self._camera = CameraModel.from_camera_info(
-                k=msg.k, d=msg.d, distortion_model=msg.distortion_model, width=msg.width, height=msg.height,
-                binning_x=msg.binning_x, binning_y=msg.binning_y, roi=roi)
+            self._camera = CameraModel.from_camera_info(**fields)
         except ValueError as exc:
             self.get_logger().warning(f'camera_info skipped: {exc}', throttle_duration_sec=WARN_PERIOD_S)
             return

@@ -2,7 +2,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Sequence
+from typing import Any, Sequence
 
 import cv2
 import numpy as np
@@ -18,6 +18,14 @@ DISTORTION_MODELS: dict[str, tuple[int, ...]] = {
 #: [px] plausible focal lengths fx, fy of K: 1 px is a field of view near 180° for any image, 1e5 px a
 #: telephoto on an 8K sensor (1e300 gave a finite but wrong feature, 1e-300 non-finite ones)
 FOCAL_RANGE = (1.0, 1e5)
+
+
+def camera_info_fields(msg: Any) -> dict[str, Any]:
+    """The `CameraModel.from_camera_info` arguments of a sensor_msgs/CameraInfo (rclpy's or rosbags')."""
+    roi = msg.roi
+    return {'k': tuple(msg.k), 'd': tuple(msg.d), 'distortion_model': msg.distortion_model, 'width': msg.width,
+            'height': msg.height, 'binning_x': msg.binning_x, 'binning_y': msg.binning_y,
+            'roi': (roi.x_offset, roi.y_offset, roi.width, roi.height)}
 
 
 @dataclass(frozen=True)
