@@ -161,3 +161,13 @@ def test_the_clock_watch_stops_without_clock_and_when_it_stops():
     assert watch.stalled(5_033_000_000, 12.2, stamp_ns=5_066_000_000) is None
     assert watch.stalled(5_033_000_000, 12.2, stamp_ns=5_300_000_000) == (
         'feature stamped 0.267 s after the clock (use_sim_time: /clock stopped?)')
+
+
+@pytest.mark.parametrize('step_s, status', [(0.01, 'servoing'), (0.3, 'step ended with its feature older than')])
+def test_a_command_whose_step_outlasted_the_timeout_is_zero(step_s, status):
+    """The check the controller node makes after each step, in the Servo, so replay makes it too."""
+    servo = Servo(Controller(ControllerConfig.experiment(horizon=10)))
+    _frames(servo, [GOOD] * 2)
+    _inputs(servo, 1.1, GOOD[2])
+    command = servo.finished(servo.on_feature(1.1, *GOOD[:2]), 1.1 + step_s)
+    assert command.status.startswith(status) and bool(np.any(command.u)) is (status == 'servoing')

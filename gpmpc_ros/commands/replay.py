@@ -234,7 +234,7 @@ def replay(bag: Path, out_bag: Path, *, parts: ReplayParts, topics: dict[str, st
                     writer.write(PREFIX + FEATURE, 'geometry_msgs/msg/PointStamped', m.timestamp,
                                  _msg('geometry_msgs/msg/PointStamped', header=m.msg.header,
                                       point=_msg('geometry_msgs/msg/Point', x=x, y=y, z=0.0)))
-                    command = servo.on_feature(now, x, y)
+                    command = servo.finished(servo.on_feature(now, x, y), now)
                     counts['commands'] += 1
                     vec = 'geometry_msgs/msg/Vector3'
                     twist = _msg('geometry_msgs/msg/Twist', linear=_msg(vec, x=float(command.u[0]), y=0.0, z=0.0),

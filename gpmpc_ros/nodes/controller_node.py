@@ -269,12 +269,7 @@ class ControllerNode(GpmpcNode):
         if self._latency_budget_ns:
             age_ns = self.get_clock().now().nanoseconds - stamp
             deadline = time.perf_counter() + (self._latency_budget_ns - age_ns) / NS_PER_S
-        command = self._servo.on_feature(self._now(), x, y, deadline=deadline)
-        late = self._servo.stale(self._now())
-        if late is not None and np.any(command.u):
-            # The step outlasted the inputs' timeout: its command answers a state too old to act on
-            # (50 cold iterations with a loaded 200-point GP took 0.4-0.8 s on a busy robot).
-            command = self._servo.stop(f'step ended with its {late}')
+        command = self._servo.finished(self._servo.on_feature(self._now(), x, y, deadline=deadline), self._now())
         age_ms = self._publish(command, msg.header)
         if status_kind(command.status) in FAULTS:
             self.get_logger().warning(f'feature answered by a zero Twist: {command.status}',

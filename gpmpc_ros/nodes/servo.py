@@ -309,6 +309,17 @@ class Servo:
         return self._command(np.asarray(self.fallback.step(o), dtype=float),
                              f'deadline fallback ({step_ms:.1f} ms)')
 
+    def finished(self, command: Command, now: float) -> Command:
+        """The command of a step that ended at `now` [s]: zero if its inputs went stale during the step.
+
+        Such a command answers a state too old to act on (50 cold iterations with a loaded 200-point GP took
+        0.4-0.8 s on a busy robot). On message time (a replay) no time passes during a step.
+        """
+        late = self.stale(now)
+        if late is not None and np.any(command.u):
+            return self.stop(f'step ended with its {late}')
+        return command
+
     def after_command(self) -> None:
         """Once a command is out: with solve_ahead, learn and solve for the next state
         (`Controller.prepare`); then start or adopt a background GP refit (steps never do)."""
