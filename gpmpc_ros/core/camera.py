@@ -25,7 +25,9 @@ def project(points_camera: np.ndarray) -> np.ndarray:
 def interaction_matrix(x: float, y: float, y_c: float) -> np.ndarray:
     """2x2 matrix mapping (v, w) to (x_dot, y_dot) for a feature at height `y_c` (eq. 4).
 
-    v is the forward speed [m/s], w the counter-clockwise yaw rate [rad/s] (REP-103 angular.z).
+    v is the forward speed [m/s], w the counter-clockwise yaw rate [rad/s] (REP-103 angular.z). The model
+    in matrix form: `nominal.nominal_step` writes eq. (11) out entry by entry (in a compiled kernel), and the
+    tests hold both to a moving 3-D point and to the plant.
     """
     return np.array([[x * y / y_c, -(1.0 + x * x)],
                      [y * y / y_c, -x * y]])
