@@ -6,7 +6,7 @@ from pathlib import Path
 import pytest
 
 from gpmpc_ros.cli import main
-from gpmpc_ros.commands.bench import _plot
+from gpmpc_ros.commands.bench import _bars, _plot
 
 TIMING = {'median': 4.3, 'p95': 7.2}
 
@@ -136,3 +136,29 @@ def test_the_progress_says_tmpc_has_no_gp(tmp_path: Path, monkeypatch, capsys) -
     progress = [line for line in capsys.readouterr().err.splitlines() if line.startswith('[bench] ')]
     assert progress[:2] == ['[bench] gpmpc: 3 steps with the GP at its full budget',
                             '[bench] tmpc: 3 steps (nominal model, no GP)']
+
+
+@pytest.mark.parametrize('timing, bars', [
+    ({'solve_ms': TIMING, 'gp_add_ms': TIMING, 'gp_add_and_refit_ms': {'median': 40.0, 'p95': 60.0}, 'gp_size': 200},
+     ['gpmpc step', 'tmpc step', 'GP add', 'GP add + inline refit', 'GP refit, full budget']),
+    ({'solve_ms': TIMING, 'gp_add_ms': TIMING, 'gp_size': 200},   # no step refitted inline
+     ['gpmpc step', 'tmpc step', 'GP add', 'GP refit, full budget']),
+], ids=['with inline refits', 'without'])
+def test_the_gp_update_times_are_in_the_json_and_the_png(tmp_path: Path, monkeypatch, timing: dict,
+                                                         bars: list[str]) -> None:
+    """Before, the PNG showed the controller steps alone, and the steps that refitted inline were dropped."""
+    import json
+
+    from gpmpc_ros.analysis import benchmarks
+
+    monkeypatch.setattr(benchmarks, 'controller_timing', lambda kind, steps: timing)
+    monkeypatch.setattr(benchmarks, 'gp_refit_timing', lambda: {'median': 150.0, 'p95': 470.0})
+    out = tmp_path / 'b.json'
+    assert main(['bench', '--only', 'controller', '--steps', '3', '--out', str(out)]) == 0
+    result = json.loads(out.read_text())
+    expected = {'add': TIMING, 'gp_size': 200, 'refit': {'median': 150.0, 'p95': 470.0}}
+    if 'gp_add_and_refit_ms' in timing:
+        expected['add_and_refit'] = timing['gp_add_and_refit_ms']
+    assert result['gp_update_ms'] == expected
+    assert list(_bars(result)) == bars
+    assert (tmp_path / 'b.png').read_bytes()[:8] == b'\x89PNG\r\n\x1a\n'

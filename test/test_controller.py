@@ -2,7 +2,9 @@
 import contextlib
 import copy
 import json
+import math
 import os
+import pickle
 import re
 import signal
 import subprocess
@@ -126,10 +128,29 @@ def test_round_trip():
     assert ControllerConfig.from_dict(cfg.to_dict()) == cfg
 
 
-@pytest.mark.parametrize('o', [np.array([np.nan, 0.1, 0, 0, 0]), np.zeros(4), np.array([0, 0, np.inf, 0, 0])])
-def test_bad_state_is_a_clear_error(o):
-    with pytest.raises(ValueError, match='^o:'):
-        Controller(ControllerConfig.table1('tmpc')).step(o)
+@pytest.mark.parametrize('method', ['step', 'act'])
+@pytest.mark.parametrize('o', [np.array([np.nan, 0.1, 0, 0, 0]), np.zeros(4), np.array([0, 0, np.inf, 0, 0]),
+                               'abc', None, ['a', 0.1, 0, 0, 0], [[0.5], [0.1, 0, 0, 0]]],
+                         ids=['nan', 'four', 'inf', 'string', 'None', 'a string entry', 'ragged'])
+def test_bad_state_is_a_clear_error(o, method):
+    """Before, a state numpy could not convert was its `could not convert string to float: 'abc'`."""
+    with pytest.raises(ValueError, match=r'^o: expected 5 finite values \[x, y, theta, v, w\], got '):
+        getattr(Controller(ControllerConfig.table1('tmpc')), method)(o)
+
+
+@pytest.mark.parametrize('method', ['step', 'act', 'solve'])
+@pytest.mark.parametrize('deadline', [math.nan, math.inf, 'soon', True, [1.0]])
+def test_a_deadline_that_is_no_finite_number_is_refused_naming_it(method, deadline):
+    """Before, NaN passed for no deadline and a string raised TypeError from deep in ilqr.solve."""
+    controller = Controller(ControllerConfig.table1('gpmpc', iterations=3))
+    o = np.asarray(O0_TABLE1)
+    controller.step(o)
+    reference = copy.deepcopy(controller)
+    with pytest.raises(ValueError, match=r'^deadline: must be None or a finite time.perf_counter\(\) value \[s\], '
+                                         rf'got {re.escape(repr(deadline))}$'):
+        getattr(controller, method)(o, deadline=deadline)
+    np.testing.assert_array_equal(controller.warm_start, reference.warm_start)   # refused before any work
+    assert controller.gp.n_points == reference.gp.n_points
 
 
 @pytest.fixture(scope='module')
@@ -440,6 +461,27 @@ def test_background_refit_is_adopted():
     ctrl._refit is None or ctrl._refit.result()       # let a pending fit finish
     o = plant.step(ctrl.step(o))
     assert not np.allclose(ctrl.gp.log_params, start)
+
+
+@pytest.mark.parametrize('duplicate', [copy.deepcopy, lambda c: pickle.loads(pickle.dumps(c))],
+                         ids=['deepcopy', 'pickle'])
+def test_a_controller_with_a_refit_in_flight_copies_without_it(duplicate):
+    """Before, pickle and deepcopy raised `cannot pickle '_thread.RLock' object` (the refit's Future)."""
+    cfg = ControllerConfig.table1('gpmpc', gp_refit='background', gp_refit_every=5)
+    ctrl = Controller(cfg)
+    plant = Plant(PlantConfig.table1(), O0_TABLE1)
+    o = plant.observe()
+    while ctrl.stats.get('gp_refit') != 'started':
+        o = plant.step(ctrl.step(o))
+    twin = duplicate(ctrl)
+    assert ctrl._refit is not None and twin._refit is None       # the refit in flight stays the original's
+    np.testing.assert_array_equal(twin.gp.log_params, ctrl.gp.log_params)
+    np.testing.assert_array_equal(twin.warm_start, ctrl.warm_start)
+    twin.step(o)
+    assert twin.stats['gp_refit'] == 'started'                     # due, so the copy starts its own
+    for refit in (twin._refit, ctrl._refit):
+        refit.result(timeout=60.0)
+    assert twin.adopt_refit() == 'adopted' and ctrl.adopt_refit() == 'adopted'
 
 
 def test_steps_without_background_refits_leave_them_to_manage_refits():

@@ -481,14 +481,35 @@ def test_a_save_onto_a_directory_is_refused_naming_it_and_leaves_no_staged_copy(
     assert sorted(p.name for p in tmp_path.iterdir()) == ['gp']
 
 
-def test_a_failed_save_leaves_no_staged_copy(tmp_path, monkeypatch):
+def test_a_failed_save_is_a_value_error_naming_the_path_and_leaves_no_staged_copy(tmp_path, monkeypatch):
+    """Before, the OSError escaped as it was (the documented error is a ValueError naming the path)."""
     def refuse(src, dst):
-        raise PermissionError(f'cannot replace {dst}')
+        raise PermissionError(13, 'Permission denied', str(src))   # named the staged copy, a file never given
 
     monkeypatch.setattr('gpmpc_ros.core.gp.os.replace', refuse)
-    with pytest.raises(PermissionError):
+    with pytest.raises(ValueError, match=rf'^{tmp_path}/gp.npz: GP not saved: Permission denied$'):
         filled_gp(3).save(tmp_path / 'gp.npz')
     assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize('name', ['no_such_dir/gp.npz', 'a/b/gp.npz'])
+def test_a_save_into_a_missing_directory_names_the_path_and_the_directory(tmp_path, name):
+    """Before, a FileNotFoundError named `.gp.npz.PID.partial`, the staged copy, not the path given."""
+    path = tmp_path / name
+    with pytest.raises(ValueError, match=rf'^{path}: GP not saved: no directory {path.parent}$'):
+        filled_gp(3).save(path)
+    assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize('content', [b'hello', b'', b'\x80\x04K\x01.', b'PK'])
+def test_load_of_a_file_that_is_no_archive_says_so_and_never_advises_pickle(tmp_path, content):
+    """Before, a text file was 'This file contains pickled (object) data. If you trust the file you can load it
+    unsafely using the `allow_pickle=` keyword argument or `pickle.load()`': wrong, and unsafe advice."""
+    path = tmp_path / 'notes.npz'
+    path.write_bytes(content)
+    with pytest.raises(ValueError, match=r'notes.npz: not a GP model.*not an .npz archive \(not a zip file\)') as info:
+        ResidualGP.load(path)
+    assert 'pickle' not in str(info.value)
 
 
 @pytest.mark.parametrize('field', ['Y', 'Z', 'W', 'log_params'])

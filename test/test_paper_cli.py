@@ -26,6 +26,13 @@ def test_bad_options_are_one_line_before_the_study(tmp_path: Path, capsys, args:
     assert not out.exists()
 
 
+def test_a_bad_option_leaves_an_earlier_study_as_it_was(tmp_path: Path, capsys) -> None:
+    out = tmp_path / 'paper'
+    _earlier_study(out)
+    assert main(['paper', '--steps', '1', '--out', str(out)]) == 2
+    assert sorted(p.name for p in out.iterdir()) == sorted([*EARLIER_STUDY, 'notes.txt'])
+
+
 def test_an_unusable_output_directory_is_refused_before_the_study(tmp_path: Path, capsys) -> None:
     (tmp_path / 'afile').write_text('')
     code = main(['paper', '--out', str(tmp_path / 'afile' / 'sub')])
@@ -34,19 +41,34 @@ def test_an_unusable_output_directory_is_refused_before_the_study(tmp_path: Path
     assert err == [f'gpmpc paper: error: {tmp_path}/afile/sub: {tmp_path}/afile exists and is not a directory']
 
 
-def test_ctrl_c_is_one_line_and_exit_130(tmp_path: Path, capsys, monkeypatch) -> None:
+EARLIER_STUDY = ('results.json', 'failed.json', 'fig4_trajectories.png', 'fig5_horizons.png',
+                 'fig6_7_errors_inputs.png')
+
+
+def _earlier_study(out: Path) -> None:
+    """What an earlier study left in `out`, and a file of the user's that no study writes."""
+    out.mkdir()
+    for name in EARLIER_STUDY:
+        (out / name).write_text('{}\n')
+    (out / 'notes.txt').write_text('mine\n')
+
+
+def test_ctrl_c_is_one_line_and_exit_130_and_leaves_no_earlier_study(tmp_path: Path, capsys, monkeypatch) -> None:
     def interrupted(**_):
         raise KeyboardInterrupt
     monkeypatch.setattr('gpmpc_ros.commands.paper.run_study', interrupted)
-    code = main(['paper', '--out', str(tmp_path / 'paper')])
+    out = tmp_path / 'paper'
+    _earlier_study(out)
+    code = main(['paper', '--out', str(out)])
     assert code == 130
     assert capsys.readouterr().err.strip().splitlines() == ['gpmpc paper: interrupted']
-    assert not (tmp_path / 'paper' / 'results.json').exists()
+    assert sorted(p.name for p in out.iterdir()) == ['notes.txt']
 
 
 @pytest.mark.parametrize('steps, snapshots', [(10, []), (25, [20])])
 def test_a_short_run_writes_every_file_with_the_snapshots_inside_it(tmp_path: Path, capsys, steps: int,
                                                                      snapshots: list[int]) -> None:
+    """Also: its static errors are over the whole run, which results.json and the table say."""
     from gpmpc_ros.analysis.paper_study import run_study
 
     _, runs = run_study(steps=steps, progress=False)
@@ -59,7 +81,12 @@ def test_a_short_run_writes_every_file_with_the_snapshots_inside_it(tmp_path: Pa
     results = json.loads((out / 'results.json').read_text(),
                          parse_constant=lambda name: pytest.fail(f'non-standard literal {name}'))
     assert results['scenario']['steps'] == steps
-    assert f'wrote {out / "results.json"}' in capsys.readouterr().out
+    assert results['scenario']['static_window_s'] == pytest.approx((steps + 1) * 0.05)
+    printed = capsys.readouterr().out
+    assert f'wrote {out / "results.json"}' in printed
+    assert (f'note: e_theta, e_x, e_y are the mean |error| over all {steps + 1} samples of the run, o_0 included '
+            f'(static_window_s = {(steps + 1) * 0.05:g}, a sample per T = 0.05 s), not over the final 2 s '
+            '(40 samples)') in printed.splitlines()
 
 
 def test_figures_that_fail_leave_no_results_json(tmp_path: Path, monkeypatch, capsys) -> None:
@@ -105,15 +132,15 @@ def test_a_failed_step_is_one_line_naming_it_and_exit_1(tmp_path: Path, capsys, 
 
     monkeypatch.setattr(Controller, 'step', fails)
     out = tmp_path / 'paper'
-    out.mkdir()
-    (out / 'results.json').write_text('{}\n')  # an earlier run's: kept, as after Ctrl-C
+    # Before, an earlier study's results.json and figures stayed beside the failure, a complete-looking output.
+    _earlier_study(out)
     code = main(['paper', '--steps', '2', '--out', str(out)])
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 1
     assert err[-1] == ('gpmpc paper: error: gpmpc, seed 0: step 0 failed at o = [0.5, 0.1, 0.0, 0.0, 0.0]: '
                        f'LinAlgError: Array must not contain infs or NaNs (the runs that had ended: {out / "failed.json"})'), err
-    assert sorted(p.name for p in out.iterdir()) == ['failed.json', 'results.json']
-    assert (out / 'results.json').read_text() == '{}\n'
+    assert sorted(p.name for p in out.iterdir()) == ['failed.json', 'notes.txt']
+    assert json.loads((out / 'failed.json').read_text())['scenario']['steps'] == 2
 
 
 def test_a_failed_run_keeps_the_runs_that_had_ended(tmp_path: Path, capsys, monkeypatch) -> None:

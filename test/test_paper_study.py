@@ -34,6 +34,28 @@ def test_the_static_error_is_over_the_final_2_s_of_plant_time(T: float, window: 
     assert metrics(run)['static_error']['theta'] == 0.0
 
 
+@pytest.mark.parametrize('steps, T, window_s, note', [
+    (10, 0.05, 0.55, 'over all 11 samples of the run, o_0 included (static_window_s = 0.55, a sample per T = 0.05 s), '
+                     'not over the final 2 s (40 samples)'),
+    (8, 0.1, 0.9, 'over all 9 samples of the run, o_0 included (static_window_s = 0.9, a sample per T = 0.1 s), '
+                  'not over the final 2 s (20 samples)'),
+    (39, 0.05, 2.0, None),   # 40 samples: the window exactly
+    (60, 0.05, 2.0, None),
+])
+def test_a_run_shorter_than_the_static_window_says_its_window(steps: int, T: float, window_s: float,
+                                                              note: str | None) -> None:
+    """Before, `--steps 10` gave the mean error over the whole 0.5 s run as the static error, unsaid."""
+    results, runs = run_study(steps=steps, plant_config=PlantConfig.from_dict({'T': T}), overrides={'T': T},
+                              snapshot_steps=(), progress=False)
+    assert results['scenario']['static_window_s'] == pytest.approx(window_s, abs=1e-12)
+    run = runs['gpmpc'][0]
+    window = min(steps + 1, round(2.0 / T))
+    expected = np.mean(np.abs(run.observations[-window:, 0] - run.config.o_star[0]))
+    assert results['controllers']['gpmpc']['static_error']['x'] == pytest.approx(expected, rel=1e-12)
+    notes = [line for line in format_table(results).splitlines() if line.startswith('note:')]
+    assert notes == ([] if note is None else [f'note: e_theta, e_x, e_y are the mean |error| {note}'])
+
+
 def test_the_plants_seed_is_the_first_runs_and_recorded() -> None:
     """Before, run k used plant seed k whatever the YAML's seed, which results.json recorded all the same."""
     steps = 4
@@ -98,7 +120,8 @@ def _per_seed(outside: int, settle: int | None) -> dict:
 def test_the_table_says_what_each_column_is_over_the_seeds(per_seed: list[dict], stats: list[str] | None,
                                                             outside: str, settle: str) -> None:
     """Before, `viol` and `settle` were the maxima over the seeds, in a header that did not say so."""
-    results = {'scenario': {'seeds': len(per_seed), 'o0': O0_TABLE1.tolist()},
+    results = {'scenario': {'seeds': len(per_seed), 'o0': O0_TABLE1.tolist(), 'steps': 400, 'T': 0.05,
+                            'static_window_s': 2.0},
                'controllers': {kind: _aggregate(per_seed) for kind in ('gpmpc', 'tmpc', 'qgpmpc')}}
     lines = format_table(results).splitlines()
     if stats:

@@ -338,3 +338,46 @@ def test_numpy_numbers_are_config_values_held_as_python_numbers() -> None:
 def test_bad_plant_seed_names_seed(seed: object) -> None:
     with pytest.raises(ValueError, match=r'^seed must be a non-negative integer'):
         Plant(PlantConfig.table1(), O0, seed=seed)
+
+
+@pytest.mark.parametrize('channel', [ActuatorConfig(), ActuatorConfig(time_constant_s=0.07),
+                                     ActuatorConfig(delay_s=0.1, accel_limit=1.0, time_constant_s=0.07, scale=1.1)],
+                         ids=['effect-free', 'lag', 'delay, slew, lag, scale'])
+def test_with_no_command_the_channel_rests_on_initial(channel: ActuatorConfig) -> None:
+    """Before, an empty command history (a recording in which the base got no command) raised IndexError."""
+    t_out = np.array([0.0, 0.05, 1.0])
+    np.testing.assert_array_equal(actuator_response([], [], t_out, channel, dt=0.05, initial=0.3),
+                                  np.full(3, channel.scale * 0.3))
+
+
+@pytest.mark.parametrize('linear, angular, o0, match', [
+    (ActuatorConfig(saturation=0.3), ActuatorConfig(), [0.1, 0.2, 0, 0.5, 0],
+     r'o0\[3\] \(v0\) = 0.5 m/s: no command sustains it: PlantConfig.linear.saturation = 0.3 .* saturation = 0.3 m/s$'),
+    (ActuatorConfig(saturation=0.3, scale=1.5), ActuatorConfig(), [0.1, 0.2, 0, -0.46, 0],
+     r'o0\[3\] \(v0\) = -0.46 m/s: .*PlantConfig.linear.saturation = 0.3 .* saturation = 0.45 m/s$'),
+    (ActuatorConfig(deadband=0.1), ActuatorConfig(), [0.1, 0.2, 0, 0.05, 0],
+     r'o0\[3\] \(v0\) = 0.05 m/s: no command sustains it: PlantConfig.linear.deadband = 0.1 .* deadband = 0.1 m/s$'),
+    (ActuatorConfig(), ActuatorConfig(saturation=1.0), [0.1, 0.2, 0, 0, -1.2],
+     r'o0\[4\] \(w0\) = -1.2 rad/s: no command sustains it: PlantConfig.angular.saturation = 1 '),
+    (ActuatorConfig(), ActuatorConfig(deadband=0.2, saturation=0.1), [0.1, 0.2, 0, 0, 0.1],
+     r'o0\[4\] \(w0\) = 0.1 rad/s: .*PlantConfig.angular.deadband = 0.2 '),
+], ids=['beyond saturation', 'beyond scale x saturation', 'inside deadband', 'w0 beyond saturation',
+        'deadband above saturation'])
+def test_an_initial_velocity_no_command_sustains_is_refused(linear, angular, o0, match) -> None:
+    """Before, the plant started at v0 and jumped to what the chain allows at the first held command."""
+    with pytest.raises(ValueError, match=match):
+        Plant(PlantConfig(linear=linear, angular=angular), np.array(o0, float))
+
+
+@pytest.mark.parametrize('linear, angular, v0, w0, command', [
+    (ActuatorConfig(saturation=0.3), ActuatorConfig(saturation=1.0), 0.3, -1.0, [0.3, -1.0]),
+    (ActuatorConfig(saturation=0.3, scale=1.5), ActuatorConfig(deadband=0.1), 1.5 * 0.3, -0.1, [0.3, -0.1]),
+    (ActuatorConfig(deadband=0.1, scale=0.7), ActuatorConfig(), 0.7 * 0.1, 0.0, [0.1, 0.0]),  # 0.07 / 0.7 < 0.1
+    (ActuatorConfig(deadband=0.1, time_constant_s=0.07), ActuatorConfig(deadband=0.2, saturation=0.1), 0.0, 0.0,
+     [0.0, 0.0]),
+], ids=['at saturation', 'at scale x saturation, at deadband', 'at scale x deadband, rounded below it',
+        'at rest inside deadbands'])
+def test_an_initial_velocity_the_chain_sustains_holds_under_its_command(linear, angular, v0, w0, command) -> None:
+    plant = Plant(PlantConfig(linear=linear, angular=angular), np.array([0.1, 0.2, 0.0, v0, w0]))
+    for _ in range(3):
+        np.testing.assert_allclose(plant.step(np.array(command))[3:], [v0, w0], rtol=1e-15, atol=0)

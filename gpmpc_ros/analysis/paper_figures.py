@@ -11,6 +11,8 @@ import numpy as np  # noqa: E402
 
 from .paper_study import SNAPSHOT_STEPS, Run  # noqa: E402
 
+#: The figures `write_all` writes, in its order.
+FIGURES = ('fig4_trajectories.png', 'fig5_horizons.png', 'fig6_7_errors_inputs.png')
 COLOURS = {'gpmpc': 'tab:red', 'tmpc': 'tab:blue', 'qgpmpc': 'tab:green'}
 LABELS = {'gpmpc': 'GPMPC', 'tmpc': 'T-MPC', 'qgpmpc': 'Q-GPMPC'}
 
@@ -113,7 +115,7 @@ def errors_and_inputs(runs: dict[str, Run], path: Path, *, kinds=('gpmpc', 'qgpm
 
 def write_all(runs: dict[str, Run], out: Path) -> list[Path]:
     """Write every figure into `out`; returns the paths."""
-    paths = [out / 'fig4_trajectories.png', out / 'fig5_horizons.png', out / 'fig6_7_errors_inputs.png']
+    paths = [out / name for name in FIGURES]
     trajectories(runs, paths[0])
     horizons(runs, paths[1])
     errors_and_inputs(runs, paths[2])

@@ -143,13 +143,19 @@ def settle_step(errors: np.ndarray, tolerance=EXPERIMENT_TOLERANCE) -> int | Non
     return 0 if outside.size == 0 else int(outside[-1] + 1)
 
 
+def static_window(T: float, samples: int | None = None) -> int:
+    """Samples the static error is the mean over: those of the final STATIC_WINDOW_S of plant time, one
+    per period T, or all `samples` of a run that has fewer (`scenario.static_window_s` records which)."""
+    window = max(1, int(round(STATIC_WINDOW_S / T)))
+    return window if samples is None else min(window, samples)
+
+
 def metrics(run: Run) -> dict:
     """The results.json entry of one run."""
     cfg = run.config
     o = run.observations
     err = o[:, :3] - np.asarray(cfg.o_star[:3])
-    window = max(1, int(round(STATIC_WINDOW_S / run.T)))
-    static = np.mean(np.abs(err[-window:]), axis=0)
+    static = np.mean(np.abs(err[-static_window(run.T, len(err)):]), axis=0)
     violation = box_violation(o[:, :2], cfg.box_min, cfg.box_max)
     return {
         'static_error': {'theta': float(static[2]), 'x': float(static[0]), 'y': float(static[1])},
@@ -193,8 +199,10 @@ def run_study(*, steps: int = 400, seeds: int = 1, plant_config: PlantConfig | N
     snapshot_steps = tuple(k for k in snapshot_steps if 0 <= k < steps)
     plant_config = PlantConfig.table1() if plant_config is None else plant_config
     run_seeds = [plant_config.seed + k for k in range(seeds)]
+    # K steps give K + 1 samples, one per period T: the window's plant time (2 s, or less in a short run)
     scenario = {'o0': O0_TABLE1.tolist(), 'start_spread': START_SPREAD, 'steps': steps, 'seeds': seeds,
-                'run_seeds': run_seeds, 'T': plant_config.T, 'plant': plant_config.to_dict()}
+                'run_seeds': run_seeds, 'T': plant_config.T, 'plant': plant_config.to_dict(),
+                'static_window_s': static_window(plant_config.T, steps + 1) * plant_config.T}
     runs: dict[str, list[Run]] = {}
     for kind in KINDS:
         config = ControllerConfig.table1(kind, **(overrides or {}))
@@ -236,7 +244,8 @@ def format_table(results: dict) -> str:
 
     Over several seeds a first header line says what each column is of the runs (README's Table 1):
     the mean of the errors and periods, the range of the samples outside the box, the largest
-    distance outside and the latest settle step.
+    distance outside and the latest settle step. A run shorter than the static error's window gets
+    a last line saying the errors are over the whole run.
     """
     widths = {'e_theta': 9, 'e_x': 8, 'e_y': 8, 'outside': 7, 'max_out': 9, 'settle': 7, 'period ms': 10,
               'p95 ms': 7}
@@ -258,4 +267,10 @@ def format_table(results: dict) -> str:
         lines.append(f'{kind:<10} {se["theta"]:9.4f} {se["x"]:8.4f} {se["y"]:8.4f} {outside_txt:>7} '
                      f'{m["max_violation"]:9.4f} {settle:>7} {1e3 * cp["mean"]:10.2f} {1e3 * cp["p95"]:7.2f} | '
                      f'{paper_txt}')
+    scenario = results['scenario']
+    samples, window = scenario['steps'] + 1, static_window(scenario['T'])
+    if samples < window:
+        lines.append(f'note: e_theta, e_x, e_y are the mean |error| over all {samples} samples of the run, o_0 '
+                     f'included (static_window_s = {scenario["static_window_s"]:g}, a sample per T = '
+                     f'{scenario["T"]:g} s), not over the final {STATIC_WINDOW_S:g} s ({window} samples)')
     return '\n'.join(lines)

@@ -83,6 +83,8 @@ def _controller(args: argparse.Namespace) -> dict:
         step_ms[kind] = timing['solve_ms']
         if kind == 'gpmpc':
             gp_ms = {'add': timing['gp_add_ms'], 'gp_size': timing['gp_size']}
+            if 'gp_add_and_refit_ms' in timing:   # steps whose update refitted inline: none in a short run
+                gp_ms['add_and_refit'] = timing['gp_add_and_refit_ms']
     _progress('GP hyperparameter refit at 200 points')
     gp_ms['refit'] = gp_refit_timing()
     return {'controller_step_ms': step_ms, 'gp_update_ms': gp_ms}
@@ -127,15 +129,17 @@ _SECTION_RUNS = {'controller': _controller, 'reference': _reference, 'perception
 SECTIONS = tuple(_SECTION_RUNS)  # in the order they run
 
 
-def _plot(result: dict, path: Path) -> None:
-    import matplotlib
+#: The GP update times of `gp_update_ms` drawn, and their bars' names.
+GP_BARS = {'add': 'GP add', 'add_and_refit': 'GP add + inline refit', 'refit': 'GP refit, full budget'}
 
-    matplotlib.use('Agg')
-    import matplotlib.pyplot as plt
 
+def _bars(result: dict) -> dict[str, dict]:
+    """The timings `_plot` draws, by bar name: each with a finite median and p95 [ms]."""
     bars = {}
     for kind, t in result.get('controller_step_ms', {}).items():
         bars[f'{kind} step'] = t
+    gp = result.get('gp_update_ms', {})
+    bars.update({name: gp[key] for key, name in GP_BARS.items() if key in gp})
     if 'reference_solver' in result:
         bars['iLQR (ref. states)'] = result['reference_solver']['ilqr_step_ms']
         bars['IPOPT (ref. states)'] = result['reference_solver']['step_ms']
@@ -146,8 +150,18 @@ def _plot(result: dict, path: Path) -> None:
         at_recorder = result['image_to_twist_ms']['at_recorder']
         bars['image→Twist (loop)'] = {'median': at_recorder['p50'], 'p95': at_recorder['p95']}
     # A section that measured nothing (e.g. a loop without a command) has None or NaN there: no bar.
-    bars = {name: t for name, t in bars.items() if all(isinstance(t[k], (int, float)) and math.isfinite(t[k])
-                                                      for k in ('median', 'p95'))}
+    return {name: t for name, t in bars.items() if all(isinstance(t[k], (int, float)) and math.isfinite(t[k])
+                                                       for k in ('median', 'p95'))}
+
+
+def _plot(result: dict, path: Path) -> None:
+    """The summary PNG: median and p95 of every timing measured (`_bars`), and the reference's cost ratios."""
+    import matplotlib
+
+    matplotlib.use('Agg')
+    import matplotlib.pyplot as plt
+
+    bars = _bars(result)
     ratios = result.get('reference_solver', {}).get('cost_ratios')
     fig, axes = plt.subplots(1, 2 if ratios else 1, figsize=(14 if ratios else 8, 4), squeeze=False)
     ax = axes[0, 0]

@@ -32,11 +32,12 @@ def add_parser(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     """Run the study, print the table, write the figures and results.json.
 
-    A run whose controller step fails is one line naming the controller, seed, step and cause, and
-    exit 1; results.json and the figures are not written (an earlier study's stay), and `DIR/failed.json` keeps
-    the failure and the metrics of the runs that had ended.
+    Once the arguments are good, an earlier study's results.json, failed.json and figures are removed:
+    DIR shows this study's outcome alone (nothing yet, or after Ctrl-C). A run whose controller step
+    fails is one line naming the controller, seed, step and cause, and exit 1; `DIR/failed.json` then
+    keeps the failure and the metrics of the runs that had ended, and nothing else is written.
     """
-    from gpmpc_ros.analysis.paper_figures import write_all
+    from gpmpc_ros.analysis.paper_figures import FIGURES, write_all
 
     check_option('--seeds', args.seeds, at_least=1)
     check_option('--steps', args.steps, at_least=MIN_STEPS)
@@ -49,6 +50,9 @@ def run(args: argparse.Namespace) -> int:
     _check_overrides(overrides)
     check_sample_time(ControllerConfig.table1(**overrides), plant)  # T is every kind's
     out = output_directory(args.out)
+    # an earlier study's files would pass for this one's (a complete-looking results.json beside a failure)
+    for name in ('results.json', 'failed.json', *FIGURES):
+        (out / name).unlink(missing_ok=True)
     try:
         results, runs = run_study(steps=args.steps, seeds=args.seeds, plant_config=plant, overrides=overrides)
     except RunFailed as exc:
@@ -56,9 +60,6 @@ def run(args: argparse.Namespace) -> int:
         print(f'gpmpc paper: error: {exc} (the runs that had ended: {out / "failed.json"})', file=sys.stderr)
         return 1
     results['overrides'] = overrides
-    # an earlier study's files would pass for this one's until the end
-    for name in ('results.json', 'failed.json'):
-        (out / name).unlink(missing_ok=True)
     figures = write_all({kind: rs[0] for kind, rs in runs.items()}, out)
     write_json(out / 'results.json', results)  # last: marks the output complete
     print(format_table(results))

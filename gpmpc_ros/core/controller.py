@@ -287,10 +287,20 @@ class ControllerConfig:
 
 
 def _checked_state(o: np.ndarray) -> np.ndarray:
-    o = np.asarray(o, dtype=float)
-    if o.shape != (N_STATE,) or not np.all(np.isfinite(o)):
-        raise ValueError(f'o: expected {N_STATE} finite values [x, y, theta, v, w], got {o}')
-    return o
+    try:
+        state = np.asarray(o, dtype=float)
+    except (TypeError, ValueError):   # numpy's own words ('could not convert string to float') named no input
+        state = None
+    if state is None or state.shape != (N_STATE,) or not np.all(np.isfinite(state)):
+        got = repr(o) if state is None else state
+        raise ValueError(f'o: expected {N_STATE} finite values [x, y, theta, v, w], got {got}')
+    return state
+
+
+def _check_deadline(deadline: float | None) -> None:
+    """Refuse a deadline the solver cannot compare with its clock (NaN passed for none, a string failed deep in it)."""
+    if deadline is not None and not (is_real(deadline) and math.isfinite(deadline)):
+        raise ValueError(f'deadline: must be None or a finite time.perf_counter() value [s], got {deadline!r}')
 
 
 #: ControllerConfig fields the controller node declares as parameters (with their descriptions) and
@@ -460,6 +470,13 @@ class Controller:
         self.stats.setdefault('skipped_transitions', 0)
         self.reset(keep_gp=True)
 
+    def __getstate__(self) -> dict:
+        """What pickle and deepcopy copy: everything but a background refit in flight (a handle on the
+        worker process, which pickles not), which stays this controller's; the copy starts its own when due."""
+        state = self.__dict__.copy()
+        state['_refit'] = None
+        return state
+
     def reset(self, *, keep_gp: bool = False, cold: bool = True) -> None:
         """Forget the warm start and the last transition; also the GP unless `keep_gp`. The next solve
         runs `cold_start_iterations` if `cold`, else C (e.g. when another controller is driving)."""
@@ -552,11 +569,13 @@ class Controller:
         18.3 -> 2.9 ms; adoptions had been the slowest 6 % of steps.
 
         Raises:
-            ValueError: naming o, for a state that is not 5 finite numbers; or starting 'solve:', when the
+            ValueError: naming o, for a state that is not 5 finite numbers; naming deadline, for one that
+                is neither None nor a finite number; or starting 'solve:', when the
                 solve found no finite plan or failed numerically (a horizon that diverged): the controller is
                 then reset as by `reset(keep_gp=True)`, and the next step solves afresh.
         """
         o = _checked_state(o)
+        _check_deadline(deadline)
         self._learn_acted(background=background)
         self.prepared = None
         t0, cpu0 = time.perf_counter(), time.thread_time()
@@ -582,6 +601,7 @@ class Controller:
         as for `step`.
         """
         o = _checked_state(o)
+        _check_deadline(deadline)
         self._learn_acted(background=background)
         prepared, self.prepared = self.prepared, None
         if prepared is None or np.max(np.abs(o - prepared.o)) > self.config.ahead_tolerance:
@@ -645,6 +665,7 @@ class Controller:
     def solve(self, o: np.ndarray, *, deadline: float | None = None) -> np.ndarray:
         """Solve problem (54) from o without learning; updates the warm start and the prediction.
         deadline: as for `step`."""
+        _check_deadline(deadline)
         self._solve(self.problem(), o, deadline=deadline)
         return self.prediction.inputs[0].copy()
 

@@ -47,6 +47,7 @@ KEEP_RULES = ('informative', 'recent')
 MAX_BUDGET = 2000
 NOISE_VAR_BOUNDS = (1e-8, 1.0)   # default box of the likelihood noise variance sn2
 _LOG_2PI = math.log(2.0 * math.pi)
+_ZIP_MAGIC = (b'PK\x03\x04', b'PK\x05\x06')   # how np.load tells an .npz (a zip, or an empty one)
 # fastmath without 'reassoc' for every kernel that stores. With it LLVM vectorises loops that write
 # behind runtime alias checks, and which version runs depends on where the arrays lie: a lock-step
 # run and its replay in another process parted (measured twice, once in a fresh clone's CI at max
@@ -798,7 +799,8 @@ class ResidualGP:
 
         Raises:
             ValueError: naming `path`, when the data, factors or hyperparameters are not all finite (a
-                model that cannot predict is not saved over one that can), or `path` is a directory.
+                model that cannot predict is not saved over one that can), `path` is a directory or its
+                directory does not exist, or the file cannot be written (a full disk, no permission).
         """
         n = self._n
         opts = self._options()
@@ -809,6 +811,8 @@ class ResidualGP:
             raise ValueError(f'{path}: GP not saved: {exc}') from None
         if path.is_dir():   # else found only by the rename, after a full copy was staged beside it
             raise ValueError(f'{path}: GP not saved: a directory, not a file')
+        if not path.parent.is_dir():   # else named by the staged file's error, a name never given
+            raise ValueError(f'{path}: GP not saved: no directory {path.parent}')
         staged = path.with_name(f'.{path.name}.{os.getpid()}.partial')
         try:
             with open(staged, 'wb') as f:
@@ -820,8 +824,10 @@ class ResidualGP:
                 f.flush()
                 os.fsync(f.fileno())
             os.replace(staged, path)
-        except BaseException:   # a full disk, a rename refused, Ctrl-C: no staged copy is left behind
+        except BaseException as exc:   # a full disk, a rename refused, Ctrl-C: no staged copy is left behind
             staged.unlink(missing_ok=True)
+            if isinstance(exc, OSError):   # its file name may be the staged copy's: name the path given
+                raise ValueError(f'{path}: GP not saved: {exc.strerror or exc}') from exc
             raise
 
     @classmethod
@@ -834,10 +840,14 @@ class ResidualGP:
 
     @classmethod
     def _read(cls, path: str | Path) -> ResidualGP:
-        archive = np.load(path)
-        if not isinstance(archive, np.lib.npyio.NpzFile):
-            raise ValueError(f'a single {type(archive).__name__}, not an .npz archive')
-        with archive as f:
+        # np.load takes any file that is neither a zip nor an .npy for a pickle, and its refusal advised
+        # loading it with allow_pickle: what it is, then, is told here, and np.load gets archives only.
+        with open(path, 'rb') as f:
+            magic = f.read(len(np.lib.format.MAGIC_PREFIX))
+        if not magic.startswith(_ZIP_MAGIC):
+            what = 'a single .npy array' if magic == np.lib.format.MAGIC_PREFIX else 'not a zip file'
+            raise ValueError(f'not an .npz archive ({what})')
+        with np.load(path) as f:
             initial = f['initial_log_params']
             d = initial.shape[1] - 2
             period = float(f['sample_period']) if 'sample_period' in f.files else math.nan  # older files: none

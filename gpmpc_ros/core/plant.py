@@ -41,6 +41,8 @@ from gpmpc_ros.core.kernels import njit
 # Commands issued at t and looked up at t (no delay) must be found despite float round-off.
 _STAMP_TOLERANCE = 1e-9  # [s]
 MAX_PERIOD_S = 10.0  # [s] longest control period T, and so longest step
+# An initial velocity at scale x saturation (deadband) is at the limit, whatever side of it the product rounds to.
+_LIMIT_RTOL = 1e-12
 
 
 def lag_time_constant(a: float, T: float) -> float:
@@ -238,7 +240,8 @@ def held_command(t_cmd: np.ndarray, cmd: np.ndarray, t_query: np.ndarray, *, ini
     t_cmd = np.asarray(t_cmd, dtype=float)
     cmd = np.asarray(cmd, dtype=float)
     idx = np.searchsorted(t_cmd, np.asarray(t_query, dtype=float) + _STAMP_TOLERANCE, side='right') - 1
-    return np.where(idx >= 0, cmd[np.maximum(idx, 0)], initial)
+    # `initial` as the command before the first (index -1): also with no command at all
+    return np.concatenate([[float(initial)], cmd])[idx + 1]
 
 
 @njit(cache=True)
@@ -332,6 +335,27 @@ def actuator_response(t_cmd: np.ndarray, cmd: np.ndarray, t_out: np.ndarray, cha
 
 # --- the plant ------------------------------------------------------------------------------------
 
+def _sustaining_command(channel: ActuatorConfig, actual: float, index: int) -> float:
+    """The command that, held, keeps the actual velocity `actual` = o0[index] through `channel`'s chain.
+
+    Raises:
+        ValueError: naming o0[index] and the limit, when no command does: beyond scale x saturation, or
+            non-zero inside scale x deadband (the plant would start at a velocity it then jumps from).
+    """
+    name, symbol, unit = ('linear', 'v0', 'm/s') if index == 3 else ('angular', 'w0', 'rad/s')
+    what = f'o0[{index}] ({symbol}) = {actual:g} {unit}: no command sustains it: PlantConfig.{name}'
+    saturation = math.inf if channel.saturation is None else channel.saturation
+    command = actual / channel.scale
+    if abs(command) > saturation * (1.0 + _LIMIT_RTOL):
+        raise ValueError(f'{what}.saturation = {saturation:g} clips every command, so |{symbol}| <= '
+                         f'scale * saturation = {channel.scale * saturation:g} {unit}')
+    if 0.0 < abs(command) < channel.deadband * (1.0 - _LIMIT_RTOL):
+        raise ValueError(f'{what}.deadband = {channel.deadband:g} zeroes every smaller command, so {symbol} = 0 '
+                         f'or |{symbol}| >= scale * deadband = {channel.scale * channel.deadband:g} {unit}')
+    # a start at a limit, rounded to either side of it, held there (inside the deadband it would be zeroed)
+    return math.copysign(min(max(abs(command), channel.deadband), saturation), command) if command else command
+
+
 class Plant:
     """A feature point seen by a camera on a unicycle robot, stepped by desired velocities.
 
@@ -363,7 +387,8 @@ class Plant:
         self._pitch = 0.0  # [rad] camera pitch transient from bumps
         # Per channel: command history (stamp, value), slew-limiter state, lag state. The channel
         # starts at rest on the command that sustains v0 (w0), in effect since forever.
-        rest = {'linear': o0[3] / config.linear.scale, 'angular': o0[4] / config.angular.scale}
+        rest = {name: _sustaining_command(getattr(config, name), o0[index], index)
+                for name, index in (('linear', 3), ('angular', 4))}
         self._commands = {name: ([-math.inf], [value]) for name, value in rest.items()}
         self._limited = dict(rest)
         self._lagged = dict(rest)
