@@ -33,9 +33,12 @@ class HeadingIntegrator:
 
     def __init__(self, *, initial_heading: float = 0.0, bias_duration_s: float = 0.0,
                  max_rate: float = MAX_RATE, max_still_rate: float = MAX_STILL_RATE) -> None:
-        """Args: initial_heading [rad]: θ at the first sample; bias_duration_s [s]: still period, 0 = no bias;
-        max_rate [rad/s]: larger |rate| samples are rejected; max_still_rate [rad/s]: largest |mean| and
-        spread of a still period's samples."""
+        """Args:
+            initial_heading: [rad] θ at the first sample.
+            bias_duration_s: [s] the still period; 0 = no bias.
+            max_rate: [rad/s] larger |rate| samples are rejected.
+            max_still_rate: [rad/s] the largest |mean| and spread of a still period's samples.
+        """
         if bias_duration_s < 0.0:
             raise ValueError(f'bias_duration_s must be >= 0, got {bias_duration_s}')
         for name, value in (('max_rate', max_rate), ('max_still_rate', max_still_rate)):

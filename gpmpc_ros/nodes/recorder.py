@@ -35,10 +35,15 @@ class Recorder(Node):
 
     def __init__(self, writer: BagWriter, *, include: str = '', exclude: str = '', acknowledge: str = '',
                  context: Any = None) -> None:
-        """Args: writer: open bag; include: regular expression of the topic names to record ('' = all);
-        exclude: of topic names not to record; acknowledge: a topic of stamped messages whose every
-        recorded message is acknowledged on `RECORDED_TOPIC` (a Header with its stamp), so that a
-        lock-step sim can wait for the recorder as it waits for the controller ('' = none)."""
+        """Args:
+            writer: the open bag.
+            include: regular expression of the topic names to record ('' = all).
+            exclude: regular expression of the topic names not to record.
+            acknowledge: a topic of stamped messages whose every recorded message is acknowledged on
+                `RECORDED_TOPIC` (a Header with its stamp), so that a lock-step sim can wait for the recorder
+                as it waits for the controller ('' = none).
+            context: the rclpy context (None: the default).
+        """
         super().__init__('gpmpc_recorder', context=context)
         self._writer = writer
         self._include = re.compile(include) if include else None

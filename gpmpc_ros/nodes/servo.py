@@ -92,8 +92,10 @@ class ClockWatch:
     """
 
     def __init__(self, *, stall_s: float, ahead_s: float) -> None:
-        """Args: stall_s: wall time [s] without an advance after which the clock counts as stopped;
-        ahead_s: how far [s] a feature's stamp may be ahead of the clock."""
+        """Args:
+            stall_s: wall time [s] without an advance after which the clock counts as stopped.
+            ahead_s: how far [s] a feature's stamp may be ahead of the clock.
+        """
         self.stall_s = stall_s
         self.ahead_s = ahead_s
         self._last_ns: int | None = None   # [ns] the clock at its last advance
@@ -364,6 +366,7 @@ class LatencyWindow:
         self._values: deque[float] = deque(maxlen=size)
 
     def add(self, ms: float) -> None:
+        """Add one latency [ms]; the oldest goes once `size` are held."""
         self._values.append(ms)
 
     def percentiles(self) -> dict[str, float]:
