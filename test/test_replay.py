@@ -12,7 +12,7 @@ import yaml
 from gpmpc_ros.commands.loop import config_file
 from gpmpc_ros.commands.replay import PREFIX, replay, replay_parts
 from gpmpc_ros.core.plant import PlantConfig
-from gpmpc_ros.io.bags import TYPESTORE, BagWriter, TopicInfo
+from gpmpc_ros.io.bags import TYPESTORE, BagError, BagWriter, TopicInfo
 from gpmpc_ros.io.report import load_run
 from gpmpc_ros.nodes.sim import SimRobot
 from gpmpc_ros.perception.image import array_to_image
@@ -30,7 +30,7 @@ STILL_FRAMES = 16   # frames at rest at the start: the gyro's still period and o
 
 
 def _write_bag(path, frames=45, *, disorder=False, info_size=None, imu_late_ns=0, info_from=0, restart=None,
-               odom=False):
+               odom=False, edit_image=None, edit_info=None):
     """A bag as the sim would record it, with the robot creeping forward and turning.
 
     disorder: frame 10's image recorded twice (a lock-step resend), frame 20's IMU recorded after its image.
@@ -39,6 +39,7 @@ def _write_bag(path, frames=45, *, disorder=False, info_size=None, imu_late_ns=0
     info_from: the first frame with a camera_info.
     restart: from this frame on, the stamps start again from frame 0's (a second run in the same bag).
     odom: with odometry (without, every replayed command is zero).
+    edit_image, edit_info: fields of an Image, a CameraInfo -> the fields to record instead.
     """
     sim = SimRobot(PlantConfig.experiment(), np.array([0.5, 0.07, -math.pi / 6, 0, 0]), tag_size=0.16, tag_id=0,
                    intrinsics=(607.5, 606.2, 325.5, 243.8))
@@ -71,12 +72,14 @@ def _write_bag(path, frames=45, *, disorder=False, info_size=None, imu_late_ns=0
             fields = array_to_image(sim.image())
             fields['data'] = np.frombuffer(fields['data'], dtype=np.uint8)
             if k >= info_from:
-                writer.write(TOPICS['info'], 'sensor_msgs/msg/CameraInfo', ns + 1, T['sensor_msgs/msg/CameraInfo'](
+                info_fields = dict(
                     header=h, height=info['height'], width=info['width'], distortion_model=info['distortion_model'],
                     d=np.array(info['d']), k=np.array(info['k']), r=np.array(info['r']), p=np.array(info['p']),
                     binning_x=0, binning_y=0, roi=T['sensor_msgs/msg/RegionOfInterest'](
-                        x_offset=0, y_offset=0, height=0, width=0, do_rectify=False)))
-            image = T['sensor_msgs/msg/Image'](header=h, **fields)
+                        x_offset=0, y_offset=0, height=0, width=0, do_rectify=False))
+                writer.write(TOPICS['info'], 'sensor_msgs/msg/CameraInfo', ns + 1, T['sensor_msgs/msg/CameraInfo'](
+                    **(edit_info or dict)(info_fields)))
+            image = T['sensor_msgs/msg/Image'](**(edit_image or dict)(dict(header=h, **fields)))
             writer.write(TOPICS['image'], 'sensor_msgs/msg/Image', ns + 2, image)
             if disorder and k == 10:
                 writer.write(TOPICS['image'], 'sensor_msgs/msg/Image', ns + 4, image)
@@ -102,11 +105,34 @@ def test_replay_twice_gives_identical_commands(tmp_path, solve_ahead):
     np.testing.assert_array_equal(runs[0].feature, runs[1].feature)
 
 
-def test_frames_of_another_size_than_the_camera_info_are_skipped(tmp_path):
-    bag = _write_bag(tmp_path / 'in', frames=10, info_size=(1280, 960))   # a valid K, of other images
+@pytest.mark.parametrize('variant, refused, reason', [
+    ({'info_size': (1280, 960)}, {'image size': 10}, 'image is 640x480 px, its camera_info 1280x960'),  # a valid K
+    ({'edit_image': lambda f: {**f, 'encoding': 'yuv422'}}, {'image encoding'}, "image: encoding 'yuv422' not"),
+    ({'edit_image': lambda f: {**f, 'data': f['data'][:1000]}}, {'image data': 10}, 'image: data has 1000 bytes'),
+    ({'edit_image': lambda f: {**f, 'header': _header(0)}}, {'image stamp': 10}, 'header stamp 0 ns is not positive'),
+    ({'edit_info': lambda f: {**f, 'k': np.zeros(9)}}, {'camera_info': 10, 'image camera_info': 10},
+     'camera_info: k focal lengths must be > 0'),
+    ({'edit_info': lambda f: {**f, 'd': np.full(len(f['d']), np.nan)}}, {'camera_info': 10, 'image camera_info': 10},
+     'camera_info: d has non-finite entries'),
+])
+def test_refused_images_and_camera_infos_are_counted_by_cause_and_warned(tmp_path, variant, refused, reason):
+    """Before: every image dropped with exit 0 and no word (a zero stamp not even counted as an image), and
+    refused camera_infos reported as images that "came before any camera_info"."""
+    from gpmpc_ros.commands.replay import replay_warnings
+
+    bag = _write_bag(tmp_path / 'in', frames=10, **variant)
     counts = replay(bag, tmp_path / 'out', parts=replay_parts(config_file('sim.yaml')), topics=TOPICS)
-    assert counts == {'images': 10, 'features': 0, 'commands': 0, 'skipped': 10, 'without_camera_info': 0,
-                      'out_of_order': {}}
+    refused = dict.fromkeys(refused, 10) if isinstance(refused, set) else refused
+    assert {cause: entry['messages'] for cause, entry in counts['refused'].items()} == refused
+    assert {k: v for k, v in counts.items() if k != 'refused'} == {
+        'images': 10, 'features': 0, 'commands': 0, 'skipped': sum(refused.values()), 'without_camera_info': 0,
+        'out_of_order': {}}
+    warnings = replay_warnings(bag, counts, topics=TOPICS)
+    assert len(warnings) == len(refused), warnings
+    for warning, (cause, n) in zip(warnings, refused.items()):
+        which = (f'{n} camera_info messages ({TOPICS["info"]}) were refused' if cause == 'camera_info' else
+                 f'{n} of the 10 images ({TOPICS["image"]}) were not perceived ({cause.removeprefix("image ")})')
+        assert warning.startswith(f'{bag}: {which}: ') and reason in warning, warning
 
 
 def test_replay_acts_on_a_resent_frame_once_and_in_stamp_order(tmp_path):
@@ -277,28 +303,41 @@ def test_the_cli_warns_of_an_absent_default_input_and_refuses_a_wrong_topic(tmp_
     assert summary['counts']['images'] == 3 and summary['replayed']['final_state']['theta'] is None
 
 
+#: Parameters files: sim.yaml with one value changed (node, parameter, value).
+BAD_PARAMS = {'bad_horizon': ('controller_node', 'horizon', -3), 'bad_gyro': ('gyro_node', 'bias_duration', -1.0),
+              'bad_tag': ('perception_node', 'tag_id', -5), 'bad_timeout': ('controller_node', 'timeout', 'abc'),
+              'typo': ('controller_node', 'horizn', 5)}
+
+
 @pytest.mark.parametrize('args, error', [
-    (['--params', '{params}'], '{params}: horizon: must be an integer >= 1, got -3'),
+    # values refused as the nodes refuse them, naming the file, the node, the parameter and the range
+    (['--params', '{bad_horizon}'],
+     '{bad_horizon}: controller_node: parameter horizon=-3 not allowed, expected an integer in [1, 200]'),
     # perception's and the gyro's values too, before any output (before, after the output was made)
-    (['--params', '{bad_gyro}'], '{bad_gyro}: bias_duration_s must be >= 0, got -1.0'),
-    (['--params', '{bad_tag}'], '{bad_tag}: tag_id: tag36h11 has ids 0 to 586, expected an integer in [-1, 586]'),
+    (['--params', '{bad_gyro}'], '{bad_gyro}: gyro_node: parameter bias_duration=-1.0 not allowed, expected a float '
+                                 'in [0, 60]'),
+    (['--params', '{bad_tag}'], '{bad_tag}: perception_node: parameter tag_id=-5 not allowed, expected an integer in '
+                                '[-1, 586]'),
+    # before, a TypeError's traceback
+    (['--params', '{bad_timeout}'], "{bad_timeout}: controller_node: parameter timeout='abc' not allowed, expected a "
+                                    "float in [0.01, 5]"),
+    # before, the default horizon without a word
+    (['--params', '{typo}'], '{typo}: controller_node: unknown parameter(s) horizn; controller_node declares: Q, R,'),
     (['--publish', '--image-topic', '/x'], '--publish plays the bag as recorded: --image-topic does'),
-    (['--publish', '--params', '{params}'], '--publish plays the bag as recorded: --params'),
+    (['--publish', '--params', '{bad_horizon}'], '--publish plays the bag as recorded: --params'),
     (['--topics', '/imu'], '--topics applies only with --publish'),
     (['--all-topics'], '--all-topics applies only with --publish'),
     (['--publish', '--topics', '/imu', '/nope'], '{bag}: no /nope (--topics) to play (topics: /camera/color/camera_info'),
     (['--out', '{tmp}/afile/sub'], '{tmp}/afile/sub: {tmp}/afile exists and is not a directory'),
+    # before, the default topic replayed without a word
+    (['--image-topic', ''], "--image-topic: must be a topic name, got ''"),
+    (['--publish', '--odom-topic', ' '], "--odom-topic: must be a topic name, got ' '"),
 ])
 def test_bad_options_are_one_line_naming_them_before_any_output(tmp_path, capsys, args, error):
     from gpmpc_ros.cli import main
 
-    values = yaml.safe_load(config_file('sim.yaml').read_text())
-    values['controller_node']['ros__parameters']['horizon'] = -3
-    params = tmp_path / 'badp.yaml'
-    params.write_text(yaml.safe_dump(values))
-    fill = {'params': params, 'tmp': tmp_path, 'bag': tmp_path / 'in'}
-    for name, node, parameter, value in (('bad_gyro', 'gyro_node', 'bias_duration', -1.0),
-                                         ('bad_tag', 'perception_node', 'tag_id', -5)):
+    fill = {'tmp': tmp_path, 'bag': tmp_path / 'in'}
+    for name, (node, parameter, value) in BAD_PARAMS.items():
         values = yaml.safe_load(config_file('sim.yaml').read_text())
         values[node]['ros__parameters'][parameter] = value
         fill[name] = tmp_path / f'{name}.yaml'
@@ -309,7 +348,7 @@ def test_bad_options_are_one_line_naming_them_before_any_output(tmp_path, capsys
     assert main(argv if '--out' in args or '--publish' in args else [*argv, '--out', str(tmp_path / 'out')]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith('gpmpc replay: error: ' + error.format(**fill)), err
-    assert sorted(p.name for p in tmp_path.iterdir()) == ['afile', 'bad_gyro.yaml', 'bad_tag.yaml', 'badp.yaml', 'in']
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(['afile', 'in', *(f'{n}.yaml' for n in BAD_PARAMS)])
 
 
 def test_sigterm_ends_publish_as_quietly_as_ctrl_c(tmp_path):
@@ -398,3 +437,66 @@ def test_publish_leaves_recorded_commands_out_or_ends_them_with_a_zero(tmp_path,
     else:
         assert commands == []
         assert '[replay] left out (--topics or --all-topics play them): /cmd_vel' in err, err
+
+
+@pytest.mark.parametrize('end', [BagError('bag: damaged bag: read 3 of the 5 messages its index lists'),
+                                 RuntimeError('any other error'), KeyboardInterrupt()])
+def test_publish_ends_a_played_command_topic_with_a_zero_however_the_playing_ends(ros, monkeypatch, end):
+    """Before, only Ctrl-C and SIGTERM sent the zero: a damaged bag's error left its last command in force."""
+    from geometry_msgs.msg import Twist
+    from rclpy.qos import QoSProfile
+    from rclpy.serialization import serialize_message
+
+    from gpmpc_ros.commands import replay as command
+    from gpmpc_ros.io.bags import BagMessage
+    from rclpy_helpers import spin_until
+
+    _, executor, probe = ros
+    commands = []
+    probe.create_subscription(Twist, '/cmd_vel', lambda m: commands.append((m.linear.x, m.angular.z)),
+                              QoSProfile(depth=10))
+    moving = Twist()
+    moving.linear.x, moving.angular.z = 0.2, -0.2
+
+    def read_cdr(bag, *, topics):
+        """The bag's commands until the probe has one, then the end."""
+        for k in range(100):
+            yield BagMessage('/cmd_vel', 'geometry_msgs/msg/Twist', 10**9 + k * 10**8, serialize_message(moving))
+            if spin_until(executor, lambda: commands, timeout_s=0.1):
+                break
+        raise end
+
+    monkeypatch.setattr(command, 'read_cdr', read_cdr)
+    played = {'/cmd_vel': 'geometry_msgs/msg/Twist'}
+    if isinstance(end, KeyboardInterrupt):
+        assert command.publish(Path('bag'), topics=played) == 0
+    else:
+        with pytest.raises(type(end)):
+            command.publish(Path('bag'), topics=played)
+    spin_until(executor, lambda: commands[-1] == (0.0, 0.0), timeout_s=5.0)
+    assert (0.2, -0.2) in commands and commands[-1] == (0.0, 0.0), commands
+
+
+def test_sigterm_ends_a_replay_as_ctrl_c_does_leaving_no_partial_output(tmp_path, monkeypatch, capsys):
+    """Before, SIGTERM (a CI timeout) killed it, leaving a replay_bag that made the next run refuse the --out."""
+    import os
+    import signal
+
+    from gpmpc_ros.cli import main
+    from gpmpc_ros.commands import replay as command
+
+    def replay_then_sigterm(*args, **kwargs):
+        counts = command_replay(*args, **kwargs)   # the output bag written
+        os.kill(os.getpid(), signal.SIGTERM)
+        return counts
+
+    command_replay = command.replay
+    monkeypatch.setattr(command, 'replay', replay_then_sigterm)
+    bag, out = _write_bag(tmp_path / 'in', frames=3), tmp_path / 'out'
+    previous = signal.signal(signal.SIGTERM, signal.SIG_IGN)   # what it was: ignored, not this test run killed
+    try:
+        assert main(['replay', str(bag), '--out', str(out)]) == 130
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+    assert capsys.readouterr().err.strip().splitlines()[-1] == 'gpmpc replay: interrupted'
+    assert not out.exists()

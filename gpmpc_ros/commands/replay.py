@@ -16,7 +16,7 @@ import re
 import shutil
 import sys
 import time
-from collections.abc import Iterable, Iterator
+from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -25,9 +25,11 @@ import numpy as np
 
 from gpmpc_ros.commands.loop import config_file, stop_on_sigterm
 from gpmpc_ros.io.bags import TYPESTORE, BagError, BagMessage, BagWriter, TopicInfo, bag_topics, read_cdr, read_messages
-from gpmpc_ros.io.config import naming, node_parameters
+from gpmpc_ros.io.config import load_params_file, naming, node_parameters, section_applies
 from gpmpc_ros.io.messages import NS_PER_S, MessageError, header_time, imu_yaw_rate, odom_velocity, stamp_to_ns
 from gpmpc_ros.io.output import json_text, output_directory, write_json
+from gpmpc_ros.io.parameters import (GYRO, PERCEPTION, RCLPY, Spec, check_controller, checked, controller_table,
+                                     tag_id_spec)
 from gpmpc_ros.io.report import COMMAND, FEATURE, HEADING, load_run, plot_run, summarise
 
 PREFIX = '/replay'
@@ -50,6 +52,9 @@ COMMAND_TYPES = ('geometry_msgs/msg/Twist', 'geometry_msgs/msg/TwistStamped')
 #: What the package's nodes publish besides commands: played, they would mix with the live nodes' outputs.
 NODE_OUTPUTS = re.compile(r'^(/gpmpc/.*|/diagnostics)$')
 ACK_TIMEOUT_S = 1.0  # [s wall] for the live subscribers to take a final zero command
+#: Why an image was refused, by the start of the error `perceive` raised (perception.pipeline's size check,
+#: perception.image's encoding check, tags.tag_feature's camera model); any other error is of its data.
+IMAGE_CAUSES = {'image is ': 'size', 'image: encoding': 'encoding', 'camera_info': 'camera_info'}
 
 
 def add_parser(parser: argparse.ArgumentParser) -> None:
@@ -146,39 +151,67 @@ class ReplayParts:
     config: Any                 # core.controller.ControllerConfig (target, tolerance and box to judge by)
 
 
+def _section(params: Path, node: str, specs: Mapping[str, Spec]) -> dict[str, Any]:
+    """What `params` sets for `node`: its own sections' names all (an undeclared one is refused by `checked`,
+    as the node refuses it), the shared sections' ('/**') only those the node declares (rcl drops the rest)."""
+    own = {name for section, values in load_params_file(params).items() if section_applies(section, f'/{node}')
+           for name in values}
+    return {name: value for name, value in node_parameters(params, node).items()
+            if name in own or name in specs or name in RCLPY}
+
+
 def replay_parts(params: Path) -> ReplayParts:
-    """Perception, gyro and controller as the nodes build them from `params`.
+    """Perception, gyro and controller as the nodes build them from `params`, its values checked as the nodes
+    check theirs (`io.parameters`: names, types, ranges), the absent ones the nodes' defaults.
 
     Raises:
-        ValueError: naming `params`, for a value the parts refuse.
+        ValueError: naming `params` and the node, for a value the node or the part refuses.
     """
     from gpmpc_ros.core.controller import Controller, node_config
-    from gpmpc_ros.nodes.heading import MAX_STILL_RATE, HeadingIntegrator
+    from gpmpc_ros.nodes.heading import HeadingIntegrator
     from gpmpc_ros.nodes.servo import Servo
     from gpmpc_ros.perception.tags import TagDetector, finder
 
-    p, g, c = (node_parameters(params, n) for n in ('perception_node', 'gyro_node', 'controller_node'))
-    with naming(params):
-        detector = finder(TagDetector(family=p.get('family', 'tag36h11'), nthreads=1,
-                                      quad_decimate=p.get('quad_decimate', 2.0)),
-                          tag_id=p.get('tag_id', 0), roi_margin=p.get('roi_margin', 0.5))
-        gyro = HeadingIntegrator(initial_heading=g.get('initial_heading', 0.0),
-                                 bias_duration_s=g.get('bias_duration', 1.0),
-                                 max_still_rate=g.get('max_still_rate', MAX_STILL_RATE))
-        # The controller parameters the node passes on (absent ones: the preset's, as the node's defaults);
-        # inline refits whatever the node used: background refits land at a wall-clock-dependent step.
-        config = node_config(c, gp_refit='inline', solve_budget=0.0, cold_solve_budget=0.0)  # reproducible: no wall-time cut
-        servo = Servo(Controller(config), timeout_s=c.get('timeout', 0.25), deadline_s=0.0,  # deadlines: wall time
-                      solve_ahead=c.get('solve_ahead', False))
-    return ReplayParts(detector=detector, tag_id=p.get('tag_id', 0), gyro=gyro, servo=servo, config=config)
+    with naming(f'{params}: perception_node'):
+        p = _section(params, 'perception_node', PERCEPTION)
+        # tag_id's range is its family's: checked once the detector is made
+        first = checked({k: v for k, v in p.items() if k != 'tag_id'}, PERCEPTION, node='perception_node')
+        # one detector thread whatever nthreads: the detections are the same
+        detector = TagDetector(family=first['family'], nthreads=1, quad_decimate=first['quad_decimate'])
+        p = checked(p, {**PERCEPTION, 'tag_id': tag_id_spec(first['family'], detector.id_count)},
+                    node='perception_node')
+        detector = finder(detector, tag_id=p['tag_id'], roi_margin=p['roi_margin'])
+    with naming(f'{params}: gyro_node'):
+        g = checked(_section(params, 'gyro_node', GYRO), GYRO, node='gyro_node')
+        gyro = HeadingIntegrator(initial_heading=g['initial_heading'], bias_duration_s=g['bias_duration'],
+                                 max_still_rate=g['max_still_rate'])
+    with naming(f'{params}: controller_node'):
+        c = _section(params, 'controller_node', controller_table())
+        preset = checked(c, controller_table(), node='controller_node')
+        c = checked(c, controller_table(preset['scenario'], preset['kind']), node='controller_node')  # its defaults
+        check_controller(c)
+        # Inline refits whatever the node used: background refits land at a wall-clock-dependent step; no
+        # wall-time cut of a solve (budgets), no deadline: reproducible.
+        config = node_config(c, gp_refit='inline', solve_budget=0.0, cold_solve_budget=0.0)
+        servo = Servo(Controller(config), timeout_s=c['timeout'], deadline_s=0.0, solve_ahead=c['solve_ahead'])
+    return ReplayParts(detector=detector, tag_id=p['tag_id'], gyro=gyro, servo=servo, config=config)
+
+
+def _image_cause(error: ValueError) -> str:
+    """Why an image was refused, from its error: a stamp (`header_time`), or one `IMAGE_CAUSES` names."""
+    if isinstance(error, MessageError):
+        return 'stamp'
+    return next((cause for start, cause in IMAGE_CAUSES.items() if str(error).startswith(start)), 'data')
 
 
 def replay(bag: Path, out_bag: Path, *, parts: ReplayParts, topics: dict[str, str]) -> dict[str, Any]:
     """Run the bag through `parts`; write recorded and replayed /gpmpc topics to `out_bag`.
 
-    Returns: counts of images, features, commands, skipped messages, images not perceived for want of
-        an earlier camera_info (`without_camera_info`), and `out_of_order`: topic -> messages handed on
-        after a later-stamped one and how far behind the latest stamp the furthest was [s].
+    Returns: counts of images, features, commands, skipped messages (resent frames and the `refused`),
+        images not perceived for want of an earlier camera_info (`without_camera_info`), `refused`:
+        cause ('camera_info', 'image size', 'image encoding', 'image data', 'image stamp', 'image
+        camera_info') -> messages refused for it and the first one's reason, and `out_of_order`: topic ->
+        messages handed on after a later-stamped one and how far behind the latest stamp the furthest was [s].
     """
     from gpmpc_ros.perception.camera_model import CameraModel, camera_info_fields
     from gpmpc_ros.perception.image import message_fields
@@ -187,8 +220,15 @@ def replay(bag: Path, out_bag: Path, *, parts: ReplayParts, topics: dict[str, st
     detector, gyro, servo = parts.detector, parts.gyro, parts.servo
     servo.warm_up()  # as the node does
     camera, image_size = None, None
+    info_refused = None  # why the last camera_info was refused
     counts: dict[str, Any] = {'images': 0, 'features': 0, 'commands': 0, 'skipped': 0, 'without_camera_info': 0,
-                              'out_of_order': {}}
+                              'refused': {}, 'out_of_order': {}}
+
+    def refuse(cause: str, reason: str) -> None:
+        """As the nodes do: a bad message is skipped (and warned about)."""
+        counts['skipped'] += 1
+        counts['refused'].setdefault(cause, {'messages': 0, 'reason': reason})['messages'] += 1
+
     latest_ns = None  # [ns] the latest header stamp handed on
     with BagWriter(out_bag) as writer:
         for m in read_messages(bag, topics=RECORDED):
@@ -202,11 +242,18 @@ def replay(bag: Path, out_bag: Path, *, parts: ReplayParts, topics: dict[str, st
                 late['messages'] += 1
                 late['max_behind_s'] = max(late['max_behind_s'], (latest_ns - stamp_ns) / NS_PER_S)
             latest_ns = stamp_ns if latest_ns is None else max(latest_ns, stamp_ns)
-            try:
-                if m.topic == topics['info']:
+            if m.topic == topics['info']:
+                try:
                     camera = CameraModel.from_camera_info(**camera_info_fields(m.msg))
-                    image_size = camera.image_size   # the binned roi: K is in full-resolution pixels
+                except ValueError as exc:   # the last valid one stays in use, as perception_node's
+                    info_refused = str(exc)
+                    refuse('camera_info', info_refused)
                     continue
+                image_size = camera.image_size   # the binned roi: K is in full-resolution pixels
+                continue
+            image = m.topic == topics['image']
+            counts['images'] += image
+            try:
                 now = header_time(m.msg)
                 if m.topic == topics['imu']:
                     heading = gyro.update(now, imu_yaw_rate(m.msg))
@@ -217,11 +264,12 @@ def replay(bag: Path, out_bag: Path, *, parts: ReplayParts, topics: dict[str, st
                                           vector=_msg('geometry_msgs/msg/Vector3', x=0.0, y=0.0, z=heading)))
                 elif m.topic == topics['odom']:
                     servo.on_odom(now, *odom_velocity(m.msg), stamp_ns=stamp_ns)
-                elif m.topic == topics['image']:
-                    counts['images'] += 1
-                    if camera is None:
+                elif camera is None:
+                    if info_refused is None:
                         counts['without_camera_info'] += 1
-                        continue
+                    else:
+                        refuse('image camera_info', f'no valid camera_info before it, the last refused: {info_refused}')
+                else:
                     found = perceive(message_fields(m.msg), detector=detector, camera=camera,
                                      tag_id=parts.tag_id, image_size=image_size)
                     if found is None:
@@ -242,17 +290,28 @@ def replay(bag: Path, out_bag: Path, *, parts: ReplayParts, topics: dict[str, st
                     writer.write(PREFIX + COMMAND, 'geometry_msgs/msg/TwistStamped', m.timestamp,
                                  _msg('geometry_msgs/msg/TwistStamped', header=m.msg.header, twist=twist))
                     servo.after_command()  # as the node does once the command is out
-            except (MessageError, ValueError):
-                counts['skipped'] += 1  # as the nodes do: a bad message is skipped
+            except (MessageError, ValueError) as exc:
+                if image:
+                    refuse(f'image {_image_cause(exc)}', str(exc))
+                else:
+                    counts['skipped'] += 1  # as the nodes do: a bad message is skipped
     return counts
 
 
 def replay_warnings(bag: Path, counts: dict[str, Any], *, topics: dict[str, str]) -> list[str]:
-    """What `replay`'s `counts` show went wrong: images without a camera_info, messages out of stamp order."""
+    """What `replay`'s `counts` show went wrong, one warning per cause: images without a camera_info, refused
+    camera_info messages and images (each cause with its first reason), messages out of stamp order."""
     warnings = []
     if counts['without_camera_info']:
         warnings.append(f'{bag}: {counts["without_camera_info"]} of the {counts["images"]} images '
                         f'({topics["image"]}) came before any camera_info ({topics["info"]}) and were not perceived')
+    for cause, refused in counts['refused'].items():
+        n, reason = refused['messages'], refused['reason']
+        if cause == 'camera_info':
+            warnings.append(f'{bag}: {n} camera_info messages ({topics["info"]}) were refused: {reason}')
+        else:
+            warnings.append(f'{bag}: {n} of the {counts["images"]} images ({topics["image"]}) were not perceived '
+                            f'({cause.removeprefix("image ")}): {reason}')
     for topic, late in counts['out_of_order'].items():
         warnings.append(f'{bag}: {late["messages"]} {topic} messages replayed after later-stamped ones, up to '
                         f'{late["max_behind_s"]:.3f} s behind: the topic is out of stamp order by more than '
@@ -303,10 +362,10 @@ def publish(bag: Path, *, topics: dict[str, str]) -> int:
     """Play `topics` (topic -> type) of the bag onto live topics at its recorded timing (like `ros2 bag play`).
 
     Ctrl-C or SIGTERM (made a KeyboardInterrupt by the caller) ends it between two messages. Each
-    velocity command topic played gets a zero command last, so that the robot is not left moving.
+    velocity command topic played gets a zero command last, however the playing ends (interrupted, or an
+    error of the bag, which is raised after it), so that the robot is not left moving.
     """
     import rclpy
-    from rclpy.duration import Duration
     from rclpy.qos import QoSProfile
     from rclpy.signals import SignalHandlerOptions
 
@@ -321,37 +380,47 @@ def publish(bag: Path, *, topics: dict[str, str]) -> int:
     start_wall, start_bag, count = time.monotonic(), None, 0
     last_progress = start_wall
     try:
+        for m in read_cdr(bag, topics=topics):
+            start_bag = m.timestamp if start_bag is None else start_bag
+            delay = (m.timestamp - start_bag) / NS_PER_S - (time.monotonic() - start_wall)
+            if delay > 0:
+                time.sleep(delay)
+            publishers[m.topic].publish(m.msg)
+            count += 1
+            if time.monotonic() - last_progress >= PUBLISH_PROGRESS_S:
+                last_progress = time.monotonic()
+                _progress(f'{(m.timestamp - start_bag) / NS_PER_S:.1f} s of the bag, {count} messages')
+    except KeyboardInterrupt:
+        _progress('interrupted')
+    finally:   # whatever ended the playing: a damaged bag's error too
         try:
-            for m in read_cdr(bag, topics=topics):
-                start_bag = m.timestamp if start_bag is None else start_bag
-                delay = (m.timestamp - start_bag) / NS_PER_S - (time.monotonic() - start_wall)
-                if delay > 0:
-                    time.sleep(delay)
-                publishers[m.topic].publish(m.msg)
-                count += 1
-                if time.monotonic() - last_progress >= PUBLISH_PROGRESS_S:
-                    last_progress = time.monotonic()
-                    _progress(f'{(m.timestamp - start_bag) / NS_PER_S:.1f} s of the bag, {count} messages')
-        except KeyboardInterrupt:
-            _progress('interrupted')
-        stopped = [topic for topic, msgtype in topics.items() if msgtype in COMMAND_TYPES]
-        for topic in stopped:
-            zero = message_class(topics[topic])()
-            if hasattr(zero, 'header'):
-                zero.header.stamp = node.get_clock().now().to_msg()
-            publishers[topic].publish(zero)
-        unacked = [topic for topic in stopped
-                   if not publishers[topic].wait_for_all_acked(Duration(seconds=ACK_TIMEOUT_S))]
-        if stopped:
-            _progress(f'sent a zero command on {", ".join(stopped)}')
-        if unacked:
-            _progress(f'warning: not every subscriber acknowledged the zero command within '
-                      f'{ACK_TIMEOUT_S:g} s on {", ".join(unacked)}: check that the robot has stopped')
-    finally:
-        node.destroy_node()
-        rclpy.try_shutdown()
+            _stop(node, publishers, topics)
+        finally:
+            node.destroy_node()
+            rclpy.try_shutdown()
     _progress(f'published {count} messages')
     return 0
+
+
+def _stop(node: Any, publishers: dict[str, Any], topics: dict[str, str]) -> None:
+    """A zero command on each velocity command topic of `topics` (topic -> type) that `publish` played."""
+    from rclpy.duration import Duration
+
+    from gpmpc_ros.nodes.recorder import message_class
+
+    stopped = [topic for topic, msgtype in topics.items() if msgtype in COMMAND_TYPES]
+    for topic in stopped:
+        zero = message_class(topics[topic])()
+        if hasattr(zero, 'header'):
+            zero.header.stamp = node.get_clock().now().to_msg()
+        publishers[topic].publish(zero)
+    unacked = [topic for topic in stopped
+               if not publishers[topic].wait_for_all_acked(Duration(seconds=ACK_TIMEOUT_S))]
+    if stopped:
+        _progress(f'sent a zero command on {", ".join(stopped)}')
+    if unacked:
+        _progress(f'warning: not every subscriber acknowledged the zero command within '
+                  f'{ACK_TIMEOUT_S:g} s on {", ".join(unacked)}: check that the robot has stopped')
 
 
 def _progress(message: str) -> None:
@@ -359,8 +428,12 @@ def _progress(message: str) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    """`gpmpc replay`."""
+    """`gpmpc replay`; SIGTERM (a CI job's timeout) ends it as Ctrl-C does, leaving no partial output."""
+    stop_on_sigterm()
     named = {name: getattr(args, f'{name}_topic') for name in INPUTS}
+    for name, topic in named.items():
+        if topic is not None and not topic.strip():   # before, the default topic was replayed without a word
+            raise ValueError(f'--{name}-topic: must be a topic name, got {topic!r}')
     if args.publish:
         ignored = [f'--{name}-topic' for name, topic in named.items() if topic] + \
             [option for option, value in (('--params', args.params), ('--out', args.out)) if value]
@@ -373,7 +446,6 @@ def run(args: argparse.Namespace) -> int:
             _progress('/clock is played: nodes with use_sim_time run on the bag\'s time')
         if left_out:
             _progress(f'left out (--topics or --all-topics play them): {", ".join(left_out)}')
-        stop_on_sigterm()
         return publish(args.bag, topics=played)
     chosen = [option for option, value in (('--topics', args.topics), ('--all-topics', args.all_topics)) if value]
     if chosen:
@@ -388,10 +460,10 @@ def run(args: argparse.Namespace) -> int:
     if out_bag.exists():
         raise ValueError(f'{out_bag}: exists already; choose another --out')
     created = not out.exists()
-    output_directory(out)
-    for warning in warnings:
-        print(f'gpmpc replay: warning: {warning}', file=sys.stderr, flush=True)
     try:
+        output_directory(out)
+        for warning in warnings:
+            print(f'gpmpc replay: warning: {warning}', file=sys.stderr, flush=True)
         counts = replay(args.bag, out_bag, parts=parts, topics=topics)
         for warning in replay_warnings(args.bag, counts, topics=topics):
             print(f'gpmpc replay: warning: {warning}', file=sys.stderr, flush=True)

@@ -23,6 +23,7 @@ from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
 from rclpy.signals import SignalHandlerOptions
 
 from gpmpc_ros.io.config import RosArguments
+from gpmpc_ros.io.parameters import Spec, choices_text, expected
 
 #: Camera images as published, camera_info and IMU: best effort, depth 5 (what drivers offer); perception
 #: subscribes images at depth 1 (its `IMAGE_QOS`).
@@ -63,25 +64,24 @@ def described(description: str, *, choices: Sequence[str] = (), read_only: bool 
     if choices:
         description = f'{description} (one of: {", ".join(choices)})'
     return ParameterDescriptor(description=description, read_only=read_only,
-                               additional_constraints=f'one of {list(choices)}' if choices else '')
+                               additional_constraints=choices_text(choices) if choices else '')
+
+
+def descriptor(spec: Spec) -> ParameterDescriptor:
+    """The descriptor of a parameter of the `io.parameters` table: its range, if it is a number with one."""
+    number = isinstance(spec.default, (int, float)) and not isinstance(spec.default, bool)
+    if not number or spec.low is None or spec.high is None:
+        return described(spec.description, choices=spec.choices, read_only=spec.read_only)
+    make = int_param if isinstance(spec.default, int) else float_param
+    return make(spec.description, spec.low, spec.high, read_only=spec.read_only)
 
 
 def _expected(value: Any, descriptor: ParameterDescriptor | None) -> str:
     """What a parameter declared with default `value` and `descriptor` takes, for an error message."""
-    if descriptor is not None and descriptor.floating_point_range:
-        bounds = descriptor.floating_point_range[0]
-        return f'a float in [{bounds.from_value:g}, {bounds.to_value:g}]'
-    if descriptor is not None and descriptor.integer_range:
-        bounds = descriptor.integer_range[0]
-        return f'an integer in [{bounds.from_value}, {bounds.to_value}]'
-    if isinstance(value, bool):
-        return 'true or false'
-    if isinstance(value, str):
-        return (descriptor.additional_constraints if descriptor is not None and descriptor.additional_constraints
-                else 'a string')
-    if isinstance(value, (list, tuple)):
-        return f'a list of {type(value[0]).__name__}s such as the default {list(value)}'
-    return f'a {type(value).__name__}'
+    bounds = descriptor and (descriptor.floating_point_range or descriptor.integer_range)
+    low, high = (bounds[0].from_value, bounds[0].to_value) if bounds else (None, None)
+    return expected(list(value) if isinstance(value, tuple) else value, low=low, high=high,
+                    constraint=descriptor.additional_constraints if descriptor is not None else '')
 
 
 class GpmpcNode(Node):
@@ -118,6 +118,11 @@ class GpmpcNode(Node):
         if parameter.type_ == Parameter.Type.NOT_SET and value is not None:
             raise ValueError(f'parameter {name}: set to [] (no value), expected {_expected(value, descriptor)}')
         return parameter
+
+    def declare(self, spec: Spec) -> Any:
+        """Declare the parameter of `spec` (`descriptor`); its value, checked against its choices if it has any."""
+        value = self.declare_parameter(spec.name, spec.default, descriptor(spec)).value
+        return check_choice(spec.name, value, spec.choices) if spec.choices else value
 
 
 def check_choice(name: str, value: str, choices: Sequence[str]) -> str:

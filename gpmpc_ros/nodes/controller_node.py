@@ -10,43 +10,23 @@ import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import PointStamped, Twist, TwistStamped, Vector3Stamped
 from nav_msgs.msg import Odometry
-from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.clock import Clock, ClockType
 from std_msgs.msg import Float64MultiArray, Header, MultiArrayDimension
 
-from gpmpc_ros.core.controller import (CURVATURES, KINDS, MAX_HORIZON, REFIT_MODES, SCENARIOS, TUNABLE, Controller,
-                                       ControllerConfig, scenario_config, stop_background_refits)
-from gpmpc_ros.core.gp import MAX_BUDGET
+from gpmpc_ros.core.controller import Controller, ControllerConfig, node_config, stop_background_refits
 from gpmpc_ros.io.messages import NS_PER_S, MessageError, odom_velocity, point_xy, stamp_to_ns
 from gpmpc_ros.io.output import output_file
-from gpmpc_ros.nodes.common import (COMMAND_QOS, LATEST_QOS, STATE_PUB_QOS, STATE_QOS, WARN_PERIOD_S, GpmpcNode,
-                                    check_choice, float_param, int_param, run, described)
+from gpmpc_ros.io.parameters import check_controller, controller_table
+from gpmpc_ros.nodes.common import COMMAND_QOS, LATEST_QOS, STATE_PUB_QOS, STATE_QOS, WARN_PERIOD_S, GpmpcNode, run
 from gpmpc_ros.nodes.servo import (FAULTS, ClockWatch, Command, LatencyWindow, Servo, prediction_bands,
                                    status_kind)
 
-FALLBACKS = ('tmpc', 'zero')
 DIAGNOSTICS_NAME = 'gpmpc: controller'
 #: [s wall] With use_sim_time, a /clock that has not advanced for this long since it last did or since
 #: the last command stops the base. A lock-step sim holds its clock only while it renders the next
 #: frame or waits for the recorder to acknowledge a command (milliseconds); a controller step, however
 #: long (inline refits), is in the same callback as the command that restarts the count.
 CLOCK_STALL_S = 1.0
-#: Ranges of the numeric `TUNABLE` parameters (ControllerConfig then checks what they must satisfy together).
-TUNABLE_RANGES = {'b1': (0.0, 1e6), 'b2': (0.0, 1e6), 'quantile': (0.0, 10.0), 'eta': (0.0, 1e6), 'lam': (0.0, 1e6),
-                  'alpha': (1e-12, 1e6), 'gp_budget': (1, MAX_BUDGET), 'filter_error_window': (0, 100_000)}
-
-
-def _parameter_value(value: object) -> object:
-    """A ControllerConfig value as a ROS parameter default: tuples as float lists (DOUBLE_ARRAY)."""
-    return [float(v) for v in value] if isinstance(value, tuple) else value
-
-
-def _tunable_descriptor(name: str, text: str) -> ParameterDescriptor:
-    """The descriptor of a `TUNABLE` parameter: its range from `TUNABLE_RANGES`, if it is a number."""
-    if name not in TUNABLE_RANGES:
-        return described(text)
-    low, high = TUNABLE_RANGES[name]
-    return (int_param if isinstance(low, int) else float_param)(text, low, high, read_only=True)
 
 
 class ControllerNode(GpmpcNode):
@@ -62,119 +42,23 @@ class ControllerNode(GpmpcNode):
     def __init__(self, **kwargs: Any) -> None:
         """kwargs: rclpy Node options (context, parameter_overrides), for tests."""
         super().__init__('controller_node', **kwargs)
-        scenario = check_choice('scenario', self.declare_parameter(
-            'scenario', 'experiment', described('paper parameter set', choices=SCENARIOS)).value, SCENARIOS)
-        kind = check_choice('kind', self.declare_parameter(
-            'kind', 'gpmpc', described('controller: GPMPC, nominal-only T-MPC or quadratic-terminal Q-GPMPC',
-                                        choices=KINDS)).value, KINDS)
-        y_c = self.declare_parameter(
-            'y_c', 0.2, float_param('feature height above the optical axis [m]', 0.01, 5.0, read_only=True)).value
-        horizon = self.declare_parameter(
-            'horizon', 20, int_param('prediction horizon M [steps]', 1, MAX_HORIZON, read_only=True)).value
-        iterations = self.declare_parameter(
-            'iterations', 0, int_param('iLQR iterations C per step (fewer once converged); 0 = the scenario\'s '
-                                       '(experiment 10, table1 the paper\'s 2)', 0, 50, read_only=True)).value
-        cold_iterations = self.declare_parameter(
-            'cold_start_iterations', 0, int_param(
-                'iLQR iterations of a solve without a warm start: the first, and the first after a stop other than '
-                'at the target (exempt from the deadline); 0 = the scenario\'s (experiment 50, table1 C)', 0, 500,
-                read_only=True)).value
-        timeout = self.declare_parameter(
-            'timeout', 0.25, float_param('maximum age of feature, heading and odometry before the '
-                                         'command is zeroed [s]', 0.01, 5.0, read_only=True)).value
-        deadline = self.declare_parameter(
-            'deadline', 0.0, float_param('maximum controller step time (GP update + solve), slower steps '
-                                         'publish the fallback [s]; 0 = none', 0.0, 1.0, read_only=True)).value
-        fallback = check_choice('deadline_fallback', self.declare_parameter(
-            'deadline_fallback', 'tmpc', described('command of a step that missed the deadline: the nominal '
-                                                   'T-MPC\'s for the same state, or zero',
-                                                   choices=FALLBACKS)).value, FALLBACKS)
-        gp_refit = check_choice('gp_refit', self.declare_parameter(
-            'gp_refit', 'background', described('GP hyperparameter refits: in a worker process, off the control '
-                                                'path, or inline (reproducible by gpmpc replay)',
-                                                choices=REFIT_MODES)).value, REFIT_MODES)
-        refit_every = self.declare_parameter(
-            'gp_refit_every', ControllerConfig.gp_refit_every, int_param(
-                'refit the GP hyperparameters every this many new points (a refit at 200 points: ~70-150 ms '
-                'of CPU)', 1, 100000, read_only=True)).value
-        curvatures = tuple(CURVATURES)
-        terminal_hessian = check_choice('terminal_hessian', self.declare_parameter(
-            'terminal_hessian', ControllerConfig.terminal_hessian, described(
-                'the solver\'s curvature of the Lorentzian terminal cost', choices=curvatures)).value, curvatures)
-        solve_ahead = self.declare_parameter(
-            'solve_ahead', False, described('answer each feature at once from a solution prepared for its '
-                                            'predicted state (iLQR feedback on the difference), and learn and '
-                                            'solve for the next one after the command is out; false = learn '
-                                            'and solve between feature and command, as Algorithm 1',
-                                            read_only=True)).value
-        solve_budget = self.declare_parameter(
-            'solve_budget', ControllerConfig.solve_budget, float_param(
-                'wall time into a warm solve by which its iLQR iterations end: one after the first starts only '
-                'if, at the pace of the one before, it ends in time (real time: the iterations the frame '
-                'leaves room for) [s]; 0 = always C, reproducibly (lock-step, replay)',
-                0.0, 1.0, read_only=True)).value
-        cold_solve_budget = self.declare_parameter(
-            'cold_solve_budget', ControllerConfig.cold_solve_budget, float_param(
-                'the same for a cold solve (cold_start_iterations: the first, and the first after a stop), which '
-                'the deadline exempts: a 200-point GP loaded from gp_file made 50 cold iterations 0.4-0.8 s, '
-                'longer than timeout, so each command was zeroed as it went out and the next solve was cold '
-                'again [s]; 0 = all cold_start_iterations (lock-step, replay)',
-                0.0, 1.0, read_only=True)).value
-        solver_threads = self.declare_parameter(
-            'solver_threads', ControllerConfig.solver_threads, int_param(
-                'threads of a solve: 1 = this node\'s executor thread only; 2 = its forward passes share each '
-                'stage\'s GP outputs with a second thread, which also computes a linearising pass\'s derivatives '
-                'a stage behind (the same commands, sooner: GPMPC step median ~12 % lower on 2 cores)', 1, 2,
-                read_only=True)).value
-        self._latency_budget_ns = int(NS_PER_S * self.declare_parameter(
-            'latency_budget', 0.0, float_param(
-                'the same as solve_budget, counted from the image\'s stamp (on this node\'s clock), so that a '
-                'frame that arrives late is answered sooner [s]; 0 = none. Both this '
-                'and solve_budget apply. For camera stamps on this host\'s clock only: a D435\'s stamps '
-                'already lag by its transfer', 0.0, 1.0, read_only=True)).value)
-        if self._latency_budget_ns and self.get_parameter('use_sim_time').value:
-            raise ValueError('parameter latency_budget must be 0 with use_sim_time: an image\'s age in sim time '
-                             'says nothing about the wall time its solve may take')
-        ahead_tolerance = self.declare_parameter(
-            'ahead_tolerance', ControllerConfig.ahead_tolerance, float_param(
-                'solve_ahead: largest difference between a measured state and its prediction (any of x_i, '
-                'y_i, theta [rad], v [m/s], w [rad/s]) that the feedback answers; beyond it, a full solve',
-                0.0, 10.0, read_only=True)).value
-        watchdog = self.declare_parameter(
-            'watchdog_period', 0.05, float_param('period of the stale-input check [s]', 0.005, 1.0,
-                                                 read_only=True)).value
-        diagnostics = self.declare_parameter(
-            'diagnostics_period', 1.0, float_param('period of the diagnostics message [s, steady clock]', 0.05, 60.0,
-                                                   read_only=True)).value
-        self._wait_for_stamps = self.declare_parameter(
-            'wait_for_stamps', False, described('lock-step: act on a feature only once the heading and odometry '
-                                                'of its stamp have arrived (the sim stamps a frame\'s messages '
-                                                'alike), so the run does not depend on arrival order')).value
-        self._gp_file = self.declare_parameter(
-            'gp_file', '', described('learned GP (npz): loaded at start if it exists, saved periodically and '
-                                      'on shutdown; empty = start fresh, save nothing')).value
-        gp_save_period = self.declare_parameter(
-            'gp_save_period', 10.0, float_param('period of saving the learned GP to gp_file, so that it survives '
-                                                'a crash or SIGKILL [s]; 0 = on shutdown only', 0.0, 3600.0,
-                                                read_only=True)).value
-        if self._gp_file and kind == 'tmpc':  # before, ignored without a word
-            raise ValueError("parameter gp_file: kind 'tmpc' (T-MPC) has no GP to load or save; leave gp_file empty")
+        scenario, kind = (self.declare(controller_table()[name]) for name in ('scenario', 'kind'))
+        # the tuning parameters' defaults are the scenario's
+        values = {'scenario': scenario, 'kind': kind, 'use_sim_time': self.get_parameter('use_sim_time').value,
+                  **{name: self.declare(spec) for name, spec in controller_table(scenario, kind).items()
+                     if name not in ('scenario', 'kind')}}
+        check_controller(values)
+        timeout, deadline, fallback = values['timeout'], values['deadline'], values['deadline_fallback']
+        self._latency_budget_ns = int(NS_PER_S * values['latency_budget'])
+        self._wait_for_stamps, self._gp_file = values['wait_for_stamps'], values['gp_file']
         if self._gp_file:
             output_file(self._gp_file)   # a directory, or one that cannot be made, fails now, not at every save
-        preset = scenario_config(scenario, kind)
-        tuning = {name: self.declare_parameter(name, _parameter_value(getattr(preset, name)),
-                                               _tunable_descriptor(name, text)).value
-                  for name, text in TUNABLE.items()}
-        config = scenario_config(scenario, kind, y_c=y_c, horizon=horizon, iterations=iterations, gp_refit=gp_refit,
-                                 gp_refit_every=refit_every, terminal_hessian=terminal_hessian,
-                                 ahead_tolerance=ahead_tolerance, cold_start_iterations=cold_iterations,
-                                 solve_budget=solve_budget, cold_solve_budget=cold_solve_budget,
-                                 solver_threads=solver_threads, **tuning)
+        config = node_config(values, gp_refit=values['gp_refit'])
         # The fallback answers within the deadline even from cold: C iterations only.
         backup = (Controller(dataclasses.replace(config, kind='tmpc', cold_start_iterations=config.iterations))
                   if deadline and fallback == 'tmpc' else None)
         self._servo = Servo(self._make_controller(config), fallback=backup, timeout_s=timeout,
-                            deadline_s=deadline, solve_ahead=solve_ahead)
+                            deadline_s=deadline, solve_ahead=values['solve_ahead'])
         self._servo.warm_up()
         self._latency = LatencyWindow()  # [ms] image stamp -> cmd_vel publish, on this node's clock
         self._servoing_latency = LatencyWindow()  # [ms] the same for the commands a controller step made
@@ -192,17 +76,18 @@ class ControllerNode(GpmpcNode):
         # Last: the executor serves ready subscriptions in creation order, so a frame's heading and
         # odometry that are waiting beside its feature are taken first.
         self.create_subscription(PointStamped, 'gpmpc/feature', self._on_feature, LATEST_QOS)
-        self.create_timer(watchdog, self._on_watchdog)
+        self.create_timer(values['watchdog_period'], self._on_watchdog)
         self._moving = False  # the last command was not zero
-        self._clock_watch = ClockWatch(stall_s=CLOCK_STALL_S, ahead_s=timeout) if self.get_parameter('use_sim_time').value else None
+        self._clock_watch = ClockWatch(stall_s=CLOCK_STALL_S, ahead_s=timeout) if values['use_sim_time'] else None
         steady = Clock(clock_type=ClockType.STEADY_TIME)  # a timer on the sim clock stops with it
         if self._clock_watch is not None:
-            self.create_timer(watchdog, self._on_clock_watchdog, clock=steady)
-        self.create_timer(diagnostics, self._publish_diagnostics, clock=steady)
-        if self._gp_file and gp_save_period > 0 and self._servo.controller.gp is not None:
-            self.create_timer(gp_save_period, self._save_gp)
+            self.create_timer(values['watchdog_period'], self._on_clock_watchdog, clock=steady)
+        self.create_timer(values['diagnostics_period'], self._publish_diagnostics, clock=steady)
+        if self._gp_file and values['gp_save_period'] > 0 and self._servo.controller.gp is not None:
+            self.create_timer(values['gp_save_period'], self._save_gp)
         self.get_logger().info(f'{kind} on the {scenario} parameters, target o* = {list(config.o_star)}, '
-                               f'timeout {timeout} s, deadline {deadline} s ({fallback}), {gp_refit} GP refits')
+                               f'timeout {timeout} s, deadline {deadline} s ({fallback}), '
+                               f'{values["gp_refit"]} GP refits')
 
     def _make_controller(self, config: ControllerConfig) -> Controller:
         if self._gp_file and Path(self._gp_file).is_file():

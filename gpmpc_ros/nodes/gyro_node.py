@@ -10,8 +10,9 @@ from sensor_msgs.msg import Imu
 from std_srvs.srv import Trigger
 
 from gpmpc_ros.io.messages import MessageError, header_time, imu_yaw_rate
-from gpmpc_ros.nodes.common import SENSOR_QOS, STATE_PUB_QOS, WARN_PERIOD_S, GpmpcNode, described, float_param, run
-from gpmpc_ros.nodes.heading import MAX_STILL_RATE, HeadingIntegrator, StillPeriodError
+from gpmpc_ros.io.parameters import GYRO
+from gpmpc_ros.nodes.common import SENSOR_QOS, STATE_PUB_QOS, WARN_PERIOD_S, GpmpcNode, run
+from gpmpc_ros.nodes.heading import HeadingIntegrator, StillPeriodError
 
 
 class GyroNode(GpmpcNode):
@@ -20,23 +21,9 @@ class GyroNode(GpmpcNode):
     def __init__(self, **kwargs: Any) -> None:
         """kwargs: rclpy Node options (context, parameter_overrides), for tests."""
         super().__init__('gyro_node', **kwargs)
-        initial = self.declare_parameter(
-            'initial_heading', 0.0,
-            float_param('heading θ at the first IMU sample [rad]; -π/6 for the paper experiment',
-                        -2.0 * math.pi, 2.0 * math.pi, read_only=True)).value
-        still = self.declare_parameter(
-            'bias_duration', 1.0,
-            float_param('initial still period over which the gyro bias is averaged [s]; no heading '
-                        'is published before it ends', 0.0, 60.0, read_only=True)).value
-        still_rate = self.declare_parameter(
-            'max_still_rate', MAX_STILL_RATE,
-            float_param('largest |mean| and spread (std) of the still period\'s yaw rates [rad/s]; a period '
-                        'beyond it (the robot moved) is refused with a warning and starts again (a Kobuki '
-                        'gyro\'s bias is ~0.01 rad/s)', 0.001, 1.0, read_only=True)).value
-        self._report_calibration = self.declare_parameter(
-            'report_calibration', False,
-            described('publish z = NaN for each IMU sample of the still period instead of nothing, so that a '
-                      'lock-step controller (wait_for_stamps) waits for every frame\'s heading', read_only=True)).value
+        initial, still, still_rate, self._report_calibration = (
+            self.declare(GYRO[name]) for name in ('initial_heading', 'bias_duration', 'max_still_rate',
+                                                  'report_calibration'))
         self._integrator = HeadingIntegrator(initial_heading=initial, bias_duration_s=still,
                                              max_still_rate=still_rate)
         self._pub = self.create_publisher(Vector3Stamped, 'gpmpc/heading', STATE_PUB_QOS)

@@ -8,8 +8,8 @@ from rclpy.exceptions import InvalidParameterValueException
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import CameraInfo, Image
 
-from gpmpc_ros.nodes.common import (SENSOR_QOS, STATE_PUB_QOS, WARN_PERIOD_S, GpmpcNode, described, float_param,
-                                    int_param, run)
+from gpmpc_ros.io.parameters import PERCEPTION, tag_id_spec
+from gpmpc_ros.nodes.common import SENSOR_QOS, STATE_PUB_QOS, WARN_PERIOD_S, GpmpcNode, run
 from gpmpc_ros.perception.camera_model import CameraModel, camera_info_fields
 from gpmpc_ros.perception.image import message_fields
 from gpmpc_ros.perception.pipeline import perceive
@@ -30,24 +30,16 @@ class PerceptionNode(GpmpcNode):
     def __init__(self, **kwargs: Any) -> None:
         """kwargs: rclpy Node options (context, parameter_overrides), for tests."""
         super().__init__('perception_node', **kwargs)
-        d = self.declare_parameter
-        family = d('family', 'tag36h11', described('AprilTag family (pupil-apriltags)')).value
-        decimate = d('quad_decimate', 2.0, float_param(
-            'detector input decimation, 1 = full resolution (slower, finds smaller tags)', 1.0, 8.0,
-            read_only=True)).value
-        threads = d('nthreads', 1, int_param('detector threads', 1, 16, read_only=True)).value
+        family, decimate, threads = (self.declare(PERCEPTION[name])
+                                     for name in ('family', 'quad_decimate', 'nthreads'))
         detector = TagDetector(family=family, nthreads=threads, quad_decimate=decimate)
-        last_id = detector.id_count - 1   # the range follows the family: tag16h5 has 30 ids, tagStandard41h12 2115
-        try:
-            self._tag_id = d('tag_id', 0, int_param(f'tag id to follow, of {family}\'s 0 to {last_id}; -1 follows '
-                                                    'the largest tag', -1, last_id, read_only=True)).value
+        try:   # the range follows the family: tag16h5 has 30 ids, tagStandard41h12 2115
+            self._tag_id = self.declare(tag_id_spec(family, detector.id_count))
         except InvalidParameterValueException:   # rclpy's message names neither the family nor why
+            last_id = detector.id_count - 1
             raise ValueError(f'parameter tag_id out of range: {family} has ids 0 to {last_id}, expected an integer '
                              f'in [-1, {last_id}] (-1 = the largest tag)') from None
-        margin = d('roi_margin', 0.5, float_param(
-            'search a window this many tag sizes around the last detection first, the whole frame when the '
-            'tag is not there (~1 ms instead of ~6 ms at 640x480); 0 = always the whole frame', 0.0, 10.0,
-            read_only=True)).value
+        margin = self.declare(PERCEPTION['roi_margin'])
         self._detector = finder(detector, tag_id=self._tag_id, roi_margin=margin)
         self._camera: CameraModel | None = None
         self._image_size: tuple[int, int] | None = None   # (width, height) [px] of the camera_info's images
