@@ -2,6 +2,7 @@
 import dataclasses
 import json
 import math
+import re
 import signal
 import subprocess
 import time
@@ -28,7 +29,7 @@ from gpmpc_ros.nodes.gyro_node import GyroNode
 from gpmpc_ros.nodes.perception_node import PerceptionNode
 from gpmpc_ros.nodes.servo import Servo
 from gpmpc_ros.nodes.sim_robot_node import SimRobotNode
-from gpmpc_ros.nodes.sim import SimRobot
+from gpmpc_ros.nodes.sim import SimRobot, check_tag_views
 from gpmpc_ros.perception.image import array_to_image
 from rclpy_helpers import spin_until
 
@@ -991,14 +992,11 @@ def test_sim_applies_nothing_of_a_parameter_request_it_refuses(ros):
      r'not wholly in the 640x480 image \(corners at .* px\), expected its corners in \[0, 639\] x \[0, 479\] px$'),
     ({'initial_state': [0.5, 0.4, 0.0, 0.0, 0.0]}, r'^parameter initial_state: .* not wholly in the 640x480 image'),
     ({'tag_size': 1.5}, r'^parameter initial_state: .* the tag \(tag_size 1.5 m\) is not wholly in'),
-    ({'initial_state': [0.0, 0.01, 0.0, 0.0, 0.0]},     # 20 m away
-     r'^parameter initial_state: .* the tag \(tag_size 0.16 m, 20 m away\) is 4.8 px across, expected at least 16 px'),
     ({'initial_state': [0.5, 0.07, math.nan, 0.0, 0.0]},   # was "o0 must be 5 finite numbers ..., got array(...)"
      r'^parameter initial_state: non-finite entries in \[0.5, 0.07, nan, 0.0, 0.0\]$'),
     ({'initial_state': [0.5, 0.07, 1e300, 0.0, 0.0]}, r'^parameter initial_state: theta \[rad\] = 1e\+300 beyond ±6.28319$'),
     ({'initial_state': [0.5, 0.07, 0.0, 50.0, 0.0]}, r'^parameter initial_state: v \[m/s\] = 50 beyond ±0.7$'),
     ({'initial_state': [0.5, 0.07, 0.0, 0.0, 500.0]}, r'^parameter initial_state: w \[rad/s\] = 500 beyond ±100$'),
-    ({'task_starts': [0.3, 0.08, 0.0, 0.01]}, r'^parameter task_starts: from \[x_i, y_i\] = \[0, 0.01\] .* px across'),
     ({'task_starts': [0.3, 0.08, 0.53, 0.07]}, r'^parameter task_starts: from \[x_i, y_i\] = \[0.53, 0.07\] .* not wholly'),
     ({'task_starts': [0.3, math.inf]}, r'^parameter task_starts: non-finite entries in \[0.3, inf\]$'),
 ])
@@ -1007,6 +1005,20 @@ def test_sim_refuses_a_start_its_tag_cannot_be_detected_from_naming_it(ros, over
     context, _, _ = ros
     with pytest.raises(ValueError, match=message):
         SimRobotNode(context=context, parameter_overrides=[Parameter(k, value=v) for k, v in overrides.items()])
+
+
+@pytest.mark.parametrize('name, starts, warned', [
+    ('initial_state', [[0.0, 0.01, 0.0, 0.0, 0.0]], [r'\[0, 0.01\] .* \(tag_size 0.16 m, 20 m away\) is 4.8 px across']),
+    ('task_starts', [[0.3, 0.08, 0.0, 0.0, 0.0], [0.0, 0.01, 0.0, 0.0, 0.0]], [r'\[0, 0.01\] .* px across, below the 16']),
+    ('initial_state', [[0.5, 0.07, 0.0, 0.0, 0.0]], []),
+])
+def test_a_start_whose_tag_is_too_small_to_detect_is_warned_of(name, starts, warned):
+    """A tag in view but too small for perception's quad_decimate 2 is a warning (a sim tested alone in a small
+    image has its use for it); a tag not wholly in view stops the sim (above)."""
+    sim = SimRobot(PlantConfig.experiment(), np.array(starts[0], float), tag_size=0.16, tag_id=0,
+                   intrinsics=(607.5, 606.2, 325.5, 243.8))
+    found = check_tag_views(name, sim, np.array(starts, float))
+    assert len(found) == len(warned) and all(re.search(w, f) for w, f in zip(warned, found)), found
 
 
 @pytest.mark.parametrize('family, tag_id, last', [('tagStandard41h12', 1000, None), ('tag16h5', 29, None),

@@ -84,18 +84,28 @@ def check_in_image(name: str, points: np.ndarray, *, intrinsics: tuple[float, fl
                          '(ahead of the camera)')
 
 
-def check_tag_views(name: str, sim: SimRobot, starts: np.ndarray) -> None:
+def check_tag_views(name: str, sim: SimRobot, starts: np.ndarray) -> list[str]:
     """A ValueError naming `name` unless from each start o0 of `starts` (N, 5) `sim` images its tag wholly
-    and large enough to be detected (`SimRobot.view_problem`).
+    (`SimRobot.view_problem`); returns a warning for each start whose tag is smaller than perception
+    detects at its default `quad_decimate` (`MIN_TAG_SIDE_PX`).
 
     The centre inside the image (`check_in_image`) is not enough: from [0.53, 0.07] a corner was out of
     it, from [0.0, 0.01] the tag (20 m away) was 5 px across; either way no feature, no command, for good.
+    A small tag only warns: a perception_node at quad_decimate 1, or a test of the sim alone in a small
+    image, has its use for it.
     """
+    warnings = []
     for o0 in np.reshape(starts, (-1, 5)):
+        where = f'parameter {name}: from [x_i, y_i] = [{o0[0]:g}, {o0[1]:g}] at theta {o0[2]:.4g} rad'
         problem = sim.view_problem(o0)
         if problem is not None:
-            raise ValueError(f'parameter {name}: from [x_i, y_i] = [{o0[0]:g}, {o0[1]:g}] at theta {o0[2]:.4g} rad '
-                             f'{problem}')
+            raise ValueError(f'{where} {problem}')
+        side = sim.tag_side_px(o0)
+        if side < MIN_TAG_SIDE_PX:
+            warnings.append(f'{where} the tag (tag_size {sim.tag_size:g} m, {sim.plant.config.y_c / o0[1]:.3g} m '
+                            f'away) is {side:.1f} px across, below the {MIN_TAG_SIDE_PX:g} px perception detects at '
+                            'quad_decimate 2: no feature will come (a larger y_i or tag_size)')
+    return warnings
 
 
 class SimRobot:
@@ -158,25 +168,31 @@ class SimRobot:
         a detector can find it; a frame without it has no feature, and no command, to wait for."""
         return self._in_image(self._tag_pixels(self.corners_camera()))
 
-    def view_problem(self, o0: np.ndarray) -> str | None:
-        """Why the tag could not be detected from the start o0 = [x, y, θ, v, w]; None if it can.
+    @property
+    def tag_size(self) -> float:
+        """Side of the tag's black square [m]."""
+        return self._tag_size
 
-        Not wholly in the image, or its shortest side below `MIN_TAG_SIDE_PX`. The current task is
-        left as it is.
-        """
+    def _start_pixels(self, o0: np.ndarray) -> np.ndarray | None:
+        """The tag's corner pixels (4, 2) from the start o0 = [x, y, θ, v, w]; None behind the camera."""
         plant = Plant(self._config, o0, seed=self._seed)
-        pixels = self._tag_pixels(plant.points_in_camera(self._tag_world(plant)))
+        return self._tag_pixels(plant.points_in_camera(self._tag_world(plant)))
+
+    def view_problem(self, o0: np.ndarray) -> str | None:
+        """Why the tag is not wholly in the image from the start o0 = [x, y, θ, v, w]; None if it is.
+        The current task is left as it is."""
+        pixels = self._start_pixels(o0)
         width, height = self.size
         if not self._in_image(pixels):
             where = 'behind the camera' if pixels is None else f'corners at {np.round(pixels, 1).tolist()} px'
             return (f'the tag (tag_size {self._tag_size:g} m) is not wholly in the {width}x{height} image '
                     f'({where}), expected its corners in [0, {width - 1}] x [0, {height - 1}] px')
-        side = float(np.min(np.linalg.norm(pixels - np.roll(pixels, 1, axis=0), axis=1)))
-        if side < MIN_TAG_SIDE_PX:
-            return (f'the tag (tag_size {self._tag_size:g} m, {plant.config.y_c / o0[1]:.3g} m away) is {side:.1f} px '
-                    f'across, expected at least {MIN_TAG_SIDE_PX:g} px (what perception detects at quad_decimate 2): '
-                    'a larger y_i or tag_size')
         return None
+
+    def tag_side_px(self, o0: np.ndarray) -> float:
+        """The tag's shortest imaged side [px] from the start o0, which `view_problem` found in view."""
+        pixels = self._start_pixels(o0)
+        return float(np.min(np.linalg.norm(pixels - np.roll(pixels, 1, axis=0), axis=1)))
 
     def image(self) -> np.ndarray:
         """(height, width, 3) uint8 RGB camera image; black when the tag is behind the camera."""

@@ -58,7 +58,7 @@ class SimRobotNode(GpmpcNode):
             'plant preset of core.plant.PlantConfig', choices=PLANTS)).value, PLANTS)
         o0_values = d('initial_state', [0.5, 0.07, -math.pi / 6, 0.0, 0.0], described(
             'o_0 = [x, y (normalised), theta (rad, |theta| <= 2 pi), v (m/s), w (rad/s); |v|, |w| within the '
-            'plant\'s saturation, else 100]; the tag wholly in the image and at least 16 px across')).value
+            'plant\'s saturation, else 100]; the tag wholly in the image (below 16 px across: a warning)')).value
         y_c = d('y_c', 0.2, float_param('feature (tag centre) height above the optical axis [m]', 0.01, 5.0,
                                         read_only=True)).value
         rate = d('frame_rate', 30.0, float_param('camera frame rate [Hz]', 1.0, 120.0, read_only=True)).value
@@ -94,7 +94,7 @@ class SimRobotNode(GpmpcNode):
             0.0, 1e6)).value)
         starts = np.array(d('task_starts', [0.3, 0.08, 0.1, 0.11, -0.3, 0.09, 0.45, 0.12], described(
             'task starts [x0, y0, x1, y1, ...] (normalised image point; heading kept, robot at rest; from each, '
-            'at the initial heading, the tag wholly in the image and at least 16 px across)')).value,
+            'at the initial heading, the tag wholly in the image; below 16 px across: a warning)')).value,
             dtype=float)
         self._muted = _parse_mute(d('mute', '', described(
             f'comma-separated streams not published, settable at run time (of: {", ".join(STREAMS)})',
@@ -110,9 +110,10 @@ class SimRobotNode(GpmpcNode):
         self._tasks = 0
         self._sim = SimRobot(config, o0, tag_size=tag_size, tag_id=tag_id, intrinsics=intrinsics,
                              width=width, height=height, noise_std=noise, seed=seed)
-        check_tag_views('initial_state', self._sim, o0)
-        check_tag_views('task_starts', self._sim, np.column_stack([
-            self._task_starts, np.tile([o0[2], 0.0, 0.0], (len(self._task_starts), 1))]))
+        task_starts = np.column_stack([self._task_starts, np.tile([o0[2], 0.0, 0.0], (len(self._task_starts), 1))])
+        for warning in check_tag_views('initial_state', self._sim, o0) + check_tag_views('task_starts', self._sim,
+                                                                                         task_starts):
+            self.get_logger().warning(warning)
         self._period_ns = int(round(NS_PER_S / rate))
         self._info = CameraInfo(**self._sim.camera_info())
         self._image_pub = self.create_publisher(Image, 'camera/color/image_raw', SENSOR_QOS)
