@@ -9,9 +9,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from rosbags.rosbag2 import StoragePlugin, Writer
 
 from gpmpc_ros.commands.loop import config_file
-from gpmpc_ros.io.bags import TYPESTORE, BagError, BagWriter, read_messages
+from gpmpc_ros.io.bags import TYPESTORE, BagError, BagWriter, read_cdr, read_messages
 
 BIN = Path(sys.executable).parent
 NODES = ('perception_node', 'gyro_node', 'controller_node', 'sim_robot_node')
@@ -140,10 +141,27 @@ def test_bad_params_file_to_node(node, kind, good_bag, tmp_path):
     _assert_one_error_line(rc, err, bad)
 
 
-def test_damaged_chunk_is_an_error_not_a_short_read(good_bag, tmp_path):
-    """rosbags ends its iteration early at a zeroed chunk, without an error."""
-    with pytest.raises(BagError, match=r'damaged bag: read \d+ of the 300 messages its index lists'):
-        list(read_messages(_bad_bag('zeroed chunk', good_bag, tmp_path)))
+def _without_crcs(good: Path, path: Path) -> Path:
+    """`good` written again by rosbags' own writer, whose chunks carry no CRC (as other tools' bags may not)."""
+    with Writer(path, version=9, storage_plugin=StoragePlugin.MCAP) as writer:
+        connections = {}
+        for m in read_cdr(good):
+            if m.topic not in connections:
+                connections[m.topic] = writer.add_connection(m.topic, m.msgtype, typestore=TYPESTORE)
+            writer.write(connections[m.topic], m.timestamp, m.msg)
+    return path
+
+
+@pytest.mark.parametrize('crcs, error', [
+    (True, 'damaged or truncated bag: an MCAP chunk fails its CRC check: the file changed after it was written$'),
+    (False, r'damaged bag: read \d+ of the 300 messages its index lists$')])
+def test_damaged_chunk_is_an_error_not_a_short_read(good_bag, tmp_path, crcs, error):
+    """rosbags ends its iteration early at a zeroed chunk, without an error; in a bag the package wrote, the
+    chunk's CRC names the damage first (before, that bag carried no CRCs either)."""
+    bag = good_bag if crcs else _without_crcs(good_bag, tmp_path / 'plain')
+    (tmp_path / 'damaged').mkdir()
+    with pytest.raises(BagError, match=error):
+        list(read_messages(_bad_bag('zeroed chunk', bag, tmp_path / 'damaged')))
 
 
 def test_replay_into_existing_directory_leaves_no_partial_bag(good_bag, tmp_path):

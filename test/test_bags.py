@@ -1,4 +1,5 @@
 """gpmpc_ros.io.bags: round trips, ROS 1 input, and one clear error per damaged file."""
+import re
 from pathlib import Path
 
 import pytest
@@ -103,3 +104,40 @@ def test_damaged_bags_raise_one_error_naming_the_file(tmp_path, make, what, read
         read(path)
     assert str(err.value).startswith(f'{path}: ')
     assert '(' not in str(err.value)  # no tuple repr of rosbags' inner error
+
+
+@pytest.mark.parametrize('k', [1, 100, 199])  # the message whose bytes change: first, middle, last chunk bytes
+def test_a_changed_byte_in_a_package_written_bag_is_an_error(tmp_path, k):
+    """rosbags' MCAP writer leaves each chunk's CRC 0 ("not recorded"): before, a flipped bit in a recorded
+    velocity was read back silently as another velocity."""
+    bag = _write(tmp_path / 'bag', n=200)
+    assert [m.msg.linear.x for m in read_messages(bag)] == pytest.approx([0.1 * i for i in range(200)])
+    mcap = next(bag.glob('*.mcap'))
+    data = bytearray(mcap.read_bytes())
+    at = data.find(bytes(TYPESTORE.serialize_cdr(_twist(0.1 * k, -0.05 * k), TWIST)))
+    assert at > 0
+    data[at + 4] ^= 0x01  # the lowest bit of linear.x's mantissa, after the 4-byte CDR header
+    mcap.write_bytes(bytes(data))
+    with pytest.raises(BagError) as err:
+        list(read_messages(bag))
+    assert str(err.value) == f'{bag}: damaged or truncated bag: an MCAP chunk fails its CRC check: the file changed ' \
+                             'after it was written'
+
+
+@pytest.mark.parametrize('msgtype, cdr, what', [
+    ('std_msgs/msg/String', b'\x00\x01\x00\x00' + bytes(4), 'Invalid string length 0'),
+    ('std_msgs/msg/String', b'\x00\x01\x00\x00\x03\x00\x00\x00abc', 'Missing string terminator'),
+    ('std_msgs/msg/Float64MultiArray', b'\x00\x01\x00\x00' + b'\xff' * 8, 'Invalid sequence length'),
+    (TWIST, b'\x00\x01\x00\x00' + bytes(10), 'buffer'),
+])
+def test_a_message_that_does_not_decode_is_a_damaged_bag_naming_the_file(tmp_path, msgtype, cdr, what):
+    """Bytes overwritten inside a message (in a bag without chunk CRCs): before, "cannot read bag: Invalid
+    string length 0 at offset 8.", which does not say the bag is damaged."""
+    bag = tmp_path / 'bag'
+    with BagWriter(bag) as writer:
+        writer.write('/cmd_vel', TWIST, 1, _twist(0.1, 0.0))
+        writer.write_cdr('/x', msgtype, 2, cdr)
+    with pytest.raises(BagError, match=rf'^{re.escape(str(bag))}: damaged bag: message 2 of 2, on /x, does not decode '
+                                       rf'as {msgtype}: .*{what}') as err:
+        list(read_messages(bag))
+    assert '\n' not in str(err.value)

@@ -32,6 +32,8 @@ def test_real_time_servoing_is_timed_from_the_first_feature(tmp_path):
 
 
 def test_a_loop_can_record_only_what_it_judges(tmp_path, monkeypatch):
+    import os
+
     from gpmpc_ros.io.bags import read_messages
 
     monkeypatch.delenv('ROS_LOG_DIR')  # conftest's: the loop's own choice is tested here
@@ -40,7 +42,10 @@ def test_a_loop_can_record_only_what_it_judges(tmp_path, monkeypatch):
     assert {m.topic for m in read_messages(result.bag)} == {'/gpmpc/feature', '/gpmpc/heading', '/gpmpc/command',
                                                            '/diagnostics'}
     assert result.summary['commands'] >= 30, result.summary
-    assert len(list((tmp_path / 'ros_log').glob('*.log'))) == 4  # the nodes' rcl logs, not in ~/.ros/log
+    # The nodes' rcl logs, not in ~/.ros/log (beside them the in-process recorder's, when this process's rcl
+    # logging started in this run)
+    logs = [p for p in (tmp_path / 'ros_log').glob('*.log') if not p.name.startswith(f'python_{os.getpid()}_')]
+    assert len(logs) == 4, logs
 
 
 @pytest.mark.parametrize('layout', ['pip', 'colcon', 'ament index only', 'none'])
@@ -202,9 +207,11 @@ def test_an_interrupted_loop_stops_its_nodes_and_keeps_its_bag(tmp_path):
 def test_a_loop_without_a_feature_gives_up_and_says_why(tmp_path, monkeypatch, capsys):
     import gpmpc_ros.commands.loop as loop
 
-    monkeypatch.setattr(loop, 'START_UP_LIMIT_S', 8.0)
+    # Long enough for every node to come up on a loaded machine: the message then blames the tag.
+    monkeypatch.setattr(loop, 'START_UP_LIMIT_S', 20.0)
+    # The sim refuses a start pose with the tag out of view: perception looks for another tag instead.
     result = run_loop(scenario='experiment', duration_s=5.0, out=tmp_path, progress=False,
-                      overrides={'sim_robot_node': {'initial_state': [0.53, 0.07, -0.5235987755982988, 0.0, 0.0]}})
+                      overrides={'perception_node': {'tag_id': 1}})
     assert result.died == []
     assert not result.summary['converged']
     assert 'is the tag in view' in capsys.readouterr().err
@@ -288,3 +295,29 @@ def test_a_loop_s_own_domain_is_never_the_shell_s(pid):
     shell = str(120 + pid % 100)
     domain = own_domain(pid, shell)
     assert domain != int(shell) and 120 <= domain <= 219
+
+
+@pytest.mark.parametrize('silent', [(), ('controller_node',), ('sim_robot_node', 'perception_node', 'gyro_node',
+                                                                  'controller_node')])
+def test_a_loop_without_a_feature_names_the_nodes_that_have_not_come_up(monkeypatch, capsys, silent):
+    """Before, a controller still starting (cold numba caches, loaded machine) after 60 s was put down to the
+    tag: "is the tag in view of the start pose?"."""
+    from types import SimpleNamespace
+
+    import gpmpc_ros.commands.loop as loop
+    from gpmpc_ros.core.controller import ControllerConfig
+
+    outputs = {'sim_robot_node': ('/camera/color/camera_info', '/odom', '/imu'),
+               'perception_node': ('/gpmpc/feature', '/gpmpc/corners'), 'gyro_node': ('/gpmpc/heading',),
+               'controller_node': ('/cmd_vel', '/gpmpc/command', '/diagnostics')}
+    monkeypatch.setattr(loop, 'START_UP_LIMIT_S', 0.3)
+    up = [topic for node, topics in outputs.items() if node not in silent for topic in topics]
+    recorder = SimpleNamespace(latest={}, counts=dict.fromkeys(up, 0), records=lambda topic: True)
+    died = loop._supervise(SimpleNamespace(died=lambda: []), recorder, ControllerConfig.experiment(), duration_s=10.0,
+                           real_time=False, stop_when_reached_s=None, progress=False, hook=None)
+    (line,) = capsys.readouterr().err.strip().splitlines()
+    assert died == [] and line.startswith('[loop] no feature after 0 s of wall time: ')
+    assert ('is the tag in view' in line) == (not silent), line
+    for node, topics in outputs.items():
+        named = f'{node} has not come up (nothing publishes {", ".join(topics)} yet; see {node}.log)'
+        assert (named in line) == (node in silent), line

@@ -2,6 +2,7 @@
 import json
 import math
 import os
+import re
 import stat
 from pathlib import Path
 
@@ -220,12 +221,14 @@ def test_odometry_reference_on_a_loop_bag_ignores_the_command_topic(tmp_path: Pa
     (['--demo', '--duration', '2.5'], '--duration: must be'),
     (['--demo', '--duration', 'nan'], '--duration: must be'),
     (['--demo', '--seeds', '0'], '--seeds: must be >= 1'),
-    (['--demo', '--dt', '0'], 'dt must be'),
-    (['--demo', '--fit-fraction', '1'], 'fit_fraction must be'),
-    (['--demo', '--fit-fraction', '0'], 'fit_fraction must be'),
-    (['--demo', '--max-effects', '-1'], 'max_effects must be'),
+    (['--demo', '--dt', '0'], '--dt: must be a number in [0.0001, 0.1], got 0.0'),
+    (['--demo', '--fit-fraction', '1'], '--fit-fraction: must be'),
+    (['--demo', '--fit-fraction', '0'], '--fit-fraction: must be'),
+    (['--demo', '--max-effects', '-1'], '--max-effects: must be an integer'),
+    (['--demo', '--bic-threshold', '-1'], '--bic-threshold: must be'),
     (['BAG', '--demo'], 'give either a BAG or --demo'),
-    (['BAG', '--dt', '-0.01'], 'dt must be'),
+    (['BAG', '--dt', '-0.01'], '--dt: must be'),
+    (['BAG', '--fit-fraction', 'nan'], '--fit-fraction: must be'),
     (['BAG', '--seeds', '0'], '--seeds 0: only for --demo'),
     (['BAG', '--duration', '5'], '--duration 5: only for --demo'),
     (['BAG', '--seeds', '3', '--duration', '20'], '--seeds 3 and --duration 20: only for --demo'),
@@ -236,7 +239,7 @@ def test_bad_arguments_are_one_line_and_no_output(lag_bag: Path, tmp_path: Path,
     argv = [str(lag_bag) if a == 'BAG' else a for a in argv]
     assert main(['mismatch', *argv, '--out', str(out)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and named in err[0], err
+    assert len(err) == 1 and named in err[0] and 'AnalysisOptions' not in err[0], err
     assert not out.exists()
 
 
@@ -348,3 +351,94 @@ def test_the_topics_read_are_reported_and_a_fallback_is_a_warning(lag_bag: Path,
     assert 'topics cmd /cmd_vel, odom /odom, imu /imu (gyro axis z)' in err and 'warning: no odom topic /nope' in err
     markdown = (out / 'report.md').read_text()
     assert f"Reference simulator: `{sim}` (angular {{'delay_s': 0.02}})" in markdown and '## Warnings' in markdown
+
+
+def _copied(source: Path, path: Path, twice: tuple[str, ...]) -> Path:
+    """A copy of bag `source` with every message of the topics `twice` recorded twice."""
+    with BagWriter(path) as bag:
+        for m in read_messages(source):
+            for _ in range(2 if m.topic in twice else 1):
+                bag.write(m.topic, m.msgtype, m.timestamp, m.msg)
+    return path
+
+
+@pytest.mark.parametrize('twice', [('/odom', '/imu'), ('/odom',), ('/cmd_vel', '/imu')])
+def test_messages_recorded_twice_are_read_once_with_a_warning(tmp_path: Path, twice: tuple[str, ...]) -> None:
+    """Before, the copies' zero differences halved the noise floor: an effect-free recording with /odom and
+    /imu recorded twice was named bumps on both axes."""
+    source = tmp_path / 'none'
+    write_recording(source, scenario_recording(SCENARIOS['none'], 0, duration_s=20.0))
+    original = load_recording(source)
+    recording = load_recording(_copied(source, tmp_path / 'twice', twice))
+    for name in ('cmd', 'odom', 'imu', 'gyro_axes'):
+        np.testing.assert_array_equal(getattr(recording, name).t, getattr(original, name).t)
+        np.testing.assert_array_equal(getattr(recording, name).values, getattr(original, name).values)
+    counts = {topic: len(getattr(original, name)) for name, topic in original.topics.items()}
+    assert recording.warnings == [f'{topic}: {counts[topic]} of its {2 * counts[topic]} messages repeat an earlier '
+                                  'one (same stamp and values): each is read once'
+                                  for topic in ('/cmd_vel', '/odom', '/imu') if topic in twice]
+    report = analyse(recording).report
+    assert not report['mismatch_found'] and report['effects'] == [], report['effects']
+
+
+def _two_runs(source: Path, path: Path, back_s: float) -> Path:
+    """Bag `source` recorded twice in a row: receive times go on, the second run's header stamps (commands
+    as TwistStamped, stamped too) start `back_s` before the first run's last stamp."""
+    T = TYPESTORE.types
+    messages = list(read_messages(source))
+    run_ns = max(m.timestamp for m in messages) - min(m.timestamp for m in messages)
+    with BagWriter(path) as bag:
+        for k in range(2):
+            for m in messages:
+                stamp_ns = m.timestamp + k * (run_ns - int(back_s * 1e9))
+                stamp = T['builtin_interfaces/msg/Time'](sec=stamp_ns // 10**9, nanosec=stamp_ns % 10**9)
+                if m.topic == '/cmd_vel':
+                    msg = T['geometry_msgs/msg/TwistStamped'](header=T['std_msgs/msg/Header'](stamp=stamp,
+                                                                                             frame_id=''), twist=m.msg)
+                    bag.write('/cmd', 'geometry_msgs/msg/TwistStamped', m.timestamp + k * (run_ns + 10**8), msg)
+                    continue
+                m.msg.header.stamp = stamp
+                bag.write(m.topic, m.msgtype, m.timestamp + k * (run_ns + 10**8), m.msg)
+    return path
+
+
+@pytest.mark.parametrize('back_s, error', [(20.0, True), (2.0, True), (0.2, False)])
+def test_header_stamps_that_restart_are_an_error_naming_the_topic_where_and_by_how_much(
+        tmp_path: Path, back_s: float, error: bool) -> None:
+    """Before, two effect-free runs in one bag were merged by stamp and named three effects (angular and
+    linear scale errors of 0.52 and 0.63, a gyro bias); a small step back is put in stamp order."""
+    source = tmp_path / 'none'
+    write_recording(source, scenario_recording(SCENARIOS['none'], 0, duration_s=20.0))
+    bag = _two_runs(source, tmp_path / 'two', back_s)
+    topics = TopicNames(cmd='/cmd')
+    if not error:
+        assert load_recording(bag, topics).warnings == []
+        return
+    with pytest.raises(BagError) as err:
+        load_recording(bag, topics)
+    found = re.match(rf'{re.escape(str(bag))}: /(cmd|odom|imu): header stamps go back ([\d.]+) s at its message '
+                     r'\d+, received 20\.\d\d s into the bag: two runs or a restarted clock in one bag', str(err.value))
+    assert found and float(found[2]) == pytest.approx(back_s, abs=0.1), str(err.value)
+    out = tmp_path / 'out'
+    assert main(['mismatch', str(bag), '--cmd-topic', '/cmd', '--out', str(out)]) == 2
+    assert not out.exists()
+
+
+@pytest.mark.parametrize('world_frame', [False, True])
+def test_the_odometry_frame_warning_is_worked_out_on_the_finite_samples(lag_bag: Path, tmp_path: Path,
+                                                                       world_frame: bool) -> None:
+    """Before, every fifth /odom linear.x NaN gave "twist.linear.y carries nan % of the speed"."""
+    Vector3 = TYPESTORE.types['geometry_msgs/msg/Vector3']
+    seen = [0]
+
+    def damage(topic: str, receive: int, msg: object) -> tuple[int, object]:
+        if topic == '/odom':
+            seen[0] += 1
+            v = msg.twist.twist.linear.x
+            msg.twist.twist.linear = Vector3(x=math.nan if seen[0] % 5 == 0 else 0.6 * v,
+                                             y=0.8 * v if world_frame else 0.0, z=0.0)
+        return receive, msg
+    warnings = load_recording(_rewritten(lag_bag, tmp_path / 'nan', damage)).warnings
+    frame = [w for w in warnings if 'REP 105' in w]
+    assert len(frame) == world_frame and not any('nan' in w for w in warnings), warnings
+    assert all(w.startswith('/odom: twist.linear.y carries 80 % of the speed (RMS ') for w in frame), frame

@@ -60,10 +60,18 @@ class AnalysisOptions:
     spike_sigma: float = 6.0      # a sample this many noise stds off its local median is a bump
     ljung_box_lags: int = 20
 
-    def validate(self) -> None:
-        """Raise ValueError naming the field and its allowed range."""
+    def validate(self, options: dict[str, str] | None = None) -> None:
+        """Raise ValueError naming the field and its allowed range.
+
+        Args:
+            options: field -> the command-line option that set it, named instead of the field.
+        """
+        options = options or {}
+
+        def named(name: str) -> str:
+            return f'{options[name]}:' if name in options else f'AnalysisOptions.{name}'
         if self.reference not in REFERENCES:
-            raise ValueError(f'reference must be one of {REFERENCES}, got {self.reference!r}')
+            raise ValueError(f'{named("reference")} must be one of {REFERENCES}, got {self.reference!r}')
         checks = {'dt': (self.dt, 1e-4, 0.1), 'fit_fraction': (self.fit_fraction, 0.2, 0.9),
                   'bic_threshold': (self.bic_threshold, 0.0, 1e6), 'max_effects': (self.max_effects, 0, 10),
                   'window_s': (self.window_s, 0.1, 60.0), 'alpha': (self.alpha, 1e-9, 0.5),
@@ -73,7 +81,7 @@ class AnalysisOptions:
             is_kind = is_integer if name in integers else is_real
             if not (is_kind(value) and low <= value <= high):
                 what = 'an integer' if name in integers else 'a number'
-                raise ValueError(f'AnalysisOptions.{name} must be {what} in [{low}, {high}], got {value!r}')
+                raise ValueError(f'{named(name)} must be {what} in [{low}, {high}], got {value!r}')
 
 
 @dataclass

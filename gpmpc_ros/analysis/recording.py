@@ -6,6 +6,12 @@ Times are seconds from the first message of any stream; header stamps are used w
 them (Odometry, Imu, TwistStamped) and are non-zero, the bag's receive time otherwise. A bag whose
 streams are on two clocks (an unstamped Twist on receive time beside sim-time stamps, or beside
 sensor stamps later than their own receipt) is an error, not a guess.
+
+Each stream is checked before it is used: a message recorded twice (same stamp and values) is read
+once, with a warning, and header stamps that go back more than `MAX_STAMP_BACKSTEP_S` against receive
+order (two runs, or a restarted sim clock, in one bag) are an error naming the topic, where and by how
+much: merged by stamp, the two runs' samples would interleave into one stream. Smaller back-steps are
+put in stamp order.
 """
 from __future__ import annotations
 
@@ -29,6 +35,9 @@ MAX_CLOCK_OFFSET_S = 1.0
 MAX_STAMP_LEAD_S = 0.02
 #: [s] Header stamps this much before their receive times (median) are a warning: latency, or a clock behind.
 MAX_STAMP_LAG_S = 0.1
+#: [s] Header stamps this far behind an earlier-received message of their topic start another run
+#: (a restarted clock); transport reordering of one topic stays far below it.
+MAX_STAMP_BACKSTEP_S = 0.5
 #: Share of the odometry speed in twist.linear.y above which the twist is taken to be in the odom frame.
 MAX_SIDEWAYS_SHARE = 0.2
 
@@ -148,9 +157,13 @@ def _check_one_clock(path: Path, types: dict[str, str], unstamped: dict[str, int
 
 
 def _sideways_warning(topic: str, child_frame: str, values: np.ndarray) -> list[str]:
-    """A warning when twist.linear.y (column 2 of odometry [v, w, v_y]) carries a large share of the speed."""
-    speed = float(np.sqrt(np.mean(values[:, 0] ** 2 + values[:, 2] ** 2)))
-    sideways = float(np.sqrt(np.mean(values[:, 2] ** 2)))
+    """A warning when twist.linear.y (column 2 of odometry [v, w, v_y]) carries a large share of the speed,
+    worked out on the samples whose values are all finite (the analysis leaves the others out)."""
+    finite = values[np.all(np.isfinite(values), axis=1)]
+    if not len(finite):
+        return []
+    speed = float(np.sqrt(np.mean(finite[:, 0] ** 2 + finite[:, 2] ** 2)))
+    sideways = float(np.sqrt(np.mean(finite[:, 2] ** 2)))
     if speed == 0.0 or sideways <= MAX_SIDEWAYS_SHARE * speed:
         return []
     return [f'{topic}: twist.linear.y carries {100 * sideways / speed:.0f} % of the speed (RMS {sideways:.3g} of '
@@ -159,9 +172,17 @@ def _sideways_warning(topic: str, child_frame: str, values: np.ndarray) -> list[
             'from twist.linear.x is wrong wherever the robot does not head along the odom x axis']
 
 
-def _stream(rows: list[tuple[float, ...]]) -> Stream:
-    data = np.array(sorted(rows), dtype=float).reshape(len(rows), -1)
-    return Stream(data[:, 0], data[:, 1:])
+def _stream(rows: list[tuple[float, ...]], t0: int) -> tuple[Stream, int]:
+    """Rows (stamp [ns], values...) in stamp order with each repeated row (same stamp and values) kept
+    once, stamps in seconds from `t0` [ns]; and how many repeats were left out.
+
+    A message recorded twice gave zero second differences, which halved the noise floor and named
+    bumps and effects in an effect-free recording.
+    """
+    ordered = sorted(rows)
+    unique = [row for i, row in enumerate(ordered) if i == 0 or row != ordered[i - 1]]
+    data = np.array([(1e-9 * (row[0] - t0), *row[1:]) for row in unique], dtype=float).reshape(len(unique), -1)
+    return Stream(data[:, 0], data[:, 1:]), len(rows) - len(unique)
 
 
 def load_recording(path: str | Path, topics: TopicNames | None = None, *, need_cmd: bool = True) -> Recording:
@@ -172,8 +193,8 @@ def load_recording(path: str | Path, topics: TopicNames | None = None, *, need_c
             and the command topic is not looked at.
 
     Raises:
-        BagError: unreadable bag, missing topic, a stream with fewer than 10 samples, or streams on
-            different clocks.
+        BagError: unreadable bag, missing topic, a stream with fewer than 10 samples, streams on
+            different clocks, or header stamps that restart (`MAX_STAMP_BACKSTEP_S`).
     """
     path = Path(path)
     topics = topics or TopicNames()
@@ -188,8 +209,11 @@ def load_recording(path: str | Path, topics: TopicNames | None = None, *, need_c
     rows: dict[str, list[tuple[float, ...]]] = {'cmd': [], 'odom': [], 'imu': []}
     unstamped: dict[str, int] = dict.fromkeys(read, 0)
     offsets: dict[str, list[int]] = {topic: [] for topic in read}
+    latest: dict[str, int] = {}  # topic -> its latest header stamp so far in receive order [ns]
+    first_receive: int | None = None
     no_rate = 0  # IMU messages that say they hold no angular velocity
     for m in read_messages(path, topics=read):
+        first_receive = m.timestamp if first_receive is None else first_receive
         if m.topic == imu_topic and not has_angular_velocity(m.msg):
             no_rate += 1  # gyro_node skips these too
             continue
@@ -200,6 +224,14 @@ def load_recording(path: str | Path, topics: TopicNames | None = None, *, need_c
         else:
             offsets[m.topic].append(m.timestamp - stamp)
             t = stamp
+            back_s = 1e-9 * (latest.get(m.topic, stamp) - stamp)
+            if back_s > MAX_STAMP_BACKSTEP_S:
+                index, received_s = len(offsets[m.topic]) + unstamped[m.topic], 1e-9 * (m.timestamp - first_receive)
+                raise BagError(f'{path}: {m.topic}: header stamps go back {back_s:.3g} s at its message {index}, '
+                               f'received {received_s:.2f} s into the bag: two runs or a restarted clock in one bag, '
+                               'whose samples merged by stamp would interleave; record one run per bag, or cut this '
+                               'one there')
+            latest[m.topic] = max(stamp, latest.get(m.topic, stamp))
         if m.topic == cmd_topic:
             twist = m.msg.twist if hasattr(m.msg, 'twist') else m.msg
             rows['cmd'].append((t, twist.linear.x, twist.angular.z))
@@ -211,19 +243,25 @@ def load_recording(path: str | Path, topics: TopicNames | None = None, *, need_c
             rates = m.msg.angular_velocity
             rate = getattr(rates, topics.imu_axis[-1])
             rows['imu'].append((t, -rate if topics.imu_axis.startswith('-') else rate, rates.x, rates.y, rates.z))
-    for name, topic in (('cmd', cmd_topic), ('odom', odom_topic), ('imu', imu_topic)):
-        if topic is not None and len(rows[name]) < 10:
+    read_from = {'cmd': cmd_topic, 'odom': odom_topic, 'imu': imu_topic}
+    t0 = min((r[0][0] for r in rows.values() if r), default=0)  # no rows: the length check below raises
+    streams: dict[str, Stream] = {}
+    for name, topic in read_from.items():
+        if topic is None:
+            continue
+        if len(rows[name]) < 10:
             raise BagError(f'{path}: topic {topic} has {len(rows[name])} messages, need at least 10')
+        streams[name], repeats = _stream(rows[name], t0)
+        if repeats:
+            warnings.append(f'{topic}: {repeats} of its {len(rows[name])} messages repeat an earlier one (same stamp '
+                            'and values): each is read once')
     if no_rate:
         warnings.append(f'{imu_topic}: {no_rate} messages with angular_velocity_covariance[0] = -1 (no angular '
                         'velocity) left out')
     warnings += _check_one_clock(path, types, unstamped, offsets, cmd_topic)
-    t0 = min(r[0][0] for r in rows.values() if r)
-    shifted = {k: [(1e-9 * (r[0] - t0), *r[1:]) for r in v] for k, v in rows.items()}
-    odom, imu = _stream(shifted['odom']), _stream(shifted['imu'])
+    odom, imu = streams['odom'], streams['imu']
     warnings += _sideways_warning(odom_topic, child_frame, odom.values)
-    read_from = {'cmd': cmd_topic, 'odom': odom_topic, 'imu': imu_topic}
-    return Recording(cmd=_stream(shifted['cmd']) if cmd_topic else None, odom=Stream(odom.t, odom.values[:, :2]),
+    return Recording(cmd=streams.get('cmd'), odom=Stream(odom.t, odom.values[:, :2]),
                      imu=Stream(imu.t, imu.values[:, :1]), source=str(path),
                      gyro_axes=Stream(imu.t, imu.values[:, 1:]), imu_axis=topics.imu_axis,
                      topics={k: v for k, v in read_from.items() if v is not None}, warnings=warnings)

@@ -43,8 +43,13 @@ MAX_DOMAIN_ID = 232
 DIAGNOSTICS = '/diagnostics'
 #: What the loop's judge (`load_run`) and the latency figures (`last_diagnostics`) read.
 JUDGED_TOPICS = '^(' + '|'.join(re.escape(topic) for topic in (FEATURE, HEADING, COMMAND, DIAGNOSTICS)) + ')$'
+#: What each node publishes that the recorder follows: a node none of whose recorded topics has a
+#: publisher yet has not come up (each creates its publishers at the end of its start-up).
+NODE_OUTPUTS = {'sim_robot_node': ('/camera/color/camera_info', '/odom', '/imu'),
+                'perception_node': (FEATURE, '/gpmpc/corners'), 'gyro_node': (HEADING,),
+                'controller_node': (CMD_VEL, COMMAND, DIAGNOSTICS)}
 #: Topics of perception, gyro and controller that the recorder subscribes before the sim starts.
-AWAITED_OUTPUTS = {FEATURE, '/gpmpc/corners', HEADING, CMD_VEL, COMMAND, DIAGNOSTICS}
+AWAITED_OUTPUTS = {topic for node in NODES[1:] for topic in NODE_OUTPUTS[node]}
 MATCH_SETTLE_S = 0.5  # [s] after the recorder found them: for the nodes to match each other
 # [s] real time: a 33 ms frame less perception (~5 ms), the sim and DDS on the same two cores
 REAL_TIME_SOLVE_BUDGET_S = 0.010
@@ -361,6 +366,20 @@ def check_record_only(name: str, pattern: str) -> None:
                          f'the run by them (e.g. {JUDGED_TOPICS!r})')
 
 
+def _not_up(recorder, names: tuple[str, ...] = NODES) -> str:
+    """Which of the nodes `names` have not come up, and what nothing publishes yet ('' when all have):
+    nodes none of whose `NODE_OUTPUTS` that the recorder follows has a publisher.
+
+    Under load on cold numba caches a node took over a minute to start; a missing feature was then
+    put down to the tag.
+    """
+    late = {name: [t for t in NODE_OUTPUTS[name] if recorder.records(t)] for name in names}
+    late = {name: topics for name, topics in late.items()
+            if topics and not any(t in recorder.counts for t in topics)}
+    return '; '.join(f'{name} has not come up (nothing publishes {", ".join(topics)} yet; see {name}.log)'
+                     for name, topics in late.items())
+
+
 def _wait_for_outputs(nodes: NodeProcesses, recorder) -> None:
     """Before the sim starts: until the recorder has subscribed to what the other nodes publish, and
     a little longer, so that they have matched each other's and the recorder's subscriptions.
@@ -373,6 +392,10 @@ def _wait_for_outputs(nodes: NodeProcesses, recorder) -> None:
     expected = {topic for topic in AWAITED_OUTPUTS if recorder.records(topic)}
     while not expected <= set(recorder.counts) and time.monotonic() < deadline and not nodes.died():
         time.sleep(0.05)
+    late = _not_up(recorder, NODES[1:])
+    if late and not nodes.died():
+        print(f'[loop] after {START_UP_LIMIT_S:.0f} s of wall time: {late}: starting the sim anyway', file=sys.stderr,
+              flush=True)
     time.sleep(MATCH_SETTLE_S)
 
 
@@ -424,8 +447,10 @@ def _supervise(nodes: NodeProcesses, recorder, config, *, duration_s: float, rea
             if stop_when_reached_s is not None and reached_at is not None and t - reached_at >= stop_when_reached_s:
                 return []
         elif elapsed > START_UP_LIMIT_S:
-            print(f'[loop] no feature after {elapsed:.0f} s of wall time: is the tag in view of the start pose? '
-                  '(see perception_node.log)', file=sys.stderr, flush=True)
+            late = _not_up(recorder)
+            cause = (f'{late}: a slow start-up (cold numba caches on a loaded machine?) or a hang'
+                     if late else 'is the tag in view of the start pose? (see perception_node.log)')
+            print(f'[loop] no feature after {elapsed:.0f} s of wall time: {cause}', file=sys.stderr, flush=True)
             return []
         elif progress and elapsed - last_print >= 2.0:
             last_print = elapsed

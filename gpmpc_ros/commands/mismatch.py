@@ -15,6 +15,9 @@ from gpmpc_ros.io.config import load_yaml, naming
 from gpmpc_ros.io.output import json_text
 
 
+#: AnalysisOptions fields set from the command line, and the option that sets each (named in its errors).
+OPTIONS = {name: '--' + name.replace('_', '-')
+           for name in ('reference', 'dt', 'fit_fraction', 'bic_threshold', 'max_effects')}
 DEMO_SEEDS = 5
 DEMO_DURATION_S = 60.0  # [s]
 
@@ -66,9 +69,8 @@ def run(args: argparse.Namespace) -> int:
                  if value is not None]
     if demo_only and not args.demo:
         raise ValueError(f'{" and ".join(demo_only)}: only for --demo (the generated bags), not with a BAG')
-    options = AnalysisOptions(reference=args.reference, dt=args.dt, fit_fraction=args.fit_fraction,
-                              bic_threshold=args.bic_threshold, max_effects=args.max_effects)
-    options.validate()
+    options = AnalysisOptions(**{name: getattr(args, name) for name in OPTIONS})
+    options.validate(OPTIONS)
     if args.demo:
         run_demo(Path(args.out), seeds=DEMO_SEEDS if args.seeds is None else args.seeds,
                  duration_s=DEMO_DURATION_S if args.duration is None else args.duration, options=options,

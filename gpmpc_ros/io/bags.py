@@ -6,6 +6,7 @@ Every failure to open or read a bag - missing, empty, truncated, not a bag - sur
 from __future__ import annotations
 
 import shutil
+from binascii import crc32
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -25,8 +26,14 @@ _STORAGE = {'mcap': StoragePlugin.MCAP, 'sqlite3': StoragePlugin.SQLITE3}
 #: rosbags' words for a file cut short or overwritten (a recording killed or copied incompletely), and
 #: what they mean; its own messages name neither the cause nor, for ROS 1, more than a tuple's repr.
 _DAMAGE = (('File end magic is invalid', 'the MCAP file has no end record'),
+           ('Chunk checksum mismatch', 'an MCAP chunk fails its CRC check: the file changed after it was written'),
+           ('Chunk size mismatch', 'an MCAP chunk does not decompress to the size it records'),
+           ('Truncated record', 'an MCAP record is cut short'),
            ('Bag index looks damaged', 'the ROS 1 index cannot be read'),
            ('database disk image is malformed', 'the sqlite3 database is malformed'))
+#: MCAP's magic bytes, and the opcodes of its Chunk and Data End records (the MCAP specification).
+_MCAP_MAGIC = b'\x89MCAP0\r\n'
+_MCAP_CHUNK, _MCAP_DATA_END = 0x06, 0x0F
 
 
 class BagError(ValueError):
@@ -82,13 +89,17 @@ def _iterate(path: str | Path, topics: Iterable[str] | None, *, cdr: bool) -> It
             expected, count = sum(c.msgcount for c in connections), 0
             for conn, timestamp, raw in reader.messages(connections=connections):
                 count += 1
-                if cdr and reader.is2:
-                    data = bytes(raw)
-                elif cdr:  # ROS 1 -> Jazzy CDR, as `rosbags-convert` does it
-                    data = bytes(migrate_bytes(reader.typestore, TYPESTORE, conn.msgtype, conn.msgtype,
-                                               cache, raw, src_is2=False, dst_is2=True))
-                else:
-                    data = reader.deserialize(raw, conn.msgtype)
+                try:
+                    if cdr and reader.is2:
+                        data = bytes(raw)
+                    elif cdr:  # ROS 1 -> Jazzy CDR, as `rosbags-convert` does it
+                        data = bytes(migrate_bytes(reader.typestore, TYPESTORE, conn.msgtype, conn.msgtype,
+                                                   cache, raw, src_is2=False, dst_is2=True))
+                    else:
+                        data = reader.deserialize(raw, conn.msgtype)
+                except Exception as exc:  # overwritten bytes: rosbags' words are about CDR offsets only
+                    raise BagError(f'{path}: damaged bag: message {count} of {expected}, on {conn.topic}, does not '
+                                   f'decode as {conn.msgtype}: {str(exc) or type(exc).__name__}') from exc
                 yield BagMessage(conn.topic, conn.msgtype, timestamp, data)
             if count != expected:  # a damaged chunk ends rosbags' iteration early, without an error
                 raise BagError(f'{path}: damaged bag: read {count} of the {expected} messages its index lists')
@@ -153,11 +164,39 @@ def topic_types(path: str | Path) -> dict[str, str]:
     return {topic: info.msgtype for topic, info in bag_topics(path).items()}
 
 
+def _write_chunk_crcs(mcap: Path) -> None:
+    """Fill in the CRC of each uncompressed chunk of the closed MCAP file `mcap`.
+
+    rosbags' MCAP writer leaves every chunk's uncompressed_crc 0, which readers (rosbags' own too)
+    take for "not recorded", so a changed byte in a package-written bag was read silently. The
+    records are walked as the MCAP specification lays them out: opcode (1 byte), length (uint64),
+    content; a Chunk's content starts with message start and end times and uncompressed size
+    (3 x uint64), then the CRC (uint32), the compression (uint32-length string) and its records
+    (uint64-length bytes).
+    """
+    with mcap.open('r+b') as f:
+        position = len(_MCAP_MAGIC)
+        while True:
+            f.seek(position)
+            head = f.read(9)
+            if len(head) < 9 or head[0] == _MCAP_DATA_END:
+                return
+            length = int.from_bytes(head[1:], 'little')
+            if head[0] == _MCAP_CHUNK:
+                content = f.read(length)
+                compression_length = int.from_bytes(content[28:32], 'little')
+                if compression_length == 0:  # BagWriter writes no compressed chunk (its CRC would need decompressing)
+                    f.seek(position + 9 + 24)
+                    f.write(crc32(content[32 + 8:]).to_bytes(4, 'little'))
+            position += 9 + length
+
+
 class BagWriter:
     """A new ROS 2 bag (Jazzy, format version 9); connections are added on first use of a topic.
 
     Use as a context manager. If the block raises, the partial bag is deleted so that nothing
-    incomplete is left looking like a recording.
+    incomplete is left looking like a recording. An MCAP bag gets its chunks' CRCs
+    (`_write_chunk_crcs`), so that damage to it is an error on reading.
     """
 
     def __init__(self, path: str | Path, *, storage: str = 'mcap') -> None:
@@ -180,6 +219,12 @@ class BagWriter:
         self._writer.close()
         if exc_type is not None:
             shutil.rmtree(self.path, ignore_errors=True)
+            return
+        try:
+            for mcap in self.path.glob('*.mcap'):
+                _write_chunk_crcs(mcap)
+        except OSError as error:
+            raise BagError(f'{self.path}: cannot write the chunk CRCs: {error}') from error
 
     def _connection(self, topic: str, msgtype: str) -> Any:
         conn = self._connections.get(topic)
