@@ -442,3 +442,18 @@ def test_the_odometry_frame_warning_is_worked_out_on_the_finite_samples(lag_bag:
     frame = [w for w in warnings if 'REP 105' in w]
     assert len(frame) == world_frame and not any('nan' in w for w in warnings), warnings
     assert all(w.startswith('/odom: twist.linear.y carries 80 % of the speed (RMS ') for w in frame), frame
+
+
+def test_the_demo_prints_its_table_and_its_reports_name_the_bags_where_they_end_up(tmp_path: Path, capsys) -> None:
+    """Before, the reports named the deleted staging directory's bags, and the command printed no table."""
+    out = tmp_path / 'demo'
+    assert main(['mismatch', '--demo', '--seeds', '1', '--duration', '10', '--out', str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert '| scenario | hidden effect |' in printed and f'wrote {out}/detection.json' in printed
+    reports = sorted((out / 'reports').glob('*/report.json'))
+    assert len(reports) == 8
+    for report_json in reports:
+        report = _strict_json(report_json.read_text())
+        assert Path(report['source']).is_dir() and Path(report['source']).parent == out / 'bags', report['source']
+        assert (out / 'reports' / report_json.parent.name / 'report.md').read_text().startswith(
+            f'# Mismatch report: {report["source"]}')

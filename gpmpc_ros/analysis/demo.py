@@ -51,7 +51,8 @@ def run_demo(out: Path, *, seeds: int, duration_s: float, options: AnalysisOptio
                 if seed == 0:
                     report_dir = tmp / 'reports' / scenario.name
                     report_dir.mkdir(parents=True)
-                    write_report(result, report_dir, final_dir=out / 'reports' / scenario.name)
+                    write_report(result, report_dir, final_dir=out / 'reports' / scenario.name,
+                                 source=str(out / 'bags' / bag.name))
                 progress(f'{scenario.name} seed {seed}: {outcomes[-1]["found"]} ({timings[-1]:.1f} s)')
             rows.append({'scenario': scenario.name, 'concealment': scenario.concealment,
                          'expected': scenario.expected, 'seeds': seeds,

@@ -73,13 +73,17 @@ class staged_directory:
             os.replace(self.tmp / name, self.final / name)
 
 
-def write_report(result: MismatchResult, out: Path, *, final_dir: Path | None = None) -> dict:
+def write_report(result: MismatchResult, out: Path, *, final_dir: Path | None = None,
+                 source: str | None = None) -> dict:
     """Write all outputs of `result` into the existing directory `out`; returns the report dict.
 
-    `final_dir` is where `out` will end up (see `staged_directory`): the report names paths there.
+    `final_dir` is where `out` will end up (see `staged_directory`): the report names paths there; `source`
+    where the recording will be, if not where it was read (the demo's staged bags).
     """
     report = dict(result.report)
     report['corrected_sim'] = str((final_dir or out) / 'corrected_sim.yaml')
+    if source is not None:
+        report['source'] = source
     (out / 'corrected_sim.yaml').write_text(yaml.safe_dump(result.config_after.to_dict(), sort_keys=False))
     _plot_overlay(result, out / 'overlay.png')
     _plot_residuals(result, out / 'residuals.png')
@@ -97,12 +101,22 @@ def _plot_overlay(result: MismatchResult, path: Path) -> None:
         ax.plot(c.t, result.after[c.name], lw=1.0, color='tab:blue', label='corrected (after)')
         ax.axvline(result.t_split, color='k', ls='--', lw=0.8)
         ax.set_ylabel(UNITS[c.name])
-    axes[0, 0].legend(loc='upper right', fontsize=8, ncol=3)
-    axes[0, 0].set_title('recording vs simulator; dashed: fit | held-out split')
+    _legend_beside(axes, 'recording vs simulator; dashed: fit | held-out split')
     axes[-1, 0].set_xlabel('t [s]')
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    fig.savefig(path, dpi=110, bbox_inches='tight')
     plt.close(fig)
+
+
+def _legend_beside(axes: np.ndarray, title: str) -> None:
+    """The title over the first panel, and one legend of every panel's artists to the right of it: inside a
+    panel it hid the held-out residuals, and a panel's own artists (bumps) were missing from the first's."""
+    found: dict[str, object] = {}
+    for ax in axes[:, 0]:
+        for handle, label in zip(*ax.get_legend_handles_labels()):
+            found.setdefault(label, handle)
+    axes[0, 0].legend(list(found.values()), list(found), loc='upper left', bbox_to_anchor=(1.01, 1.0), fontsize=8)
+    axes[0, 0].set_title(title)
 
 
 def _plot_residuals(result: MismatchResult, path: Path) -> None:
@@ -116,14 +130,14 @@ def _plot_residuals(result: MismatchResult, path: Path) -> None:
             if w['channel'] == c.name:
                 ax.axvspan(w['t_start'], w['t_end'], color='gold', alpha=0.3)
         bumps = ~c.usable & (c.t >= 0.5)
-        ax.plot(c.t[bumps], np.zeros(bumps.sum()), 'kx', ms=4, label='bump (masked)')
+        if np.any(bumps):
+            ax.plot(c.t[bumps], np.zeros(bumps.sum()), 'kx', ms=4, label='bump (masked)')
         ax.axvline(result.t_split, color='k', ls='--', lw=0.8)
         ax.set_ylabel('residual ' + UNITS[c.name])
-    axes[0, 0].legend(loc='upper right', fontsize=8, ncol=4)
-    axes[0, 0].set_title('residuals; shaded: located windows (significant vs the noise floor)')
+    _legend_beside(axes, 'residuals; shaded: located windows (significant vs the noise floor)')
     axes[-1, 0].set_xlabel('t [s]')
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    fig.savefig(path, dpi=110, bbox_inches='tight')
     plt.close(fig)
 
 

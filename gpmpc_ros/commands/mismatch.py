@@ -6,7 +6,7 @@ import sys
 import time
 from pathlib import Path
 
-from gpmpc_ros.analysis.demo import MIN_DEMO_DURATION_S, run_demo
+from gpmpc_ros.analysis.demo import MIN_DEMO_DURATION_S, detection_markdown, run_demo
 from gpmpc_ros.analysis.mismatch import REFERENCES, AnalysisOptions, analyse
 from gpmpc_ros.analysis.recording import TopicNames, load_recording
 from gpmpc_ros.analysis.report import staged_directory, write_report
@@ -72,9 +72,12 @@ def run(args: argparse.Namespace) -> int:
     options = AnalysisOptions(**{name: getattr(args, name) for name in OPTIONS})
     options.validate(OPTIONS)
     if args.demo:
-        run_demo(Path(args.out), seeds=DEMO_SEEDS if args.seeds is None else args.seeds,
-                 duration_s=DEMO_DURATION_S if args.duration is None else args.duration, options=options,
-                 progress=_progress)
+        out = Path(args.out)
+        table = run_demo(out, seeds=DEMO_SEEDS if args.seeds is None else args.seeds,
+                         duration_s=DEMO_DURATION_S if args.duration is None else args.duration, options=options,
+                         progress=_progress)
+        print(detection_markdown(table))
+        print(f'wrote {out}/detection.json, detection.md, reports/ (a report per scenario, seed 0) and bags/')
         return 0
     if args.bag is None:
         raise ValueError('give a BAG to analyse, or --demo')
@@ -94,7 +97,8 @@ def run(args: argparse.Namespace) -> int:
         result = analyse(recording, base=base, base_source=args.sim, options=options, progress=_progress)
         report = write_report(result, tmp, final_dir=out)
     elapsed = time.perf_counter() - start
-    _progress(f'wrote {out}/report.md in {elapsed:.2f} s total')
+    _progress(f'wrote {out}/report.md, report.json, corrected_sim.yaml, overlay.png and residuals.png in '
+              f'{elapsed:.2f} s total')
     for effect in report['effects']:
         print(effect['explanation'])
     print(json_text({name: {k: round(v, 5) for k, v in f.items()} for name, f in report['fit'].items()}, indent=None))
