@@ -82,6 +82,8 @@ def test_a_short_run_writes_every_file_with_the_snapshots_inside_it(tmp_path: Pa
                          parse_constant=lambda name: pytest.fail(f'non-standard literal {name}'))
     assert results['scenario']['steps'] == steps
     assert results['scenario']['static_window_s'] == pytest.approx((steps + 1) * 0.05)
+    assert {kind: [r['seed'] for r in entry['per_seed']] for kind, entry in results['controllers'].items()} == \
+        {'gpmpc': [0], 'tmpc': [0], 'qgpmpc': [0]}
     printed = capsys.readouterr().out
     assert f'wrote {out / "results.json"}' in printed
     assert (f'note: e_theta, e_x, e_y are the mean |error| over all {steps + 1} samples of the run, o_0 included '

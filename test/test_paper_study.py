@@ -30,7 +30,7 @@ def test_the_static_error_is_over_the_final_2_s_of_plant_time(T: float, window: 
     o = np.tile(np.asarray(config.o_star), (61, 1))
     o[:-window, 2] += 1.0                 # e_theta 1 rad until the final `window` samples
     run = Run(kind='gpmpc', config=config, observations=o, inputs=np.zeros((60, 2)),
-              poses=np.zeros((61, 3)), step_s=np.full(60, 1e-3), T=T)
+              poses=np.zeros((61, 3)), step_s=np.full(60, 1e-3), T=T, seed=0)
     assert metrics(run)['static_error']['theta'] == 0.0
 
 
@@ -104,17 +104,17 @@ def test_a_lost_feature_is_named_as_the_cause(monkeypatch) -> None:
         run_study(steps=3, progress=False)
 
 
-def _per_seed(outside: int, settle: int | None) -> dict:
-    return {'static_error': {'theta': 0.001, 'x': 0.002, 'y': 0.003}, 'visibility_violations': outside,
+def _per_seed(outside: int, settle: int | None, seed: int = 0) -> dict:
+    return {'seed': seed, 'static_error': {'theta': 0.001, 'x': 0.002, 'y': 0.003}, 'visibility_violations': outside,
             'max_violation': 0.001 * outside, 'settle_step': settle,
             'control_period_s': {'mean': 0.002, 'p95': 0.003}}
 
 
 @pytest.mark.parametrize('per_seed, stats, outside, settle', [
     ([_per_seed(1, 100)], None, '1', '100'),
-    ([_per_seed(1, 100), _per_seed(2, 300)], ['mean', 'mean', 'mean', 'range', 'max', 'latest', 'mean', 'mean'],
+    ([_per_seed(1, 100), _per_seed(2, 300, 1)], ['mean', 'mean', 'mean', 'range', 'max', 'latest', 'mean', 'mean'],
      '1-2', '300'),
-    ([_per_seed(0, 100), _per_seed(0, None)], ['mean', 'mean', 'mean', 'range', 'max', 'latest', 'mean', 'mean'],
+    ([_per_seed(0, 100), _per_seed(0, None, 1)], ['mean', 'mean', 'mean', 'range', 'max', 'latest', 'mean', 'mean'],
      '0', '-'),
 ], ids=['one seed', 'two seeds', 'one never settles'])
 def test_the_table_says_what_each_column_is_over_the_seeds(per_seed: list[dict], stats: list[str] | None,
@@ -134,3 +134,40 @@ def test_the_table_says_what_each_column_is_over_the_seeds(per_seed: list[dict],
                                     'ms']
     for row in lines[1:]:
         assert row.split()[4] == outside and row.split()[6] == settle
+
+
+@pytest.mark.parametrize('seeds', [1, 3])
+def test_results_keep_every_run_with_its_seed_whatever_the_number_of_seeds(seeds: int) -> None:
+    """Before, one seed's entry had no `per_seed`, and several seeds' entries had no `seed`: a reader had to
+    branch on N."""
+    results, runs = run_study(steps=3, seeds=seeds, plant_config=PlantConfig.from_dict({'seed': 4}), progress=False)
+    run_seeds = [4 + k for k in range(seeds)]
+    for kind, entry in results['controllers'].items():
+        assert sorted(entry) == ['control_period_s', 'max_violation', 'per_seed', 'settle_step', 'static_error',
+                                 'visibility_violations']
+        assert [r['seed'] for r in entry['per_seed']] == run_seeds == [r.seed for r in runs[kind]]
+        assert entry['per_seed'] == [metrics(r) for r in runs[kind]]
+        if seeds == 1:   # one run's statistics are its own numbers
+            assert {k: v for k, v in entry.items() if k != 'per_seed'} == \
+                {k: v for k, v in entry['per_seed'][0].items() if k != 'seed'}
+
+
+def _varied(seed: int, x: float, outside: int, settle: int | None) -> dict:
+    entry = _per_seed(outside, settle, seed)
+    entry['static_error']['x'] = x
+    return entry
+
+
+@pytest.mark.parametrize('runs, statistics', [
+    ([_varied(0, 0.002, 1, 100)], (0.002, 1, 0.001, 100)),
+    ([_varied(0, 0.002, 1, 100), _varied(1, 0.005, 4, 300), _varied(2, 0.002, 0, 200)], (0.003, 4, 0.004, 300)),
+    ([_varied(0, 0.002, 1, 100), _varied(1, 0.005, 4, None)], (0.0035, 4, 0.004, None)),
+], ids=['one seed', 'three seeds', 'one never settles'])
+def test_the_aggregates_are_the_documented_statistics(runs: list[dict], statistics: tuple) -> None:
+    """The mean static error x, the largest count and distance outside, the latest settle step (None when a
+    run never settles; README_PROPOSAL documents each), and the runs in `per_seed`, for one seed too."""
+    entry = _aggregate(runs)
+    assert (entry['static_error']['x'], entry['visibility_violations'], entry['max_violation'],
+            entry['settle_step']) == pytest.approx(statistics)
+    assert entry['control_period_s'] == pytest.approx({'mean': 0.002, 'p95': 0.003})
+    assert entry['per_seed'] == runs

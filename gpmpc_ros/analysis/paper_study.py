@@ -54,6 +54,7 @@ class Run:
     poses: np.ndarray                        # (K+1, 3) world X, Y, yaw
     step_s: np.ndarray                       # (K,) wall time of each controller step [s]
     T: float                                 # [s] the plant's sample period: the runs' time per step
+    seed: int                                # the plant's seed, which also names the start (`start`)
     horizons: list[HorizonSnapshot] = field(default_factory=list)
 
 
@@ -114,7 +115,7 @@ def simulate(config: ControllerConfig, plant_config: PlantConfig, *, steps: int,
         if progress and (k + 1) % 100 == 0:
             print(f'  {config.kind}: step {k + 1}/{steps}', file=sys.stderr, flush=True)
     return Run(kind=config.kind, config=config, observations=np.array(obs), inputs=np.array(inputs),
-               poses=np.array(poses), step_s=np.array(times), T=plant_config.T, horizons=horizons)
+               poses=np.array(poses), step_s=np.array(times), T=plant_config.T, seed=seed, horizons=horizons)
 
 
 def _snapshot(step: int, controller: Controller, plant: Plant) -> HorizonSnapshot:
@@ -151,13 +152,14 @@ def static_window(T: float, samples: int | None = None) -> int:
 
 
 def metrics(run: Run) -> dict:
-    """The results.json entry of one run."""
+    """The results.json entry of one run, its seed first."""
     cfg = run.config
     o = run.observations
     err = o[:, :3] - np.asarray(cfg.o_star[:3])
     static = np.mean(np.abs(err[-static_window(run.T, len(err)):]), axis=0)
     violation = box_violation(o[:, :2], cfg.box_min, cfg.box_max)
     return {
+        'seed': run.seed,
         'static_error': {'theta': float(static[2]), 'x': float(static[0]), 'y': float(static[1])},
         'visibility_violations': int(np.count_nonzero(violation > 0.0)),
         'max_violation': float(violation.max()),
@@ -215,8 +217,7 @@ def run_study(*, steps: int = 400, seeds: int = 1, plant_config: PlantConfig | N
                                            snapshot_steps=snapshot_steps, progress=progress))
             except RunFailed as exc:
                 exc.finished = {'scenario': scenario, 'failed': {'kind': kind, 'seed': seed, 'error': str(exc)},
-                                'finished_runs': {k: [{'seed': s, **metrics(r)} for s, r in zip(run_seeds, rs)]
-                                                  for k, rs in runs.items() if rs}}
+                                'finished_runs': {k: [metrics(r) for r in rs] for k, rs in runs.items() if rs}}
                 raise
     results = {'scenario': scenario, 'paper': PAPER_RESULTS,
                'controllers': {kind: _aggregate([metrics(r) for r in rs]) for kind, rs in runs.items()}}
@@ -224,9 +225,13 @@ def run_study(*, steps: int = 400, seeds: int = 1, plant_config: PlantConfig | N
 
 
 def _aggregate(per_seed: list[dict]) -> dict:
-    """One seed: its metrics; several: the mean of numbers (max for violations) plus the list."""
-    if len(per_seed) == 1:
-        return per_seed[0]
+    """A controller's results.json entry: its runs' statistics, and the runs themselves in `per_seed`.
+
+    The same for any number of runs (one run's statistics are its own numbers): static errors and
+    control periods are means over the runs, `visibility_violations` and `max_violation` the largest,
+    `settle_step` the latest, None when a run never settles (the table's `outside` is the range, from
+    `per_seed`).
+    """
     mean = lambda key, sub: float(np.mean([m[key][sub] for m in per_seed]))
     return {
         'static_error': {k: mean('static_error', k) for k in ('theta', 'x', 'y')},
@@ -262,7 +267,7 @@ def format_table(results: dict) -> str:
         paper_txt += f', {1e3 * paper["control_period_s"]:.0f} ms' if paper['control_period_s'] else ''
         paper_txt += f' ({paper["visibility"]})' if paper['visibility'] else ''
         settle = '-' if m['settle_step'] is None else str(m['settle_step'])
-        outside = sorted({r['visibility_violations'] for r in m.get('per_seed', [m])})
+        outside = sorted({r['visibility_violations'] for r in m['per_seed']})
         outside_txt = str(outside[0]) if len(outside) == 1 else f'{outside[0]}-{outside[-1]}'
         lines.append(f'{kind:<10} {se["theta"]:9.4f} {se["x"]:8.4f} {se["y"]:8.4f} {outside_txt:>7} '
                      f'{m["max_violation"]:9.4f} {settle:>7} {1e3 * cp["mean"]:10.2f} {1e3 * cp["p95"]:7.2f} | '

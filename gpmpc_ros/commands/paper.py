@@ -30,7 +30,7 @@ def add_parser(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    """Run the study, print the table, write the figures and results.json.
+    """Run the study, print the table, write the figures (of every run: `paper_figures`) and results.json.
 
     Once the arguments are good, an earlier study's results.json, failed.json and figures are removed:
     DIR shows this study's outcome alone (nothing yet, or after Ctrl-C). A run whose controller step
@@ -60,7 +60,7 @@ def run(args: argparse.Namespace) -> int:
         print(f'gpmpc paper: error: {exc} (the runs that had ended: {out / "failed.json"})', file=sys.stderr)
         return 1
     results['overrides'] = overrides
-    figures = write_all({kind: rs[0] for kind, rs in runs.items()}, out)
+    figures = write_all(runs, out)
     write_json(out / 'results.json', results)  # last: marks the output complete
     print(format_table(results))
     print(f'wrote {out / "results.json"} and {", ".join(str(p) for p in figures)}')

@@ -4,14 +4,26 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from gpmpc_ros.io.bags import read_messages
 from gpmpc_ros.io.messages import NS_PER_S, stamp_to_ns
 
+if TYPE_CHECKING:
+    from matplotlib.axes import Axes
+
 FEATURE, HEADING, COMMAND, CMD_VEL = '/gpmpc/feature', '/gpmpc/heading', '/gpmpc/command', '/cmd_vel'
+#: One meaning per marker in every figure of the package (the loop's, replay's and the paper's): start
+#: and end in their path's colour, the target black; sizes are matplotlib points, scaled by `mark`.
+MARKERS: dict[str, dict[str, Any]] = {
+    'start': {'marker': 's', 'mfc': 'none', 'ms': 9.0, 'mew': 1.5},
+    'end': {'marker': 'o', 'mfc': 'none', 'ms': 9.0, 'mew': 1.5},
+    'target': {'marker': '*', 'ms': 15.0, 'color': 'k', 'zorder': 1.5},   # under the paths, which end on it
+    'outside': {'marker': 'x', 'ms': 6.0, 'mew': 1.2},
+}
+MARKER_LABELS = {'start': 'start', 'end': 'end', 'target': 'target o*', 'outside': 'sample outside the box'}
 
 
 @dataclass
@@ -27,21 +39,27 @@ class Run:
     command_delay_ms: np.ndarray  # (k,) bag receive time − image stamp [ms]; a latency on one clock only
 
     def state(self) -> np.ndarray:
-        """(n, 3) x, y, θ at the feature stamps (heading interpolated)."""
-        theta = np.interp(self.feature_t, self.heading_t, self.heading) if self.heading.size else \
+        """(n, 3) x, y, θ at the feature stamps: θ interpolated, held after the last heading, and NaN
+        before the first (the gyro calibrating: no heading was measured, so none is drawn or judged)."""
+        theta = np.interp(self.feature_t, self.heading_t, self.heading, left=np.nan) if self.heading.size else \
             np.full(self.feature_t.shape, np.nan)
         return np.column_stack([self.feature, theta])
 
 
 def load_run(bag: str | Path, *, prefix: str = '') -> Run:
-    """Read feature, heading and stamped commands of a bag (topics under `prefix`, e.g. '/replay')."""
+    """Read feature, heading and stamped commands of a bag (topics under `prefix`, e.g. '/replay').
+
+    A feature with the stamp of the one before it (a lock-step resend of the same frame, which the
+    controller skips) is left out: each frame counts once, as it was first perceived.
+    """
     series: dict[str, list] = {FEATURE: [], HEADING: [], COMMAND: []}
     names = {prefix + topic: topic for topic in series}
     for m in read_messages(bag, topics=names):
         topic = names[m.topic]
         t = stamp_to_ns(m.msg.header.stamp)
         if topic == FEATURE:
-            series[topic].append((t, m.msg.point.x, m.msg.point.y))
+            if not series[topic] or series[topic][-1][0] != t:
+                series[topic].append((t, m.msg.point.x, m.msg.point.y))
         elif topic == HEADING:
             if math.isfinite(m.msg.vector.z):  # NaN: a gyro reporting its calibration (report_calibration)
                 series[topic].append((t, m.msg.vector.z))
@@ -69,6 +87,9 @@ def summarise(run: Run, *, target: np.ndarray, tolerance: np.ndarray, box_min: n
               box_max: np.ndarray, latency: bool) -> dict[str, Any]:
     """Converged?, final errors, box violations, time to tolerance, and (if `latency`) image→Twist delays.
 
+    `samples` counts the distinct frames (`load_run`); before the first heading θ is NaN and no sample
+    is within tolerance.
+
     Args:
         target: o* (x, y, θ used); tolerance: (3,) |e_x|, |e_y|, |e_θ|.
         box_min, box_max: (2,) visibility box of x_i, y_i.
@@ -88,16 +109,25 @@ def summarise(run: Run, *, target: np.ndarray, tolerance: np.ndarray, box_min: n
         'final_error': {'x': float(error[-1, 0]), 'y': float(error[-1, 1]), 'theta': float(error[-1, 2])},
         'time_to_tolerance_s': None if first is None else float(run.feature_t[first] - run.feature_t[0]),
         'box_violations': int(outside_box.sum()),
-        'samples': int(s.shape[0]),
+        'samples': int(s.shape[0]),   # distinct frames: features of distinct stamps (`load_run`)
         'duration_s': float(run.feature_t[-1] - run.feature_t[0]),
         'commands': int(run.command.shape[0]),
         'image_to_twist_ms': percentiles_ms(run.command_delay_ms) if latency else None,
     }
 
 
+def mark(ax: Axes, what: str, xy: np.ndarray, *, color: str = 'k', size: float = 1.0, label: bool = False) -> None:
+    """Draw the MARKERS[`what`] marker at `xy`, (2,) or (n, 2); `size` scales it (concentric markers keep
+    coinciding ones visible); `label`: with its MARKER_LABELS entry, for the legend."""
+    style = {'color': color, **MARKERS[what]}
+    style['ms'] *= size
+    xy = np.atleast_2d(xy)
+    ax.plot(xy[:, 0], xy[:, 1], ls='none', label=MARKER_LABELS[what] if label else None, **style)
+
+
 def plot_run(run: Run, out_dir: str | Path, *, target: np.ndarray, tolerance: np.ndarray,
              box_min: np.ndarray, box_max: np.ndarray, title: str) -> list[Path]:
-    """Write trajectory.png (image plane, box, target), errors.png and commands.png to `out_dir`."""
+    """Write trajectory.png (image plane, box, start, end, target), errors.png and commands.png to `out_dir`."""
     import matplotlib
     matplotlib.use('Agg')
     import matplotlib.pyplot as plt
@@ -111,23 +141,28 @@ def plot_run(run: Run, out_dir: str | Path, *, target: np.ndarray, tolerance: np
     fig, ax = plt.subplots(figsize=(6, 4))
     ax.add_patch(plt.Rectangle(box_min, *(np.asarray(box_max) - box_min), fill=False, ls='--', color='k',
                                label='visibility box'))
-    ax.plot(s[:, 0], s[:, 1], lw=1.2, label='feature')
+    path = ax.plot(s[:, 0], s[:, 1], lw=1.2, label='feature')[0]
     if s.size:
-        ax.plot(*s[0, :2], 'b+', ms=12, label='start')
-        ax.plot(*s[-1, :2], 'k+', ms=12, label='end')
-    ax.plot(target[0], target[1], 'r+', ms=12, label='target')
+        mark(ax, 'start', s[0, :2], color=path.get_color(), label=True)
+        mark(ax, 'end', s[-1, :2], color=path.get_color(), label=True)
+    mark(ax, 'target', target[:2], label=True)
     ax.invert_xaxis()  # x_i points left
-    ax.set(xlabel='x_i (left)', ylabel='y_i (up)', title=f'{title}: image plane')
+    ax.set(xlabel='x_i [-] (left)', ylabel='y_i [-] (up)', title=f'{title}: image plane (normalised coordinates)')
     ax.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(paths[0], dpi=120)
     plt.close(fig)
 
     fig, axes = plt.subplots(3, 1, sharex=True, figsize=(6, 6))
-    for i, (ax, name) in enumerate(zip(axes, ('e_x', 'e_y', 'e_θ [rad]'))):
+    for i, (ax, name) in enumerate(zip(axes, ('e_x [-] (normalised)', 'e_y [-] (normalised)', 'e_θ [rad]'))):
         ax.plot(run.feature_t - t0, s[:, i] - target[i], lw=1.0)
         ax.axhspan(-tolerance[i], tolerance[i], color='g', alpha=0.2)
         ax.set_ylabel(name)
+    # θ is NaN before the first heading (`Run.state`): shade that span, which says why its line starts late
+    first_heading = run.heading_t[0] if run.heading.size else (run.feature_t[-1] if run.feature_t.size else t0)
+    if first_heading > t0:
+        axes[2].axvspan(0.0, first_heading - t0, color='0.85')
+        axes[2].text(0.0, 0.5, ' no heading yet', transform=axes[2].get_xaxis_transform(), va='center', fontsize=7)
     axes[-1].set_xlabel('t [s]')
     axes[0].set_title(f'{title}: errors (green: tolerance)')
     fig.tight_layout()
