@@ -15,24 +15,10 @@ from gpmpc_ros.cli import main
 from gpmpc_ros.core.controller import ControllerConfig
 from gpmpc_ros.io.report import Run as LoopRun
 from gpmpc_ros.io.report import plot_run
+from figure_helpers import saved_figures
 
 SEEDS, STEPS, T = 2, 25, 0.05
 COLOURS = {'gpmpc': 'tab:red', 'tmpc': 'tab:blue', 'qgpmpc': 'tab:green'}
-
-
-def _saved_figures(monkeypatch: pytest.MonkeyPatch, write) -> dict[str, Figure]:
-    """The figures `write()` saves, by file name."""
-    saved: dict[str, Figure] = {}
-    real_savefig = Figure.savefig
-
-    def savefig(self, fname, *args, **kwargs):
-        saved[Path(fname).name] = self
-        return real_savefig(self, fname, *args, **kwargs)
-
-    monkeypatch.setattr(Figure, 'savefig', savefig)
-    write()
-    monkeypatch.undo()
-    return saved
 
 
 @pytest.fixture(scope='module')
@@ -40,7 +26,7 @@ def paper(tmp_path_factory) -> dict[str, Figure]:
     """The figures of `gpmpc paper --seeds 2 --steps 25` (Fig. 5 has the horizon at step 20)."""
     out = tmp_path_factory.mktemp('paper')
     with pytest.MonkeyPatch.context() as monkeypatch:
-        return _saved_figures(monkeypatch, lambda: main(['paper', '--seeds', str(SEEDS), '--steps', str(STEPS),
+        return saved_figures(monkeypatch, lambda: main(['paper', '--seeds', str(SEEDS), '--steps', str(STEPS),
                                                          '--out', str(out)]))
 
 
@@ -101,7 +87,7 @@ def _loop_figures(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> dict[str, 
     run = LoopRun(feature_t=t, feature=np.linspace([0.5, 0.05], cfg.o_star[:2], 10), heading_t=t,
                   heading=np.linspace(-0.5, 0.0, 10), command_t=t, command=np.zeros((10, 2)),
                   command_delay_ms=np.zeros(10))
-    return _saved_figures(monkeypatch, lambda: plot_run(
+    return saved_figures(monkeypatch, lambda: plot_run(
         run, tmp_path, target=np.asarray(cfg.o_star), tolerance=np.asarray(cfg.goal_tolerance),
         box_min=np.asarray(cfg.box_min), box_max=np.asarray(cfg.box_max), title='loop'))
 

@@ -6,10 +6,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from matplotlib.figure import Figure
 
 from gpmpc_ros.io.bags import TYPESTORE, BagWriter
 from gpmpc_ros.io.report import COMMAND, FEATURE, HEADING, load_run, plot_run, summarise
+from figure_helpers import saved_figures
 
 TARGET = np.array([-0.15, 0.2, 0.0, 0.0, 0.0])
 BOX = dict(target=TARGET, tolerance=np.array([0.01, 0.01, 0.035]), box_min=np.array([-0.38, 0.0]),
@@ -62,20 +62,6 @@ def test_a_resent_frame_counts_once_as_first_perceived(tmp_path: Path, resent: l
     assert summary['samples'] == 10 and summary['commands'] == 10
 
 
-def _saved(monkeypatch: pytest.MonkeyPatch, write) -> dict[str, Figure]:
-    saved: dict[str, Figure] = {}
-    real_savefig = Figure.savefig
-
-    def savefig(self, fname, *args, **kwargs):
-        saved[Path(fname).name] = self
-        return real_savefig(self, fname, *args, **kwargs)
-
-    monkeypatch.setattr(Figure, 'savefig', savefig)
-    write()
-    monkeypatch.undo()
-    return saved
-
-
 @pytest.mark.parametrize('first_heading, time_to_tolerance', [(0, 0.0), (4, 0.4), (None, None)],
                          ids=['from the first frame', 'from frame 4', 'never'])
 def test_no_heading_is_made_up_before_the_first(tmp_path: Path, monkeypatch, first_heading: int | None,
@@ -90,6 +76,6 @@ def test_no_heading_is_made_up_before_the_first(tmp_path: Path, monkeypatch, fir
     assert np.isnan(theta[:unmeasured]).all() and np.all(theta[unmeasured:] == 0.0)
     summary = summarise(run, latency=False, **BOX)
     assert summary['time_to_tolerance_s'] == pytest.approx(time_to_tolerance)
-    errors = _saved(monkeypatch, lambda: plot_run(run, tmp_path / 'out', title='loop', **BOX))['errors.png']
+    errors = saved_figures(monkeypatch, lambda: plot_run(run, tmp_path / 'out', title='loop', **BOX))['errors.png']
     drawn = errors.axes[2].get_lines()[0].get_ydata()
     assert np.isnan(drawn[:unmeasured]).all() and np.all(drawn[unmeasured:] == 0.0)
