@@ -1,6 +1,9 @@
 """Parameters files (`gpmpc_ros.io.config`): sections matched as rcl matches them, unknown names, file errors."""
 from __future__ import annotations
 
+import array
+import math
+
 import pytest
 import yaml
 
@@ -124,3 +127,16 @@ def test_node_parameters_reads_the_sections_rcl_applies_in_their_order(tmp_path,
     path = tmp_path / 'p.yaml'
     path.write_text(yaml.safe_dump(content, sort_keys=False))
     assert node_parameters(path, 'ctl') == expected == node_parameters(path, '/ctl')
+
+
+@pytest.mark.parametrize('text, value, same', [
+    ('0.25', 0.25, True), ('abc', 2.0, False), ('1e-3', 0.001, True), ('1', 1.0, False), ('.nan', math.nan, True),
+    ('15.0', 20, False), ('15', 15, True), ('true', True, True), ('1', True, False), ('gpmpc', 'gpmpc', True),
+    ('1.5', '1.5', False), ('[1.0, 2.0]', array.array('d', [1.0, 2.0]), True), ('[1, 2]', [1.0, 2.0], False),
+    ('[]', [0.5], False),
+])
+def test_a_rule_value_is_read_as_rcl_reads_it(text, value, same):
+    """What `ignored_overrides` compares a -p value with: the value the node runs with."""
+    from gpmpc_ros.io.config import _reads_as
+
+    assert _reads_as(text, value) is same

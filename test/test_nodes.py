@@ -542,6 +542,23 @@ def test_a_bad_command_line_stops_the_node_with_one_line_naming_it(tmp_path, nod
     assert len(lines) == 1 and 'cannot start: ' in lines[0] and all(n in lines[0] for n in named), lines
 
 
+@pytest.mark.parametrize('node, rule, value', [('gyro_node', 'bias_duration:=abc', '0.5'),
+                                              ('gyro_node', 'bias_duration:=[]', '0.5'),
+                                              ('perception_node', 'tag_id:=zero', '0'),
+                                              ('controller_node', 'horizon:=15.0', '20')])
+def test_an_override_ros_drops_for_its_type_stops_the_node(node, rule, value):
+    """After config/sim.yaml, rcl dropped a -p NODE:NAME:=VALUE of another type than the file's without a word:
+    the node ran on the file's value."""
+    from gpmpc_ros.commands.loop import config_file
+
+    args = ['--params-file', str(config_file('sim.yaml')), '-p', f'{node}:{rule}']
+    out = subprocess.run([node_executable(node), '--ros-args', *args], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 1, out.stderr
+    lines = [line for line in out.stderr.splitlines() if 'cannot start: ' in line]
+    assert len(lines) == 1 and f'-p {node}:{rule}: ROS 2 ignored it' in lines[0] and f'runs with {value}' in lines[0], \
+        out.stderr
+
+
 @pytest.mark.parametrize('make, name, expected', [
     (GyroNode, 'initial_heading', 'a float in [-6.28319, 6.28319]'),
     (PerceptionNode, 'tag_id', 'an integer in [-1, 586]'),

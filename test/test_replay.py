@@ -29,7 +29,7 @@ def _header(ns):
 STILL_FRAMES = 16   # frames at rest at the start: the gyro's still period and one frame
 
 
-def _write_bag(path, frames=45, *, disorder=False, info_size=None, imu_late_ns=0, info_from=0, restart=None,
+def _write_bag(path, frames=45, *, still_frames=STILL_FRAMES, disorder=False, info_size=None, imu_late_ns=0, info_from=0, restart=None,
                odom=False, edit_image=None, edit_info=None):
     """A bag as the sim would record it, with the robot creeping forward and turning.
 
@@ -84,7 +84,7 @@ def _write_bag(path, frames=45, *, disorder=False, info_size=None, imu_late_ns=0
             if disorder and k == 10:
                 writer.write(TOPICS['image'], 'sensor_msgs/msg/Image', ns + 4, image)
             # still for the gyro's bias period (sim.yaml's 0.5 s), as a robot waiting for its heading is
-            sim.step(np.array([0.1, 0.1]) if k >= STILL_FRAMES else np.zeros(2), 1 / 30)
+            sim.step(np.array([0.1, 0.1]) if k >= still_frames else np.zeros(2), 1 / 30)
     return path
 
 
@@ -500,3 +500,16 @@ def test_sigterm_ends_a_replay_as_ctrl_c_does_leaving_no_partial_output(tmp_path
         signal.signal(signal.SIGTERM, previous)
     assert capsys.readouterr().err.strip().splitlines()[-1] == 'gpmpc replay: interrupted'
     assert not out.exists()
+
+
+def test_a_still_period_in_which_the_robot_moved_is_warned_of(tmp_path):
+    """Before, a loop bag replayed with the robot's YAML (a 2 s still period, the robot moving from frame 0) gave
+    every command zero, exit 0 and no word."""
+    from gpmpc_ros.commands.replay import replay_warnings
+
+    bag = _write_bag(tmp_path / 'in', frames=45, still_frames=0, odom=True)
+    counts = replay(bag, tmp_path / 'out', parts=replay_parts(config_file('sim.yaml')), topics=TOPICS)
+    assert counts['refused']['gyro still period']['messages'] >= 1
+    warnings = [w for w in replay_warnings(bag, counts, topics=TOPICS) if 'still period' in w]
+    assert len(warnings) == 1 and warnings[0].startswith(f"{bag}: the gyro's still period ({TOPICS['imu']}) was "
+                                                         'refused'), warnings

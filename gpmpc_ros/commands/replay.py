@@ -31,6 +31,7 @@ from gpmpc_ros.io.output import json_text, output_directory, write_json
 from gpmpc_ros.io.parameters import (GYRO, PERCEPTION, RCLPY, Spec, check_controller, checked, controller_table,
                                      tag_id_spec)
 from gpmpc_ros.io.report import COMMAND, FEATURE, HEADING, load_run, plot_run, summarise
+from gpmpc_ros.nodes.heading import StillPeriodError
 
 PREFIX = '/replay'
 RECORDED = (FEATURE, HEADING, COMMAND)
@@ -290,11 +291,13 @@ def replay(bag: Path, out_bag: Path, *, parts: ReplayParts, topics: dict[str, st
                     writer.write(PREFIX + COMMAND, 'geometry_msgs/msg/TwistStamped', m.timestamp,
                                  _msg('geometry_msgs/msg/TwistStamped', header=m.msg.header, twist=twist))
                     servo.after_command()  # as the node does once the command is out
+            except StillPeriodError as exc:   # the robot moved while the gyro took its bias: no heading yet
+                refuse('gyro still period', str(exc))
             except (MessageError, ValueError) as exc:
                 if image:
                     refuse(f'image {_image_cause(exc)}', str(exc))
                 else:
-                    counts['skipped'] += 1  # as the nodes do: a bad message is skipped
+                    refuse('imu' if m.topic == topics['imu'] else 'odometry', str(exc))
     return counts
 
 
@@ -307,8 +310,12 @@ def replay_warnings(bag: Path, counts: dict[str, Any], *, topics: dict[str, str]
                         f'({topics["image"]}) came before any camera_info ({topics["info"]}) and were not perceived')
     for cause, refused in counts['refused'].items():
         n, reason = refused['messages'], refused['reason']
-        if cause == 'camera_info':
-            warnings.append(f'{bag}: {n} camera_info messages ({topics["info"]}) were refused: {reason}')
+        if cause == 'gyro still period':
+            warnings.append(f'{bag}: the gyro\'s still period ({topics["imu"]}) was refused {n} times, no heading '
+                            f'(and every command zero) until one passes: {reason}')
+        elif cause in ('camera_info', 'imu', 'odometry'):
+            topic = topics[{'camera_info': 'info', 'imu': 'imu', 'odometry': 'odom'}[cause]]
+            warnings.append(f'{bag}: {n} {cause} messages ({topic}) were refused: {reason}')
         else:
             warnings.append(f'{bag}: {n} of the {counts["images"]} images ({topics["image"]}) were not perceived '
                             f'({cause.removeprefix("image ")}): {reason}')

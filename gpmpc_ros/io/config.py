@@ -1,6 +1,7 @@
 """YAML configuration files: one clear error naming the file when it is missing or malformed."""
 from __future__ import annotations
 
+import math
 import re
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
@@ -180,6 +181,24 @@ class RosArguments:
                                f'{name} for {node} and prevails; {instead}')
         return reasons
 
+    def ignored_overrides(self, node: str, value_of: Callable[[str], Any]) -> list[str]:
+        """Why each `-p` rule for `node` that no file prevails over did not set its parameter, from the value
+        the node runs with (`value_of(name)`; None: not declared, which `unknown_parameters` says).
+
+        rcl drops a rule whose value is of another type than the file's for that name (`timeout:=fast`,
+        `horizon:=15.0` after config/*.yaml): the node starts on the file's value without a word.
+        """
+        shadowed = {a.rule for a in self.assignments if a.rule and any(
+            reason.startswith(f'-p {a.rule}:') for reason in self.shadowed_overrides(node))}
+        reasons = []
+        for rule in (a for a in self.assignments if a.rule and a.rule not in shadowed and _matches(a.section, node)):
+            (name,), text = rule.names, rule.rule.split(':=', 1)[1]
+            actual = value_of(name)
+            if actual is not None and not _reads_as(text, actual):
+                reasons.append(f'-p {rule.rule}: ROS 2 ignored it ({text!r} is not of the type of the value '
+                               f'{actual!r} that a --params-file gives {name}); {node} runs with {actual!r}')
+        return reasons
+
     def files_without_section(self, node: str) -> list[str]:
         """A sentence for each `--params-file` that names nodes but not `node` (a misspelt `controler_node:`
         drops every parameter it sets without a word); files of only shared sections ('/**') are not named."""
@@ -187,3 +206,28 @@ class RosArguments:
                 f'none of its parameters apply to this node'
                 for path, sections in self.files.items()
                 if not all(map(_shared, sections)) and not any(section_applies(s, node) for s in sections)]
+
+
+def _reads_as(text: str, value: Any) -> bool:
+    """Whether a `-p` rule's value `text` is `value` as rcl reads both (YAML, a double `1e-3` included)."""
+    try:
+        parsed = yaml.safe_load(text)
+    except yaml.YAMLError:
+        parsed = text
+    return _same(parsed, value)
+
+
+def _same(parsed: Any, value: Any) -> bool:
+    if isinstance(value, bool) or isinstance(value, str):
+        return type(parsed) is type(value) and parsed == value
+    if isinstance(value, int):
+        return type(parsed) is int and parsed == value
+    if isinstance(value, float):
+        if isinstance(parsed, str):   # YAML 1.1 reads 1e-3 as a string, rcl as a double
+            try:
+                parsed = float(parsed)
+            except ValueError:
+                return False
+        return type(parsed) is float and (parsed == value or (math.isnan(parsed) and math.isnan(value)))
+    items = list(value)   # an array parameter (rclpy: a list or an array.array)
+    return isinstance(parsed, list) and len(parsed) == len(items) and all(map(_same, parsed, items))

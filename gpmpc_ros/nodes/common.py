@@ -227,6 +227,8 @@ def run(make_node: Callable[[], Node], args: list[str] | None = None) -> int:
         errors = [f'unknown parameter(s) {", ".join(unknown)}; {node.get_name()} declares: '
                   f'{", ".join(sorted(node.get_parameters_by_prefix("")))}'] if unknown else []
         errors += ros_arguments.shadowed_overrides(name)
+        errors += ros_arguments.ignored_overrides(
+            name, lambda parameter: node.get_parameter(parameter).value if node.has_parameter(parameter) else None)
         if errors:
             node.destroy_node()
             raise ValueError('; '.join(errors))
