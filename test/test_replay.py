@@ -173,9 +173,12 @@ def test_stamps_going_back_beyond_the_look_ahead_are_counted_and_warned(tmp_path
     for topic, entry in late.items():
         assert entry['messages'] >= 1 and 0 < entry['max_behind_s'] <= 25 / 30, (topic, entry)
     warnings = capsys.readouterr().err.strip().splitlines()[1:]  # after the one of no odometry
-    assert warnings == [f'gpmpc replay: warning: {bag}: {entry["messages"]} {topic} messages replayed after '
-                        f'later-stamped ones, up to {entry["max_behind_s"]:.3f} s behind: the topic is out of stamp '
-                        'order by more than the look-ahead of 16 messages' for topic, entry in late.items()], warnings
+    # the gyro refuses the second run's first stamps as it does live (not after the previous one), and says so
+    assert warnings[0].startswith(f'gpmpc replay: warning: {bag}: 16 imu messages (/imu) were refused: stamp ')
+    assert warnings[1:] == [f'gpmpc replay: warning: {bag}: {entry["messages"]} {topic} messages replayed after '
+                            f'later-stamped ones, up to {entry["max_behind_s"]:.3f} s behind: the topic is out of '
+                            'stamp order by more than the look-ahead of 16 messages'
+                            for topic, entry in late.items()], warnings
 
 
 def test_images_before_any_camera_info_are_counted_and_warned(tmp_path, capsys):

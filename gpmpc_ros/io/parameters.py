@@ -152,20 +152,22 @@ def controller_table(scenario: str = 'experiment', kind: str = 'gpmpc') -> dict[
         ValueError: from `scenario_config`, for a scenario or kind that is none.
     """
     # here, not at the top: perception and gyro nodes need not load the controller (~1.5 s)
-    from gpmpc_ros.core.controller import (CURVATURES, KINDS, MAX_HORIZON, REFIT_MODES, SCENARIOS, TUNABLE,
-                                           ControllerConfig, scenario_config)
-    from gpmpc_ros.core.gp import MAX_BUDGET
+    from gpmpc_ros.core.controller import (CURVATURES, KINDS, MAX_HORIZON, PROPAGATIONS, REFIT_MODES, SCENARIOS,
+                                           TUNABLE, ControllerConfig, scenario_config)
+    from gpmpc_ros.core.gp import KEEP_RULES, MAX_BUDGET
 
     preset = scenario_config(scenario, kind)
     # ranges of the numeric TUNABLE parameters (ControllerConfig then checks what they must satisfy together)
     ranges = {'b1': (0.0, 1e6), 'b2': (0.0, 1e6), 'quantile': (0.0, 10.0), 'eta': (0.0, 1e6), 'lam': (0.0, 1e6),
               'alpha': (1e-12, 1e6), 'gp_budget': (1, MAX_BUDGET), 'filter_error_window': (0, 100_000)}
 
+    choices = {'propagation': tuple(PROPAGATIONS), 'gp_keep': KEEP_RULES}
+
     def tunable(name: str, text: str) -> Spec:
         value = getattr(preset, name)
         # tuples as float lists, as a ROS DOUBLE_ARRAY holds them
         return Spec(name, [float(v) for v in value] if isinstance(value, tuple) else value, text,
-                    *ranges.get(name, (None, None)))
+                    *ranges.get(name, (None, None)), choices=choices.get(name, ()))
 
     return table(
         Spec('scenario', 'experiment', 'paper parameter set', choices=SCENARIOS),
