@@ -564,7 +564,7 @@ def test_an_override_ros_drops_for_its_type_stops_the_node(node, rule, value):
     (PerceptionNode, 'tag_id', 'an integer in [-1, 586]'),
     (ControllerNode, 'horizon', 'an integer in [1, 200]'),
     (ControllerNode, 'R', 'a list of floats such as the default [0.003, 0.003]'),
-    (ControllerNode, 'gp_keep', 'a string'),
+    (ControllerNode, 'gp_keep', "one of ['informative', 'recent']"),
     (SimRobotNode, 'plant', "one of ['experiment', 'table1', 'ideal']"),
     (SimRobotNode, 'lockstep', 'true or false'),
 ])
