@@ -559,6 +559,17 @@ def test_an_override_ros_drops_for_its_type_stops_the_node(node, rule, value):
         out.stderr
 
 
+@pytest.mark.parametrize('node, args', [
+    ('controller_node', ['-p', 'horizn:=5']),                                   # announces its scenario at start
+    ('sim_robot_node', ['-p', 'initial_state:=[0.0, 0.01, 0.0, 0.0, 0.0]', '-p', 'frame_rat:=30.0']),  # warns
+])
+def test_a_node_refused_after_it_was_built_says_so_in_one_line(node, args):
+    """Before, controller_node logged "gpmpc on the experiment parameters ..." above its refusal."""
+    out = subprocess.run([node_executable(node), '--ros-args', *args], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 1 and out.stderr.count('\n') == 1 and 'cannot start: unknown parameter' in out.stderr, \
+        out.stderr
+
+
 @pytest.mark.parametrize('make, name, expected', [
     (GyroNode, 'initial_heading', 'a float in [-6.28319, 6.28319]'),
     (PerceptionNode, 'tag_id', 'an integer in [-1, 586]'),

@@ -45,6 +45,8 @@ RECORDED_TOPIC = '/recorder/recorded'
 WARN_PERIOD_S = 2.0
 #: A stop signal is acted on within this [s] (the spin loop's wait).
 STOP_POLL_S = 0.1
+#: Set by `run` while it builds a node: the node's start-up messages wait until its command line is checked.
+_hold_announcements = False
 
 
 def float_param(description: str, low: float, high: float, *, read_only: bool = False) -> ParameterDescriptor:
@@ -99,6 +101,21 @@ class GpmpcNode(Node):
     def __init__(self, node_name: str, **kwargs: Any) -> None:
         super().__init__(node_name, **kwargs)
         self.add_on_set_parameters_callback(self._refuse_use_sim_time)   # runs before rclpy's
+        self._held_announcements: list[tuple[str, str]] | None = [] if _hold_announcements else None
+
+    def announce(self, message: str, *, level: str = 'info') -> None:
+        """Log a start-up message (`level`: info or warning); under `run`, once the command line has passed
+        its checks, so that a node that does not start says so in one line."""
+        if self._held_announcements is None:
+            getattr(self.get_logger(), level)(message)
+        else:
+            self._held_announcements.append((level, message))
+
+    def release_announcements(self) -> None:
+        """Log the start-up messages held so far; later ones go out at once."""
+        held, self._held_announcements = self._held_announcements or [], None
+        for level, message in held:
+            getattr(self.get_logger(), level)(message)
 
     def use_sim_time_refusal(self, value: Any) -> str:
         """Why `use_sim_time` cannot become `value` at run time, and what to do instead."""
@@ -218,8 +235,13 @@ def run(make_node: Callable[[], Node], args: list[str] | None = None) -> int:
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
+    global _hold_announcements
     try:
-        node = make_node()
+        _hold_announcements = True
+        try:
+            node = make_node()
+        finally:
+            _hold_announcements = False
         name = node.get_fully_qualified_name()
         unknown = ros_arguments.unknown_parameters(name, node.has_parameter)
         # a misspelt or unsupported key, or a -p that a file's value prevails over (even an invalid one),
@@ -232,6 +254,7 @@ def run(make_node: Callable[[], Node], args: list[str] | None = None) -> int:
         if errors:
             node.destroy_node()
             raise ValueError('; '.join(errors))
+        node.release_announcements()
         for sentence in ros_arguments.files_without_section(name):
             node.get_logger().warning(sentence)
     except (ParameterException, ValueError, OSError) as exc:

@@ -85,13 +85,12 @@ class ControllerNode(GpmpcNode):
         self.create_timer(values['diagnostics_period'], self._publish_diagnostics, clock=steady)
         if self._gp_file and values['gp_save_period'] > 0 and self._servo.controller.gp is not None:
             self.create_timer(values['gp_save_period'], self._save_gp)
-        self.get_logger().info(f'{kind} on the {scenario} parameters, target o* = {list(config.o_star)}, '
-                               f'timeout {timeout} s, deadline {deadline} s ({fallback}), '
-                               f'{values["gp_refit"]} GP refits')
+        self.announce(f'{kind} on the {scenario} parameters, target o* = {list(config.o_star)}, '
+                      f'timeout {timeout} s, deadline {deadline} s ({fallback}), {values["gp_refit"]} GP refits')
 
     def _make_controller(self, config: ControllerConfig) -> Controller:
         if self._gp_file and Path(self._gp_file).is_file():
-            self.get_logger().info(f'loading the learned GP from {self._gp_file}')
+            self.announce(f'loading the learned GP from {self._gp_file}')
             return Controller.load(self._gp_file, config)
         return Controller(config)
 

@@ -113,7 +113,7 @@ class SimRobotNode(GpmpcNode):
         task_starts = np.column_stack([self._task_starts, np.tile([o0[2], 0.0, 0.0], (len(self._task_starts), 1))])
         for warning in check_tag_views('initial_state', self._sim, o0) + check_tag_views('task_starts', self._sim,
                                                                                          task_starts):
-            self.get_logger().warning(warning)
+            self.announce(warning, level='warning')
         self._period_ns = int(round(NS_PER_S / rate))
         self._info = CameraInfo(**self._sim.camera_info())
         self._image_pub = self.create_publisher(Image, 'camera/color/image_raw', SENSOR_QOS)
@@ -145,8 +145,8 @@ class SimRobotNode(GpmpcNode):
         else:
             self._sim_ns = self._task_ns = self.get_clock().now().nanoseconds
             self.create_timer(self._period_ns / NS_PER_S, self._advance)
-        self.get_logger().info(f'{plant} plant from o0 = {o0.tolist()}, {rate:g} fps, '
-                               f'{"lock-step on /clock" if self._lockstep else "real time"}')
+        self.announce(f'{plant} plant from o0 = {o0.tolist()}, {rate:g} fps, '
+                      f'{"lock-step on /clock" if self._lockstep else "real time"}')
 
     def use_sim_time_refusal(self, value: Any) -> str:
         """The sim is the clock: use_sim_time stays false, at start and at run time."""
