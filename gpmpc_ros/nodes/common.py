@@ -107,7 +107,7 @@ class GpmpcNode(Node):
         """Log a start-up message (`level`: info or warning); under `run`, once the command line has passed
         its checks, so that a node that does not start says so in one line."""
         if self._held_announcements is None:
-            getattr(self.get_logger(), level)(message)
+            self._log(level, message)
         else:
             self._held_announcements.append((level, message))
 
@@ -115,7 +115,14 @@ class GpmpcNode(Node):
         """Log the start-up messages held so far; later ones go out at once."""
         held, self._held_announcements = self._held_announcements or [], None
         for level, message in held:
-            getattr(self.get_logger(), level)(message)
+            self._log(level, message)
+
+    def _log(self, level: str, message: str) -> None:
+        # one call site per severity: rclpy refuses a second severity from the same line
+        if level == 'warning':
+            self.get_logger().warning(message)
+        else:
+            self.get_logger().info(message)
 
     def use_sim_time_refusal(self, value: Any) -> str:
         """Why `use_sim_time` cannot become `value` at run time, and what to do instead."""
