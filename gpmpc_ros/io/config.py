@@ -162,19 +162,11 @@ class RosArguments:
         loses to a file after it; it prevails after the file. A node in a namespace has no such form (rcl's
         NODE is a bare name: the root's node), only a later file.
         """
-        sections: dict[str, dict[str, _Assignment]] = {}   # in the order rclpy applies them
-        for a in self.assignments:
-            sections.setdefault(a.section, {}).update(dict.fromkeys(a.names, a))
-        applied: dict[str, _Assignment] = {}
-        for section, params in sections.items():
-            if _matches(section, node):
-                applied.update(params)
         namespace, _, node_name = node.rpartition('/')
         reasons = []
-        for rule in (a for a in self.assignments if a.rule and _matches(a.section, node)):
-            (name,), value = rule.names, rule.rule.split(':=', 1)[1]
-            winner = applied[name]
+        for rule, winner in self._rules_and_winners(node):
             if winner.path:
+                (name,), value = rule.names, rule.rule.split(':=', 1)[1]
                 instead = (f'write -p {node_name}:{name}:={value} after --params-file {winner.path}' if not namespace
                            else f'set it in a {node}: section of a --params-file after {winner.path}')
                 reasons.append(f'-p {rule.rule}: ROS 2 ignores it, {winner.path}\'s section {winner.section} sets '
@@ -182,22 +174,33 @@ class RosArguments:
         return reasons
 
     def ignored_overrides(self, node: str, value_of: Callable[[str], Any]) -> list[str]:
-        """Why each `-p` rule for `node` that no file prevails over did not set its parameter, from the value
-        the node runs with (`value_of(name)`; None: not declared, which `unknown_parameters` says).
+        """Why each `-p` rule for `node` that prevails (`shadowed_overrides` names the others) did not set its
+        parameter, from the value the node runs with (`value_of(name)`; None: not declared, which
+        `unknown_parameters` says).
 
         rcl drops a rule whose value is of another type than the file's for that name (`timeout:=fast`,
         `horizon:=15.0` after config/*.yaml): the node starts on the file's value without a word.
         """
-        shadowed = {a.rule for a in self.assignments if a.rule and any(
-            reason.startswith(f'-p {a.rule}:') for reason in self.shadowed_overrides(node))}
         reasons = []
-        for rule in (a for a in self.assignments if a.rule and a.rule not in shadowed and _matches(a.section, node)):
+        for rule, winner in self._rules_and_winners(node):
             (name,), text = rule.names, rule.rule.split(':=', 1)[1]
-            actual = value_of(name)
+            actual = value_of(name) if winner is rule else None
             if actual is not None and not _reads_as(text, actual):
                 reasons.append(f'-p {rule.rule}: ROS 2 ignored it ({text!r} is not of the type of the value '
                                f'{actual!r} that a --params-file gives {name}); {node} runs with {actual!r}')
         return reasons
+
+    def _rules_and_winners(self, node: str) -> list[tuple[_Assignment, _Assignment]]:
+        """Each `-p` rule for `node`, with the assignment rclpy applies to its name (see `shadowed_overrides`)."""
+        sections: dict[str, dict[str, _Assignment]] = {}   # in the order rclpy applies them
+        for a in self.assignments:
+            sections.setdefault(a.section, {}).update(dict.fromkeys(a.names, a))
+        applied: dict[str, _Assignment] = {}
+        for section, params in sections.items():
+            if _matches(section, node):
+                applied.update(params)
+        return [(rule, applied[rule.names[0]]) for rule in self.assignments
+                if rule.rule and _matches(rule.section, node)]
 
     def files_without_section(self, node: str) -> list[str]:
         """A sentence for each `--params-file` that names nodes but not `node` (a misspelt `controler_node:`
