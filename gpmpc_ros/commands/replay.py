@@ -187,8 +187,9 @@ def replay_parts(params: Path) -> ReplayParts:
         gyro = HeadingIntegrator(initial_heading=g['initial_heading'], bias_duration_s=g['bias_duration'],
                                  max_still_rate=g['max_still_rate'])
     with naming(f'{params}: controller_node'):
-        c = _section(params, 'controller_node', controller_table())
-        preset = checked(c, controller_table(), node='controller_node')
+        default_table = controller_table()
+        c = _section(params, 'controller_node', default_table)
+        preset = checked(c, default_table, node='controller_node')
         c = checked(c, controller_table(preset['scenario'], preset['kind']), node='controller_node')  # its defaults
         check_controller(c)
         # Inline refits whatever the node used: background refits land at a wall-clock-dependent step; no
