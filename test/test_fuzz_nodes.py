@@ -30,7 +30,7 @@ from gpmpc_ros.io.messages import ns_to_stamp
 from gpmpc_ros.nodes.controller_node import ControllerNode
 from gpmpc_ros.nodes.gyro_node import GyroNode
 from gpmpc_ros.nodes.perception_node import PerceptionNode
-from gpmpc_ros.nodes.sim import SimRobot
+from gpmpc_ros.robot.sim import SimRobot
 from gpmpc_ros.nodes.sim_robot_node import SimRobotNode
 from gpmpc_ros.perception.image import ENCODINGS, array_to_image
 from gpmpc_ros.perception.tags import TagDetector

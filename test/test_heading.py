@@ -1,4 +1,4 @@
-"""HeadingIntegrator (`gpmpc_ros.nodes.heading`): bias over the still period, integration by stamps, bad samples."""
+"""HeadingIntegrator (`gpmpc_ros.robot.heading`): bias over the still period, integration by stamps, bad samples."""
 from __future__ import annotations
 
 import math
@@ -6,7 +6,7 @@ import math
 import pytest
 
 from gpmpc_ros.io.messages import CLOCK_JUMP_NS, NS_PER_S, MessageError
-from gpmpc_ros.nodes.heading import MAX_STILL_RATE, HeadingIntegrator, StillPeriodError
+from gpmpc_ros.robot.heading import MAX_STILL_RATE, HeadingIntegrator, StillPeriodError
 
 DT = 0.01  # [s] a 100 Hz gyro
 JUMP_S = CLOCK_JUMP_NS / NS_PER_S

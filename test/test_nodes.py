@@ -27,9 +27,9 @@ from gpmpc_ros.nodes.common import COMMAND_QOS, SENSOR_QOS, STATE_QOS
 from gpmpc_ros.nodes.controller_node import ControllerNode
 from gpmpc_ros.nodes.gyro_node import GyroNode
 from gpmpc_ros.nodes.perception_node import PerceptionNode
-from gpmpc_ros.nodes.servo import Servo
+from gpmpc_ros.robot.servo import Servo
 from gpmpc_ros.nodes.sim_robot_node import SimRobotNode
-from gpmpc_ros.nodes.sim import SimRobot, check_tag_views
+from gpmpc_ros.robot.sim import SimRobot, check_tag_views
 from gpmpc_ros.perception.image import array_to_image
 from rclpy_helpers import spin_until
 

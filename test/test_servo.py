@@ -6,13 +6,13 @@ import numpy as np
 import pytest
 
 from gpmpc_ros.core.controller import Controller, ControllerConfig
-from gpmpc_ros.nodes.servo import FAULTS, ClockWatch, Servo, status_kind
+from gpmpc_ros.robot.servo import FAULTS, ClockWatch, Servo, status_kind
 
 # In a fresh interpreter, so that no other test has already compiled the kernel.
 LOADS_EVICTION = '''
 from gpmpc_ros.core import gp
 from gpmpc_ros.core.controller import Controller, ControllerConfig
-from gpmpc_ros.nodes.servo import Servo
+from gpmpc_ros.robot.servo import Servo
 assert not gp._remove_from_inverse_factor.signatures
 Servo(Controller(ControllerConfig.experiment())).warm_up()
 print(len(gp._remove_from_inverse_factor.signatures))
@@ -171,3 +171,20 @@ def test_a_command_whose_step_outlasted_the_timeout_is_zero(step_s, status):
     _inputs(servo, 1.1, GOOD[2])
     command = servo.finished(servo.on_feature(1.1, *GOOD[:2]), 1.1 + step_s)
     assert command.status.startswith(status) and bool(np.any(command.u)) is (status == 'servoing')
+
+
+@pytest.mark.parametrize('heading_ns, odom_ns, behind', [
+    (None, None, False),          # neither stream seen yet: nothing to wait for
+    (None, 900, True),            # the gyro still calibrating, odometry behind the frame
+    (1000, 1000, False),          # both of the frame's own moment
+    (1500, 1200, False),          # both newer
+    (999, 1000, True),            # the frame's heading still on its way
+    (0, 1000, True),              # an unstamped stream counts as seen, and behind
+])
+def test_a_feature_waits_for_the_streams_it_has_seen_to_reach_its_stamp(heading_ns, odom_ns, behind):
+    servo = Servo(Controller(ControllerConfig.experiment('tmpc')))
+    if heading_ns is not None:
+        servo.on_heading(0.0, 0.0, stamp_ns=heading_ns)
+    if odom_ns is not None:
+        servo.on_odom(0.0, 0.0, 0.0, stamp_ns=odom_ns)
+    assert servo.inputs_behind(1000) is behind

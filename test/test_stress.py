@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from gpmpc_ros.core.plant import PlantConfig
-from gpmpc_ros.nodes.sim import SimRobot
+from gpmpc_ros.robot.sim import SimRobot
 from gpmpc_ros.stress import metrics
 from gpmpc_ros.stress.faults import run_faults
 from gpmpc_ros.stress.soak import run_soak, summarise_soak, task_outcomes

@@ -31,7 +31,7 @@ from gpmpc_ros.io.output import json_text, output_directory, write_json
 from gpmpc_ros.io.parameters import (GYRO, PERCEPTION, RCLPY, Spec, check_controller, checked, controller_table,
                                      tag_id_spec)
 from gpmpc_ros.io.report import COMMAND, FEATURE, HEADING, load_run, plot_run, summarise
-from gpmpc_ros.nodes.heading import StillPeriodError
+from gpmpc_ros.robot.heading import StillPeriodError
 
 PREFIX = '/replay'
 RECORDED = (FEATURE, HEADING, COMMAND)
@@ -169,8 +169,8 @@ def replay_parts(params: Path) -> ReplayParts:
         ValueError: naming `params` and the node, for a value the node or the part refuses.
     """
     from gpmpc_ros.core.controller import Controller, node_config
-    from gpmpc_ros.nodes.heading import HeadingIntegrator
-    from gpmpc_ros.nodes.servo import Servo
+    from gpmpc_ros.robot.heading import HeadingIntegrator
+    from gpmpc_ros.robot.servo import Servo
     from gpmpc_ros.perception.tags import TagDetector, finder
 
     with naming(f'{params}: perception_node'):

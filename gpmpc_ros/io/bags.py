@@ -6,6 +6,7 @@ Every failure to open or read a bag - missing, empty, truncated, not a bag - sur
 from __future__ import annotations
 
 import shutil
+import struct
 from binascii import crc32
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
@@ -242,3 +243,14 @@ class BagWriter:
     def write(self, topic: str, msgtype: str, timestamp: int, msg: Any) -> None:
         """Write one rosbags message object (e.g. one read by `read_messages`); timestamp [ns]."""
         self.write_cdr(topic, msgtype, timestamp, bytes(TYPESTORE.serialize_cdr(msg, msgtype)))
+
+
+def header_stamp(cdr: bytes) -> tuple[int, int]:
+    """(sec, nanosec) of a serialised message that starts with a std_msgs/Header.
+
+    The stamp's two 32-bit fields follow the 4-byte CDR encapsulation header, whose second byte says
+    the byte order (1: little-endian).
+    """
+    if len(cdr) < 12:
+        raise ValueError(f'header_stamp: {len(cdr)} bytes cannot hold a CDR header and a stamp')
+    return struct.unpack_from('<iI' if cdr[1] & 1 else '>iI', cdr, 4)

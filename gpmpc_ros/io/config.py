@@ -234,3 +234,55 @@ def _same(parsed: Any, value: Any) -> bool:
         return type(parsed) is float and (parsed == value or (math.isnan(parsed) and math.isnan(value)))
     items = list(value)   # an array parameter (rclpy: a list or an array.array)
     return isinstance(parsed, list) and len(parsed) == len(items) and all(map(_same, parsed, items))
+
+
+#: "..., at /project/src/parse.c:391": where in rcl's C sources an error was raised.
+_RCL_SOURCE = re.compile(r', at [^,]*:\d+')
+#: rcl's line of a YAML error (1-based): "at line_num 3", "at line 3".
+_RCL_LINE = re.compile(r' at line(?:_num)? (\d+)')
+_RCL_PARSE = re.compile(r"Couldn't parse (params file|parameter override rule): '(?:--params-file )?(.*?)'\. "
+                        r"Error: (.*)", re.S)
+
+
+def _as_floats(text: str) -> str | None:
+    """`text` ('name: [1, 3, 0.5]' or 'name:=[1, 3, 0.5]') with its list's numbers written as floats, if it is one."""
+    name, sep, value = text.partition(':=') if ':=' in text else text.partition(':')
+    try:
+        items = yaml.safe_load(value)
+    except yaml.YAMLError:
+        return None
+    if not (sep and isinstance(items, list) and items
+            and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in items)):
+        return None
+    return f'{name}{sep}{" " if sep == ":" else ""}[{", ".join(str(float(v)) for v in items)}]'
+
+
+def rcl_error_text(message: str) -> str:
+    """rcl's error for a command line it cannot parse as one line: the file and line, or the -p rule, and why.
+
+    e.g. "failed to initialize rcl: Couldn't parse params file: '--params-file p.yaml'. Error: Sequence
+    should be of same type. Value type 'double' do not belong at line_num 3, at /project/src/parse.c:391"
+    -> "p.yaml line 3 (Q: [1, 3, 0.5]): a list mixes types, rcl takes one per list (Value type 'double' do not
+    belong); write Q: [1.0, 3.0, 0.5]"; other errors as "<file> line <n> (<line>): rcl cannot read this
+    parameter (<rcl's reason>)".
+    """
+    text = _RCL_SOURCE.sub('', message).removeprefix('failed to initialize rcl: ').strip()
+    match = _RCL_PARSE.match(text)
+    if match is None:
+        return text
+    kind, where, error = match.groups()
+    line = _RCL_LINE.search(error)
+    error = _RCL_LINE.sub('', error).rstrip('. ')
+    source = where.removeprefix('-p ')
+    if kind == 'params file' and line is not None:
+        try:
+            source = Path(where).read_text().splitlines()[int(line.group(1)) - 1].strip()
+        except (OSError, UnicodeDecodeError, IndexError):
+            source = ''
+        where = f'{where} line {line.group(1)}' + (f' ({source})' if source else '')
+    if not error.startswith('Sequence should be of same type'):
+        return f'{where}: rcl cannot read this parameter ({error})'
+    fix = _as_floats(source)
+    rcl_says = error.removeprefix('Sequence should be of same type. ')
+    return (f'{where}: a list mixes types, rcl takes one per list ({rcl_says}); '
+            + (f'write {fix}' if fix else 'write every number of a float list as a float (1.0, 3.0, ...)'))

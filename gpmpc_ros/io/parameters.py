@@ -13,7 +13,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, replace
 from typing import Any
 
-from gpmpc_ros.nodes.heading import MAX_STILL_RATE
+from gpmpc_ros.robot.heading import MAX_STILL_RATE
 
 #: rclpy accepts a float this close to a range end (relative), as `Node.PARAM_REL_TOL`.
 RANGE_REL_TOL = 1e-6

@@ -18,7 +18,7 @@ from gpmpc_ros.io.messages import NS_PER_S, MessageError, odom_velocity, point_x
 from gpmpc_ros.io.output import output_file
 from gpmpc_ros.io.parameters import check_controller, controller_table
 from gpmpc_ros.nodes.common import COMMAND_QOS, LATEST_QOS, STATE_PUB_QOS, STATE_QOS, WARN_PERIOD_S, GpmpcNode, run
-from gpmpc_ros.nodes.servo import (FAULTS, ClockWatch, Command, LatencyWindow, Servo, prediction_bands,
+from gpmpc_ros.robot.servo import (FAULTS, ClockWatch, Command, LatencyWindow, Servo, prediction_bands,
                                    status_kind)
 
 DIAGNOSTICS_NAME = 'gpmpc: controller'
@@ -65,7 +65,6 @@ class ControllerNode(GpmpcNode):
         self._step_times = LatencyWindow()  # [ms] controller steps (GP update + solve)
         self._step_cpu = LatencyWindow()    # [ms] their CPU time: far below step_ms = waiting for a core
         self._reported_misses = 0        # deadline misses at the last diagnostics
-        self._input_stamps = {'heading': -1, 'odometry': -1}  # [ns] newest header stamps, -1 = none yet
         self._held: PointStamped | None = None  # wait_for_stamps: the feature waiting for its inputs
         self._cmd_pub = self.create_publisher(Twist, 'cmd_vel', COMMAND_QOS)
         self._stamped_pub = self.create_publisher(TwistStamped, 'gpmpc/command', STATE_PUB_QOS)
@@ -99,7 +98,7 @@ class ControllerNode(GpmpcNode):
 
     def _on_heading(self, msg: Vector3Stamped) -> None:
         self._servo.on_heading(self._now(), float(msg.vector.z), stamp_ns=stamp_to_ns(msg.header.stamp))
-        self._input_arrived('heading', msg.header)
+        self._input_arrived()
 
     def _on_odom(self, msg: Odometry) -> None:
         try:
@@ -107,21 +106,16 @@ class ControllerNode(GpmpcNode):
         except MessageError as exc:
             self.get_logger().warning(f'odom skipped: {exc}', throttle_duration_sec=WARN_PERIOD_S)
             return
-        self._input_arrived('odometry', msg.header)
+        self._input_arrived()
 
-    def _input_arrived(self, name: str, header: Header) -> None:
-        self._input_stamps[name] = stamp_to_ns(header.stamp)
+    def _input_arrived(self) -> None:
         if self._held is not None and not self._missing_inputs(self._held):
             held, self._held = self._held, None
             self._act(held)
 
     def _missing_inputs(self, msg: PointStamped) -> bool:
-        """wait_for_stamps: whether a heading or odometry stream seen before has not reached the feature's stamp.
-
-        A stream not seen yet (the gyro's still period) is not waited for: its absence stops the base.
-        """
-        stamp = stamp_to_ns(msg.header.stamp)
-        return self._wait_for_stamps and any(0 <= s < stamp for s in self._input_stamps.values())
+        """wait_for_stamps: whether the feature's heading or odometry is still on its way (`Servo.inputs_behind`)."""
+        return self._wait_for_stamps and self._servo.inputs_behind(stamp_to_ns(msg.header.stamp))
 
     def _on_feature(self, msg: PointStamped) -> None:
         if self._missing_inputs(msg):

@@ -12,7 +12,7 @@ from std_srvs.srv import Trigger
 from gpmpc_ros.io.messages import MessageError, header_time, imu_yaw_rate
 from gpmpc_ros.io.parameters import GYRO
 from gpmpc_ros.nodes.common import SENSOR_QOS, STATE_PUB_QOS, WARN_PERIOD_S, GpmpcNode, run
-from gpmpc_ros.nodes.heading import HeadingIntegrator, StillPeriodError
+from gpmpc_ros.robot.heading import HeadingIntegrator, StillPeriodError
 
 
 class GyroNode(GpmpcNode):

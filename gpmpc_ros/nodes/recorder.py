@@ -3,14 +3,13 @@ from __future__ import annotations
 
 import importlib
 import re
-import struct
 from typing import Any
 
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from std_msgs.msg import Header
 
-from gpmpc_ros.io.bags import BagWriter
+from gpmpc_ros.io.bags import BagWriter, header_stamp
 from gpmpc_ros.nodes.common import RECORDED_TOPIC, STATE_PUB_QOS, WARN_PERIOD_S
 
 DISCOVERY_PERIOD_S = 0.2  # [s] how often new topics are looked for
@@ -105,13 +104,3 @@ class Recorder(Node):
             ack.stamp.sec, ack.stamp.nanosec = sec, nanosec
             self._ack_pub.publish(ack)
 
-
-def header_stamp(cdr: bytes) -> tuple[int, int]:
-    """(sec, nanosec) of a serialised message that starts with a std_msgs/Header.
-
-    The stamp's two 32-bit fields follow the 4-byte CDR encapsulation header, whose second byte says
-    the byte order (1: little-endian).
-    """
-    if len(cdr) < 12:
-        raise ValueError(f'header_stamp: {len(cdr)} bytes cannot hold a CDR header and a stamp')
-    return struct.unpack_from('<iI' if cdr[1] & 1 else '>iI', cdr, 4)

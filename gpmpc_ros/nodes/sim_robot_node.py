@@ -32,7 +32,7 @@ from gpmpc_ros.core.plant import PlantConfig
 from gpmpc_ros.io.messages import NS_PER_S, ns_to_stamp, stamp_to_ns
 from gpmpc_ros.nodes.common import (COMMAND_QOS, RECORDED_TOPIC, SENSOR_QOS, STATE_PUB_QOS, STATE_QOS, WARN_PERIOD_S,
                                     GpmpcNode, check_choice, float_param, int_param, run, described)
-from gpmpc_ros.nodes.sim import (MAX_COMMAND, SimRobot, check_in_image, check_initial_state, check_tag_views,
+from gpmpc_ros.robot.sim import (MAX_COMMAND, SimRobot, check_in_image, check_initial_state, check_tag_views,
                                   real_time_step)
 from gpmpc_ros.perception.image import array_to_image
 

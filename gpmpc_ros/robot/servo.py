@@ -14,7 +14,7 @@ import numpy as np
 
 from gpmpc_ros.core.controller import Controller
 from gpmpc_ros.io.messages import NS_PER_S, clock_jumped
-from gpmpc_ros.nodes.heading import MAX_RATE
+from gpmpc_ros.robot.heading import MAX_RATE
 
 WARM_UP_STEPS = 4   # a two-point GP evicts at the fourth step (it learns from the second on)
 
@@ -267,6 +267,14 @@ class Servo:
             if apart_s > self.timeout_s:
                 return f'{older} stamped more than {self.timeout_s:.3f} s before the {newer} ({apart_s:.3f} s)'
         return None
+
+    def inputs_behind(self, stamp_ns: int) -> bool:
+        """Whether a heading or odometry stream seen before has not yet reached `stamp_ns` [ns], a feature's
+        stamp (lock-step: that frame's heading or odometry is still on its way).
+
+        A stream not seen yet (the gyro's still period) is not waited for: its absence stops the base.
+        """
+        return any(stamp is not None and 0 <= stamp < stamp_ns for stamp in self._stamps.values())
 
     def on_feature(self, now: float, x: float, y: float, *, deadline: float | None = None) -> Command:
         """One control step for the feature (x, y) received at `now` [s], of the frame last passed to
