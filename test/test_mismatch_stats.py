@@ -83,3 +83,17 @@ def test_nominal_correction_lists_what_it_cannot_carry() -> None:
     config = PlantConfig(linear=ActuatorConfig(delay_s=0.1, deadband=0.01))
     needs = nominal_correction(config, T=0.05).needs
     assert any('delay' in n and '2 inputs' in n for n in needs) and any('deadband' in n for n in needs)
+
+
+@pytest.mark.parametrize('values, quantiles, empty, expected', [
+    ([], (50, 95, 99), None, {'n': 0, 'p50': None, 'p95': None, 'p99': None, 'max': None}),
+    ([], (50,), float('nan'), {'n': 0, 'p50': float('nan'), 'max': float('nan')}),
+    ([4.0], (50, 95), None, {'n': 1, 'p50': 4.0, 'p95': 4.0, 'max': 4.0}),
+    (np.arange(1.0, 102.0), (50, 95, 99), None, {'n': 101, 'p50': 51.0, 'p95': 96.0, 'p99': 100.0, 'max': 101.0}),
+    ((v for v in (3.0, 1.0, 2.0)), (50, 97.5), None, {'n': 3, 'p50': 2.0, 'p97.5': 2.95, 'max': 3.0}),
+])
+def test_percentiles_name_each_quantile_and_fill_empty_input(values, quantiles, empty, expected):
+    got = stats.percentiles(values, quantiles=quantiles, empty=empty)
+    assert list(got) == list(expected)
+    for key, value in expected.items():
+        assert got[key] == pytest.approx(value, nan_ok=True) if value is not None else got[key] is None

@@ -6,6 +6,7 @@ README and `gpmpc bench`, never assertions in tests.
 from __future__ import annotations
 
 import time
+from collections.abc import Iterable
 
 import numpy as np
 
@@ -13,13 +14,13 @@ from gpmpc_ros.core.controller import Controller, ControllerConfig
 from gpmpc_ros.core.plant import Plant, PlantConfig
 
 from .paper_study import O0_TABLE1
+from .stats import percentiles
 
 
-def summary_ms(seconds: list[float] | np.ndarray) -> dict[str, float]:
-    """Median, p95 and max of durations given in seconds, in milliseconds."""
-    ms = 1e3 * np.asarray(seconds, dtype=float)
-    return {'median': float(np.median(ms)), 'p95': float(np.percentile(ms, 95)), 'max': float(ms.max()),
-            'n': int(ms.size)}
+def summary_ms(seconds: Iterable[float]) -> dict[str, float]:
+    """Median, p95 and max of durations given in seconds, in milliseconds, and their number."""
+    s = percentiles(1e3 * np.fromiter(seconds, dtype=float), quantiles=(50, 95))
+    return {'median': s['p50'], 'p95': s['p95'], 'max': s['max'], 'n': s['n']}
 
 
 def controller_timing(*, kind: str = 'gpmpc', warmup_steps: int = 250, steps: int = 300,

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from gpmpc_ros.io.bags import TYPESTORE, BagError, BagWriter, read_messages, topic_types
+from gpmpc_ros.io.bags import TYPESTORE, BagError, BagWriter, header_msg, read_messages, topic_types, twist_msg
 from gpmpc_ros.io.messages import has_angular_velocity
 
 TWIST_STAMPED = 'geometry_msgs/msg/TwistStamped'
@@ -271,10 +271,7 @@ def write_recording(path: str | Path, recording: Recording, topics: TopicNames |
                     *, start_ns: int = 1_700_000_000 * 10**9) -> None:
     """Write `recording` as a ROS 2 Jazzy MCAP bag (Twist, Odometry, Imu) stamped `start_ns` + t."""
     topics = topics or TopicNames()
-    Time = TYPESTORE.types['builtin_interfaces/msg/Time']
-    Header = TYPESTORE.types['std_msgs/msg/Header']
     Vector3 = TYPESTORE.types['geometry_msgs/msg/Vector3']
-    Twist = TYPESTORE.types['geometry_msgs/msg/Twist']
     Odometry = TYPESTORE.types['nav_msgs/msg/Odometry']
     Imu = TYPESTORE.types['sensor_msgs/msg/Imu']
     Pose = TYPESTORE.types['geometry_msgs/msg/Pose']
@@ -284,12 +281,6 @@ def write_recording(path: str | Path, recording: Recording, topics: TopicNames |
     Quaternion = TYPESTORE.types['geometry_msgs/msg/Quaternion']
     zero_cov = np.zeros(36)
     zero_cov9 = np.zeros(9)
-
-    def header(ns: int, frame: str) -> object:
-        return Header(stamp=Time(sec=ns // 10**9, nanosec=ns % 10**9), frame_id=frame)
-
-    def twist(v: float, w: float) -> object:
-        return Twist(linear=Vector3(x=float(v), y=0.0, z=0.0), angular=Vector3(x=0.0, y=0.0, z=float(w)))
 
     messages = []
     if recording.cmd is not None:
@@ -302,15 +293,15 @@ def write_recording(path: str | Path, recording: Recording, topics: TopicNames |
         for t, kind, row in messages:
             ns = start_ns + int(round(t * 1e9))
             if kind == 0:
-                bag.write(topics.cmd, 'geometry_msgs/msg/Twist', ns, twist(*row))
+                bag.write(topics.cmd, 'geometry_msgs/msg/Twist', ns, twist_msg(*row))
             elif kind == 1:
-                odom = Odometry(header=header(ns, 'odom'), child_frame_id='base_link',
+                odom = Odometry(header=header_msg(ns, 'odom'), child_frame_id='base_link',
                                 pose=PoseCov(pose=Pose(position=Point(x=0.0, y=0.0, z=0.0), orientation=identity),
                                              covariance=zero_cov),
-                                twist=TwistCov(twist=twist(*row), covariance=zero_cov))
+                                twist=TwistCov(twist=twist_msg(*row), covariance=zero_cov))
                 bag.write(topics.odom, ODOM_TYPE, ns, odom)
             else:
-                imu = Imu(header=header(ns, 'imu_link'), orientation=identity, orientation_covariance=zero_cov9,
+                imu = Imu(header=header_msg(ns, 'imu_link'), orientation=identity, orientation_covariance=zero_cov9,
                           angular_velocity=Vector3(x=0.0, y=0.0, z=float(row[0])),
                           angular_velocity_covariance=zero_cov9,
                           linear_acceleration=Vector3(x=0.0, y=0.0, z=9.81), linear_acceleration_covariance=zero_cov9)

@@ -1,11 +1,25 @@
-"""Residual statistics: noise floor, whiteness (Ljung-Box), cross-correlation, windowed chi-square."""
+"""Summaries of timings (`percentiles`); residual statistics: noise floor, whiteness (Ljung-Box),
+cross-correlation, windowed chi-square."""
 from __future__ import annotations
+
+from collections.abc import Iterable, Sequence
+from typing import Any
 
 import numpy as np
 from scipy import stats
 
 MAD_TO_STD = 1.4826  # std / median absolute deviation of a Gaussian
 
+
+def percentiles(values: Iterable[float], *, quantiles: Sequence[float] = (50, 95, 99),
+                empty: float | None = None) -> dict[str, Any]:
+    """n, the percentiles `quantiles` (keys 'p50', 'p95', ...) and max of `values`; `empty` for each of
+    them when there are no values."""
+    a = np.fromiter(values, dtype=float) if not isinstance(values, np.ndarray) else values.astype(float).ravel()
+    keys = [f'p{q:g}' for q in quantiles] + ['max']
+    if a.size == 0:
+        return {'n': 0, **dict.fromkeys(keys, empty)}
+    return {'n': int(a.size), **dict(zip(keys, map(float, [*np.percentile(a, quantiles), a.max()])))}
 
 def noise_floor(measured: np.ndarray) -> float:
     """Measurement-noise std of a piecewise-smooth signal, from the MAD of its second differences.

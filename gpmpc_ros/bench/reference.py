@@ -26,6 +26,7 @@ from dataclasses import dataclass, replace
 import casadi as ca
 import numpy as np
 
+from ..analysis.benchmarks import summary_ms
 from ..analysis.paper_study import O0_TABLE1, start
 from ..core.adm import COMPLETE, VARIANCE_FLOOR, initial_state
 from ..core.controller import PROPAGATIONS, Controller, ControllerConfig
@@ -340,10 +341,6 @@ def cost_ratio(cost: float, reference_cost: float, config: ControllerConfig) -> 
 _SOLVED = ('Solve_Succeeded', 'Solved_To_Acceptable_Level')   # IPOPT statuses counted as solved
 
 
-def _summary(ms: list[float]) -> dict:
-    return {'median': float(np.median(ms)), 'p95': float(np.percentile(ms, 95))}
-
-
 def compare(states: list[RecordedState], *, ilqr_iterations: int | None = None, max_iter: int = 200,
             tol: float = 1e-8, progress: Callable[[str], None] | None = None) -> dict:
     """iLQR against IPOPT on the same recorded problems, both costs by the same rollout.
@@ -404,7 +401,7 @@ def compare(states: list[RecordedState], *, ilqr_iterations: int | None = None, 
         if progress is not None:
             progress(f'state {len(ratios)}/{len(states)}: IPOPT {ref.solve_ms / 1e3:.1f} s, iLQR {ms:.1f} ms, '
                      f'cost ratio {ratios[-1]:.3f}')
-    return {'name': 'casadi-ipopt', 'step_ms': _summary(ref_ms), 'ilqr_step_ms': _summary(ilqr_ms),
+    return {'name': 'casadi-ipopt', 'step_ms': summary_ms(1e-3 * np.asarray(ref_ms)), 'ilqr_step_ms': summary_ms(1e-3 * np.asarray(ilqr_ms)),
             'build_ms': build_ms, 'cost_ratio': float(np.mean(ratios)), 'cost_ratio_max': float(np.max(ratios)),
             'cost_ratio_median': float(np.median(ratios)), 'cost_ratios': [float(r) for r in ratios],
             'ipopt_iterations': float(np.median(iters)), 'ipopt_failures': failures, 'states': len(states),
@@ -414,4 +411,4 @@ def compare(states: list[RecordedState], *, ilqr_iterations: int | None = None, 
             'input_bounded': {'cost_ratio': float(np.mean(bounded['ratios'])),
                               'cost_ratio_max': float(np.max(bounded['ratios'])),
                               'warm_start_cost_ratio': float(np.mean(bounded['warm'])),
-                              'step_ms': _summary(bounded['ms']), 'ipopt_failures': int(sum(bounded['failures']))}}
+                              'step_ms': summary_ms(1e-3 * np.asarray(bounded['ms'])), 'ipopt_failures': int(sum(bounded['failures']))}}

@@ -19,12 +19,13 @@ import time
 from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from gpmpc_ros.commands.loop import config_file, stop_on_sigterm
-from gpmpc_ros.io.bags import TYPESTORE, BagError, BagMessage, BagWriter, TopicInfo, bag_topics, read_cdr, read_messages
+from gpmpc_ros.io.bags import (TYPESTORE, BagError, BagMessage, BagWriter, TopicInfo, bag_topics, read_cdr,
+                               read_messages, twist_msg)
 from gpmpc_ros.io.config import load_params_file, naming, node_parameters, section_applies
 from gpmpc_ros.io.messages import NS_PER_S, MessageError, header_time, imu_yaw_rate, odom_velocity, stamp_to_ns
 from gpmpc_ros.io.output import json_text, output_directory, write_json
@@ -32,6 +33,12 @@ from gpmpc_ros.io.parameters import (GYRO, PERCEPTION, RCLPY, Spec, check_contro
                                      tag_id_spec)
 from gpmpc_ros.io.report import COMMAND, FEATURE, HEADING, load_run, plot_run, summarise
 from gpmpc_ros.robot.heading import StillPeriodError
+
+if TYPE_CHECKING:   # imported where used: the controller's kernels load only for a replay
+    from gpmpc_ros.core.controller import ControllerConfig
+    from gpmpc_ros.perception.tags import TagDetector, TagTracker
+    from gpmpc_ros.robot.heading import HeadingIntegrator
+    from gpmpc_ros.robot.servo import Servo
 
 PREFIX = '/replay'
 RECORDED = (FEATURE, HEADING, COMMAND)
@@ -111,12 +118,6 @@ def _msg(msgtype: str, **fields: Any) -> Any:
     return TYPESTORE.types[msgtype](**fields)
 
 
-def _header(stamp_ns: int) -> Any:
-    sec, nanosec = divmod(stamp_ns, NS_PER_S)
-    return _msg('std_msgs/msg/Header', stamp=_msg('builtin_interfaces/msg/Time', sec=sec, nanosec=nanosec),
-                frame_id='')
-
-
 def in_stamp_order(streams: Iterable[Iterable[BagMessage]], *, rank: dict[str, int],
                    window: int = REORDER_WINDOW) -> Iterator[BagMessage]:
     """Messages of several streams (one per topic) by header stamp, then the `rank` of their topic, then receive time.
@@ -145,11 +146,11 @@ def in_stamp_order(streams: Iterable[Iterable[BagMessage]], *, rank: dict[str, i
 class ReplayParts:
     """What the three nodes would run, built from one parameters file."""
 
-    detector: Any               # perception.tags finder
+    detector: TagTracker | TagDetector   # perception.tags.finder's
     tag_id: int
-    gyro: Any                   # nodes.heading.HeadingIntegrator
-    servo: Any                  # nodes.servo.Servo
-    config: Any                 # core.controller.ControllerConfig (target, tolerance and box to judge by)
+    gyro: HeadingIntegrator
+    servo: Servo
+    config: ControllerConfig    # the target, tolerance and box to judge the replay by
 
 
 def _section(params: Path, node: str, specs: Mapping[str, Spec]) -> dict[str, Any]:
@@ -286,9 +287,7 @@ def replay(bag: Path, out_bag: Path, *, parts: ReplayParts, topics: dict[str, st
                                       point=_msg('geometry_msgs/msg/Point', x=x, y=y, z=0.0)))
                     command = servo.finished(servo.on_feature(now, x, y), now)
                     counts['commands'] += 1
-                    vec = 'geometry_msgs/msg/Vector3'
-                    twist = _msg('geometry_msgs/msg/Twist', linear=_msg(vec, x=float(command.u[0]), y=0.0, z=0.0),
-                                 angular=_msg(vec, x=0.0, y=0.0, z=float(command.u[1])))
+                    twist = twist_msg(*command.u)
                     writer.write(PREFIX + COMMAND, 'geometry_msgs/msg/TwistStamped', m.timestamp,
                                  _msg('geometry_msgs/msg/TwistStamped', header=m.msg.header, twist=twist))
                     servo.after_command()  # as the node does once the command is out

@@ -19,6 +19,8 @@ from rosbags.highlevel import AnyReader
 from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.typesys import Stores, get_typestore
 
+from gpmpc_ros.io.messages import ns_to_stamp
+
 #: The message types of ROS 2 Jazzy; recordings are written with these definitions.
 TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
 
@@ -36,6 +38,19 @@ _DAMAGE = (('File end magic is invalid', 'the MCAP file has no end record'),
 _MCAP_MAGIC = b'\x89MCAP0\r\n'
 _MCAP_CHUNK, _MCAP_DATA_END = 0x06, 0x0F
 
+
+def header_msg(stamp_ns: int, frame_id: str = '') -> Any:
+    """A rosbags std_msgs/Header stamped `stamp_ns` [ns]."""
+    sec, nanosec = ns_to_stamp(stamp_ns)
+    time = TYPESTORE.types['builtin_interfaces/msg/Time'](sec=sec, nanosec=nanosec)
+    return TYPESTORE.types['std_msgs/msg/Header'](stamp=time, frame_id=frame_id)
+
+
+def twist_msg(v: float, w: float) -> Any:
+    """A rosbags geometry_msgs/Twist of forward speed `v` [m/s] and yaw rate `w` [rad/s]."""
+    vector = TYPESTORE.types['geometry_msgs/msg/Vector3']
+    return TYPESTORE.types['geometry_msgs/msg/Twist'](linear=vector(x=float(v), y=0.0, z=0.0),
+                                                      angular=vector(x=0.0, y=0.0, z=float(w)))
 
 class BagError(ValueError):
     """A bag that cannot be opened, read or written; the message names the file."""

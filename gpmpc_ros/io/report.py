@@ -8,6 +8,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from gpmpc_ros.analysis.stats import percentiles
 from gpmpc_ros.io.bags import read_messages
 from gpmpc_ros.io.messages import NS_PER_S, stamp_to_ns
 
@@ -74,15 +75,6 @@ def load_run(bag: str | Path, *, prefix: str = '') -> Run:
                command_t=c[:, 0] / NS_PER_S, command=c[:, 1:3], command_delay_ms=c[:, 3] / 1e6)
 
 
-def percentiles_ms(values_ms: np.ndarray) -> dict[str, float | None]:
-    """p50, p95, p99 and max of latencies [ms]; None for no samples."""
-    if values_ms.size == 0:
-        return {'p50': None, 'p95': None, 'p99': None, 'max': None, 'n': 0}
-    p50, p95, p99 = np.percentile(values_ms, [50, 95, 99])
-    return {'p50': float(p50), 'p95': float(p95), 'p99': float(p99), 'max': float(values_ms.max()),
-            'n': int(values_ms.size)}
-
-
 def summarise(run: Run, *, target: np.ndarray, tolerance: np.ndarray, box_min: np.ndarray,
               box_max: np.ndarray, latency: bool) -> dict[str, Any]:
     """Converged?, final errors, box violations, time to tolerance, and (if `latency`) image→Twist delays.
@@ -112,7 +104,7 @@ def summarise(run: Run, *, target: np.ndarray, tolerance: np.ndarray, box_min: n
         'samples': int(s.shape[0]),   # distinct frames: features of distinct stamps (`load_run`)
         'duration_s': float(run.feature_t[-1] - run.feature_t[0]),
         'commands': int(run.command.shape[0]),
-        'image_to_twist_ms': percentiles_ms(run.command_delay_ms) if latency else None,
+        'image_to_twist_ms': percentiles(run.command_delay_ms) if latency else None,
     }
 
 

@@ -12,6 +12,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from gpmpc_ros.analysis.stats import percentiles
 from gpmpc_ros.core.controller import Controller
 from gpmpc_ros.io.messages import NS_PER_S, clock_jumped
 from gpmpc_ros.robot.heading import MAX_RATE
@@ -378,14 +379,8 @@ class LatencyWindow:
         self._values.append(ms)
 
     def percentiles(self) -> dict[str, float]:
-        """p50, p95, p99 and max [ms] (NaN before the first sample) and n."""
-        if not self._values:
-            return {'p50': math.nan, 'p95': math.nan, 'p99': math.nan, 'max': math.nan, 'n': 0}
-        values = np.fromiter(self._values, dtype=float)
-        p50, p95, p99 = np.percentile(values, [50, 95, 99])
-        return {'p50': float(p50), 'p95': float(p95), 'p99': float(p99), 'max': float(values.max()),
-                'n': int(values.size)}
-
+        """n, p50, p95, p99 and max [ms] (NaN before the first sample)."""
+        return percentiles(self._values, empty=math.nan)
 
 def prediction_bands(mean: np.ndarray, std: np.ndarray, z: float = BAND_Z) -> np.ndarray:
     """(3, M+1, 5) stack of mean, mean − z·std, mean + z·std of a predicted horizon."""

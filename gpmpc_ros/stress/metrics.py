@@ -6,6 +6,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from gpmpc_ros.analysis.stats import percentiles
+
 ZERO_EPS = 1e-12  # a Twist with |v|, |w| at most this is a stop
 
 
@@ -37,12 +39,9 @@ def resumed(*, cmd_t: np.ndarray, cmd: np.ndarray, start_t: float, end_t: float)
 
 
 def latency_stats(latencies_s: list[float]) -> dict:
-    """n, p50, p95 and max of latencies [s]."""
-    a = np.asarray(latencies_s, float)
-    if a.size == 0:
-        return {'n': 0, 'p50_s': None, 'p95_s': None, 'max_s': None}
-    return {'n': int(a.size), 'p50_s': float(np.percentile(a, 50)), 'p95_s': float(np.percentile(a, 95)),
-            'max_s': float(a.max())}
+    """n, p50, p95 and max of latencies [s] (keys n, p50_s, p95_s, max_s; None without latencies)."""
+    return {key if key == 'n' else f'{key}_s': value
+            for key, value in percentiles(latencies_s, quantiles=(50, 95)).items()}
 
 
 def settle_time(*, t: np.ndarray, speed: np.ndarray, start_t: float, threshold: float) -> float | None:
