@@ -140,3 +140,28 @@ def test_a_rule_value_is_read_as_rcl_reads_it(text, value, same):
     from gpmpc_ros.io.config import _reads_as
 
     assert _reads_as(text, value) is same
+
+
+#: Values as a user writes them in a params file, each read by rcl and by `node_parameters`.
+RCL_TEXTS = ['1e-1', '2E5', '-1.5e+3', '.5e2', '1.0e-3', '0.25', '1.', 'inf', '-inf', '.inf', '7', '-3',
+             'true', 'abc', "'1e-1'", '[1e-3, 2.5]', '[1, 2]']
+
+
+@pytest.mark.parametrize('text', RCL_TEXTS)
+def test_a_params_file_value_is_read_as_rcl_reads_it(ros, tmp_path, text):
+    """PyYAML alone read `timeout: 1e-1` as a string, which replay then refused although the node took 0.1."""
+    from rclpy.node import Node
+
+    context, _, _ = ros
+    path = tmp_path / 'p.yaml'
+    path.write_text(f'probe_rcl:\n  ros__parameters:\n    value: {text}\n')
+    node = Node('probe_rcl', context=context, cli_args=['--ros-args', '--params-file', str(path)],
+                automatically_declare_parameters_from_overrides=True)
+    try:
+        rcl_value = node.get_parameter('value').value
+    finally:
+        node.destroy_node()
+    ours = node_parameters(path, 'probe_rcl')['value']
+    rcl_value = list(rcl_value) if not isinstance(rcl_value, (str, bool, int, float)) else rcl_value
+    assert type(ours) is type(rcl_value) and (ours == rcl_value or ours != ours and rcl_value != rcl_value), \
+        (ours, rcl_value)

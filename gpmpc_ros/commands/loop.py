@@ -26,6 +26,7 @@ import yaml
 
 from gpmpc_ros.cli import check_option
 from gpmpc_ros.io.bags import BagWriter, read_messages
+from gpmpc_ros.io.config import load_yaml
 from gpmpc_ros.io.output import json_text, output_directory, write_json
 from gpmpc_ros.io.report import CMD_VEL, COMMAND, FEATURE, HEADING, load_run, plot_run, summarise
 
@@ -123,7 +124,7 @@ def node_environment(out: Path) -> dict[str, str]:
 def write_params(path: Path, *, scenario: str, kind: str, real_time: bool,
                  overrides: dict[str, dict[str, object]] | None = None) -> Path:
     """config/sim.yaml with the scenario, controller kind, clock and `overrides` (node -> parameters) of this run."""
-    params = yaml.safe_load(config_file('sim.yaml').read_text())
+    params = load_yaml(config_file('sim.yaml'))
     # Lock-step runs refit inline (deterministic, replayable); real-time ones keep refits off the control path
     # and cut the iLQR iterations at a wall-time budget.
     # Real-time ones act on each feature at once, as on the robot, whose sensors do not share stamps.

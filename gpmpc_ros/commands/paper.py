@@ -9,7 +9,7 @@ from gpmpc_ros.analysis.paper_study import MIN_STEPS, RunFailed, check_sample_ti
 from gpmpc_ros.cli import check_option
 from gpmpc_ros.core.controller import ControllerConfig
 from gpmpc_ros.core.plant import PlantConfig
-from gpmpc_ros.io.config import load_yaml, naming
+from gpmpc_ros.io.config import load_yaml, naming, read_yaml
 from gpmpc_ros.io.output import output_directory, write_json
 
 
@@ -68,12 +68,10 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _parse_override(item: str) -> tuple[str, object]:
-    import yaml
-
     name, sep, value = item.partition('=')
     if not sep or not name:
         raise ValueError(f'--set: expected NAME=VALUE, got {item!r}')
-    return name, yaml.safe_load(value)
+    return name, read_yaml(value)
 
 
 def _check_overrides(overrides: dict[str, object]) -> None:

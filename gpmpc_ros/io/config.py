@@ -11,6 +11,21 @@ from typing import Any, NamedTuple
 import yaml
 
 
+class RclLoader(yaml.SafeLoader):
+    """YAML read as rcl reads parameter values: `1e-3`, `2E5` and `inf` are doubles, as C's strtod reads
+    them (PyYAML's YAML 1.1 wants a dot in a float, and read `timeout: 1e-1` as a string)."""
+
+
+RclLoader.add_implicit_resolver(
+    'tag:yaml.org,2002:float',
+    re.compile(r'^[-+]?(?:(?:[0-9]+(?:\.[0-9]*)?|\.[0-9]+)[eE][-+]?[0-9]+|inf(?:inity)?|nan)$', re.IGNORECASE),
+    list('-+0123456789.iInN'))
+
+
+def read_yaml(text: str) -> Any:
+    """`text` parsed as rcl parses a parameter file or a `-p` value (`RclLoader`)."""
+    return yaml.load(text, Loader=RclLoader)   # a SafeLoader: no arbitrary objects
+
 def load_yaml(path: str | Path) -> dict[str, Any]:
     """The mapping at the top of a YAML file.
 
@@ -20,7 +35,7 @@ def load_yaml(path: str | Path) -> dict[str, Any]:
     """
     path = Path(path)
     try:
-        data = yaml.safe_load(path.read_text())
+        data = read_yaml(path.read_text())
     except OSError as exc:
         raise ValueError(f'{path}: cannot read: {exc.strerror or exc}') from exc
     except UnicodeDecodeError as exc:
@@ -214,7 +229,7 @@ class RosArguments:
 def _reads_as(text: str, value: Any) -> bool:
     """Whether a `-p` rule's value `text` is `value` as rcl reads both (YAML, a double `1e-3` included)."""
     try:
-        parsed = yaml.safe_load(text)
+        parsed = read_yaml(text)
     except yaml.YAMLError:
         parsed = text
     return _same(parsed, value)
@@ -226,11 +241,6 @@ def _same(parsed: Any, value: Any) -> bool:
     if isinstance(value, int):
         return type(parsed) is int and parsed == value
     if isinstance(value, float):
-        if isinstance(parsed, str):   # YAML 1.1 reads 1e-3 as a string, rcl as a double
-            try:
-                parsed = float(parsed)
-            except ValueError:
-                return False
         return type(parsed) is float and (parsed == value or (math.isnan(parsed) and math.isnan(value)))
     items = list(value)   # an array parameter (rclpy: a list or an array.array)
     return isinstance(parsed, list) and len(parsed) == len(items) and all(map(_same, parsed, items))
@@ -248,7 +258,7 @@ def _as_floats(text: str) -> str | None:
     """`text` ('name: [1, 3, 0.5]' or 'name:=[1, 3, 0.5]') with its list's numbers written as floats, if it is one."""
     name, sep, value = text.partition(':=') if ':=' in text else text.partition(':')
     try:
-        items = yaml.safe_load(value)
+        items = read_yaml(value)
     except yaml.YAMLError:
         return None
     if not (sep and isinstance(items, list) and items
