@@ -153,12 +153,12 @@ class ReplayParts:
     config: ControllerConfig    # the target, tolerance and box to judge the replay by
 
 
-def _section(params: Path, node: str, specs: Mapping[str, Spec]) -> dict[str, Any]:
-    """What `params` sets for `node`: its own sections' names all (an undeclared one is refused by `checked`,
-    as the node refuses it), the shared sections' ('/**') only those the node declares (rcl drops the rest)."""
-    own = {name for section, values in load_params_file(params).items() if section_applies(section, f'/{node}')
-           for name in values}
-    return {name: value for name, value in node_parameters(params, node).items()
+def _section(sections: Mapping[str, Mapping[str, Any]], node: str, specs: Mapping[str, Spec]) -> dict[str, Any]:
+    """What a params file's `sections` set for `node`: its own sections' names all (an undeclared one is refused
+    by `checked`, as the node refuses it), the shared sections' ('/**') only those the node declares (rcl drops
+    the rest)."""
+    own = {name for section, values in sections.items() if section_applies(section, f'/{node}') for name in values}
+    return {name: value for name, value in node_parameters(sections, node).items()
             if name in own or name in specs or name in RCLPY}
 
 
@@ -174,8 +174,9 @@ def replay_parts(params: Path) -> ReplayParts:
     from gpmpc_ros.robot.servo import Servo
     from gpmpc_ros.perception.tags import TagDetector, finder
 
+    sections = load_params_file(params)   # names the file itself
     with naming(f'{params}: perception_node'):
-        p = _section(params, 'perception_node', PERCEPTION)
+        p = _section(sections, 'perception_node', PERCEPTION)
         # tag_id's range is its family's: checked once the detector is made
         first = checked({k: v for k, v in p.items() if k != 'tag_id'}, PERCEPTION, node='perception_node')
         # one detector thread whatever nthreads: the detections are the same
@@ -184,12 +185,12 @@ def replay_parts(params: Path) -> ReplayParts:
                     node='perception_node')
         detector = finder(detector, tag_id=p['tag_id'], roi_margin=p['roi_margin'])
     with naming(f'{params}: gyro_node'):
-        g = checked(_section(params, 'gyro_node', GYRO), GYRO, node='gyro_node')
+        g = checked(_section(sections, 'gyro_node', GYRO), GYRO, node='gyro_node')
         gyro = HeadingIntegrator(initial_heading=g['initial_heading'], bias_duration_s=g['bias_duration'],
                                  max_still_rate=g['max_still_rate'])
     with naming(f'{params}: controller_node'):
         default_table = controller_table()
-        c = _section(params, 'controller_node', default_table)
+        c = _section(sections, 'controller_node', default_table)
         preset = checked(c, default_table, node='controller_node')
         c = checked(c, controller_table(preset['scenario'], preset['kind']), node='controller_node')  # its defaults
         check_controller(c)

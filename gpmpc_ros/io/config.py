@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import math
 import re
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -88,14 +88,16 @@ def load_params_file(path: str | Path) -> dict[str, dict[str, Any]]:
     return _parameter_sections(path, load_yaml(path), '')
 
 
-def node_parameters(path: str | Path, node: str) -> dict[str, Any]:
-    """The parameters the node `node` ('ctl', '/ctl' or '/robot/ctl') reads from a parameters file: every
-    section that matches it as rcl matches them ('/**', '/**/ctl', 'ctl', ...), each over the ones before."""
+def node_parameters(params: str | Path | Mapping[str, Mapping[str, Any]], node: str) -> dict[str, Any]:
+    """The parameters the node `node` ('ctl', '/ctl' or '/robot/ctl') reads from a parameters file (its path,
+    or its sections as `load_params_file` read them): every section that matches it as rcl matches them
+    ('/**', '/**/ctl', 'ctl', ...), each over the ones before."""
     name = node if node.startswith('/') else f'/{node}'
+    sections = params if isinstance(params, Mapping) else load_params_file(params)
     merged: dict[str, Any] = {}
-    for section, params in load_params_file(path).items():
+    for section, values in sections.items():
         if _matches(section, name):
-            merged.update(params)
+            merged.update(values)
     return merged
 
 
