@@ -188,3 +188,37 @@ def test_a_feature_waits_for_the_streams_it_has_seen_to_reach_its_stamp(heading_
     if odom_ns is not None:
         servo.on_odom(0.0, 0.0, 0.0, stamp_ns=odom_ns)
     assert servo.inputs_behind(1000) is behind
+
+
+@pytest.mark.parametrize('status, stalled, new_misses, expected', [
+    ('servoing', None, 0, (0, 'servoing')),
+    ('reached', None, 0, (0, 'reached')),
+    ('no heading yet', None, 0, (1, 'no heading yet')),
+    ('servoing', None, 2, (1, '2 step(s) missed the 40 ms deadline')),
+    ('implausible state (heading = 1e+12 beyond ±62.8319 rad (ten turns))', None, 0,
+     (2, 'implausible state (heading = 1e+12 beyond ±62.8319 rad (ten turns))')),
+    ('non-finite state', None, 3, (1, '3 step(s) missed the 40 ms deadline')),   # the misses are news
+    ('servoing', '/clock stopped 1.2 s ago (use_sim_time)', 1, (2, '/clock stopped 1.2 s ago (use_sim_time)')),
+])
+def test_the_diagnostic_level_says_what_stops_the_base(status, stalled, new_misses, expected):
+    from gpmpc_ros.robot.servo import diagnostic_level
+
+    servo = Servo(Controller(ControllerConfig.experiment('tmpc')), deadline_s=0.04)
+    servo.counters.last_status = status
+    assert diagnostic_level(servo, stalled=stalled, new_misses=new_misses) == expected
+
+
+def test_the_diagnostic_values_carry_the_counters_and_the_latency_percentiles():
+    from gpmpc_ros.robot.servo import LatencyWindow, diagnostic_values
+
+    servo = Servo(Controller(ControllerConfig.experiment('tmpc')))
+    latency = LatencyWindow()
+    for ms in (10.0, 20.0, 30.0):
+        latency.add(ms)
+    values = diagnostic_values(servo, step_ms=LatencyWindow(), step_cpu_ms=LatencyWindow(),
+                               image_to_twist_ms=latency, image_to_twist_servoing_ms=LatencyWindow())
+    assert all(isinstance(v, str) for v in values.values())
+    assert (values['status'], values['steps'], values['state']) == ('waiting', '0', 'None')
+    assert (values['image_to_twist_ms_n'], values['image_to_twist_ms_p50'], values['image_to_twist_ms_max']) == \
+        ('3', '20.000', '30.000')
+    assert (values['image_to_twist_servoing_ms_n'], values['step_ms_p50']) == ('0', 'nan')

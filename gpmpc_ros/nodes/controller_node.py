@@ -18,8 +18,8 @@ from gpmpc_ros.io.messages import NS_PER_S, MessageError, odom_velocity, point_x
 from gpmpc_ros.io.output import output_file
 from gpmpc_ros.io.parameters import check_controller, controller_table
 from gpmpc_ros.nodes.common import COMMAND_QOS, LATEST_QOS, STATE_PUB_QOS, STATE_QOS, WARN_PERIOD_S, GpmpcNode, run
-from gpmpc_ros.robot.servo import (FAULTS, ClockWatch, Command, LatencyWindow, Servo, prediction_bands,
-                                   status_kind)
+from gpmpc_ros.robot.servo import (FAULTS, ClockWatch, Command, LatencyWindow, Servo, diagnostic_level,
+                                   diagnostic_values, prediction_bands, status_kind)
 
 DIAGNOSTICS_NAME = 'gpmpc: controller'
 #: [s wall] With use_sim_time, a /clock that has not advanced for this long since it last did or since
@@ -208,49 +208,13 @@ class ControllerNode(GpmpcNode):
         self._prediction_pub.publish(msg)
 
     def _publish_diagnostics(self) -> None:
-        servo = self._servo
-        counters = servo.counters
-        stats = servo.controller.stats
+        counters = self._servo.counters
         new_misses = counters.deadline_misses - self._reported_misses
         self._reported_misses = counters.deadline_misses
-        level = DiagnosticStatus.OK
-        message = counters.last_status
-        stalled = self._clock_stalled()
-        if stalled is not None:
-            level, message = DiagnosticStatus.ERROR, stalled
-        elif new_misses:
-            level = DiagnosticStatus.WARN
-            message = f'{new_misses} step(s) missed the {1e3 * servo.deadline_s:.0f} ms deadline'
-        elif status_kind(counters.last_status) in FAULTS:
-            level = DiagnosticStatus.ERROR
-        elif counters.last_status not in ('servoing', 'reached'):
-            level = DiagnosticStatus.WARN
-        values = {
-            'status': counters.last_status,
-            'solve_ms': f'{stats.get("solve_ms", float("nan")):.3f}',
-            'step_ms': f'{stats.get("step_ms", float("nan")):.3f}',
-            'step_ms_max': f'{counters.step_ms_max:.3f}',
-            'gp_size': str(stats.get('gp_size', 0)),
-            'skipped_transitions': str(stats.get('skipped_transitions', 0)),
-            'iterations': str(stats.get('iterations', 0)),
-            'cost': f'{stats.get("cost", float("nan")):.6g}',
-            'steps': str(counters.steps),
-            'zero_commands': str(counters.zero_commands),
-            'deadline_misses': str(counters.deadline_misses),
-            'deadline_fallbacks': str(counters.deadline_fallbacks),
-            'ahead': str(counters.ahead),
-            'prepare_ms': f'{stats.get("prepare_ms", float("nan")):.3f}',
-            'prepare_ms_max': f'{counters.prepare_ms_max:.3f}',
-            'visibility': str(stats.get('visibility', '')),
-            'visibility_margin': str(np.round(stats.get('visibility_margin', []), 5).tolist()),
-            **{f'{name}_{k}': f'{v:.3f}' for name, window in (('step_ms', self._step_times), ('step_cpu_ms', self._step_cpu))
-               for k, v in window.percentiles().items() if k in ('p50', 'p99')},
-            **{f'{name}_{k}': f'{v:.3f}' if k != 'n' else str(v)
-               for name, window in (('image_to_twist_ms', self._latency), ('image_to_twist_servoing_ms', self._servoing_latency))
-               for k, v in window.percentiles().items()},
-            'state': str(None if servo.last_state is None else np.round(servo.last_state, 5).tolist()),
-        }
-        status = DiagnosticStatus(level=level, name=DIAGNOSTICS_NAME, hardware_id='gpmpc_ros',
+        level, message = diagnostic_level(self._servo, stalled=self._clock_stalled(), new_misses=new_misses)
+        values = diagnostic_values(self._servo, step_ms=self._step_times, step_cpu_ms=self._step_cpu,
+                                   image_to_twist_ms=self._latency, image_to_twist_servoing_ms=self._servoing_latency)
+        status = DiagnosticStatus(level=bytes([level]), name=DIAGNOSTICS_NAME, hardware_id='gpmpc_ros',
                                   message=message, values=[KeyValue(key=k, value=v) for k, v in values.items()])
         array = DiagnosticArray(status=[status])
         array.header.stamp = self.get_clock().now().to_msg()

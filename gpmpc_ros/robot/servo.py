@@ -382,6 +382,57 @@ class LatencyWindow:
         """n, p50, p95, p99 and max [ms] (NaN before the first sample)."""
         return percentiles(self._values, empty=math.nan)
 
+#: diagnostic_msgs/DiagnosticStatus's levels.
+OK, WARN, ERROR = 0, 1, 2
+
+
+def diagnostic_level(servo: Servo, *, stalled: str | None, new_misses: int) -> tuple[int, str]:
+    """(level, message) of the controller's diagnostics: ERROR while a stopped clock (`stalled`, why) or a
+    fault (`FAULTS`) stops the base; WARN while steps miss the deadline (`new_misses` since the last report) or
+    the base is stopped for another reason; OK while servoing or at the target."""
+    status = servo.counters.last_status
+    if stalled is not None:
+        return ERROR, stalled
+    if new_misses:
+        return WARN, f'{new_misses} step(s) missed the {1e3 * servo.deadline_s:.0f} ms deadline'
+    if status_kind(status) in FAULTS:
+        return ERROR, status
+    return (OK if status in ('servoing', 'reached') else WARN), status
+
+
+def diagnostic_values(servo: Servo, *, step_ms: LatencyWindow, step_cpu_ms: LatencyWindow,
+                      image_to_twist_ms: LatencyWindow, image_to_twist_servoing_ms: LatencyWindow) -> dict[str, str]:
+    """The controller's diagnostics as key -> text: the last step's figures, the counters, and the percentiles of
+    the step times (p50, p99) and of the image -> cmd_vel latencies (all, and of the controller's own commands)."""
+    counters, stats = servo.counters, servo.controller.stats
+    nan = float('nan')
+    values = {
+        'status': counters.last_status,
+        'solve_ms': f'{stats.get("solve_ms", nan):.3f}',
+        'step_ms': f'{stats.get("step_ms", nan):.3f}',
+        'step_ms_max': f'{counters.step_ms_max:.3f}',
+        'gp_size': str(stats.get('gp_size', 0)),
+        'skipped_transitions': str(stats.get('skipped_transitions', 0)),
+        'iterations': str(stats.get('iterations', 0)),
+        'cost': f'{stats.get("cost", nan):.6g}',
+        'steps': str(counters.steps),
+        'zero_commands': str(counters.zero_commands),
+        'deadline_misses': str(counters.deadline_misses),
+        'deadline_fallbacks': str(counters.deadline_fallbacks),
+        'ahead': str(counters.ahead),
+        'prepare_ms': f'{stats.get("prepare_ms", nan):.3f}',
+        'prepare_ms_max': f'{counters.prepare_ms_max:.3f}',
+        'visibility': str(stats.get('visibility', '')),
+        'visibility_margin': str(np.round(stats.get('visibility_margin', []), 5).tolist()),
+    }
+    for name, window in (('step_ms', step_ms), ('step_cpu_ms', step_cpu_ms)):
+        values.update({f'{name}_{k}': f'{v:.3f}' for k, v in window.percentiles().items() if k in ('p50', 'p99')})
+    for name, window in (('image_to_twist_ms', image_to_twist_ms),
+                         ('image_to_twist_servoing_ms', image_to_twist_servoing_ms)):
+        values.update({f'{name}_{k}': str(v) if k == 'n' else f'{v:.3f}' for k, v in window.percentiles().items()})
+    values['state'] = str(None if servo.last_state is None else np.round(servo.last_state, 5).tolist())
+    return values
+
 def prediction_bands(mean: np.ndarray, std: np.ndarray, z: float = BAND_Z) -> np.ndarray:
     """(3, M+1, 5) stack of mean, mean − z·std, mean + z·std of a predicted horizon."""
     mean = np.asarray(mean, dtype=float)
