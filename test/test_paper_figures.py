@@ -13,8 +13,8 @@ from matplotlib.figure import Figure
 
 from gpmpc_ros.cli import main
 from gpmpc_ros.core.controller import ControllerConfig
-from gpmpc_ros.io.report import Run as LoopRun
-from gpmpc_ros.io.report import plot_run
+from gpmpc_ros.analysis.run_summary import plot_run
+from gpmpc_ros.io.runs import Run as LoopRun
 from figure_helpers import saved_figures
 
 SEEDS, STEPS, T = 2, 25, 0.05

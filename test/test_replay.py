@@ -13,7 +13,7 @@ from gpmpc_ros.commands.loop import config_file
 from gpmpc_ros.commands.replay import PREFIX, replay, replay_parts
 from gpmpc_ros.core.plant import PlantConfig
 from gpmpc_ros.io.bags import TYPESTORE, BagError, BagWriter, TopicInfo
-from gpmpc_ros.io.report import load_run
+from gpmpc_ros.io.runs import load_run
 from gpmpc_ros.robot.sim import SimRobot
 from gpmpc_ros.perception.image import array_to_image
 

@@ -1,4 +1,4 @@
-"""A loop's run read back from its bag (`gpmpc_ros.io.report`): a frame counts once, and no heading is made
+"""A loop's run read back from its bag (`gpmpc_ros.io.runs`, `gpmpc_ros.analysis.run_summary`): a frame counts once, and no heading is made
 up before the gyro's first (not in the state, the summary or errors.png)."""
 from __future__ import annotations
 
@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 from gpmpc_ros.io.bags import TYPESTORE, BagWriter
-from gpmpc_ros.io.report import COMMAND, FEATURE, HEADING, load_run, plot_run, summarise
+from gpmpc_ros.analysis.run_summary import plot_run, summarise
+from gpmpc_ros.io.runs import COMMAND, FEATURE, HEADING, load_run
 from figure_helpers import saved_figures
 
 TARGET = np.array([-0.15, 0.2, 0.0, 0.0, 0.0])

@@ -17,7 +17,7 @@ from matplotlib.axes import Axes  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
 from matplotlib.lines import Line2D  # noqa: E402
 
-from gpmpc_ros.io.report import MARKER_LABELS, MARKERS, mark  # noqa: E402
+from gpmpc_ros.analysis.run_summary import MARKER_LABELS, MARKERS, mark  # noqa: E402
 
 from .paper_study import SNAPSHOT_STEPS, Run, box_violation  # noqa: E402
 

@@ -24,11 +24,12 @@ from pathlib import Path
 import numpy as np
 import yaml
 
+from gpmpc_ros.analysis.run_summary import plot_run, summarise
 from gpmpc_ros.cli import check_option
 from gpmpc_ros.io.bags import BagWriter, read_messages
 from gpmpc_ros.io.config import load_yaml
 from gpmpc_ros.io.output import json_text, output_directory, write_json
-from gpmpc_ros.io.report import CMD_VEL, COMMAND, FEATURE, HEADING, load_run, plot_run, summarise
+from gpmpc_ros.io.runs import CMD_VEL, COMMAND, FEATURE, HEADING, load_run
 
 NODES = ('sim_robot_node', 'perception_node', 'gyro_node', 'controller_node')
 IMAGE_TOPICS = r'image_raw$'

@@ -23,6 +23,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from gpmpc_ros.analysis.run_summary import plot_run, summarise
 from gpmpc_ros.commands.loop import config_file, stop_on_sigterm
 from gpmpc_ros.io.bags import (TYPESTORE, BagError, BagMessage, BagWriter, TopicInfo, bag_topics, read_cdr,
                                read_messages, twist_msg)
@@ -31,7 +32,7 @@ from gpmpc_ros.io.messages import NS_PER_S, MessageError, header_time, imu_yaw_r
 from gpmpc_ros.io.output import json_text, output_directory, write_json
 from gpmpc_ros.io.parameters import (GYRO, PERCEPTION, RCLPY, Spec, check_controller, checked, controller_table,
                                      tag_id_spec)
-from gpmpc_ros.io.report import COMMAND, FEATURE, HEADING, load_run, plot_run, summarise
+from gpmpc_ros.io.runs import COMMAND, FEATURE, HEADING, load_run
 from gpmpc_ros.robot.heading import StillPeriodError
 
 if TYPE_CHECKING:   # imported where used: the controller's kernels load only for a replay

@@ -127,7 +127,7 @@ def run_soak(*, out: Path, sim_minutes: float, task_period_s: float = 20.0, warm
     result = run_loop(kind=kind, duration_s=duration_s, out=out / 'loop', progress=False, hook=sampler,
                       overrides={'sim_robot_node': {'task_period': task_period_s}}, domain_id=domain_id)
     wall_s = time.monotonic() - start
-    from gpmpc_ros.io.report import load_run
+    from gpmpc_ros.io.runs import load_run
     run = load_run(result.bag)
     tasks = task_outcomes(feature_t=run.feature_t, state=run.state(), task_period_s=task_period_s,
                           reached=lambda o: ControllerConfig.experiment(kind).goal_reached(np.r_[o, 0.0, 0.0]))

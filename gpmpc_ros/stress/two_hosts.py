@@ -74,7 +74,7 @@ def plot_latency(latency_ms: np.ndarray, path: Path) -> None:
 
 def run_two_hosts(*, out: Path, duration_s: float = 60.0) -> dict:
     """Create the namespaces, run the loop across them, delete them; writes out/two_hosts.json and .png."""
-    from gpmpc_ros.io.report import load_run
+    from gpmpc_ros.io.runs import load_run
 
     if not duration_s > 0:
         raise ValueError(f'duration_s: must be > 0, got {duration_s}')
