@@ -1023,7 +1023,8 @@ def test_sim_applies_nothing_of_a_parameter_request_it_refuses(ros):
     ({'initial_state': [0.5, 0.07, math.nan, 0.0, 0.0]},   # was "o0 must be 5 finite numbers ..., got array(...)"
      r'^parameter initial_state: non-finite entries in \[0.5, 0.07, nan, 0.0, 0.0\]$'),
     ({'initial_state': [0.5, 0.07, 1e300, 0.0, 0.0]}, r'^parameter initial_state: theta \[rad\] = 1e\+300 beyond ±6.28319$'),
-    ({'initial_state': [0.5, 0.07, 0.0, 50.0, 0.0]}, r'^parameter initial_state: v \[m/s\] = 50 beyond ±0.7$'),
+    ({'initial_state': [0.5, 0.07, 0.0, 50.0, 0.0]},
+     r'^parameter initial_state: o0\[3\] \(v0\) = 50 m/s: no command sustains it: .* <= scale \* saturation = 0.7 m/s$'),
     ({'initial_state': [0.5, 0.07, 0.0, 0.0, 500.0]}, r'^parameter initial_state: w \[rad/s\] = 500 beyond ±100$'),
     ({'task_starts': [0.3, 0.08, 0.53, 0.07]}, r'^parameter task_starts: from \[x_i, y_i\] = \[0.53, 0.07\] .* not wholly'),
     ({'task_starts': [0.3, math.inf]}, r'^parameter task_starts: non-finite entries in \[0.3, inf\]$'),

@@ -335,7 +335,7 @@ def actuator_response(t_cmd: np.ndarray, cmd: np.ndarray, t_out: np.ndarray, cha
 
 # --- the plant ------------------------------------------------------------------------------------
 
-def _sustaining_command(channel: ActuatorConfig, actual: float, index: int) -> float:
+def sustaining_command(channel: ActuatorConfig, actual: float, index: int) -> float:
     """The command that, held, keeps the actual velocity `actual` = o0[index] through `channel`'s chain.
 
     Raises:
@@ -387,7 +387,7 @@ class Plant:
         self._pitch = 0.0  # [rad] camera pitch transient from bumps
         # Per channel: command history (stamp, value), slew-limiter state, lag state. The channel
         # starts at rest on the command that sustains v0 (w0), in effect since forever.
-        rest = {name: _sustaining_command(getattr(config, name), o0[index], index)
+        rest = {name: sustaining_command(getattr(config, name), o0[index], index)
                 for name, index in (('linear', 3), ('angular', 4))}
         self._commands = {name: ([-math.inf], [value]) for name, value in rest.items()}
         self._limited = dict(rest)

@@ -7,7 +7,7 @@ from typing import Sequence
 import numpy as np
 
 from gpmpc_ros.core import camera
-from gpmpc_ros.core.plant import Plant, PlantConfig
+from gpmpc_ros.core.plant import Plant, PlantConfig, sustaining_command
 from gpmpc_ros.perception.render import TagRenderer, tag_corners
 
 #: [m/s, rad/s] larger commands are bad messages (no base follows them; the pose would overflow), and
@@ -47,18 +47,23 @@ def _check_finite(name: str, values: np.ndarray) -> None:
 def check_initial_state(name: str, values: Sequence[float], config: PlantConfig) -> np.ndarray:
     """`values` as the start o0 = [x_i, y_i, θ, v, w], or a ValueError naming `name` and what it takes.
 
-    θ [rad] is limited to ±`MAX_HEADING`, v [m/s] and w [rad/s] to what the plant's saturation (times
-    its scale) lets the robot reach, else to ±`MAX_COMMAND`. [x_i, y_i] are `check_in_image`'s.
+    θ [rad] is limited to ±`MAX_HEADING`; v [m/s] and w [rad/s] to velocities the plant's actuator chain can
+    hold (`plant.sustaining_command`: within scale × saturation, not inside scale × deadband), and to
+    ±`MAX_COMMAND`. [x_i, y_i] are `check_in_image`'s.
     """
     o0 = np.asarray(values, dtype=float)
     if o0.shape != (5,):
         raise ValueError(f'parameter {name} must have 5 entries [x_i, y_i, theta, v, w], got {o0.tolist()}')
     _check_finite(name, o0)
-    limits = [MAX_HEADING] + [MAX_COMMAND if channel.saturation is None else channel.scale * channel.saturation
-                              for channel in (config.linear, config.angular)]
-    for label, value, limit in zip(('theta [rad]', 'v [m/s]', 'w [rad/s]'), o0[2:], limits):
+    for label, value, limit in (('theta [rad]', o0[2], MAX_HEADING), ('v [m/s]', o0[3], MAX_COMMAND),
+                                ('w [rad/s]', o0[4], MAX_COMMAND)):
         if abs(value) > limit:
             raise ValueError(f'parameter {name}: {label} = {value:g} beyond ±{limit:g}')
+    for index, channel in ((3, config.linear), (4, config.angular)):
+        try:
+            sustaining_command(channel, o0[index], index)
+        except ValueError as exc:
+            raise ValueError(f'parameter {name}: {exc}') from None
     return o0
 
 
