@@ -755,6 +755,8 @@ def test_use_sim_time_cannot_be_set_at_run_time(ros, make, overrides, value, rea
     context, _, _ = ros
     node = make(context=context, parameter_overrides=overrides)
     was = node.get_parameter('use_sim_time').value
+    description = node.describe_parameter('use_sim_time').description   # rclpy's own has none
+    assert description.startswith('[bool] ') and ('fixed at start' in description or 'must stay false' in description)
     result = node.set_parameters([Parameter('use_sim_time', value=value)])[0]
     assert not result.successful and reason in result.reason
     assert node.get_parameter('use_sim_time').value is was and node.get_clock().ros_time_is_active is was

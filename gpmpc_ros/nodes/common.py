@@ -97,6 +97,10 @@ class GpmpcNode(Node):
 
     def __init__(self, node_name: str, **kwargs: Any) -> None:
         super().__init__(node_name, **kwargs)
+        # rclpy declares it without a description; not read_only, so that a change is refused with the reason
+        # (`use_sim_time_refusal`) rather than rclpy's bare "read-only"
+        self.set_descriptor('use_sim_time', ParameterDescriptor(description=self.use_sim_time_description,
+                                                                type=Parameter.Type.BOOL.value))
         self.add_on_set_parameters_callback(self._refuse_use_sim_time)   # runs before rclpy's
         self._held_announcements: list[tuple[str, str]] | None = [] if _hold_announcements else None
 
@@ -120,6 +124,10 @@ class GpmpcNode(Node):
             self.get_logger().warning(message)
         else:
             self.get_logger().info(message)
+
+    #: rclpy's `use_sim_time`, as this node takes it.
+    use_sim_time_description = ('[bool] time from the /clock topic (a lock-step sim) instead of the system clock; '
+                                'fixed at start: a change at run time is refused (restart the node)')
 
     def use_sim_time_refusal(self, value: Any) -> str:
         """Why `use_sim_time` cannot become `value` at run time, and what to do instead."""

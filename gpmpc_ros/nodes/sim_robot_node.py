@@ -148,6 +148,8 @@ class SimRobotNode(GpmpcNode):
         self.announce(f'{plant} plant from o0 = {o0.tolist()}, {rate:g} fps, '
                       f'{"lock-step on /clock" if self._lockstep else "real time"}')
 
+    use_sim_time_description = '[bool] must stay false: the sim publishes /clock (at start, and at run time)'
+
     def use_sim_time_refusal(self, value: Any) -> str:
         """The sim is the clock: use_sim_time stays false, at start and at run time."""
         return USE_SIM_TIME_FALSE
