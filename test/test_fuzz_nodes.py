@@ -30,16 +30,17 @@ from gpmpc_ros.io.messages import ns_to_stamp
 from gpmpc_ros.nodes.controller_node import ControllerNode
 from gpmpc_ros.nodes.gyro_node import GyroNode
 from gpmpc_ros.nodes.perception_node import PerceptionNode
-from gpmpc_ros.robot.sim import SimRobot
 from gpmpc_ros.nodes.sim_robot_node import SimRobotNode
 from gpmpc_ros.perception.image import ENCODINGS, array_to_image
+from gpmpc_ros.perception.render import PAPER_INTRINSICS
 from gpmpc_ros.perception.tags import TagDetector
+from gpmpc_ros.robot.sim import SimRobot
 
 DEFAULT_EXAMPLES = 1500
 EXAMPLES = int(os.environ.get('GPMPC_FUZZ_EXAMPLES', DEFAULT_EXAMPLES))
 FUZZ = settings(max_examples=EXAMPLES, deadline=None, database=None,
                 suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
-INTRINSICS = (607.5, 606.2, 325.5, 243.8)
+INTRINSICS = tuple(PAPER_INTRINSICS.values())
 #: Fuzzed seconds stay below this, so a good message stamped after it is a new one.
 FUZZ_SEC_MAX = 2**31 - 100
 GOOD_SEC = 2**31 - 50

@@ -27,13 +27,14 @@ from gpmpc_ros.nodes.common import COMMAND_QOS, SENSOR_QOS, STATE_QOS
 from gpmpc_ros.nodes.controller_node import ControllerNode
 from gpmpc_ros.nodes.gyro_node import GyroNode
 from gpmpc_ros.nodes.perception_node import PerceptionNode
-from gpmpc_ros.robot.servo import Servo
 from gpmpc_ros.nodes.sim_robot_node import SimRobotNode
-from gpmpc_ros.robot.sim import SimRobot, check_tag_views
 from gpmpc_ros.perception.image import array_to_image
+from gpmpc_ros.perception.render import PAPER_INTRINSICS
+from gpmpc_ros.robot.servo import Servo
+from gpmpc_ros.robot.sim import SimRobot, check_tag_views
 from rclpy_helpers import spin_until
 
-INTRINSICS = (607.5, 606.2, 325.5, 243.8)
+INTRINSICS = tuple(PAPER_INTRINSICS.values())
 
 
 def collect(probe, msg_type, topic, qos=STATE_QOS):
@@ -1047,7 +1048,7 @@ def test_a_start_whose_tag_is_too_small_to_detect_is_warned_of(name, starts, war
     """A tag in view but too small for perception's quad_decimate 2 is a warning (a sim tested alone in a small
     image has its use for it); a tag not wholly in view stops the sim (above)."""
     sim = SimRobot(PlantConfig.experiment(), np.array(starts[0], float), tag_size=0.16, tag_id=0,
-                   intrinsics=(607.5, 606.2, 325.5, 243.8))
+                   intrinsics=tuple(PAPER_INTRINSICS.values()))
     found = check_tag_views(name, sim, np.array(starts, float))
     assert len(found) == len(warned) and all(re.search(w, f) for w, f in zip(warned, found)), found
 

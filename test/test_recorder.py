@@ -5,8 +5,8 @@ from rclpy.qos import QoSProfile, ReliabilityPolicy
 from std_msgs.msg import Header
 
 from gpmpc_ros.io.bags import TYPESTORE, BagWriter
-from gpmpc_ros.nodes.common import RECORDED_TOPIC, STATE_QOS
 from gpmpc_ros.io.bags import header_stamp
+from gpmpc_ros.nodes.common import RECORDED_TOPIC, STATE_QOS
 from gpmpc_ros.nodes.recorder import Recorder
 from rclpy_helpers import spin_until
 

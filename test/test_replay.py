@@ -14,8 +14,9 @@ from gpmpc_ros.commands.replay import PREFIX, replay, replay_parts
 from gpmpc_ros.core.plant import PlantConfig
 from gpmpc_ros.io.bags import TYPESTORE, BagError, BagWriter, TopicInfo
 from gpmpc_ros.io.runs import load_run
-from gpmpc_ros.robot.sim import SimRobot
 from gpmpc_ros.perception.image import array_to_image
+from gpmpc_ros.perception.render import PAPER_INTRINSICS
+from gpmpc_ros.robot.sim import SimRobot
 
 TOPICS = {'image': '/camera/color/image_raw', 'info': '/camera/color/camera_info', 'imu': '/imu', 'odom': '/odom'}
 T = TYPESTORE.types
@@ -42,7 +43,7 @@ def _write_bag(path, frames=45, *, still_frames=STILL_FRAMES, disorder=False, in
     edit_image, edit_info: fields of an Image, a CameraInfo -> the fields to record instead.
     """
     sim = SimRobot(PlantConfig.experiment(), np.array([0.5, 0.07, -math.pi / 6, 0, 0]), tag_size=0.16, tag_id=0,
-                   intrinsics=(607.5, 606.2, 325.5, 243.8))
+                   intrinsics=tuple(PAPER_INTRINSICS.values()))
     info = sim.camera_info()
     if info_size is not None:
         info['width'], info['height'] = info_size

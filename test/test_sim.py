@@ -2,7 +2,6 @@
 import dataclasses
 import math
 
-import numpy as np
 import pytest
 
 from gpmpc_ros.core.plant import ActuatorConfig, Plant, PlantConfig

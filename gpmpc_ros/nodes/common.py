@@ -46,13 +46,13 @@ STOP_POLL_S = 0.1
 _hold_announcements = False
 
 
-def float_param(description: str, low: float, high: float, *, read_only: bool = False) -> ParameterDescriptor:
+def float_param(description: str, low: float, high: float, *, read_only: bool = True) -> ParameterDescriptor:
     """Descriptor of a float parameter limited to [low, high]."""
     return ParameterDescriptor(description=description, read_only=read_only,
                                floating_point_range=[FloatingPointRange(from_value=low, to_value=high)])
 
 
-def int_param(description: str, low: int, high: int, *, read_only: bool = False) -> ParameterDescriptor:
+def int_param(description: str, low: int, high: int, *, read_only: bool = True) -> ParameterDescriptor:
     """Descriptor of an integer parameter limited to [low, high]."""
     return ParameterDescriptor(description=description, read_only=read_only,
                                integer_range=[IntegerRange(from_value=low, to_value=high, step=1)])

@@ -32,9 +32,10 @@ from gpmpc_ros.core.plant import PlantConfig
 from gpmpc_ros.io.messages import NS_PER_S, ns_to_stamp, stamp_to_ns
 from gpmpc_ros.nodes.common import (COMMAND_QOS, RECORDED_TOPIC, SENSOR_QOS, STATE_PUB_QOS, STATE_QOS, WARN_PERIOD_S,
                                     GpmpcNode, check_choice, float_param, int_param, run, described)
+from gpmpc_ros.perception.image import array_to_image
+from gpmpc_ros.perception.render import PAPER_INTRINSICS
 from gpmpc_ros.robot.sim import (MAX_COMMAND, SimRobot, check_in_image, check_initial_state, check_tag_views,
                                   real_time_step)
-from gpmpc_ros.perception.image import array_to_image
 
 PLANTS = ('experiment', 'table1', 'ideal')
 STREAMS = ('camera', 'imu', 'odom')  # what `mute` can silence
@@ -59,39 +60,34 @@ class SimRobotNode(GpmpcNode):
         o0_values = d('initial_state', [0.5, 0.07, -math.pi / 6, 0.0, 0.0], described(
             'o_0 = [x, y (normalised), theta (rad, |theta| <= 2 pi), v (m/s), w (rad/s); |v|, |w| within the '
             'plant\'s saturation, else 100]; the tag wholly in the image (below 16 px across: a warning)')).value
-        y_c = d('y_c', 0.2, float_param('feature (tag centre) height above the optical axis [m]', 0.01, 5.0,
-                                        read_only=True)).value
-        rate = d('frame_rate', 30.0, float_param('camera frame rate [Hz]', 1.0, 120.0, read_only=True)).value
+        y_c = d('y_c', 0.2, float_param('feature (tag centre) height above the optical axis [m]', 0.01, 5.0)).value
+        rate = d('frame_rate', 30.0, float_param('camera frame rate [Hz]', 1.0, 120.0)).value
         self._lockstep = d('lockstep', False, described(
             'publish /clock and wait for each command before the next frame')).value
         self._lockstep_timeout = d('lockstep_timeout', 10.0, float_param(
-            'lock-step: wall time to wait for a command before stepping anyway [s]', 0.01, 60.0,
-            read_only=True)).value
+            'lock-step: wall time to wait for a command before stepping anyway [s]', 0.01, 60.0)).value
         self._wait_for_recorder = d('wait_for_recorder', False, described(
             'lock-step: frame 0 also waits for a subscriber of sim/ground_truth (the recorder of gpmpc loop), '
             'so that the recording starts where the run does, and frame k+1 for the recorder\'s acknowledgement '
             'of the command of frame k, so that a recorder that falls behind slows the run instead of losing '
             'messages')).value
         self._resend_period = d('resend_period', 0.1, float_param(
-            'lock-step: wall time after which a frame without a feature is sent again [s]', 0.01, 10.0,
-            read_only=True)).value
+            'lock-step: wall time after which a frame without a feature is sent again [s]', 0.01, 10.0)).value
         self._cmd_timeout_ns = int(NS_PER_S * d('cmd_timeout', 0.6, float_param(
             'commands older than this are replaced by zero, as kobuki_ros does [s]; 0 = never',
-            0.0, 10.0, read_only=True)).value)
-        tag_size = d('tag_size', 0.16, float_param('side of the tag black square [m]', 0.01, 2.0,
-                                                   read_only=True)).value
-        tag_id = d('tag_id', 0, int_param('tag36h11 id rendered', 0, 586, read_only=True)).value
-        intrinsics = tuple(d(name, value, float_param(f'camera {name} [px]', 1.0, 5000.0, read_only=True)).value
-                           for name, value in (('fx', 607.5), ('fy', 606.2), ('cx', 325.5), ('cy', 243.8)))
-        width = d('width', 640, int_param('image width [px]', 16, 4096, read_only=True)).value
-        height = d('height', 480, int_param('image height [px]', 16, 4096, read_only=True)).value
-        noise = d('pixel_noise', 2.0, float_param('pixel noise std [grey levels]', 0.0, 50.0,
-                                                  read_only=True)).value
-        seed = d('seed', 0, int_param('seed of plant and pixel noise', 0, 2**31 - 1, read_only=True)).value
+            0.0, 10.0)).value)
+        tag_size = d('tag_size', 0.16, float_param('side of the tag black square [m]', 0.01, 2.0)).value
+        tag_id = d('tag_id', 0, int_param('tag36h11 id rendered', 0, 586)).value
+        intrinsics = tuple(d(name, value, float_param(f'camera {name} [px]', 1.0, 5000.0)).value
+                           for name, value in PAPER_INTRINSICS.items())
+        width = d('width', 640, int_param('image width [px]', 16, 4096)).value
+        height = d('height', 480, int_param('image height [px]', 16, 4096)).value
+        noise = d('pixel_noise', 2.0, float_param('pixel noise std [grey levels]', 0.0, 50.0)).value
+        seed = d('seed', 0, int_param('seed of plant and pixel noise', 0, 2**31 - 1)).value
         self._camera_frame = d('camera_frame', 'camera_color_optical_frame', described('camera frame id')).value
         self._task_period_ns = int(NS_PER_S * d('task_period', 0.0, float_param(
             'move the robot to the next of task_starts this often [s]; 0 = never (settable at run time)',
-            0.0, 1e6)).value)
+            0.0, 1e6, read_only=False)).value)
         starts = np.array(d('task_starts', [0.3, 0.08, 0.1, 0.11, -0.3, 0.09, 0.45, 0.12], described(
             'task starts [x0, y0, x1, y1, ...] (normalised image point; heading kept, robot at rest; from each, '
             'at the initial heading, the tag wholly in the image; below 16 px across: a warning)')).value,
