@@ -392,11 +392,11 @@ def test_background_refits_do_not_run_a_script_without_a_main_guard_anew(tmp_pat
     marker = tmp_path / 'ran.txt'
     script = tmp_path / 'study.py'
     script.write_text('import os\n'
-                      'from gpmpc_ros.core import controller\n'
+                      'from gpmpc_ros.core import refit_pool\n'
                       f'with open({str(marker)!r}, "a") as f:\n'
                       '    f.write(f"{os.getpid()}\\n")\n'
-                      'print(controller._refit_pool().submit(os.getpid).result(), flush=True)\n'
-                      'controller.stop_background_refits()\n')
+                      'print(refit_pool.refit_pool().submit(os.getpid).result(), flush=True)\n'
+                      'refit_pool.stop_background_refits()\n')
     run = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=120)
     assert run.returncode == 0, run.stderr
     ran_in = marker.read_text().split()
@@ -502,7 +502,7 @@ def test_steps_without_background_refits_leave_them_to_manage_refits():
 
 
 def test_background_refit_runs_in_another_process_and_matches_the_inline_fit():
-    from gpmpc_ros.core import controller as controller_module
+    from gpmpc_ros.core import refit_pool
 
     cfg = ControllerConfig.table1('gpmpc', gp_refit='background', gp_refit_every=10 ** 6)
     ctrl = Controller(cfg)
@@ -512,28 +512,28 @@ def test_background_refit_runs_in_another_process_and_matches_the_inline_fit():
         o = plant.step(ctrl.step(o))
     job = ctrl.gp.refit_job()
     expected = ctrl.gp.optimise_log_params()
-    pool = controller_module._refit_pool()
+    pool = refit_pool.refit_pool()
     np.testing.assert_allclose(pool.submit(job).result(), expected, rtol=1e-9, atol=1e-12)
     assert pool.submit(os.getpid).result() != os.getpid()
 
 
 def test_refits_run_at_idle_priority():
-    from gpmpc_ros.core import controller as controller_module
+    from gpmpc_ros.core import refit_pool
 
-    worker = controller_module._refit_pool().submit(os.getpid).result()
+    worker = refit_pool.refit_pool().submit(os.getpid).result()
     assert os.sched_getscheduler(worker) == os.SCHED_IDLE
     assert os.sched_getscheduler(0) != os.SCHED_IDLE  # the controller's own process keeps its policy
 
 
 def test_a_dead_refit_worker_is_reported_and_replaced():
-    from gpmpc_ros.core import controller as controller_module
+    from gpmpc_ros.core import refit_pool
 
     cfg = ControllerConfig.table1('gpmpc', gp_refit='background', gp_refit_every=5)
     ctrl = Controller(cfg)
     plant = Plant(PlantConfig.table1(), O0_TABLE1)
     o = plant.observe()
-    worker = controller_module._refit_pool().submit(os.getpid).result()
-    ctrl._refit = controller_module._refit_pool().submit(time.sleep, 5.0)
+    worker = refit_pool.refit_pool().submit(os.getpid).result()
+    ctrl._refit = refit_pool.refit_pool().submit(time.sleep, 5.0)
     os.kill(worker, signal.SIGKILL)
     with contextlib.suppress(Exception):
         ctrl._refit.exception(timeout=10.0)
@@ -542,20 +542,20 @@ def test_a_dead_refit_worker_is_reported_and_replaced():
         o = plant.step(ctrl.step(o))
     ctrl._refit is None or ctrl._refit.result(timeout=30.0)
     assert ctrl.adopt_refit() in ('adopted', None) and ctrl.stats['gp_refit'] in ('', 'started', 'adopted')
-    assert controller_module._refit_pool().submit(os.getpid).result() != worker
+    assert refit_pool.refit_pool().submit(os.getpid).result() != worker
 
 
 def test_stopping_refits_does_not_wait_for_the_refit_in_flight():
-    from gpmpc_ros.core import controller as controller_module
+    from gpmpc_ros.core import refit_pool
 
     cfg = ControllerConfig.table1('gpmpc', gp_refit='background', gp_refit_every=5)
     ctrl = Controller(cfg)
     plant = Plant(PlantConfig.table1(), O0_TABLE1)
-    worker = controller_module._refit_pool().submit(os.getpid).result()
+    worker = refit_pool.refit_pool().submit(os.getpid).result()
     # a refit that would outlast the test: exit used to wait for it (at SCHED_IDLE, as long as the cores were busy)
-    ctrl._refit = controller_module._refit_pool().submit(time.sleep, 600.0)
+    ctrl._refit = refit_pool.refit_pool().submit(time.sleep, 600.0)
     t0 = time.monotonic()
-    controller_module.stop_background_refits()
+    refit_pool.stop_background_refits()
     assert time.monotonic() - t0 < 60.0
     with pytest.raises(ProcessLookupError):
         os.kill(worker, 0)
@@ -563,8 +563,8 @@ def test_stopping_refits_does_not_wait_for_the_refit_in_flight():
     o = plant.observe()
     for _ in range(20):  # the controller goes on; refits start in a new worker
         o = plant.step(ctrl.step(o))
-    assert controller_module._refit_pool().submit(os.getpid).result() != worker
-    controller_module.stop_background_refits()
+    assert refit_pool.refit_pool().submit(os.getpid).result() != worker
+    refit_pool.stop_background_refits()
 
 
 def test_study_seeds_start_a_little_apart_and_aggregate(tmp_path):
@@ -708,9 +708,9 @@ def test_node_config_reads_the_nodes_parameters_over_the_scenario_preset():
 
 def test_the_refit_worker_exits_when_its_process_is_killed(process_running):
     script = ('import os, time\n'
-              'from gpmpc_ros.core import controller\n'
+              'from gpmpc_ros.core import refit_pool\n'
               'if __name__ == "__main__":\n'
-              '    print(controller._refit_pool().submit(os.getpid).result(), flush=True)\n'
+              '    print(refit_pool.refit_pool().submit(os.getpid).result(), flush=True)\n'
               '    time.sleep(60)\n')
     owner = subprocess.Popen([sys.executable, '-c', script], stdout=subprocess.PIPE, text=True)
     worker = int(owner.stdout.readline())

@@ -13,7 +13,8 @@ from nav_msgs.msg import Odometry
 from rclpy.clock import Clock, ClockType
 from std_msgs.msg import Float64MultiArray, Header, MultiArrayDimension
 
-from gpmpc_ros.core.controller import Controller, ControllerConfig, node_config, stop_background_refits
+from gpmpc_ros.core.controller import Controller, ControllerConfig, node_config
+from gpmpc_ros.core.refit_pool import stop_background_refits
 from gpmpc_ros.io.messages import NS_PER_S, MessageError, odom_velocity, point_xy, stamp_to_ns
 from gpmpc_ros.io.output import output_file
 from gpmpc_ros.io.parameters import check_controller, controller_table
