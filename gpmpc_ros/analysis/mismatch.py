@@ -39,9 +39,17 @@ STREAM_WIDTHS = {'cmd': 2, 'odom': 2, 'imu': 1}  # values per sample: [v, w], [v
 MIN_GYRO_CORRELATION = 0.3
 #: An IMU axis (or sign) correlating at least this well is suggested instead.
 GOOD_GYRO_CORRELATION = 0.5
+#: A gyro reading more than this many times the yaw rate it follows has the wrong units (deg/s reads 57.3 ×):
+#: the library's scales stop at 2, and the Jackal's slipping odometry makes the gyro read 0.18 × its yaw rate.
+MAX_GYRO_SLOPE = 5.0
+DEG_PER_RAD = math.degrees(1.0)
 #: A held-out deviance rise on one channel that chance gives once in 100 (χ² with 1 dof): a channel the
 #: effect does not change (linear, held out at rest) rises about this much from the noise alone.
 MAX_HELDOUT_RISE = float(sps.chi2.ppf(0.99, 1))
+#: Actuator dynamics that trade against each other on one channel, so are also fitted in pairs (`_trials`).
+PAIRED = ('delay', 'first_order_lag', 'accel_limit')
+PAIR_PROFILE = 9       # values of the first member a pair's fit tries
+PAIR_INNER_POINTS = 12  # grid of the second member at each
 #: An effect that explains less than this share of the held-out residual above the noise floor is dropped.
 MIN_EXPLAINED = 0.01
 
@@ -148,16 +156,49 @@ def _correlation(a: np.ndarray, b: np.ndarray) -> float:
     return float(a @ b) / denom if denom > 0.0 else 0.0
 
 
+def _turns(recording: Recording) -> bool:
+    """True when odometry shows turning above its noise (the frame checks need it)."""
+    w_odom = recording.odom.values[:, 1]
+    return bool(np.std(w_odom) > 3.0 * stats.noise_floor(w_odom))
+
+
+def check_odometry_sign(recording: Recording) -> None:
+    """Raise ValueError when the odometry yaw rate turns against the commanded one (a negated angular.z).
+
+    Fitted as effects, a negated odometry w gave "no candidate effect paid for itself" at 14 × its noise
+    floor. Skipped without commands or when odometry shows no turning above its noise.
+    """
+    odom, cmd = recording.odom, recording.cmd
+    if cmd is None or not _turns(recording):
+        return
+    sel = odom.t >= max(0.5, cmd.t[0])
+    r_cmd = _correlation(odom.values[sel, 1], np.interp(odom.t[sel], cmd.t, cmd.values[:, 1]))
+    if r_cmd > -GOOD_GYRO_CORRELATION:
+        return
+    imu = recording.imu
+    in_imu = (imu.t >= odom.t[sel][0]) & (imu.t <= odom.t[-1])
+    r_gyro = _correlation(imu.values[in_imu, 0], np.interp(imu.t[in_imu], odom.t, odom.values[:, 1]))
+    if r_gyro >= GOOD_GYRO_CORRELATION:  # the gyro turns with the odometry: the commands are the odd one out
+        fix = ('the odometry and the gyro both turn against the commands: the commanded angular.z has the wrong sign; '
+               'check --cmd-topic and the sign its publisher uses')
+    else:
+        fix = ('the odometry publisher reports angular.z negated (REP 103: counter-clockwise is positive); '
+               'fix its sign')
+    raise ValueError(f'{recording.source}: the odometry yaw rate has the wrong sign: its correlation with the '
+                     f'commanded yaw rate is {r_cmd:+.2f} and with the gyro {r_gyro:+.2f}; {fix}')
+
+
 def check_gyro_axis(recording: Recording) -> None:
     """Raise ValueError when the gyro does not follow the yaw rate that odometry (and the commands) show,
-    naming the IMU axis or sign that does.
+    naming the IMU axis or sign that does, or follows it at a slope no gyro scale error gives (units).
 
     Fitted as actuator effects, a gyro read on the wrong axis gave four invented effects and a corrected
-    simulator in which the robot does not turn. Skipped when odometry shows no turning above its noise.
+    simulator in which the robot does not turn; a gyro in deg/s "no candidate effect paid for itself".
+    Skipped when odometry shows no turning above its noise.
     """
     odom, imu = recording.odom, recording.imu
     t_odom, w_odom = odom.t, odom.values[:, 1]
-    if np.std(w_odom) <= 3.0 * stats.noise_floor(w_odom):
+    if not _turns(recording):
         return
     sel = (imu.t >= max(0.5, t_odom[0])) & (imu.t <= t_odom[-1])
     references = {'odometry': np.interp(imu.t[sel], t_odom, w_odom)}
@@ -171,6 +212,14 @@ def check_gyro_axis(recording: Recording) -> None:
             rates[name], rates[f'-{name}'] = recording.gyro_axes.values[sel, i], -recording.gyro_axes.values[sel, i]
     r = {a: {ref: _correlation(g, w) for ref, w in references.items()} for a, g in rates.items()}
     if max(r[axis].values()) >= MIN_GYRO_CORRELATION:
+        ref = max(r[axis], key=r[axis].get)
+        slope = float(np.polyfit(references[ref], rates[axis], 1)[0])
+        if slope > MAX_GYRO_SLOPE:
+            units = (f'a gyro in deg/s reads {DEG_PER_RAD:.1f} × one in rad/s' if abs(slope / DEG_PER_RAD - 1.0) < 0.2
+                     else 'no gyro scale error is that large')
+            raise ValueError(f'{recording.source}: the gyro (IMU axis {axis}) reads {slope:.1f} × the {ref} yaw rate '
+                             f'(correlation {r[axis][ref]:+.2f}): {units}; sensor_msgs/Imu angular_velocity must be '
+                             'in rad/s (REP 103): check the gyro units')
         return
     best = max(r, key=lambda a: r[a]['odometry'])
     seen = ', '.join(f'the {ref} yaw rate {value:+.2f}' for ref, value in r[axis].items())
@@ -314,8 +363,9 @@ class Selector:
             total += len(r) * math.log(max(float(r @ r) / len(r), 1e-300))
         return total
 
-    def fit(self, effects: list[Effect], index: int) -> Effect:
-        """Refit effect `index` of `effects` with the others held: grid, then bounded Brent."""
+    def fit(self, effects: list[Effect], index: int, *, points: int = 40) -> Effect:
+        """Refit effect `index` of `effects` with the others held: grid (`points` values unless the candidate
+        has a step), then bounded Brent."""
         candidate = effects[index].candidate
         names = self.channels_of(candidate)
 
@@ -323,7 +373,7 @@ class Selector:
             trial = effects[:index] + [Effect(candidate, value)] + effects[index + 1:]
             return self.objective(apply_effects(self.base, trial), names)
 
-        grid = candidate.grid()
+        grid = candidate.grid(points)
         costs = np.array([cost(v) for v in grid])
         best = int(np.argmin(costs))
         if candidate.step is not None or len(grid) < 3:
@@ -335,6 +385,34 @@ class Selector:
                                        options={'xatol': 1e-4})
         value = from_x(res.x) if res.fun < costs[best] else float(grid[best])
         return Effect(candidate, float(np.clip(value, candidate.low, candidate.high)))
+
+    def fit_pair(self, effects: list[Effect], first: Candidate, second: Candidate) -> list[Effect]:
+        """`effects` and the two candidates fitted jointly: `first` profiled over PAIR_PROFILE values of its grid,
+        then over every grid value between the best one's neighbours, with `second` fitted at each; then both
+        refined in turn from the best.
+
+        Refitted one at a time, a delay plus a lag stayed where the lag alone had put them (a lag of 124 ms
+        for 50 ms + 80 ms, then an invented acceleration limit): the two trade along a narrow ridge.
+        """
+        grid = first.grid()
+        names = self.channels_of(first)
+        profile: dict[int, tuple[float, list[Effect]]] = {}
+
+        def profiled(indices: np.ndarray) -> int:
+            for index in indices:
+                if index not in profile:
+                    trial = effects + [Effect(first, float(grid[index])), Effect(second, second.low)]
+                    trial[-1] = self.fit(trial, len(trial) - 1, points=PAIR_INNER_POINTS)
+                    profile[index] = (self.objective(apply_effects(self.base, trial), names), trial)
+            return min(profile, key=lambda i: profile[i][0])
+
+        coarse = np.unique(np.linspace(0, len(grid) - 1, PAIR_PROFILE).round().astype(int))
+        best = int(np.searchsorted(coarse, profiled(coarse)))
+        trial = profile[profiled(np.arange(coarse[max(best - 1, 0)], coarse[min(best + 1, len(coarse) - 1)] + 1))][1]
+        for _ in range(2):
+            for i in (len(trial) - 2, len(trial) - 1):
+                trial[i] = self.fit(trial, i)
+        return trial
 
     def compare(self, current: list[Effect], proposed: list[Effect], names: list[str]) -> dict[str, float]:
         """Deviance drop on the fitting part (weighted for residual autocorrelation), ΔBIC, p, held-out drop
@@ -369,14 +447,42 @@ class Selector:
         return gained, (float(np.clip(gained / excess, 0.0, 1.0)) if excess > 1e-299 else None)
 
 
-def _below_resolution(effect: Effect, dt: float, library: list[Candidate]) -> bool:
-    """True for a lag or slew limit that settles within one actuator update: not identifiable at dt."""
-    if effect.name == 'first_order_lag':
-        return effect.value < dt
-    if effect.name == 'accel_limit':
-        full_range = effect.candidate.high / 200.0  # the library's high bound is 200 × the largest command
-        return 2.0 * full_range / effect.value < dt
-    return False
+def _acceptable(score: dict[str, float], options: AnalysisOptions) -> bool:
+    """True for a candidate that pays by BIC, lowers the held-out deviance, and makes no channel it touches fit
+    the held-out part worse beyond chance: a gyro read on the wrong axis was "corrected" by effects that
+    fitted it and made odometry's w 2.3 times worse."""
+    return (score['delta_bic'] >= options.bic_threshold and score['heldout_deviance_drop'] > 0.0
+            and score['heldout_worst_channel_drop'] >= -MAX_HELDOUT_RISE)
+
+
+def _trials(selector: Selector, effects: list[Effect], library: list[Candidate],
+            threshold: float) -> list[tuple[float, list[Effect], list[dict]]]:
+    """Each candidate, and each pair of actuator dynamics on the channel of the best single one when that lowers
+    BIC by `threshold`, added to `effects` and fitted: (ΔBIC of the addition, the added effects, each one's
+    score given the rest), best first.
+
+    A pair's members are each scored on what they add to the model holding the other, so each must pay by
+    itself: a delay with a lag, fitted one at a time, gave an invented acceleration limit instead.
+    """
+    trials = []
+    for candidate in library:
+        if any(candidate.conflicts(e.candidate) for e in effects):
+            continue
+        fitted = selector.fit(effects + [Effect(candidate, candidate.low)], len(effects))
+        score = selector.compare(effects, effects + [fitted], selector.channels_of(candidate))
+        trials.append((score['delta_bic'], [fitted], [score]))
+    single = [(delta_bic, added[0].channel) for delta_bic, added, _ in trials if added[0].name in PAIRED]
+    best_bic, channel = max(single, default=(-math.inf, None))
+    dynamics = [c for c in library if best_bic >= threshold and c.name in PAIRED and c.channel == channel
+                and not any(c.conflicts(e.candidate) for e in effects)]
+    for i, first in enumerate(dynamics):
+        for second in dynamics[i + 1:]:
+            names = selector.channels_of(first)
+            pair = selector.fit_pair(effects, first, second)
+            total = selector.compare(effects, pair, names)
+            members = [selector.compare([e for e in pair if e is not member], pair, names) for member in pair[-2:]]
+            trials.append((total['delta_bic'], pair[-2:], members))
+    return sorted(trials, key=lambda trial: -trial[0])
 
 
 def _select(selector: Selector, library: list[Candidate], options: AnalysisOptions,
@@ -385,34 +491,25 @@ def _select(selector: Selector, library: list[Candidate], options: AnalysisOptio
     effects: list[Effect] = []
     evidence: dict[int, dict] = {}
     while len(effects) < options.max_effects:
-        trials = []
-        for candidate in library:
-            if any(candidate.conflicts(e.candidate) for e in effects):
-                continue
-            proposed = effects + [Effect(candidate, candidate.low)]
-            fitted = selector.fit(proposed, len(effects))
-            if _below_resolution(fitted, options.dt, library):
-                continue
-            score = selector.compare(effects, effects + [fitted], selector.channels_of(candidate))
-            trials.append((score['delta_bic'], fitted, score))
-        if not trials:
+        trials = [t for t in _trials(selector, effects, library, options.bic_threshold)
+                  if len(effects) + len(t[1]) <= options.max_effects]
+        # The best candidate that passes, not the best one: a gyro reading 0.4 x the yaw rate was best fitted
+        # by an angular scale that ruined odometry's w, and its gyro_scale (second) was never tried.
+        passing = [t for t in trials if all(_acceptable(score, options) for score in t[2])]
+        if not passing:
             break
-        trials.sort(key=lambda x: -x[0])
-        delta_bic, fitted, score = trials[0]
-        # No channel it touches may fit the held-out part worse: a gyro read on the wrong axis was
-        # "corrected" by effects that fitted it and made odometry's w 2.3 times worse.
-        if (delta_bic < options.bic_threshold or score['heldout_deviance_drop'] <= 0.0
-                or score['heldout_worst_channel_drop'] < -MAX_HELDOUT_RISE):
-            break
-        rivals = [t for t in trials[1:] if set(selector.channels_of(t[1].candidate)) & set(selector.channels_of(fitted.candidate))]
-        score['runner_up'] = ({'name': rivals[0][1].name, 'channel': rivals[0][1].channel,
-                               'delta_bic_behind': float(delta_bic - rivals[0][0])} if rivals else None)
-        effects.append(fitted)
-        evidence[id(fitted.candidate)] = score
+        delta_bic, added, scores = passing[0]
+        touched = set(selector.channels_of(added[0].candidate))
+        rivals = [t for t in passing[1:] if set(selector.channels_of(t[1][0].candidate)) & touched]
+        runner_up = ({'name': ' + '.join(e.name for e in rivals[0][1]), 'channel': rivals[0][1][0].channel,
+                      'delta_bic_behind': float(delta_bic - rivals[0][0])} if rivals else None)
+        for effect, score in zip(added, scores):
+            effects.append(effect)
+            evidence[id(effect.candidate)] = {**score, 'runner_up': runner_up}
         for _ in range(2):  # joint refit: coordinate descent over everything selected
             for i in range(len(effects)):
                 effects[i] = selector.fit(effects, i)
-        progress(f'selected {fitted.name} ({fitted.channel}) ΔBIC={delta_bic:.1f}')
+        progress(f'selected {" + ".join(e.name for e in added)} ({added[0].channel}) ΔBIC={delta_bic:.1f}')
     return _prune(selector, effects, progress), evidence
 
 
@@ -491,6 +588,34 @@ def _one_step(channel: Channel, config: PlantConfig, predicted: np.ndarray, dt: 
     return out
 
 
+def timing_lead(channel: Channel, predicted: np.ndarray, *, bic_threshold: float) -> dict[str, float | None]:
+    """How far `channel`'s measurement leads the model's `predicted` response to its input: the shift (a
+    multiple of the sample period, up to MAX_DELAY_S) of the prediction that best fits the usable samples,
+    its residual RMSE against that at no shift, and the BIC drop it brings (one parameter, weighted for the
+    residual's autocorrelation). `lead_s` is None unless the drop reaches `bic_threshold` and the shift is
+    longer than the input's period: a held input is only timed to within one (an effect-free 50 Hz odometry
+    input led its 100 Hz gyro by 10 ms, ΔBIC 13).
+
+    Delays are ≥ 0, so no candidate expresses a measurement ahead of its input: the Husky's gyro leads its
+    odometry by about 0.4 s (correlation 0.86 → 0.95 shifted), and that read as "located, not named".
+    """
+    period = float(np.median(np.diff(channel.t)))
+    shifts = period * np.arange(0, int(MAX_DELAY_S / period) + 1)
+    sel = channel.usable & (channel.t + shifts[-1] <= channel.t[-1])  # one sample for every shift
+    rss = np.array([float(np.sum((channel.measured - np.interp(channel.t + shift, channel.t, predicted))[sel] ** 2))
+                    for shift in shifts])
+    best = int(np.argmin(rss))
+    n = int(np.count_nonzero(sel))
+    shifted = (channel.measured - np.interp(channel.t + shifts[best], channel.t, predicted))[sel]
+    n_eff = stats.white_weight(shifted) * n
+    delta_bic = (n_eff * math.log(max(rss[0], 1e-300) / max(rss[best], 1e-300)) - math.log(max(n_eff, 2.0))
+                 if best else 0.0)
+    resolved = shifts[best] > float(np.median(np.diff(channel.t_in)))
+    return {'lead_s': float(shifts[best]) if delta_bic >= bic_threshold and resolved else None,
+            'rmse_no_shift': math.sqrt(rss[0] / max(n, 1)), 'rmse_best_shift': math.sqrt(rss[best] / max(n, 1)),
+            'best_shift_s': float(shifts[best]), 'delta_bic': float(delta_bic)}
+
+
 def _rmse(x: np.ndarray) -> float:
     return float(np.sqrt(np.mean(np.square(x)))) if len(x) else float('nan')
 
@@ -543,7 +668,8 @@ def analyse(recording: Recording, *, base: PlantConfig | None = None, base_sourc
 
     Raises:
         ValueError: naming the recording, for malformed or too short streams, a gyro that does not
-            measure the yaw rate (`check_gyro_axis`).
+            measure the yaw rate or reads it in other units (`check_gyro_axis`), an odometry yaw rate of the
+            wrong sign (`check_odometry_sign`).
     """
     options = options or AnalysisOptions()
     options.validate()
@@ -580,6 +706,7 @@ def analyse(recording: Recording, *, base: PlantConfig | None = None, base_sourc
             seen[1].append(float(np.median(np.diff(c.t))))
             seen[2].append(float(sps.binom.sf(spikes.size - 1, len(c.t), p0)))
     progress(f'{len(channels)} channel(s); noise floor ' + ', '.join(f'{c.name} {c.noise:.2g}' for c in channels))
+    check_odometry_sign(recording)
     check_gyro_axis(recording)
 
     replay = Replay(channels, options.dt)
@@ -613,7 +740,8 @@ def analyse(recording: Recording, *, base: PlantConfig | None = None, base_sourc
             'ljung_box': stats.ljung_box(remaining, lags=options.ljung_box_lags, fitted_params=k),
             'cross_correlation_input': stats.cross_correlation(remaining, driving, max_lag=options.ljung_box_lags),
             'cross_correlation_input_rate': stats.cross_correlation(remaining, np.gradient(driving),
-                                                                    max_lag=options.ljung_box_lags)}
+                                                                    max_lag=options.ljung_box_lags),
+            'timing_lead': timing_lead(c, after[c.name], bic_threshold=options.bic_threshold)}
 
     effect_reports = []
     for effect in effects:

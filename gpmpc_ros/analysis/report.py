@@ -166,7 +166,19 @@ def _markdown(report: dict) -> str:
         if e['name'] == 'bumps':
             lines.append(f'- **bumps** ({e["channel"]}): {e["explanation"]}')
         else:
-            lines.append(f'- **{e["name"]}** ({e["channel"]}, {e["params"]}): {e["explanation"]}{stat}')
+            rival = ev.get('runner_up')
+            behind = '' if rival is None else (f'; runner-up {rival["name"]} ({rival["channel"]}), ΔBIC '
+                                                f'{rival["delta_bic_behind"]:.1f} behind')
+            lines.append(f'- **{e["name"]}** ({e["channel"]}, {e["params"]}): {e["explanation"]}{stat}{behind}')
+    leads = {ch: d['timing_lead'] for ch, d in report['diagnostics'].items() if d['timing_lead']['lead_s'] is not None}
+    if leads:
+        lines += ['', '## Timing', '']
+        for ch, lead in leads.items():
+            lines.append(f'- **{ch}** leads its input by {lead["lead_s"]:.2f} s: shifted by that, its residual RMSE '
+                         f'falls from {lead["rmse_no_shift"]:.4g} to {lead["rmse_best_shift"]:.4g} (ΔBIC '
+                         f'{lead["delta_bic"]:.1f}). No candidate effect can put a measurement ahead of its input '
+                         '(delays are ≥ 0): the streams\' stamps are offset (the input stamped late or the '
+                         'measurement early). Correct the stamps and analyse again before trusting the effects above.')
     lines += ['', '## Fit (RMSE, bump samples excluded)', '',
               '| channel | noise floor | fitted before | fitted after | held-out before | held-out after |',
               '|---|---|---|---|---|---|']
