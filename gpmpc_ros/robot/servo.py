@@ -281,42 +281,59 @@ class Servo:
         """One control step for the feature (x, y) received at `now` [s], of the frame last passed to
         `new_frame`; `deadline` as for `Controller.step`."""
         self._feature_time = now
-        reason = self.stale(now) or self.stamps_apart() or self._starting()
+        o, reason = self._state(now, x, y)
         if reason is not None:
             return self._command(ZERO, reason)
+        try:
+            u = self._control(o, deadline=deadline)
+        except ValueError as exc:  # a state the solver cannot take (e.g. huge values): stop, stay alive
+            return self._command(ZERO, f'controller failed ({exc})')
+        return self._within_deadline(u, o)
+
+    def _state(self, now: float, x: float, y: float) -> tuple[np.ndarray | None, str | None]:
+        """o_k = [x, y, θ, v, w] of this frame, or why there is none to control from (the command is then zero)."""
+        reason = self.stale(now) or self.stamps_apart() or self._starting()
+        if reason is not None:
+            return None, reason
         o = np.array([x, y, self._heading[1], self._odom[1], self._odom[2]])
         if not np.all(np.isfinite(o)):
-            return self._command(ZERO, 'non-finite state')
+            return None, 'non-finite state'
         reason = implausible(o)
         if reason is not None:
-            return self._command(ZERO, f'implausible state ({reason})')
+            return None, f'implausible state ({reason})'
         self.last_state = o
         if self.controller.config.goal_reached(o):
-            return self._command(ZERO, 'reached')
+            return None, 'reached'
+        return o, None
+
+    def _control(self, o: np.ndarray, *, deadline: float | None) -> np.ndarray:
+        """The controller's input for o (a step, or with solve_ahead its `act`), counted."""
         if not self._chained:
             # After a fallback the base is moving, and after a rest at the target zero inputs are nearly
             # the plan: no long cold solve (and no deadline exemption). Cold ones after a rest had held
             # real-time commands up to ~300 ms while the error hovered at the tolerance's edge.
             self.controller.reset(keep_gp=True, cold=not (self._fallback_chained or self._resting))
-        try:
-            act = self.controller.act if self.solve_ahead else self.controller.step
-            u = np.asarray(act(o, background=False, deadline=deadline), dtype=float)  # refits: after_command
-        except ValueError as exc:  # a state the solver cannot take (e.g. huge values): stop, stay alive
-            return self._command(ZERO, f'controller failed ({exc})')
-        step_ms = self.controller.stats['step_ms']
+        act = self.controller.act if self.solve_ahead else self.controller.step
+        u = np.asarray(act(o, background=False, deadline=deadline), dtype=float)  # refits: after_command
         c = self.counters
         c.steps += 1
         c.ahead += bool(self.solve_ahead and self.controller.stats.get('ahead'))
-        c.step_ms_max = max(c.step_ms_max, step_ms)
-        # A cold solve (the first after a stop) may take longer: the base is at rest or stopping.
+        c.step_ms_max = max(c.step_ms_max, self.controller.stats['step_ms'])
+        return u
+
+    def _within_deadline(self, u: np.ndarray, o: np.ndarray) -> Command:
+        """The command for the controller's input u at o: u itself, or for a step slower than the deadline the
+        fallback's input (zero without a fallback). A cold solve (the first after a stop) may take longer:
+        the base is at rest or stopping."""
+        step_ms = self.controller.stats['step_ms']
         if not self.deadline_s or step_ms <= 1e3 * self.deadline_s or self.controller.stats.get('cold'):
             return self._command(u, 'servoing')
-        c.deadline_misses += 1
+        self.counters.deadline_misses += 1
         if self.fallback is None:
             return self._command(ZERO, f'deadline missed ({step_ms:.1f} ms)')
         if not self._fallback_chained:
             self.fallback.reset()
-        c.deadline_fallbacks += 1
+        self.counters.deadline_fallbacks += 1
         return self._command(np.asarray(self.fallback.step(o), dtype=float),
                              f'deadline fallback ({step_ms:.1f} ms)')
 
