@@ -19,7 +19,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass, field
-from typing import Callable
+from typing import Any, Callable
 
 import numpy as np
 from scipy import ndimage, optimize, stats as sps
@@ -653,6 +653,94 @@ def _check_length(recording: Recording, channel: Channel, t_split: float, option
                          f'{need} in each; record longer or change --fit-fraction')
 
 
+def _prepare_channels(recording: Recording, channels: list, inputs: dict, t_split: float,
+                      options: AnalysisOptions) -> tuple[dict, dict[str, tuple[list[float], list[float], list[float]]]]:
+    """Mark each channel's usable and fitting samples, its noise floor and bumps (left out of the fit); return
+    each channel's regimes and, per axis, the bumps seen (times, sample periods, p-values)."""
+    bumps_seen: dict[str, tuple[list[float], list[float], list[float]]] = {}
+    regimes = {}
+    for c in channels:
+        c.usable = c.t >= 0.5  # the first half second: the robot's state before recording is unknown
+        c.fit = c.t < t_split
+        _check_length(recording, c, t_split, options)  # before the noise floor, which needs samples too
+        c.noise = stats.noise_floor(c.measured)
+        spikes = detect_bumps(c, spike_sigma=options.spike_sigma)
+        bump = np.zeros(len(c.t), bool)
+        for offset in (-1, 0, 1):
+            bump[np.clip(spikes + offset, 0, len(c.t) - 1)] = True
+        c.usable &= ~bump
+        _check_length(recording, c, t_split, options)
+        regimes[c.name] = _regimes(c, inputs, bump)
+        if spikes.size:
+            p0 = 2.0 * sps.norm.sf(options.spike_sigma)
+            seen = bumps_seen.setdefault('linear' if c.name == 'linear' else 'angular', ([], [], []))
+            seen[0].extend(c.t[spikes].tolist())
+            seen[1].append(float(np.median(np.diff(c.t))))
+            seen[2].append(float(sps.binom.sf(spikes.size - 1, len(c.t), p0)))
+    return regimes, bumps_seen
+
+
+def _compare(channels: list, before: dict, after: dict, regimes: dict, *, base: PlantConfig, corrected: PlantConfig,
+             effects: list, selector: Selector, options: AnalysisOptions) -> dict[str, Any]:
+    """Per channel, the simulator `base` against the `corrected` one: the located windows and regime table of
+    the residual before, the fit (RMSE before/after on the fitted and held-out parts), open-loop and one-step
+    residual RMSE, and the diagnostics of the remaining residual (whiteness, input cross-correlation, timing)."""
+    located, regime_tables, fit, residual_rmse, diagnostics = [], {}, {}, {}, {}
+    for c in channels:
+        r_before, r_after = c.measured - before[c.name], c.measured - after[c.name]
+        located += _locate(c, r_before, regimes[c.name], options)
+        regime_tables[c.name] = _regime_table(c, r_before, regimes[c.name])
+        fit_sel, held_sel = c.usable & c.fit, c.usable & ~c.fit
+        fit[c.name] = {'rmse_before': _rmse(r_before[fit_sel]), 'rmse_after': _rmse(r_after[fit_sel]),
+                       'heldout_rmse_before': _rmse(r_before[held_sel]), 'heldout_rmse_after': _rmse(r_after[held_sel]),
+                       'noise_floor': c.noise}
+        residual_rmse[c.name] = {
+            'open_loop_before': _rmse(r_before[c.usable]), 'open_loop_after': _rmse(r_after[c.usable]),
+            'one_step_before': _rmse((c.measured - _one_step(c, base, before[c.name], options.dt))[c.usable]),
+            'one_step_after': _rmse((c.measured - _one_step(c, corrected, after[c.name], options.dt))[c.usable])}
+        k = sum(1 for e in effects if c.name in selector.channels_of(e.candidate))
+        remaining = r_after[c.usable]
+        driving = np.interp(c.t, c.t_in, c.u_in)[c.usable]
+        diagnostics[c.name] = {
+            'ljung_box': stats.ljung_box(remaining, lags=options.ljung_box_lags, fitted_params=k),
+            'cross_correlation_input': stats.cross_correlation(remaining, driving, max_lag=options.ljung_box_lags),
+            'cross_correlation_input_rate': stats.cross_correlation(remaining, np.gradient(driving),
+                                                                    max_lag=options.ljung_box_lags),
+            'timing_lead': timing_lead(c, after[c.name], bic_threshold=options.bic_threshold)}
+    return {'located': located, 'regimes': regime_tables, 'fit': fit, 'residual_rmse': residual_rmse,
+            'diagnostics': diagnostics}
+
+
+def _effect_reports(effects: list, evidence: dict, selector: Selector, base: PlantConfig) -> list[dict[str, Any]]:
+    """Each selected effect: its parameters, one-sentence explanation and evidence."""
+    reports = []
+    for effect in effects:
+        _, fraction = selector.explained(effects, effect)
+        score = evidence[id(effect.candidate)]
+        reports.append({
+            'name': effect.name, 'channel': effect.channel, 'params': effect.params,
+            'explanation': explain(effect, explained_fraction=fraction, T=base.T, base=base),
+            'evidence': {'delta_bic': float(score['delta_bic']), 'p_value': float(score['p_value']),
+                         'heldout_deviance_drop': float(score['heldout_deviance_drop']),
+                         'heldout_explained_fraction': fraction, 'runner_up': score.get('runner_up'),
+                         'at_search_bound': effect.at_bound}})
+    return reports
+
+
+def _bump_reports(bumps_seen: dict[str, tuple[list[float], list[float], list[float]]]) -> list[dict[str, Any]]:
+    """The bumps of each axis as a reported (not modelled) effect."""
+    reports = []
+    for channel, (seen, periods, p_values) in bumps_seen.items():
+        times = _merged(seen, gap=max(periods))  # odometry's w and the gyro see one bump on one axis
+        reports.append({
+            'name': 'bumps', 'channel': channel, 'params': {'times': [round(t, 3) for t in times]},
+            'explanation': (f'The recording has {len(times)} impulsive {channel}-velocity disturbances '
+                            f'(terrain bumps) that the simulator does not produce; they are reported and '
+                            f'left out of the fit, not modelled.'),
+            'evidence': {'delta_bic': None, 'p_value': float(min(p_values))}})
+    return reports
+
+
 def analyse(recording: Recording, *, base: PlantConfig | None = None, base_source: str | None = None,
             options: AnalysisOptions | None = None,
             progress: Callable[[str], None] = lambda message: None) -> MismatchResult:
@@ -685,26 +773,7 @@ def analyse(recording: Recording, *, base: PlantConfig | None = None, base_sourc
     t_split = split_time(inputs, fraction=options.fit_fraction, duration=recording.duration)
     progress(f'split at {t_split:.2f} s of {recording.duration:.2f} s: {100 * options.fit_fraction:.0f} % of the '
              'input activity is fitted, the rest validates')
-    bumps_seen: dict[str, tuple[list[float], list[float], list[float]]] = {}  # times, periods, p-values
-    regimes = {}
-    for c in channels:
-        c.usable = c.t >= 0.5  # the first half second: the robot's state before recording is unknown
-        c.fit = c.t < t_split
-        _check_length(recording, c, t_split, options)  # before the noise floor, which needs samples too
-        c.noise = stats.noise_floor(c.measured)
-        spikes = detect_bumps(c, spike_sigma=options.spike_sigma)
-        bump = np.zeros(len(c.t), bool)
-        for offset in (-1, 0, 1):
-            bump[np.clip(spikes + offset, 0, len(c.t) - 1)] = True
-        c.usable &= ~bump
-        _check_length(recording, c, t_split, options)
-        regimes[c.name] = _regimes(c, inputs, bump)
-        if spikes.size:
-            p0 = 2.0 * sps.norm.sf(options.spike_sigma)
-            seen = bumps_seen.setdefault('linear' if c.name == 'linear' else 'angular', ([], [], []))
-            seen[0].extend(c.t[spikes].tolist())
-            seen[1].append(float(np.median(np.diff(c.t))))
-            seen[2].append(float(sps.binom.sf(spikes.size - 1, len(c.t), p0)))
+    regimes, bumps_seen = _prepare_channels(recording, channels, inputs, t_split, options)
     progress(f'{len(channels)} channel(s); noise floor ' + ', '.join(f'{c.name} {c.noise:.2g}' for c in channels))
     check_odometry_sign(recording)
     check_gyro_axis(recording)
@@ -720,56 +789,16 @@ def analyse(recording: Recording, *, base: PlantConfig | None = None, base_sourc
 
     before = {c.name: replay.predict(base, c.name) for c in channels}
     after = {c.name: replay.predict(corrected, c.name) for c in channels}
-    located, regime_tables, fit, residual_rmse, diagnostics = [], {}, {}, {}, {}
-    for c in channels:
-        r_before, r_after = c.measured - before[c.name], c.measured - after[c.name]
-        located += _locate(c, r_before, regimes[c.name], options)
-        regime_tables[c.name] = _regime_table(c, r_before, regimes[c.name])
-        fit_sel, held_sel = c.usable & c.fit, c.usable & ~c.fit
-        fit[c.name] = {'rmse_before': _rmse(r_before[fit_sel]), 'rmse_after': _rmse(r_after[fit_sel]),
-                       'heldout_rmse_before': _rmse(r_before[held_sel]), 'heldout_rmse_after': _rmse(r_after[held_sel]),
-                       'noise_floor': c.noise}
-        residual_rmse[c.name] = {
-            'open_loop_before': _rmse(r_before[c.usable]), 'open_loop_after': _rmse(r_after[c.usable]),
-            'one_step_before': _rmse((c.measured - _one_step(c, base, before[c.name], options.dt))[c.usable]),
-            'one_step_after': _rmse((c.measured - _one_step(c, corrected, after[c.name], options.dt))[c.usable])}
-        k = sum(1 for e in effects if c.name in selector.channels_of(e.candidate))
-        remaining = r_after[c.usable]
-        driving = np.interp(c.t, c.t_in, c.u_in)[c.usable]
-        diagnostics[c.name] = {
-            'ljung_box': stats.ljung_box(remaining, lags=options.ljung_box_lags, fitted_params=k),
-            'cross_correlation_input': stats.cross_correlation(remaining, driving, max_lag=options.ljung_box_lags),
-            'cross_correlation_input_rate': stats.cross_correlation(remaining, np.gradient(driving),
-                                                                    max_lag=options.ljung_box_lags),
-            'timing_lead': timing_lead(c, after[c.name], bic_threshold=options.bic_threshold)}
-
-    effect_reports = []
-    for effect in effects:
-        _, fraction = selector.explained(effects, effect)
-        score = evidence[id(effect.candidate)]
-        effect_reports.append({
-            'name': effect.name, 'channel': effect.channel, 'params': effect.params,
-            'explanation': explain(effect, explained_fraction=fraction, T=base.T, base=base),
-            'evidence': {'delta_bic': float(score['delta_bic']), 'p_value': float(score['p_value']),
-                         'heldout_deviance_drop': float(score['heldout_deviance_drop']),
-                         'heldout_explained_fraction': fraction, 'runner_up': score.get('runner_up'),
-                         'at_search_bound': effect.at_bound}})
-    for channel, (seen, periods, p_values) in bumps_seen.items():
-        times = _merged(seen, gap=max(periods))  # odometry's w and the gyro see one bump on one axis
-        effect_reports.append({
-            'name': 'bumps', 'channel': channel, 'params': {'times': [round(t, 3) for t in times]},
-            'explanation': (f'The recording has {len(times)} impulsive {channel}-velocity disturbances '
-                            f'(terrain bumps) that the simulator does not produce; they are reported and '
-                            f'left out of the fit, not modelled.'),
-            'evidence': {'delta_bic': None, 'p_value': float(min(p_values))}})
-
-    report = {'mismatch_found': bool(effects) or bool(located),
+    comparison = _compare(channels, before, after, regimes, base=base, corrected=corrected, effects=effects,
+                          selector=selector, options=options)
+    report = {'mismatch_found': bool(effects) or bool(comparison['located']),
               'reference': options.reference, 'source': recording.source, 'duration_s': recording.duration,
               'topics': {**recording.topics, 'imu_axis': recording.imu_axis}, 'warnings': list(recording.warnings),
               'sim': base_source, 'sim_changes': config_changes(base),
               'split_time_s': t_split, 'dropped_samples': dropped,
-              'located': located, 'effects': effect_reports, 'fit': fit,
-              'corrected_sim': None,
-              'residual_rmse': residual_rmse, 'regimes': regime_tables, 'diagnostics': diagnostics,
+              'located': comparison['located'],
+              'effects': _effect_reports(effects, evidence, selector, base) + _bump_reports(bumps_seen),
+              'fit': comparison['fit'], 'corrected_sim': None, 'residual_rmse': comparison['residual_rmse'],
+              'regimes': comparison['regimes'], 'diagnostics': comparison['diagnostics'],
               'corrected_config': corrected.to_dict()}
     return MismatchResult(report, channels, before, after, base, corrected, t_split)
