@@ -106,6 +106,31 @@ def test_replay_twice_gives_identical_commands(tmp_path, solve_ahead):
     np.testing.assert_array_equal(runs[0].feature, runs[1].feature)
 
 
+def test_replay_starts_from_a_saved_gp_when_told(tmp_path, capsys):
+    """Before, replay always started from an empty GP: a run whose node had loaded its gp_file replayed
+    another controller, without a word."""
+    from gpmpc_ros.cli import main
+    from gpmpc_ros.core.controller import Controller, node_config
+
+    bag = _write_bag(tmp_path / 'in')
+    values = yaml.safe_load(config_file('sim.yaml').read_text())
+    saved = Controller(node_config(values['controller_node']['ros__parameters']))
+    o = np.asarray(saved.config.o_star) + np.array([0.05, 0.02, 0.01, 0.0, 0.0])
+    for k in range(12):
+        saved.step(o + 1e-3 * k)
+    gp = tmp_path / 'gp.npz'
+    saved.save(gp)
+    parts = replay_parts(config_file('sim.yaml'), gp=gp)
+    assert parts.servo.controller.gp.n_points == saved.gp.n_points > 0
+    assert replay_parts(config_file('sim.yaml')).servo.controller.gp.n_points == 0
+    values['controller_node']['ros__parameters']['gp_file'] = str(gp)
+    params = tmp_path / 'params.yaml'
+    params.write_text(yaml.safe_dump(values))
+    assert main(['replay', str(bag), '--params', str(params), '--out', str(tmp_path / 'out')]) == 0
+    assert f'names gp_file {gp}, which the node loads at start; the replay starts from an empty GP' in \
+        capsys.readouterr().err
+
+
 @pytest.mark.parametrize('variant, refused, reason', [
     ({'info_size': (1280, 960)}, {'image size': 10}, 'image is 640x480 px, its camera_info 1280x960'),  # a valid K
     ({'edit_image': lambda f: {**f, 'encoding': 'yuv422'}}, {'image encoding'}, "image: encoding 'yuv422' not"),
@@ -335,6 +360,8 @@ BAD_PARAMS = {'bad_horizon': ('controller_node', 'horizon', -3), 'bad_gyro': ('g
     (['--out', '{tmp}/afile/sub'], '{tmp}/afile/sub: {tmp}/afile exists and is not a directory'),
     # before, the default topic replayed without a word
     (['--image-topic', ''], "--image-topic: must be a topic name, got ''"),
+    (['--gp', '{tmp}/none.npz'], '{tmp}/none.npz: '),
+    (['--publish', '--gp', '{tmp}/none.npz'], '--publish plays the bag as recorded: --gp does not apply'),
     (['--publish', '--odom-topic', ' '], "--odom-topic: must be a topic name, got ' '"),
 ])
 def test_bad_options_are_one_line_naming_them_before_any_output(tmp_path, capsys, args, error):

@@ -72,6 +72,9 @@ def add_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--out', type=Path, metavar='DIR', help=f'default ./{DEFAULT_OUT}')
     parser.add_argument('--params', type=Path, default=None, metavar='YAML',
                         help='node parameters (default config/sim.yaml)')
+    parser.add_argument('--gp', type=Path, default=None, metavar='FILE',
+                        help='start the controller from this learned GP (a gp_file the node saved; default: an '
+                             'empty GP, whatever gp_file the params name)')
     for name, (default, msgtype) in INPUTS.items():
         absent = ('; absent: a warning, and ' + OPTIONAL[name]) if name in OPTIONAL else ''
         parser.add_argument(f'--{name}-topic', metavar='TOPIC',
@@ -163,12 +166,15 @@ def _section(sections: Mapping[str, Mapping[str, Any]], node: str, specs: Mappin
             if name in own or name in specs or name in RCLPY}
 
 
-def replay_parts(params: Path) -> ReplayParts:
+def replay_parts(params: Path, *, gp: Path | None = None) -> ReplayParts:
     """Perception, gyro and controller as the nodes build them from `params`, its values checked as the nodes
     check theirs (`io.parameters`: names, types, ranges), the absent ones the nodes' defaults.
 
+    The controller starts from the GP saved at `gp` (`Controller.load`), else from an empty one.
+
     Raises:
-        ValueError: naming `params` and the node, for a value the node or the part refuses.
+        ValueError: naming `params` and the node, for a value the node or the part refuses; naming `gp`
+            for a GP the controller cannot load.
     """
     from gpmpc_ros.core.controller import Controller, node_config
     from gpmpc_ros.robot.heading import HeadingIntegrator
@@ -198,7 +204,8 @@ def replay_parts(params: Path) -> ReplayParts:
         # Inline refits whatever the node used: background refits land at a wall-clock-dependent step; no
         # wall-time cut of a solve (budgets), no deadline: reproducible.
         config = node_config(c, gp_refit='inline', solve_budget=0.0, cold_solve_budget=0.0)
-        servo = Servo(Controller(config), timeout_s=c['timeout'], deadline_s=0.0, solve_ahead=c['solve_ahead'])
+    controller = Controller(config) if gp is None else Controller.load(gp, config)   # names the file
+    servo = Servo(controller, timeout_s=c['timeout'], deadline_s=0.0, solve_ahead=c['solve_ahead'])
     return ReplayParts(detector=detector, tag_id=p['tag_id'], gyro=gyro, servo=servo, config=config)
 
 
@@ -445,7 +452,8 @@ def run(args: argparse.Namespace) -> int:
             raise ValueError(f'--{name}-topic: must be a topic name, got {topic!r}')
     if args.publish:
         ignored = [f'--{name}-topic' for name, topic in named.items() if topic] + \
-            [option for option, value in (('--params', args.params), ('--out', args.out)) if value]
+            [option for option, value in (('--params', args.params), ('--out', args.out), ('--gp', args.gp))
+             if value]
         if ignored:
             raise ValueError(f'--publish plays the bag as recorded: {", ".join(ignored)} does not apply')
         played, left_out = publish_topics(args.bag, bag_topics(args.bag), only=args.topics,  # a bad bag: one
@@ -462,8 +470,12 @@ def run(args: argparse.Namespace) -> int:
     params = args.params or config_file('sim.yaml')
     out = args.out or Path(DEFAULT_OUT)
     # Bad parameters, bag, topics or output directory: fail before writing anything.
-    parts = replay_parts(params)
+    parts = replay_parts(params, gp=args.gp)
     config = parts.config
+    gp_file = node_parameters(params, 'controller_node').get('gp_file')
+    if gp_file and args.gp is None:
+        print(f'gpmpc replay: warning: {params} names gp_file {gp_file}, which the node loads at start; the '
+              'replay starts from an empty GP (--gp FILE starts it from a saved one)', file=sys.stderr, flush=True)
     topics, warnings = input_topics(args.bag, bag_topics(args.bag), named)
     out_bag = out / 'replay_bag'
     if out_bag.exists():
