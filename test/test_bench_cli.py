@@ -96,12 +96,12 @@ def test_a_failed_section_keeps_what_the_others_measured(tmp_path: Path, monkeyp
     import json
 
     from gpmpc_ros.commands import loop
-    from gpmpc_ros.perception import pipeline
+    from gpmpc_ros.analysis import benchmarks
 
     def fails(duration_s):
         raise failure
 
-    monkeypatch.setattr(pipeline, 'benchmark_perception', lambda: {'median_ms': 4.0, 'p95_ms': 6.0})
+    monkeypatch.setattr(benchmarks, 'benchmark_perception', lambda: {'median_ms': 4.0, 'p95_ms': 6.0})
     monkeypatch.setattr(loop, 'measure_image_to_twist', fails)
     out = tmp_path / 'b.json'
     code = main(['bench', '--only', 'loop', '--only', 'perception', '--out', str(out)])

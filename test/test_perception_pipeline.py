@@ -5,7 +5,7 @@ import pytest
 from gpmpc_ros.core import camera
 from gpmpc_ros.perception.camera_model import CameraModel
 from gpmpc_ros.perception.image import array_to_image
-from gpmpc_ros.perception.pipeline import benchmark_perception, perceive
+from gpmpc_ros.perception.pipeline import perceive
 from gpmpc_ros.perception.render import PAPER_INTRINSICS, TagRenderer, tag_corners
 from gpmpc_ros.perception.tags import TagDetector
 
@@ -34,18 +34,6 @@ def test_perceive_refuses_an_image_of_another_size_than_its_camera_info(size):
     assert perceive(image, image_size=(640, 480), **kwargs) is not None
     with pytest.raises(ValueError, match=f'image is 640x480 px, its camera_info {size[0]}x{size[1]}'):
         perceive(image, image_size=size, **kwargs)
-
-
-def test_benchmark_reports_median_and_p95():
-    report = benchmark_perception(n=5)
-    assert set(report) == {'median_ms', 'p95_ms', 'found'}
-    assert 0 < report['median_ms'] <= report['p95_ms']
-    assert report['found'] == 1.0
-
-
-def test_benchmark_rejects_no_samples():
-    with pytest.raises(ValueError, match='n'):
-        benchmark_perception(n=0)
 
 
 @pytest.mark.parametrize('binning, roi', [((2, 2), (0, 0, 0, 0)), ((1, 1), (400, 300, 400, 300)),

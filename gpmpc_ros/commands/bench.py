@@ -112,7 +112,7 @@ def _reference(args: argparse.Namespace) -> dict:
 
 
 def _perception(args: argparse.Namespace) -> dict:
-    from gpmpc_ros.perception.pipeline import benchmark_perception
+    from gpmpc_ros.analysis.benchmarks import benchmark_perception
 
     _progress('perception on rendered 640x480 frames')
     return {'perception_ms': benchmark_perception()}
