@@ -44,11 +44,17 @@ def test_cdr_round_trip_and_topic_filter(tmp_path):
     assert only_b.msg == raw
 
 
-def test_failed_write_leaves_no_bag(tmp_path):
-    with pytest.raises(RuntimeError), BagWriter(tmp_path / 'bag') as writer:
+@pytest.mark.parametrize('keep_partial', [False, True])
+def test_a_failed_write_leaves_no_bag_unless_asked_to_keep_what_was_written(tmp_path, keep_partial):
+    """Kept: closed, with its chunk CRCs, and read back whole (a live recording cut short by Ctrl-C)."""
+    with pytest.raises(KeyboardInterrupt), BagWriter(tmp_path / 'bag', keep_partial=keep_partial) as writer:
         writer.write('/cmd_vel', TWIST, 0, _twist(0.0, 0.0))
-        raise RuntimeError('recorder crashed')
-    assert not (tmp_path / 'bag').exists()
+        writer.write('/cmd_vel', TWIST, 1, _twist(0.5, 0.0))
+        raise KeyboardInterrupt
+    if keep_partial:
+        assert [m.msg.linear.x for m in read_messages(tmp_path / 'bag')] == [0.0, 0.5]
+    else:
+        assert not (tmp_path / 'bag').exists()
 
 
 @pytest.mark.skipif(not DATA.is_dir(), reason='shared ROS 1 recordings not present')

@@ -177,31 +177,9 @@ def test_the_loop_judges_the_tolerance_on_one_frame_s_feature_and_heading(headin
         polls.append(1)
         return len(polls) > 5
 
-    died = _supervise(SimpleNamespace(died=lambda: []), recorder, config, duration_s=10.0, real_time=False,
-                      stop_when_reached_s=0.0, progress=False, hook=hook)
-    assert died == [] and (len(polls) == 1) == stops_at_once, len(polls)
-
-
-def test_an_interrupted_loop_stops_its_nodes_and_keeps_its_bag(tmp_path):
-    import signal
-    import subprocess
-    import sys
-    import time
-
-    from gpmpc_ros.io.bags import read_messages
-
-    loop = subprocess.Popen([sys.executable, '-m', 'gpmpc_ros.cli', 'loop', '--real-time', '--duration', '1e5',
-                             '--out', str(tmp_path)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    deadline = time.monotonic() + 60.0
-    while not list(tmp_path.glob('loop_bag/*.mcap')) and time.monotonic() < deadline:
-        time.sleep(0.5)
-    time.sleep(12.0)  # nodes up (~5-8 s) and servoing
-    loop.send_signal(signal.SIGINT)  # Ctrl-C
-    out, err = loop.communicate(timeout=60)
-    assert 'Traceback' not in err, err
-    assert 'interrupted' in err
-    assert (tmp_path / 'summary.json').is_file()
-    assert any(m.topic == '/gpmpc/command' for m in read_messages(tmp_path / 'loop_bag'))
+    ending = _supervise(SimpleNamespace(died=lambda: []), recorder, config, duration_s=10.0, real_time=False,
+                        stop_when_reached_s=0.0, progress=False, hook=hook)
+    assert ending.reason == ('tolerance reached' if stops_at_once else 'hook'), len(polls)
 
 
 def test_a_loop_without_a_feature_gives_up_and_says_why(tmp_path, monkeypatch, capsys):
@@ -313,10 +291,10 @@ def test_a_loop_without_a_feature_names_the_nodes_that_have_not_come_up(monkeypa
     monkeypatch.setattr(loop, 'START_UP_LIMIT_S', 0.3)
     up = [topic for node, topics in outputs.items() if node not in silent for topic in topics]
     recorder = SimpleNamespace(latest={}, counts=dict.fromkeys(up, 0), records=lambda topic: True)
-    died = loop._supervise(SimpleNamespace(died=lambda: []), recorder, ControllerConfig.experiment(), duration_s=10.0,
-                           real_time=False, stop_when_reached_s=None, progress=False, hook=None)
+    ending = loop._supervise(SimpleNamespace(died=lambda: []), recorder, ControllerConfig.experiment(),
+                             duration_s=10.0, real_time=False, stop_when_reached_s=None, progress=False, hook=None)
     (line,) = capsys.readouterr().err.strip().splitlines()
-    assert died == [] and line.startswith('[loop] no feature after 0 s of wall time: ')
+    assert ending == loop.Ending('no feature') and line.startswith('[loop] no feature after 0 s of wall time: ')
     assert ('is the tag in view' in line) == (not silent), line
     for node, topics in outputs.items():
         named = f'{node} has not come up (nothing publishes {", ".join(topics)} yet; see {node}.log)'

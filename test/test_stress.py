@@ -198,9 +198,12 @@ def test_a_restart_that_brings_no_command_back_is_repeated_once(monkeypatch, tmp
 @pytest.mark.parametrize('args, error', [
     (['cuts', '--cuts', '-3'], '--cuts: must be >= 1, got -3'),
     (['cuts', '--cuts', '0'], '--cuts: must be >= 1, got 0'),
-    (['cuts', '--timeout', '0'], '--timeout: must be > 0, got 0.0'),
-    (['soak', '--soak-minutes', '0'], '--soak-minutes: must be > 2, got 0.0'),
-    (['soak', '--soak-minutes', '2'], '--soak-minutes: must be > 2, got 2.0'),  # all warm-up
+    (['cuts', '--timeout', '0'], '--timeout: must be >= 0.01 and <= 5, got 0.0'),
+    (['cuts', '--timeout', '10'], '--timeout: must be >= 0.01 and <= 5, got 10.0'),  # the controller's range
+    (['kills', '--timeout', '0.005'], '--timeout: must be >= 0.01 and <= 5, got 0.005'),
+    (['soak', '--soak-minutes', '0'], '--soak-minutes: must be >= 2.5, got 0.0'),
+    (['soak', '--soak-minutes', '2'], '--soak-minutes: must be >= 2.5, got 2.0'),  # all warm-up
+    (['soak', '--soak-minutes', '2.2'], '--soak-minutes: must be >= 2.5, got 2.2'),  # 5 samples after it
     (['soak', '--task-period', '-1'], '--task-period: must be > 0, got -1.0'),
     (['two-hosts', '--duration', '0'], '--duration: must be > 0, got 0.0'),
     (['two-hosts', '--duration', 'inf'], '--duration: must be a finite number > 0, got inf'),
@@ -217,9 +220,11 @@ def test_cli_numeric_options_are_checked_before_anything_runs(tmp_path, capsys, 
 @pytest.mark.parametrize('run, error', [
     (partial(run_faults, item='cuts', cuts=-3), 'cuts: must be >= 1, got -3'),
     (partial(run_faults, item='lidar'), "item: must be 'cuts' or 'kills', got 'lidar'"),
-    (partial(run_soak, sim_minutes=0.0), 'sim_minutes: must be > warmup_s / 60 = 2, got 0.0'),
+    (partial(run_soak, sim_minutes=0.0), 'sim_minutes: must be >= 2.5 (warm-up 120 s, then 6 samples 5 s apart), '
+                                         'got 0.0'),
+    (partial(run_faults, item='cuts', timeout_s=10.0), 'timeout_s: must be >= 0.01 and <= 5, got 10.0'),
     (partial(run_two_hosts, duration_s=0.0), 'duration_s: must be > 0, got 0.0'),
-], ids=['cuts', 'item', 'soak', 'two-hosts'])
+], ids=['cuts', 'item', 'soak', 'timeout', 'two-hosts'])
 def test_stress_runs_refuse_what_would_measure_nothing_before_starting(tmp_path, run, error):
     with pytest.raises(ValueError, match=re.escape(error)):
         run(out=tmp_path / 'out')
@@ -251,9 +256,10 @@ def test_the_cli_puts_the_loops_on_the_domain_given(tmp_path, monkeypatch, capsy
     seen = {}
     monkeypatch.setattr(faults, 'run_faults', lambda **kw: seen.setdefault(kw['item'], kw) and {
         'meets_target': True, 'per_stream': {}, 'all': {}, 'all_resumed': True, 'converged_after_faults': True,
-        'gp_size': 0})
+        'gp_size': 0, 'complete': True, 'nodes_died': [], 'cuts': [], 'cuts_planned': 0, 'target_s': 0.25})
     monkeypatch.setattr(soak, 'run_soak', lambda **kw: seen.setdefault('soak', kw) and {
-        'growth_ok': True, 'gp_size': {'bounded': True}, 'max_growth_mb': 0.0, 'wall_minutes': 0.0})
+        'growth_ok': True, 'gp_size': {'bounded': True}, 'max_growth_mb': 0.0, 'wall_minutes': 0.0,
+        'nodes_died': [], 'stalled': None})
     assert main(['stress', 'cuts', 'kills', 'soak', '--domain-id', '77', '--out', str(tmp_path / 'out')]) == 0
     assert {item: kw['domain_id'] for item, kw in seen.items()} == {'cuts': 77, 'kills': 77, 'soak': 77}
 

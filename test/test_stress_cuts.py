@@ -10,4 +10,5 @@ def test_each_cut_stops_the_base_and_servoing_resumes(tmp_path):
     for stream, s in r['per_stream'].items():
         assert s['never_stopped'] == 0, (stream, s)
         assert s['resumed'] == s['moving_at_cut'], (stream, s)
+    assert r['complete'] and r['cuts_planned'] == 3, r['cuts_planned']
     assert (tmp_path / 'cuts.json').is_file()

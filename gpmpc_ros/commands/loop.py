@@ -19,6 +19,7 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from datetime import datetime, timezone
 from pathlib import Path
 
 import numpy as np
@@ -26,7 +27,7 @@ import yaml
 
 from gpmpc_ros.analysis.run_summary import plot_run, summarise
 from gpmpc_ros.cli import check_option
-from gpmpc_ros.io.bags import BagWriter, read_messages
+from gpmpc_ros.io.bags import BagWriter, header_stamp, read_messages
 from gpmpc_ros.io.config import load_yaml
 from gpmpc_ros.io.output import json_text, output_directory, write_json
 from gpmpc_ros.io.runs import CMD_VEL, COMMAND, FEATURE, HEADING, load_run
@@ -53,6 +54,12 @@ NODE_OUTPUTS = {'sim_robot_node': ('/camera/color/camera_info', '/odom', '/imu')
 #: Topics of perception, gyro and controller that the recorder subscribes before the sim starts.
 AWAITED_OUTPUTS = {topic for node in NODES[1:] for topic in NODE_OUTPUTS[node]}
 MATCH_SETTLE_S = 0.5  # [s] after the recorder found them: for the nodes to match each other
+#: [s wall] lock-step: a node whose per-frame output has not advanced for this long has stalled, and the run
+#: ends naming it. Twice the sim's lockstep_timeout (config/sim.yaml), which a slow inline GP refit may take.
+STALL_S = 20.0
+#: Each node's per-frame output (stamped with its frame), in the order a frame passes the nodes.
+FRAME_OUTPUTS = {'sim_robot_node': '/camera/color/camera_info', 'perception_node': FEATURE,
+                 'gyro_node': HEADING, 'controller_node': COMMAND}
 # [s] real time: a 33 ms frame less perception (~5 ms), the sim and DDS on the same two cores
 REAL_TIME_SOLVE_BUDGET_S = 0.010
 REAL_TIME_COLD_SOLVE_BUDGET_S = 0.1  # [s] a cold solve's: its command must go out before the 0.25 s input timeout
@@ -240,11 +247,75 @@ LoopHook = Callable[[NodeProcesses, object], bool]
 
 @dataclass
 class LoopResult:
-    """What one loop run produced."""
+    """What one loop run produced; `stalled`: see `Ending`."""
 
     summary: dict
     bag: Path
     died: list[str] = field(default_factory=list)
+    stalled: dict | None = None
+
+
+@dataclass(frozen=True)
+class Ending:
+    """Why a run ended: `reason` ('duration', 'tolerance reached', 'hook', 'node died', 'stalled',
+    'no feature', 'wall limit' or 'interrupted'), the nodes that exited on their own, and for a stall
+    the node, its output topic, the servoing time it stopped at [s] and its process state."""
+
+    reason: str
+    died: list[str] = field(default_factory=list)
+    stalled: dict | None = None
+
+
+class Interruption:
+    """While active (main thread only), the first SIGINT or SIGTERM raises KeyboardInterrupt, as Ctrl-C
+    does; after it, or after `defer()`, signals are only noted, so that stopping the nodes, closing the
+    bag and writing the summary run to the end.
+
+    A second Ctrl-C raised inside the stop once left the bag deleted (an exception in `BagWriter`'s block)
+    and the recorder's spinner thread inside rclpy at exit, which aborted (`terminate called without an
+    active exception`).
+    """
+
+    def __init__(self) -> None:
+        self.signal: str | None = None   # the first one's name
+        self.at: datetime | None = None  # and when it came
+        self.later = 0                   # signals after it
+        self._deferring = False
+        self._previous: dict[int, object] = {}
+
+    def __enter__(self) -> Interruption:
+        if threading.current_thread() is threading.main_thread():  # signal.signal works there only
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                self._previous[sig] = signal.signal(sig, self._handle)
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        for sig, handler in self._previous.items():
+            signal.signal(sig, signal.SIG_DFL if handler is None else handler)
+
+    def defer(self) -> None:
+        """From now on a signal is only noted."""
+        self._deferring = True
+
+    def report(self, servo_s: float | None) -> dict | None:
+        """summary.json's `interrupted`: None, or the signal, when (UTC), the servoing time reached [s]
+        and how many signals came after it."""
+        if self.signal is None:
+            return None
+        return {'signal': self.signal, 'at': self.at.isoformat(timespec='milliseconds'), 'servo_s': servo_s,
+                'later_signals': self.later}
+
+    def _handle(self, signum: int, frame: object) -> None:
+        name = signal.Signals(signum).name
+        if self.signal is None:
+            self.signal, self.at = name, datetime.now(timezone.utc)
+        else:
+            self.later += 1
+        if not self._deferring:
+            self._deferring = True
+            raise KeyboardInterrupt
+        print(f'[loop] {name}: still stopping the nodes, closing the bag and writing the summary',
+              file=sys.stderr, flush=True)
 
 
 def run_loop(*, scenario: str = 'experiment', kind: str = 'gpmpc', duration_s: float = 60.0,
@@ -264,6 +335,13 @@ def run_loop(*, scenario: str = 'experiment', kind: str = 'gpmpc', duration_s: f
         launch: node -> how its process starts (command prefix, environment).
         hook: see `LoopHook`.
         record_only: regular expression: record only the topics it matches ('' = all), e.g. JUDGED_TOPICS.
+
+    summary.json says why the run ended (`ended`, see `Ending`), `requested_duration_s`, `stalled` and
+    `interrupted` (`Interruption.report`).
+
+    Raises:
+        KeyboardInterrupt: after SIGINT or SIGTERM, once the nodes are stopped and the bag (kept as
+            recorded), figures and summary (marked `interrupted`) are written.
     """
     import rclpy
     from rclpy.executors import SingleThreadedExecutor
@@ -305,54 +383,62 @@ def run_loop(*, scenario: str = 'experiment', kind: str = 'gpmpc', duration_s: f
     config = node_config(node_parameters(params, 'controller_node'))  # the target and box it judges by
     context = rclpy.Context()
     rclpy.init(context=context, domain_id=domain)
-    died: list[str] = []
-    try:
-        with BagWriter(bag) as writer:
-            # Lock-step: the sim waits for each frame's command to be written (wait_for_recorder), so a
-            # recorder that falls behind slows the run; beside two busy loops it had lost ~10 % of every
-            # topic once the loop, at rest, ran at ~130 frames/s.
-            recorder = Recorder(writer, include=record_only, exclude='' if record is not None else IMAGE_TOPICS,
-                                acknowledge='' if real_time else COMMAND, context=context)
-            executor = SingleThreadedExecutor(context=context)
-            executor.add_node(recorder)
-            spinner = threading.Thread(target=executor.spin, daemon=True)
-            spinner.start()
-            try:
-                for name in NODES[1:]:
-                    nodes.start(name)
-                _wait_for_outputs(nodes, recorder)
-                nodes.start(NODES[0])
-                died = _supervise(nodes, recorder, config, duration_s=duration_s, real_time=real_time,
-                                  stop_when_reached_s=stop_when_reached_s, progress=progress, hook=hook)
-            except KeyboardInterrupt:  # Ctrl-C: end the run here, keep its bag and summary
-                print('[loop] interrupted: stopping the nodes', file=sys.stderr, flush=True)
-            else:
-                for name in died:
+    ending = Ending('interrupted')
+    with Interruption() as interruption:
+        try:
+            with BagWriter(bag, keep_partial=True) as writer:
+                # Lock-step: the sim waits for each frame's command to be written (wait_for_recorder), so a
+                # recorder that falls behind slows the run; beside two busy loops it had lost ~10 % of every
+                # topic once the loop, at rest, ran at ~130 frames/s.
+                recorder = Recorder(writer, include=record_only, exclude='' if record is not None else IMAGE_TOPICS,
+                                    acknowledge='' if real_time else COMMAND, context=context)
+                executor = SingleThreadedExecutor(context=context)
+                executor.add_node(recorder)
+                spinner = threading.Thread(target=executor.spin, daemon=True)
+                spinner.start()
+                try:
+                    for name in NODES[1:]:
+                        nodes.start(name)
+                    _wait_for_outputs(nodes, recorder)
+                    nodes.start(NODES[0])
+                    ending = _supervise(nodes, recorder, config, duration_s=duration_s, real_time=real_time,
+                                        stop_when_reached_s=stop_when_reached_s, progress=progress, hook=hook)
+                except KeyboardInterrupt:  # Ctrl-C, SIGTERM: end the run here, keep its bag and summary
+                    print('[loop] interrupted: stopping the nodes', file=sys.stderr, flush=True)
+                finally:
+                    interruption.defer()
+                    # Nodes first, so their last messages are recorded; the recorder before the bag closes.
+                    try:
+                        nodes.stop()
+                    finally:
+                        executor.shutdown(timeout_sec=1.0)
+                        spinner.join(timeout=2.0)
+                        recorder.destroy_node()
+                for name in ending.died:
                     print(f'[loop] {nodes.death_report(name)}', file=sys.stderr, flush=True)
-            finally:
-                # Nodes first, so their last messages are recorded; the recorder before the bag closes.
-                nodes.stop()
-                executor.shutdown(timeout_sec=1.0)
-                spinner.join(timeout=2.0)
-                recorder.destroy_node()
-    finally:
-        nodes.stop()
-        rclpy.try_shutdown(context=context)
-    target = np.asarray(config.o_star)
-    tolerance = np.asarray(config.goal_tolerance)
-    box_min, box_max = np.asarray(config.box_min), np.asarray(config.box_max)
-    run = load_run(bag)
-    summary = summarise(run, target=target, tolerance=tolerance, box_min=box_min, box_max=box_max,
-                        latency=real_time)
-    lost = {topic: n for topic, n in recorder.lost.items() if n}
-    if lost:
-        print(f'[loop] the recording lost messages: {lost}', file=sys.stderr, flush=True)
-    summary.update(scenario=scenario, kind=kind, clock='real time' if real_time else 'lock-step',
-                   bag=str(bag), nodes_died=died, recorder_lost=lost)
-    plot_run(run, out, target=target, tolerance=tolerance, box_min=box_min, box_max=box_max,
-             title=f'{kind} {scenario} loop')
-    write_json(out / 'summary.json', summary)
-    return LoopResult(summary=summary, bag=bag, died=died)
+        finally:
+            interruption.defer()
+            nodes.stop()
+            rclpy.try_shutdown(context=context)
+        target = np.asarray(config.o_star)
+        tolerance = np.asarray(config.goal_tolerance)
+        box_min, box_max = np.asarray(config.box_min), np.asarray(config.box_max)
+        run = load_run(bag)
+        summary = summarise(run, target=target, tolerance=tolerance, box_min=box_min, box_max=box_max,
+                            latency=real_time)
+        lost = {topic: n for topic, n in recorder.lost.items() if n}
+        if lost:
+            print(f'[loop] the recording lost messages: {lost}', file=sys.stderr, flush=True)
+        summary.update(scenario=scenario, kind=kind, clock='real time' if real_time else 'lock-step',
+                       bag=str(bag), requested_duration_s=duration_s, ended=ending.reason, nodes_died=ending.died,
+                       stalled=ending.stalled, interrupted=interruption.report(summary.get('duration_s')),
+                       recorder_lost=lost)
+        plot_run(run, out, target=target, tolerance=tolerance, box_min=box_min, box_max=box_max,
+                 title=f'{kind} {scenario} loop')
+        write_json(out / 'summary.json', summary)
+    if interruption.signal is not None:
+        raise KeyboardInterrupt
+    return LoopResult(summary=summary, bag=bag, died=ending.died, stalled=ending.stalled)
 
 
 def check_record_only(name: str, pattern: str) -> None:
@@ -401,9 +487,61 @@ def _wait_for_outputs(nodes: NodeProcesses, recorder) -> None:
     time.sleep(MATCH_SETTLE_S)
 
 
+def _process_state(process: subprocess.Popen) -> str:
+    """A node process's state letter from /proc/PID/stat ('T': stopped, e.g. by SIGSTOP; '?' if unknown)."""
+    try:
+        return Path(f'/proc/{process.pid}/stat').read_text().rsplit(')', 1)[1].split()[0]
+    except (OSError, IndexError):
+        return '?'
+
+
+class StallWatch:
+    """Lock-step: the node that stopped the frames, once a node's per-frame output (`FRAME_OUTPUTS`) has
+    not advanced for `STALL_S` of wall time.
+
+    A stopped process is named first. Otherwise it is the first node, in the frames' order, of those not
+    advancing whose output is behind the newest frame; when none is behind, no new frame came: the sim.
+    (The sim steps on after its lockstep_timeout without a command, so the other nodes may still advance.)
+    """
+
+    def __init__(self) -> None:
+        self._seen: dict[str, tuple[int, float]] = {}  # node -> (stamp [ns], wall time it was first seen)
+
+    def check(self, nodes: NodeProcesses, recorder, now: float, first_stamp: float) -> dict | None:
+        """None, or what `Ending.stalled` holds: node, topic, servo_s (its last output's servoing time [s]),
+        process_state."""
+        stamps = {}
+        for node, topic in FRAME_OUTPUTS.items():
+            if topic in recorder.latest:
+                sec, nanosec = header_stamp(recorder.latest[topic][1])
+                stamps[node] = sec * 1_000_000_000 + nanosec
+        for node, stamp in stamps.items():
+            if self._seen.get(node, (None,))[0] != stamp:
+                self._seen[node] = (stamp, now)
+        idle = [node for node in stamps if now - self._seen[node][1] >= STALL_S]
+        if not idle:
+            return None
+        states = {node: _process_state(p) for node, p in nodes.running.items()}
+        newest = max(stamps.values())
+        culprit = next((n for n in FRAME_OUTPUTS if states.get(n) == 'T'),
+                       next((n for n in FRAME_OUTPUTS if n in idle and stamps[n] < newest), 'sim_robot_node'))
+        state = states.get(culprit, '?')
+        return {'node': culprit, 'topic': FRAME_OUTPUTS[culprit],
+                'servo_s': round(stamps.get(culprit, newest) / 1e9 - first_stamp, 3),
+                'process_state': 'stopped' if state == 'T' else state}
+
+
+def stall_text(stalled: dict) -> str:
+    """One line on a stall (`Ending.stalled`)."""
+    state = ('its process is stopped (SIGSTOP?)' if stalled['process_state'] == 'stopped'
+             else f'process state {stalled["process_state"]}: hung, waiting on its input, or the tag out of view')
+    return (f'{stalled["node"]} stalled: {stalled["topic"]} has not advanced for {STALL_S:.0f} s of wall time, '
+            f'since t={stalled["servo_s"]:.2f} s; {state}')
+
+
 def _supervise(nodes: NodeProcesses, recorder, config, *, duration_s: float, real_time: bool,
-               stop_when_reached_s: float | None, progress: bool, hook: LoopHook | None) -> list[str]:
-    """Wait for the duration, printing progress; returns the nodes that exited on their own."""
+               stop_when_reached_s: float | None, progress: bool, hook: LoopHook | None) -> Ending:
+    """Wait for the duration, printing progress; returns why the run ended."""
     from rclpy.serialization import deserialize_message
     from geometry_msgs.msg import PointStamped, Vector3Stamped
 
@@ -415,13 +553,15 @@ def _supervise(nodes: NodeProcesses, recorder, config, *, duration_s: float, rea
     # the controller's warm-up) never eats into it; lock-step time can also stall on a dead
     # controller. Never wait more than this in wall time.
     wall_limit = duration_s + START_UP_LIMIT_S if real_time else max(60.0, 20.0 * duration_s)
+    # Real time: a cut or killed input (`gpmpc stress`) stops the outputs for a while on purpose.
+    stalls = None if real_time else StallWatch()
     while True:
         time.sleep(0.1)
         died = nodes.died()
         if died:
-            return died
+            return Ending('node died', died=died)
         if hook is not None and hook(nodes, recorder):
-            return []
+            return Ending('hook')
         feature, heading = recorder.latest.get('/gpmpc/feature'), recorder.latest.get('/gpmpc/heading')
         elapsed = time.monotonic() - start_wall
         if feature is not None:
@@ -445,21 +585,25 @@ def _supervise(nodes: NodeProcesses, recorder, config, *, duration_s: float, rea
                 print(f'[loop] t={t - first_stamp:6.2f} s  x={o[0]:+.4f} y={o[1]:+.4f} {state}'
                       f'{"  in tolerance" if reached_at is not None else ""}', flush=True)
             if t - first_stamp >= duration_s:
-                return []
+                return Ending('duration')
             if stop_when_reached_s is not None and reached_at is not None and t - reached_at >= stop_when_reached_s:
-                return []
+                return Ending('tolerance reached')
+            stalled = None if stalls is None else stalls.check(nodes, recorder, time.monotonic(), first_stamp)
+            if stalled is not None:
+                print(f'[loop] {stall_text(stalled)}: ending the run', file=sys.stderr, flush=True)
+                return Ending('stalled', stalled=stalled)
         elif elapsed > START_UP_LIMIT_S:
             late = _not_up(recorder)
             cause = (f'{late}: a slow start-up (cold numba caches on a loaded machine?) or a hang'
                      if late else 'is the tag in view of the start pose? (see perception_node.log)')
             print(f'[loop] no feature after {elapsed:.0f} s of wall time: {cause}', file=sys.stderr, flush=True)
-            return []
+            return Ending('no feature')
         elif progress and elapsed - last_print >= 2.0:
             last_print = elapsed
             print(f'[loop] waiting for the first feature ({elapsed:.0f} s)', flush=True)
         if elapsed > wall_limit:
-            print(f'[loop] stopping after {elapsed:.0f} s of wall time', flush=True)
-            return []
+            print(f'[loop] stopping after {elapsed:.0f} s of wall time', file=sys.stderr, flush=True)
+            return Ending('wall limit')
 
 
 def _stop(processes: dict[str, subprocess.Popen]) -> None:
@@ -470,6 +614,8 @@ def _stop(processes: dict[str, subprocess.Popen]) -> None:
             return
         for p in running:
             p.send_signal(sig)
+            if sig == signal.SIGINT:  # a stopped (SIGSTOP) node handles it only once continued
+                p.send_signal(signal.SIGCONT)
         deadline = time.monotonic() + STOP_GRACE_S
         for p in running:
             try:
@@ -562,9 +708,10 @@ def stop_on_sigterm() -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    """`gpmpc loop`: 0 when the run converged inside the box, 1 if not, 3 if a node died.
+    """`gpmpc loop`: 0 when the run converged inside the box, 1 if not, 3 if a node died, 4 if one stalled.
 
-    SIGTERM ends the run as Ctrl-C does: nodes stopped, bag and summary kept.
+    SIGTERM ends the run as Ctrl-C does: nodes stopped, bag and summary (marked interrupted) kept, and
+    the KeyboardInterrupt makes the exit 130.
     """
     check_option('--duration', args.duration, above=0)
     if args.stop_when_reached is not None:
@@ -581,4 +728,7 @@ def run(args: argparse.Namespace) -> int:
     if result.died:
         print(f'gpmpc loop: node(s) died: {", ".join(result.died)} (logs in {args.out})', file=sys.stderr)
         return 3
+    if result.stalled:
+        print(f'gpmpc loop: {stall_text(result.stalled)} (logs in {args.out})', file=sys.stderr)
+        return 4
     return 0 if s.get('converged') else 1

@@ -211,17 +211,20 @@ class BagWriter:
     """A new ROS 2 bag (Jazzy, format version 9); connections are added on first use of a topic.
 
     Use as a context manager. If the block raises, the partial bag is deleted so that nothing
-    incomplete is left looking like a recording. An MCAP bag gets its chunks' CRCs
-    (`_write_chunk_crcs`), so that damage to it is an error on reading.
+    incomplete is left looking like a recording, unless `keep_partial`: then it is closed and kept
+    as written (a live recording cut short, e.g. by Ctrl-C, is still a recording of what happened).
+    An MCAP bag gets its chunks' CRCs (`_write_chunk_crcs`), so that damage to it is an error on reading.
     """
 
-    def __init__(self, path: str | Path, *, storage: str = 'mcap') -> None:
-        """Args: path: bag directory to create (must not exist); storage: 'mcap' or 'sqlite3'."""
+    def __init__(self, path: str | Path, *, storage: str = 'mcap', keep_partial: bool = False) -> None:
+        """Args: path: bag directory to create (must not exist); storage: 'mcap' or 'sqlite3';
+        keep_partial: keep, closed, what was written when the block raises (default: delete it)."""
         if storage not in _STORAGE:
             raise BagError(f'{path}: unknown storage {storage!r}, expected one of {sorted(_STORAGE)}')
         self.path = Path(path)
         self._writer = Writer(self.path, version=9, storage_plugin=_STORAGE[storage])
         self._connections: dict[str, Any] = {}
+        self._keep_partial = keep_partial
 
     def __enter__(self) -> BagWriter:
         try:
@@ -233,7 +236,7 @@ class BagWriter:
     def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
                  tb: TracebackType | None) -> None:
         self._writer.close()
-        if exc_type is not None:
+        if exc_type is not None and not self._keep_partial:
             shutil.rmtree(self.path, ignore_errors=True)
             return
         try:

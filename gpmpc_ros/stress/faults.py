@@ -98,15 +98,25 @@ class CutSchedule:
     events: list[dict] = field(default_factory=list)  # stream, cut_t, restore_t [s, system clock]
     _next: float | None = None
 
+    @property
+    def planned(self) -> int:
+        """How many cuts the schedule makes."""
+        return self.cuts * len(self.streams)
+
+    @property
+    def done(self) -> bool:
+        """Whether every cut was made."""
+        return len(self.events) == self.planned
+
     def __call__(self, nodes, recorder) -> bool:
         now = time.monotonic()
         if not _armed(self, recorder, now):
             return False
         if now < self._next:
             return False
-        i = len(self.events)
-        if i == self.cuts * len(self.streams):
+        if self.done:
             return True
+        i = len(self.events)
         stream = self.streams[i % len(self.streams)]
         event = {'stream': stream, 'cut_t': time.time()}
         set_parameter(recorder, 'sim_robot_node', 'mute', stream)
@@ -115,7 +125,7 @@ class CutSchedule:
         set_parameter(recorder, 'sim_robot_node', 'mute', '')
         self.events.append(event)
         self._next = time.monotonic() + self.on_s
-        progress(f'cut {i + 1}/{self.cuts * len(self.streams)}: {stream} muted {self.off_s} s')
+        progress(f'cut {i + 1}/{self.planned}: {stream} muted {self.off_s} s')
         return False
 
 
@@ -189,6 +199,11 @@ class KillSchedule:
         self._plan = [('kill', name) for name in self.kills]
         if self.gp_checks:
             self._plan += [('gp', str(self.gp_file)), ('gp', '')]  # survives when asked; fresh otherwise
+
+    @property
+    def done(self) -> bool:
+        """Whether every kill and GP check was made and its restart judged."""
+        return not self._plan and self._pending is None
 
     def __call__(self, nodes, recorder) -> bool:
         now = time.monotonic()
@@ -314,13 +329,26 @@ def judge_kills(bag: Path, events: list[dict]) -> dict:
             'converged_after_faults': any(e.get('converged_t') for e in events)}
 
 
+def timeout_range() -> tuple[float, float]:
+    """[s] the controller's input timeout may be: its parameter's range."""
+    from gpmpc_ros.io.parameters import controller_table
+
+    spec = controller_table()['timeout']
+    return spec.low, spec.high
+
+
 def run_faults(*, out: Path, item: str, cuts: int = 20, timeout_s: float = 0.15, kind: str = 'gpmpc',
                kills: tuple[str, ...] = NODES, converge_limit_s: float = 120.0, domain_id: int | None = None) -> dict:
     """Item 'cuts' (2) or 'kills' (3) in the real-time loop; writes out/ITEM.json and returns it.
 
-    cuts: per stream; timeout_s: the controller's input timeout [s] (stock: 0.25 s, which alone
-    exceeds the 0.25 s target); kills, converge_limit_s: see KillSchedule; domain_id: see `run_loop`.
+    cuts: per stream; timeout_s: the controller's input timeout [s] (`timeout_range`; stock: 0.25 s, which
+    alone exceeds the 0.25 s target); kills, converge_limit_s: see KillSchedule; domain_id: see `run_loop`.
+    The report's `complete` says whether every fault was made, `nodes_died` which nodes exited on their own.
+
+    Raises:
+        KeyboardInterrupt: on SIGINT or SIGTERM (see `run_loop`), with no ITEM.json or figure written.
     """
+    from gpmpc_ros.cli import check_option
     from gpmpc_ros.commands.loop import run_loop
     from gpmpc_ros.core.controller import ControllerConfig
 
@@ -328,9 +356,11 @@ def run_faults(*, out: Path, item: str, cuts: int = 20, timeout_s: float = 0.15,
         raise ValueError(f"item: must be 'cuts' or 'kills', got {item!r}")
     if item == 'cuts' and cuts < 1:  # the schedule ends after cuts x streams cuts: never, below 1
         raise ValueError(f'cuts: must be >= 1, got {cuts}')
-    if not timeout_s > 0:
-        raise ValueError(f'timeout_s: must be > 0, got {timeout_s}')
+    low, high = timeout_range()
+    check_option('timeout_s', timeout_s, at_least=low, at_most=high)
     output_directory(out)
+    for stale in (f'{item}.json', f'{item}.png'):  # an earlier run's: an interrupted one writes neither
+        (out / stale).unlink(missing_ok=True)
     loop_out = out / f'{item}_loop'
     controller = {'timeout': timeout_s, 'watchdog_period': 0.02}
     if item == 'cuts':
@@ -346,10 +376,11 @@ def run_faults(*, out: Path, item: str, cuts: int = 20, timeout_s: float = 0.15,
     result = run_loop(kind=kind, duration_s=1e5, out=loop_out, real_time=True, progress=False,
                       overrides=overrides, hook=hook, domain_id=domain_id)
     if item == 'cuts':
-        report = {'controller_timeout_s': timeout_s, **judge_cuts(result.bag, hook.events, on_s=hook.on_s)}
+        report = {'controller_timeout_s': timeout_s, 'cuts_planned': hook.planned,
+                  **judge_cuts(result.bag, hook.events, on_s=hook.on_s)}
         plot_cuts(report['cuts'], out / 'cuts.png', timeout_s=timeout_s)
     else:
         report = judge_kills(result.bag, hook.events)
-    report.update(kind=kind, nodes_died=result.died, loop_dir=str(loop_out))
+    report.update(kind=kind, complete=hook.done, nodes_died=result.died, loop_dir=str(loop_out))
     write_json(out / f'{item}.json', report)
     return report

@@ -9,6 +9,7 @@ import numpy as np
 from gpmpc_ros.analysis.stats import percentiles
 
 ZERO_EPS = 1e-12  # a Twist with |v|, |w| at most this is a stop
+MIN_GROWTH_SAMPLES = 6  # after warm-up, for `memory_growth`: two windows of 3
 
 
 def stop_latency(*, input_t: np.ndarray, cut_t: float, cmd_t: np.ndarray, cmd: np.ndarray) -> dict:
@@ -61,11 +62,12 @@ def memory_growth(*, t: np.ndarray, rss_mb: np.ndarray, warmup_t: float, window_
         t: sample times [s]; rss_mb: RSS [MB] at those times.
         warmup_t: samples before this time [s] are warm-up and ignored.
         window_frac: each window is this fraction of the post-warm-up samples (at least 3 samples).
-    Returns: growth_mb, slope_mb_per_h (least squares after warm-up), start_mb, end_mb, n.
+    Returns: growth_mb, slope_mb_per_h (least squares after warm-up), start_mb, end_mb (all None with
+        fewer than MIN_GROWTH_SAMPLES after warm-up), n.
     """
     keep = t >= warmup_t
     tt, rr = t[keep], rss_mb[keep]
-    if tt.size < 6:
+    if tt.size < MIN_GROWTH_SAMPLES:
         return {'growth_mb': None, 'slope_mb_per_h': None, 'start_mb': None, 'end_mb': None, 'n': int(tt.size)}
     w = max(3, int(window_frac * tt.size))
     start, end = float(np.median(rr[:w])), float(np.median(rr[-w:]))

@@ -11,26 +11,34 @@ from gpmpc_ros.io.output import json_text, output_directory, write_json
 from gpmpc_ros.stress import metrics
 from gpmpc_ros.stress.probes import diagnostics, latest_stamp, progress, rss_mb
 
-SAMPLE_PERIOD_S = 5.0  # [s wall] between memory samples
-STALL_S = 60.0         # [s wall] without simulated time advancing ends the run (e.g. the tag lost)
+SAMPLE_PERIOD_S = 5.0  # [s sim] between memory samples (the loop ends a run whose sim time stalls)
+PROGRESS_PERIOD_S = 5.0  # [s wall] between progress lines
 MAX_GROWTH_MB = 5.0    # the target: RSS growth after warm-up
 WARMUP_S = 120.0       # [s sim] memory before this is start-up, not growth
 
 
+def min_sim_minutes(warmup_s: float = WARMUP_S) -> float:
+    """The shortest soak [min sim] whose memory growth can be measured: the warm-up, then
+    `metrics.MIN_GROWTH_SAMPLES` samples, and one sample period more (the run may end just before a sample)."""
+    return (warmup_s + metrics.MIN_GROWTH_SAMPLES * SAMPLE_PERIOD_S) / 60.0
+
+
 class SoakSampler:
-    """`LoopHook` recording, every SAMPLE_PERIOD_S of wall time, sim time, every node's RSS and gp_size
-    (also appended to a JSON-lines file as they come); ends the run when sim time stalls for STALL_S."""
+    """`LoopHook` recording, every SAMPLE_PERIOD_S of sim time, sim time, every node's RSS and gp_size
+    (also appended to a JSON-lines file as they come).
+
+    On sim time, so that how many samples a soak takes does not depend on how fast the machine runs it.
+    """
 
     def __init__(self, *, duration_s: float, samples_path: Path) -> None:
         """duration_s: simulated seconds of the run, for the progress line; samples_path: JSON lines."""
         self.duration_s = duration_s
         self.samples: list[dict] = []
-        self.stalled_at_s: float | None = None  # [s sim]
         self._path = samples_path
         self._path.write_text('')
-        self._advanced = (None, time.monotonic())  # (sim stamp, wall time it was first seen)
         self._first: float | None = None
-        self._next = 0.0
+        self._next = 0.0  # [s sim] of the next sample
+        self._printed = -PROGRESS_PERIOD_S
         self._start = time.monotonic()
 
     def __call__(self, nodes, recorder) -> bool:
@@ -38,16 +46,12 @@ class SoakSampler:
 
         now = time.monotonic()
         stamp = latest_stamp(recorder, '/gpmpc/feature', PointStamped)
-        if stamp is None or now < self._next:
+        if stamp is None:
             return False
         self._first = stamp if self._first is None else self._first
-        if stamp != self._advanced[0]:
-            self._advanced = (stamp, now)
-        elif now - self._advanced[1] > STALL_S:
-            self.stalled_at_s = stamp - self._first
-            progress(f'soak: simulated time stalled at {self.stalled_at_s:.1f} s for {STALL_S:.0f} s wall; ending')
-            return True
-        self._next = now + SAMPLE_PERIOD_S
+        if stamp - self._first < self._next:
+            return False
+        self._next = (np.floor((stamp - self._first) / SAMPLE_PERIOD_S) + 1.0) * SAMPLE_PERIOD_S
         rss = {name: rss_mb(p.pid) for name, p in nodes.running.items()}
         rss['recorder'] = rss_mb(os.getpid())
         gp_size = diagnostics(recorder).get('gp_size')
@@ -56,6 +60,9 @@ class SoakSampler:
         self.samples.append(sample)
         with self._path.open('a') as f:
             f.write(json_text(sample, indent=None) + '\n')
+        if now - self._start - self._printed < PROGRESS_PERIOD_S:
+            return False
+        self._printed = now - self._start
         progress(f'soak: sim {sample["sim_s"] / 60:5.1f} / {self.duration_s / 60:.1f} min, wall '
                  f'{sample["wall_s"] / 60:5.1f} min, gp_size {sample["gp_size"]}, RSS [MB] '
                  + ' '.join(f'{k.split("_")[0]}={v:.0f}' for k, v in rss.items() if v is not None))
@@ -116,11 +123,16 @@ def run_soak(*, out: Path, sim_minutes: float, task_period_s: float = 20.0, warm
     from gpmpc_ros.commands.loop import run_loop
     from gpmpc_ros.core.controller import ControllerConfig
 
-    if not 60.0 * sim_minutes > warmup_s >= 0:  # no sample after the warm-up: no growth to measure
-        raise ValueError(f'sim_minutes: must be > warmup_s / 60 = {warmup_s / 60:g}, got {sim_minutes}')
+    if not warmup_s >= 0:
+        raise ValueError(f'warmup_s: must be >= 0, got {warmup_s}')
+    if not sim_minutes >= min_sim_minutes(warmup_s):  # too few samples after the warm-up: no growth to measure
+        raise ValueError(f'sim_minutes: must be >= {min_sim_minutes(warmup_s):g} (warm-up {warmup_s:g} s, then '
+                         f'{metrics.MIN_GROWTH_SAMPLES} samples {SAMPLE_PERIOD_S:g} s apart), got {sim_minutes}')
     if not task_period_s > 0:
         raise ValueError(f'task_period_s: must be > 0, got {task_period_s}')
     output_directory(out)
+    for stale in ('soak.json', 'soak.png'):  # an earlier run's: an interrupted one writes neither
+        (out / stale).unlink(missing_ok=True)
     duration_s = 60.0 * sim_minutes
     sampler = SoakSampler(duration_s=duration_s, samples_path=out / 'soak_samples.jsonl')
     start = time.monotonic()
@@ -134,7 +146,7 @@ def run_soak(*, out: Path, sim_minutes: float, task_period_s: float = 20.0, warm
     report = {'kind': kind, 'sim_minutes': float(run.feature_t[-1] - run.feature_t[0]) / 60.0 if run.feature_t.size
               else 0.0, 'wall_minutes': wall_s / 60.0, 'task_period_s': task_period_s, 'warmup_s': warmup_s,
               'tasks': len(tasks), 'tasks_reached': int(sum(tasks)), 'nodes_died': result.died,
-              'stalled_at_sim_s': sampler.stalled_at_s,
+              'stalled_at_sim_s': result.stalled['servo_s'] if result.stalled else None, 'stalled': result.stalled,
               **summarise_soak(sampler.samples, warmup_s=warmup_s), 'samples': sampler.samples}
     write_json(out / 'soak.json', report)
     plot_soak(sampler.samples, out / 'soak.png', warmup_s=warmup_s)
