@@ -1,4 +1,5 @@
-"""ament_python package gpmpc_ros; also installs with plain pip (see README)."""
+"""ament_python package gpmpc_ros (colcon: executables in lib/gpmpc_ros for ros2 run); also installs with plain
+pip, its console scripts then in bin/ (README, "On the robot")."""
 from glob import glob
 
 from setuptools import find_packages, setup
