@@ -140,10 +140,12 @@ def _broken(kind):
         msg.data = msg.data[: len(msg.data) // 2]
     elif kind == 'step':
         msg.step = msg.width  # too short for rgb8
+    elif kind == 'zero stamp':  # a good image: passed on before, acted on once, then "feature older than ..."
+        msg.header.stamp.sec, msg.header.stamp.nanosec = 0, 0
     return msg
 
 
-@pytest.mark.parametrize('bad', ['encoding', 'truncated', 'step'])
+@pytest.mark.parametrize('bad', ['encoding', 'truncated', 'step', 'zero stamp'])
 def test_perception_rendered_pose_to_feature_and_bad_images_skipped(ros, bad):
     context, executor, probe = ros
     executor.add_node(PerceptionNode(context=context))
@@ -162,6 +164,20 @@ def test_perception_rendered_pose_to_feature_and_bad_images_skipped(ros, bad):
     assert spin_until(executor, lambda: len(features) == 1)
     assert (features[0].point.x, features[0].point.y) == pytest.approx((0.1, 0.15), abs=1e-3)
     assert (features[0].header.stamp.sec, features[0].header.stamp.nanosec) == (2, 500_000_000)
+
+
+def test_the_controllers_timers_run_on_the_steady_clock(ros):
+    """On the system clock, the watchdog stopped for as long as the clock stepped back (tester N: after a
+    60 s step, 2 commands in 3 s and no stop)."""
+    from rclpy.clock import ClockType
+
+    context, _, _ = ros
+    node = ControllerNode(context=context, parameter_overrides=[
+        Parameter('kind', value='tmpc'), Parameter('gp_file', value='')])
+    try:
+        assert node.timers and all(timer.clock.clock_type == ClockType.STEADY_TIME for timer in node.timers)
+    finally:
+        node.destroy_node()
 
 
 def test_controller_stops_on_stale_input_and_nan(ros):
@@ -957,6 +973,7 @@ def test_perception_serves_on_after_a_frame_of_another_size(ros, monkeypatch):
     corners = tag_corners(np.array([-0.4, 0.03, 1.0]), size=0.16, facing=np.array([0.0, 0.0, -1.0]),
                           up=np.array([0.0, 1.0, 0.0]))    # u ~ 1000 px: beyond a 640x480 frame
     large = Image(**array_to_image(TagRenderer(**hd, tag_id=0).render(corners)))
+    large.header.stamp.sec = 2
     large_info = CameraInfo(k=[hd['fx'], 0.0, hd['cx'], 0.0, hd['fy'], hd['cy'], 0.0, 0.0, 1.0], width=1280,
                             height=720)
     good, info = _image([0.5, 0.07, -math.pi / 6, 0.0, 0.0])
@@ -1086,7 +1103,9 @@ def test_perception_maps_a_binned_or_cropped_image_to_its_full_resolution_camera
     info = CameraInfo(**sim.camera_info(), binning_x=binning, binning_y=binning,
                       roi=RegionOfInterest(x_offset=roi[0], y_offset=roi[1], width=roi[2], height=roi[3]))
     node._on_info(info)
-    node._on_image(Image(**array_to_image(pixels.astype(np.uint8))))
+    image = Image(**array_to_image(pixels.astype(np.uint8)))
+    image.header.stamp.sec = 1
+    node._on_image(image)
     assert len(features) == 1
     assert (features[0].point.x, features[0].point.y) == pytest.approx((0.1, 0.15), abs=2e-3)
     node.destroy_node()

@@ -197,7 +197,7 @@ def test_a_feature_waits_for_the_streams_it_has_seen_to_reach_its_stamp(heading_
     ('servoing', None, 2, (1, '2 step(s) missed the 40 ms deadline')),
     ('implausible state (heading = 1e+12 beyond ±62.8319 rad (ten turns))', None, 0,
      (2, 'implausible state (heading = 1e+12 beyond ±62.8319 rad (ten turns))')),
-    ('non-finite state', None, 3, (1, '3 step(s) missed the 40 ms deadline')),   # the misses are news
+    ('non-finite state', None, 3, (2, 'non-finite state')),   # before: WARN of the misses, hiding the fault
     ('servoing', '/clock stopped 1.2 s ago (use_sim_time)', 1, (2, '/clock stopped 1.2 s ago (use_sim_time)')),
 ])
 def test_the_diagnostic_level_says_what_stops_the_base(status, stalled, new_misses, expected):

@@ -76,15 +76,18 @@ class ControllerNode(GpmpcNode):
         # Last: the executor serves ready subscriptions in creation order, so a frame's heading and
         # odometry that are waiting beside its feature are taken first.
         self.create_subscription(PointStamped, 'gpmpc/feature', self._on_feature, LATEST_QOS)
-        self.create_timer(values['watchdog_period'], self._on_watchdog)
+        # Timers on the steady clock: one on the system clock stopped for as long as the clock stepped back (a
+        # 60 s NTP step: no watchdog for 60 s), one on the sim clock stops with it. The watchdog still judges
+        # the inputs' ages on the node's clock, which `Servo.stale` checks for a jump back.
+        steady = Clock(clock_type=ClockType.STEADY_TIME)
+        self.create_timer(values['watchdog_period'], self._on_watchdog, clock=steady)
         self._moving = False  # the last command was not zero
         self._clock_watch = ClockWatch(stall_s=CLOCK_STALL_S, ahead_s=timeout) if values['use_sim_time'] else None
-        steady = Clock(clock_type=ClockType.STEADY_TIME)  # a timer on the sim clock stops with it
         if self._clock_watch is not None:
             self.create_timer(values['watchdog_period'], self._on_clock_watchdog, clock=steady)
         self.create_timer(values['diagnostics_period'], self._publish_diagnostics, clock=steady)
         if self._gp_file and values['gp_save_period'] > 0 and self._servo.controller.gp is not None:
-            self.create_timer(values['gp_save_period'], self._save_gp)
+            self.create_timer(values['gp_save_period'], self._save_gp, clock=steady)
         self.announce(f'{kind} on the {scenario} parameters, target o* = {list(config.o_star)}, '
                       f'timeout {timeout} s, deadline {deadline} s ({fallback}), {values["gp_refit"]} GP refits')
 

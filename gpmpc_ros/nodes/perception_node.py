@@ -8,6 +8,7 @@ from rclpy.exceptions import InvalidParameterValueException
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import CameraInfo, Image
 
+from gpmpc_ros.io.messages import header_time
 from gpmpc_ros.io.parameters import PERCEPTION, tag_id_spec
 from gpmpc_ros.nodes.common import SENSOR_QOS, STATE_PUB_QOS, WARN_PERIOD_S, GpmpcNode, run
 from gpmpc_ros.perception.camera_model import CameraModel, camera_info_fields
@@ -74,6 +75,7 @@ class PerceptionNode(GpmpcNode):
             self.get_logger().warning('image skipped: no valid camera_info yet', throttle_duration_sec=WARN_PERIOD_S)
             return
         try:
+            header_time(msg)   # a zero stamp cannot be matched with the heading and odometry (replay refuses it too)
             found = perceive(message_fields(msg), detector=self._detector, camera=self._camera,
                              tag_id=self._tag_id, image_size=self._image_size)
         except ValueError as exc:

@@ -405,15 +405,15 @@ OK, WARN, ERROR = 0, 1, 2
 
 def diagnostic_level(servo: Servo, *, stalled: str | None, new_misses: int) -> tuple[int, str]:
     """(level, message) of the controller's diagnostics: ERROR while a stopped clock (`stalled`, why) or a
-    fault (`FAULTS`) stops the base; WARN while steps miss the deadline (`new_misses` since the last report) or
-    the base is stopped for another reason; OK while servoing or at the target."""
+    fault (`FAULTS`) stops the base, whatever else happened; WARN while steps miss the deadline (`new_misses`
+    since the last report) or the base is stopped for another reason; OK while servoing or at the target."""
     status = servo.counters.last_status
     if stalled is not None:
         return ERROR, stalled
+    if status_kind(status) in FAULTS:   # before the misses: with a 25 ms deadline some miss in most periods
+        return ERROR, status
     if new_misses:
         return WARN, f'{new_misses} step(s) missed the {1e3 * servo.deadline_s:.0f} ms deadline'
-    if status_kind(status) in FAULTS:
-        return ERROR, status
     return (OK if status in ('servoing', 'reached') else WARN), status
 
 
