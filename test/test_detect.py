@@ -78,12 +78,29 @@ def test_rendered_tag_json(tmp_path, capsys):
 
 @pytest.mark.parametrize('content, reason', [(None, 'No such file'), (b'', 'cannot decode'),
                                              (b'not an image', 'cannot decode')])
-def test_unreadable_file_is_one_error_line(tmp_path, capsys, content, reason):
+def test_unreadable_file_is_one_error_line_and_no_output(tmp_path, capsys, content, reason):
+    """Before, exit 1 after the other images' results, which looked complete."""
+    good = tmp_path / 'good.png'
+    cv2.imwrite(str(good), np.full((64, 64), 255, np.uint8))
     path = tmp_path / 'broken.png'
     if content is not None:
         path.write_bytes(content)
-    assert main(['detect', '--json', str(path)]) != 0
+    assert main(['detect', '--json', str(good), str(path)]) == 2
     captured = capsys.readouterr()
     [line] = captured.err.splitlines()
     assert str(path) in line and reason in line
-    assert json.loads(captured.out) == []
+    assert captured.out == ''
+
+
+@pytest.mark.parametrize('option, value, error', [
+    ('--quad-decimate', 'inf', '--quad-decimate: must be a finite number >= 1, got inf'),   # found nothing, exit 0
+    ('--quad-decimate', 'nan', '--quad-decimate: must be a finite number >= 1, got nan'),   # taken as 1
+    ('--quad-decimate', '0.5', '--quad-decimate: must be >= 1, got 0.5'),
+    ('--nthreads', '0', '--nthreads: must be >= 1, got 0'),
+])
+def test_a_bad_option_is_one_error_line(tmp_path, capsys, option, value, error):
+    good = tmp_path / 'good.png'
+    cv2.imwrite(str(good), np.full((64, 64), 255, np.uint8))
+    assert main(['detect', str(good), option, value]) == 2
+    captured = capsys.readouterr()
+    assert captured.err.strip() == f'gpmpc detect: error: {error}' and captured.out == ''

@@ -3,11 +3,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 
 import cv2
 import numpy as np
 
+from gpmpc_ros.cli import check_option
 from gpmpc_ros.perception.tags import Detections, TagDetector
 
 
@@ -43,28 +43,28 @@ def _table(results: list[dict]) -> str:
     return '\n'.join(lines)
 
 
+def _read_grey(path: str) -> np.ndarray:
+    """The image file at `path` in grey, or a ValueError naming it."""
+    try:
+        with open(path, 'rb') as file:
+            encoded = np.frombuffer(file.read(), dtype=np.uint8)
+    except OSError as exc:
+        raise ValueError(f'cannot read {path!r}: {exc.strerror}') from None
+    # Decoding straight to grey keeps a JPEG's luma, as the upstream reference detections do.
+    grey = cv2.imdecode(encoded, cv2.IMREAD_GRAYSCALE) if encoded.size else None
+    if grey is None:
+        raise ValueError(f'cannot decode {path!r} as an image')
+    return grey
+
+
 def run(args: argparse.Namespace) -> int:
-    """Detect tags in every image; an unreadable image is an error line and exit code 1."""
+    """Detect tags in every image. Options and every image are checked first: a bad one is one error line
+    naming it, exit 2, and nothing on stdout (before, exit 1 after the other images' results)."""
+    check_option('--quad-decimate', args.quad_decimate, at_least=1.0)
+    check_option('--nthreads', args.nthreads, at_least=1)
+    images = [(path, _read_grey(path)) for path in args.images]
     detector = TagDetector(family=args.family, quad_decimate=args.quad_decimate,
                            refine_edges=args.refine_edges, nthreads=args.nthreads)
-    results, failed = [], False
-    for path in args.images:
-        try:
-            with open(path, 'rb') as file:
-                encoded = np.frombuffer(file.read(), dtype=np.uint8)
-        except OSError as exc:
-            print(f'gpmpc detect: error: cannot read {path!r}: {exc.strerror}', file=sys.stderr)
-            failed = True
-            continue
-        # Decoding straight to grey keeps a JPEG's luma, as the upstream reference detections do.
-        grey = cv2.imdecode(encoded, cv2.IMREAD_GRAYSCALE) if encoded.size else None
-        if grey is None:
-            print(f'gpmpc detect: error: cannot decode {path!r} as an image', file=sys.stderr)
-            failed = True
-            continue
-        results.append({'image': path, 'detections': _as_records(detector.detect(grey))})
-    if args.json:
-        print(json.dumps(results))
-    elif results:
-        print(_table(results))
-    return 1 if failed else 0
+    results = [{'image': path, 'detections': _as_records(detector.detect(grey))} for path, grey in images]
+    print(json.dumps(results) if args.json else _table(results))
+    return 0

@@ -353,7 +353,7 @@ class Controller:
     ('', 'inline' or what `manage_refits` did), skipped_transitions (a count over the run), iterations, cost
     (54a) of the executed plan, reg (the solver's last Levenberg-Marquardt mu), step_sizes (the line
     search's accepted alpha per iteration, 0 rejected), cold (solved without a warm start), kept_warm_start,
-    visibility and visibility_margin (the filter's action and margin), ahead and prepare_ms (`step_ahead`,
+    visibility and visibility_margin (the filter's action and margin), ahead and prepare_ms (`act`,
     `prepare`).
     """
 

@@ -1,6 +1,7 @@
 """AprilTag detection (pupil-apriltags) and the paper's image feature of the detected tag."""
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -47,8 +48,8 @@ class TagDetector:
         """
         if nthreads < 1:
             raise ValueError(f'nthreads: must be >= 1, got {nthreads}')
-        if quad_decimate < 1.0:
-            raise ValueError(f'quad_decimate: must be >= 1, got {quad_decimate}')
+        if not 1.0 <= quad_decimate < math.inf:   # NaN too: the library took it as 1, inf found nothing
+            raise ValueError(f'quad_decimate: must be a finite number >= 1, got {quad_decimate}')
         if quad_sigma < 0.0:
             raise ValueError(f'quad_sigma: must be >= 0, got {quad_sigma}')
         try:
