@@ -4,6 +4,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import math
+import signal
 import sys
 
 # Each module defines `add_parser(subparsers)` and `run(args) -> int`; imported lazily so that
@@ -35,6 +36,16 @@ def check_option(option: str, value: float, *, at_least: float | None = None, ab
         raise ValueError(f'{option}: must be a finite number {allowed}, got {value}' if not math.isfinite(value)
                          else f'{option}: must be {allowed}, got {value}')
 
+
+
+def _interrupt(signum: int, frame: object) -> None:
+    raise KeyboardInterrupt
+
+
+def stop_on_sigterm() -> None:
+    """From now on SIGTERM (a CI job's timeout, `kill`) raises KeyboardInterrupt, as Ctrl-C does: a command
+    cleans up and exits 130 either way."""
+    signal.signal(signal.SIGTERM, _interrupt)
 
 def build_parser() -> argparse.ArgumentParser:
     """Parser with a subparser per available command module."""

@@ -3,7 +3,11 @@ import json
 import math
 import os
 import re
+import signal
 import stat
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -457,3 +461,20 @@ def test_the_demo_prints_its_table_and_its_reports_name_the_bags_where_they_end_
         assert Path(report['source']).is_dir() and Path(report['source']).parent == out / 'bags', report['source']
         assert (out / 'reports' / report_json.parent.name / 'report.md').read_text().startswith(
             f'# Mismatch report: {report["source"]}')
+
+
+def test_sigterm_ends_a_run_as_ctrl_c_does_leaving_no_staging_directory(tmp_path):
+    """Before, SIGTERM (a CI job's timeout) killed it with exit 143 and left DIR/.staging-* (19 MB) for good."""
+    out = tmp_path / 'out'
+    out.mkdir()
+    run = subprocess.Popen([sys.executable, '-m', 'gpmpc_ros.cli', 'mismatch', '--demo', '--seeds', '1',
+                            '--out', str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 120.0
+    while not list(out.glob('.staging-*')) and run.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert list(out.glob('.staging-*')), 'the run never staged its outputs'
+    run.send_signal(signal.SIGTERM)
+    _, err = run.communicate(timeout=120)
+    # (a signal inside a numba compile adds llvmlite's "Exception ignored" lines at exit)
+    assert run.returncode == 130 and 'gpmpc mismatch: interrupted' in err.splitlines(), err
+    assert list(out.iterdir()) == []

@@ -107,6 +107,20 @@ def test_figures_that_fail_leave_no_results_json(tmp_path: Path, monkeypatch, ca
     assert not (out / 'results.json').exists()
 
 
+def test_ctrl_c_among_the_figures_leaves_none_of_them(tmp_path: Path, monkeypatch, capsys) -> None:
+    """Before, the figures written before the Ctrl-C stayed (fig4 alone, or fig4 and fig5)."""
+    from gpmpc_ros.analysis import paper_figures
+
+    def interrupted(runs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(paper_figures, 'errors_and_inputs', interrupted)   # the last of the three
+    out = tmp_path / 'paper'
+    assert main(['paper', '--steps', '2', '--out', str(out)]) == 130
+    assert capsys.readouterr().err.strip().splitlines()[-1] == 'gpmpc paper: interrupted'
+    assert list(out.iterdir()) == []
+
+
 @pytest.mark.parametrize('args, error', [
     (['--set', 'T=0.1'], "controller T = 0.1 s differs from the plant's T = 0.05 s: give both one T"),
     (['--plant', '{tmp}/plant.yaml'], "controller T = 0.05 s differs from the plant's T = 0.1 s: give both one T"),

@@ -26,7 +26,7 @@ import numpy as np
 import yaml
 
 from gpmpc_ros.analysis.run_summary import plot_run, summarise
-from gpmpc_ros.cli import check_option
+from gpmpc_ros.cli import check_option, stop_on_sigterm
 from gpmpc_ros.io.bags import BagWriter, header_stamp, read_messages
 from gpmpc_ros.io.config import load_yaml
 from gpmpc_ros.io.output import json_text, output_directory, write_json
@@ -403,7 +403,12 @@ def run_loop(*, scenario: str = 'experiment', kind: str = 'gpmpc', duration_s: f
                     nodes.start(NODES[0])
                     ending = _supervise(nodes, recorder, config, duration_s=duration_s, real_time=real_time,
                                         stop_when_reached_s=stop_when_reached_s, progress=progress, hook=hook)
-                except KeyboardInterrupt:  # Ctrl-C, SIGTERM: end the run here, keep its bag and summary
+                except BaseException as exc:  # Ctrl-C, SIGTERM: end the run here, keep its bag and summary
+                    # Raised inside a C extension that calls back into Python (rclpy deserialising into a
+                    # message's __init__), the KeyboardInterrupt arrives as the extension's error (pybind11's
+                    # "Unable to convert function return value"): the signal, noted first, says what it was.
+                    if not isinstance(exc, KeyboardInterrupt) and interruption.signal is None:
+                        raise
                     print('[loop] interrupted: stopping the nodes', file=sys.stderr, flush=True)
                 finally:
                     interruption.defer()
@@ -696,15 +701,6 @@ def measure_deadlines(*, duration_s: float = 40.0, deadline_s: float = 0.025, fa
     return {'steps': steps, 'deadline_ms': 1e3 * deadline_s, 'load_processes': load_processes,
             'misses_per_1000': misses * per_1000, 'fallbacks_per_1000': fallbacks * per_1000,
             'step_ms_max': float(d.get('step_ms_max', 'nan')), 'load_average_1min': os.getloadavg()[0]}
-
-
-def _interrupt(signum: int, frame: object) -> None:
-    raise KeyboardInterrupt
-
-
-def stop_on_sigterm() -> None:
-    """From now on SIGTERM (a CI job's timeout, `kill`) raises KeyboardInterrupt, as Ctrl-C does."""
-    signal.signal(signal.SIGTERM, _interrupt)
 
 
 def run(args: argparse.Namespace) -> int:

@@ -10,6 +10,7 @@ from gpmpc_ros.analysis.demo import MIN_DEMO_DURATION_S, detection_markdown, run
 from gpmpc_ros.analysis.mismatch import REFERENCES, AnalysisOptions, analyse
 from gpmpc_ros.analysis.recording import TopicNames, load_recording
 from gpmpc_ros.analysis.report import staged_directory, write_report
+from gpmpc_ros.cli import stop_on_sigterm
 from gpmpc_ros.core.plant import PlantConfig
 from gpmpc_ros.io.config import load_yaml, naming
 from gpmpc_ros.io.output import json_text
@@ -62,7 +63,9 @@ def _progress(message: str) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    """Analyse one bag, or run the demo."""
+    """Analyse one bag, or run the demo; SIGTERM (a CI job's timeout) ends it as Ctrl-C does, its staging
+    directory removed."""
+    stop_on_sigterm()
     if args.demo and args.bag is not None:
         raise ValueError(f'give either a BAG or --demo, not both (got {args.bag} and --demo)')
     demo_only = [f'--{name} {value:g}' for name, value in (('seeds', args.seeds), ('duration', args.duration))

@@ -6,7 +6,7 @@ import sys
 from pathlib import Path
 
 from gpmpc_ros.analysis.paper_study import MIN_STEPS, RunFailed, check_sample_time, format_table, run_study
-from gpmpc_ros.cli import check_option
+from gpmpc_ros.cli import check_option, stop_on_sigterm
 from gpmpc_ros.core.controller import ControllerConfig
 from gpmpc_ros.core.plant import PlantConfig
 from gpmpc_ros.io.config import load_yaml, naming, read_yaml
@@ -39,6 +39,7 @@ def run(args: argparse.Namespace) -> int:
     """
     from gpmpc_ros.analysis.paper_figures import FIGURES, write_all
 
+    stop_on_sigterm()
     check_option('--seeds', args.seeds, at_least=1)
     check_option('--steps', args.steps, at_least=MIN_STEPS)
     plant = PlantConfig.table1()
@@ -60,7 +61,12 @@ def run(args: argparse.Namespace) -> int:
         print(f'gpmpc paper: error: {exc} (the runs that had ended: {out / "failed.json"})', file=sys.stderr)
         return 1
     results['overrides'] = overrides
-    figures = write_all(runs, out)
+    try:
+        figures = write_all(runs, out)
+    except BaseException:   # Ctrl-C among the figures: none of this study's stays (no results.json yet)
+        for name in FIGURES:
+            (out / name).unlink(missing_ok=True)
+        raise
     write_json(out / 'results.json', results)  # last: marks the output complete
     print(format_table(results))
     print(f'wrote {out / "results.json"} and {", ".join(str(p) for p in figures)}')

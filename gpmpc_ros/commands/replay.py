@@ -24,7 +24,8 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from gpmpc_ros.analysis.run_summary import plot_run, summarise
-from gpmpc_ros.commands.loop import config_file, stop_on_sigterm
+from gpmpc_ros.cli import stop_on_sigterm
+from gpmpc_ros.commands.loop import config_file
 from gpmpc_ros.io.bags import (TYPESTORE, BagError, BagMessage, BagWriter, TopicInfo, bag_topics, read_cdr,
                                read_messages, twist_msg)
 from gpmpc_ros.io.config import load_params_file, naming, node_parameters, section_applies

@@ -71,7 +71,8 @@ def failures(item: str, r: dict) -> list[str]:
 def run(args: argparse.Namespace) -> int:
     """0 when every item run met its target, 1 otherwise; SIGTERM ends the run as Ctrl-C does (exit 130,
     the interrupted item writing no report)."""
-    from gpmpc_ros.commands.loop import MAX_DOMAIN_ID, stop_on_sigterm
+    from gpmpc_ros.cli import stop_on_sigterm
+    from gpmpc_ros.commands.loop import MAX_DOMAIN_ID
     from gpmpc_ros.stress.faults import run_faults, timeout_range
     from gpmpc_ros.stress.soak import min_sim_minutes, run_soak
     from gpmpc_ros.stress.two_hosts import run_two_hosts
