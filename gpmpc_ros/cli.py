@@ -37,7 +37,6 @@ def check_option(option: str, value: float, *, at_least: float | None = None, ab
                          else f'{option}: must be {allowed}, got {value}')
 
 
-
 def _interrupt(signum: int, frame: object) -> None:
     raise KeyboardInterrupt
 
@@ -46,6 +45,7 @@ def stop_on_sigterm() -> None:
     """From now on SIGTERM (a CI job's timeout, `kill`) raises KeyboardInterrupt, as Ctrl-C does: a command
     cleans up and exits 130 either way."""
     signal.signal(signal.SIGTERM, _interrupt)
+
 
 def build_parser() -> argparse.ArgumentParser:
     """Parser with a subparser per available command module."""

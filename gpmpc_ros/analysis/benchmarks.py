@@ -114,12 +114,12 @@ def benchmark_perception(*, n: int = 200, quad_decimate: float = 2.0, noise_std:
                                                          up=np.array([0.0, 1.0, 0.0]))))
               for centre, facing in zip(centres, facings)]
     search = TagTracker(detector) if track else detector
-    elapsed_ms = np.empty(n)
+    elapsed_s = np.empty(n)  # [s]
     found = 0
     for k in range(n):
         start = time.perf_counter()
         feature = perceive(images[k % len(images)], detector=search, camera=camera)
-        elapsed_ms[k] = 1e3 * (time.perf_counter() - start)
+        elapsed_s[k] = time.perf_counter() - start
         found += feature is not None
-    timing = summary_ms(1e-3 * elapsed_ms)
+    timing = summary_ms(elapsed_s)
     return {'median_ms': timing['median'], 'p95_ms': timing['p95'], 'found': found / n}

@@ -29,6 +29,7 @@ from gpmpc_ros.analysis.run_summary import plot_run, summarise
 from gpmpc_ros.cli import check_option, stop_on_sigterm
 from gpmpc_ros.io.bags import BagWriter, header_stamp, read_messages
 from gpmpc_ros.io.config import load_yaml
+from gpmpc_ros.io.messages import NS_PER_S
 from gpmpc_ros.io.output import json_text, output_directory, write_json
 from gpmpc_ros.io.runs import CMD_VEL, COMMAND, FEATURE, HEADING, load_run
 
@@ -519,7 +520,7 @@ class StallWatch:
         for node, topic in FRAME_OUTPUTS.items():
             if topic in recorder.latest:
                 sec, nanosec = header_stamp(recorder.latest[topic][1])
-                stamps[node] = sec * 1_000_000_000 + nanosec
+                stamps[node] = sec * NS_PER_S + nanosec
         for node, stamp in stamps.items():
             if self._seen.get(node, (None,))[0] != stamp:
                 self._seen[node] = (stamp, now)
@@ -532,7 +533,7 @@ class StallWatch:
                        next((n for n in FRAME_OUTPUTS if n in idle and stamps[n] < newest), 'sim_robot_node'))
         state = states.get(culprit, '?')
         return {'node': culprit, 'topic': FRAME_OUTPUTS[culprit],
-                'servo_s': round(stamps.get(culprit, newest) / 1e9 - first_stamp, 3),
+                'servo_s': round(stamps.get(culprit, newest) / NS_PER_S - first_stamp, 3),
                 'process_state': 'stopped' if state == 'T' else state}
 
 

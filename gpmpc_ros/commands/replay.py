@@ -156,6 +156,7 @@ class ReplayParts:
     gyro: HeadingIntegrator
     servo: Servo
     config: ControllerConfig    # the target, tolerance and box to judge the replay by
+    gp_file: str                # the controller's gp_file ('' = none), which the node loads and replay does not
 
 
 def _section(sections: Mapping[str, Mapping[str, Any]], node: str, specs: Mapping[str, Spec]) -> dict[str, Any]:
@@ -178,9 +179,9 @@ def replay_parts(params: Path, *, gp: Path | None = None) -> ReplayParts:
             for a GP the controller cannot load.
     """
     from gpmpc_ros.core.controller import Controller, node_config
+    from gpmpc_ros.perception.tags import TagDetector, finder
     from gpmpc_ros.robot.heading import HeadingIntegrator
     from gpmpc_ros.robot.servo import Servo
-    from gpmpc_ros.perception.tags import TagDetector, finder
 
     sections = load_params_file(params)   # names the file itself
     with naming(f'{params}: perception_node'):
@@ -207,7 +208,8 @@ def replay_parts(params: Path, *, gp: Path | None = None) -> ReplayParts:
         config = node_config(c, gp_refit='inline', solve_budget=0.0, cold_solve_budget=0.0)
     controller = Controller(config) if gp is None else Controller.load(gp, config)   # names the file
     servo = Servo(controller, timeout_s=c['timeout'], deadline_s=0.0, solve_ahead=c['solve_ahead'])
-    return ReplayParts(detector=detector, tag_id=p['tag_id'], gyro=gyro, servo=servo, config=config)
+    return ReplayParts(detector=detector, tag_id=p['tag_id'], gyro=gyro, servo=servo, config=config,
+                       gp_file=c['gp_file'])
 
 
 def _image_cause(error: ValueError) -> str:
@@ -473,9 +475,8 @@ def run(args: argparse.Namespace) -> int:
     # Bad parameters, bag, topics or output directory: fail before writing anything.
     parts = replay_parts(params, gp=args.gp)
     config = parts.config
-    gp_file = node_parameters(params, 'controller_node').get('gp_file')
-    if gp_file and args.gp is None:
-        print(f'gpmpc replay: warning: {params} names gp_file {gp_file}, which the node loads at start; the '
+    if parts.gp_file and args.gp is None:
+        print(f'gpmpc replay: warning: {params} names gp_file {parts.gp_file}, which the node loads at start; the '
               'replay starts from an empty GP (--gp FILE starts it from a saved one)', file=sys.stderr, flush=True)
     topics, warnings = input_topics(args.bag, bag_topics(args.bag), named)
     out_bag = out / 'replay_bag'

@@ -52,6 +52,7 @@ def twist_msg(v: float, w: float) -> Any:
     return TYPESTORE.types['geometry_msgs/msg/Twist'](linear=vector(x=float(v), y=0.0, z=0.0),
                                                       angular=vector(x=0.0, y=0.0, z=float(w)))
 
+
 class BagError(ValueError):
     """A bag that cannot be opened, read or written; the message names the file."""
 

@@ -26,6 +26,7 @@ def read_yaml(text: str) -> Any:
     """`text` parsed as rcl parses a parameter file or a `-p` value (`RclLoader`)."""
     return yaml.load(text, Loader=RclLoader)   # a SafeLoader: no arbitrary objects
 
+
 def load_yaml(path: str | Path) -> dict[str, Any]:
     """The mapping at the top of a YAML file.
 
